@@ -1,0 +1,169 @@
+"""The identification data set: many short RK4 trajectories from random states and inputs.
+
+Distribution (the paper's, section V-A, with what it leaves open made explicit):
+
+- initial state uniform by `system.sample_state` inside the constraint set; for the
+  tractor-trailer: x0, y0 ~ U[-10, 10] m, theta0 ~ U[-pi, pi], jack-knife angle
+  theta0 - theta1 ~ U[-pi/3, pi/3], tan(phi) ~ U[-tan 0.6, tan 0.6], v ~ U[-1, 1] m/s;
+- each step's input uniform in the input box (|omega| <= 2 rad/s, |a| <= 2 m/s^2), held
+  over the step (zero-order hold); states are not clipped afterwards, so a trajectory may
+  leave the constraint set a little over its 40 steps (|v| grows by at most 0.1 m/s a step);
+- each trajectory its own parameters, uniform in `system.training_param_ranges()`
+  (tractor-trailer: mu ~ U[0.97, 0.99], kappa = 0.94).
+
+Trajectory `i` is drawn from `fold_in(PRNGKey(seed), i)`, so the data set is deterministic for
+a seed and does not depend on the chunk size used to generate it.
+"""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import __version__
+from .errors import DataFileError, InvalidInputError
+from .io import save_npz
+from .simulate import _simulate
+from .systems import get_system
+from .validation import check_positive
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """Trajectories `x: (K, S+1, n_x)` under inputs `u: (K, S, m)` with parameters `params`
+    (`{name: (K,)}`), sampled every `dt` seconds from `seed`; `system` is the system's name."""
+
+    x: np.ndarray
+    u: np.ndarray
+    params: dict
+    dt: float
+    seed: int
+    system: str
+    state_low: np.ndarray
+    state_high: np.ndarray
+    input_low: np.ndarray
+    input_high: np.ndarray
+    param_ranges: dict
+
+    @property
+    def n_trajectories(self):
+        return self.x.shape[0]
+
+    @property
+    def steps(self):
+        return self.u.shape[1]
+
+
+def _sample_chunk(system, param_ranges, steps, seed, start, size):
+    """States `(size, n_x)`, inputs `(size, steps, m)`, params `{name: (size,)}` of trajectories
+    `start .. start+size-1`."""
+
+    def one(i):
+        k_state, k_input, k_param = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), 3)
+        ranges = list(param_ranges.values())
+        r = jax.random.uniform(k_param, (len(ranges),))
+        p = [lo + (hi - lo) * r[j] for j, (lo, hi) in enumerate(ranges)]
+        return system.sample_state(k_state), system.sample_inputs(k_input, steps), p
+
+    x0, us, p = jax.vmap(one)(start + jnp.arange(size))
+    return x0, us, dict(zip(param_ranges, p))
+
+
+def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_000, progress=False):
+    """Generate `n` trajectories of `steps` RK4 steps of `dt` seconds (see module docstring).
+
+    Memory stays bounded by `chunk` trajectories of JAX work at a time; the result arrays are
+    filled in place. Returns a `Dataset`.
+    """
+    n = check_positive("n", n, integer=True)
+    steps = check_positive("steps", steps, integer=True)
+    dt = check_positive("dt", dt)
+    chunk = check_positive("chunk", chunk, integer=True)
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
+    param_ranges = dict(system.training_param_ranges() if param_ranges is None else param_ranges)
+    if set(param_ranges) != set(system.param_names):
+        raise InvalidInputError(
+            f"param_ranges must give a range for each of {system.param_names}, got {sorted(param_ranges)}"
+        )
+    for name, (lo, hi) in param_ranges.items():
+        if not lo <= hi:
+            raise InvalidInputError(f"param_ranges[{name!r}] must have low <= high, got ({lo}, {hi})")
+        system.check_params(system.make_params(**{name: np.array([lo, hi])}))
+
+    x = np.empty((n, steps + 1, system.n_x))
+    u = np.empty((n, steps, system.n_u))
+    params = {name: np.empty(n) for name in param_ranges}
+    sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
+    starts = range(0, n, chunk)
+    for start in tqdm(starts, desc="generate", unit="chunk", disable=not progress):
+        size = min(chunk, n - start)
+        x0, us, p = sample(system, _frozen(param_ranges), steps, seed, start, size)
+        xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))
+        x[start : start + size] = np.asarray(xs)
+        u[start : start + size] = np.asarray(us)
+        for name in params:
+            params[name][start : start + size] = np.asarray(p[name])
+    s_low, s_high = system.state_box()
+    i_low, i_high = system.input_bounds
+    return Dataset(x, u, params, dt, int(seed), system.name, np.asarray(s_low), np.asarray(s_high),
+                   np.asarray(i_low), np.asarray(i_high), param_ranges)
+
+
+class _frozen(dict):
+    """A hashable dict, so parameter ranges can be a static jit argument."""
+
+    def __hash__(self):
+        return hash(tuple(sorted(self.items())))
+
+
+def save_dataset(path, data):
+    """Write `data` to the `.npz` file `path` atomically (arrays `x`, `u`, one per parameter,
+    `dt`, `seed`, `system`, the sampling bounds, and `meta` as JSON)."""
+    meta = {"kbjax_version": __version__, "param_ranges": data.param_ranges,
+            "distribution": __doc__.split("Distribution")[1].split("Trajectory `i`")[0].strip()}
+    save_npz(
+        path, x=data.x, u=data.u, **data.params, dt=np.float64(data.dt), seed=np.int64(data.seed),
+        system=np.array(data.system), state_low=data.state_low, state_high=data.state_high,
+        input_low=data.input_low, input_high=data.input_high, meta=np.array(json.dumps(meta)),
+    )
+
+
+def load_dataset(path):
+    """Read and check a data set written by `save_dataset`; raise `DataFileError` if it is not one."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except FileNotFoundError:
+        raise DataFileError(f"data file {str(path)!r} does not exist") from None
+    except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
+        raise DataFileError(f"data file {str(path)!r} is not a readable .npz file ({err})") from None
+    required = ["x", "u", "dt", "seed", "system", "meta",
+                "state_low", "state_high", "input_low", "input_high"]
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise DataFileError(f"data file {str(path)!r} is missing arrays {missing}")
+    try:
+        system = get_system(str(arrays["system"]))
+        meta = json.loads(str(arrays["meta"]))
+        param_ranges = {k: tuple(v) for k, v in meta["param_ranges"].items()}
+    except (InvalidInputError, ValueError, KeyError, TypeError, AttributeError) as err:
+        raise DataFileError(
+            f"data file {str(path)!r} has an unknown system or unreadable meta ({err})"
+        ) from None
+    x, u = arrays["x"], arrays["u"]
+    if x.ndim != 3 or x.shape[2] != system.n_x or u.ndim != 3 or u.shape[:2] != (x.shape[0], x.shape[1] - 1):
+        raise DataFileError(f"data file {str(path)!r}: x {x.shape} and u {u.shape} do not fit (K, S+1, n_x), (K, S, m)")
+    params = {}
+    for name in system.param_names:
+        if name not in arrays or arrays[name].shape != (x.shape[0],):
+            raise DataFileError(f"data file {str(path)!r}: parameter array {name!r} missing or not ({x.shape[0]},)")
+        params[name] = arrays[name]
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+        raise DataFileError(f"data file {str(path)!r} contains NaN/inf")
+    return Dataset(x, u, params, float(arrays["dt"]), int(arrays["seed"]), system.name,
+                   arrays["state_low"], arrays["state_high"], arrays["input_low"], arrays["input_high"],
+                   param_ranges)

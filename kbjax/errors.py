@@ -1,0 +1,22 @@
+"""Exceptions raised by kbjax.
+
+Every error kbjax raises on bad input derives from `KbjaxError`, so callers can catch one type;
+the subclasses also derive from the matching built-in (`ValueError`, `OSError`) so ordinary
+`except ValueError` code keeps working.
+"""
+
+
+class KbjaxError(Exception):
+    """Base class of every kbjax error."""
+
+
+class InvalidInputError(KbjaxError, ValueError):
+    """An argument has the wrong shape, dtype, range, or contains NaN/inf."""
+
+
+class DataFileError(KbjaxError, ValueError):
+    """A data, reference or result file is missing arrays, has wrong shapes, or is corrupt."""
+
+
+class CheckpointError(KbjaxError, ValueError):
+    """A checkpoint is missing, damaged, or incompatible with this library or system."""

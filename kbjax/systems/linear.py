@@ -1,0 +1,62 @@
+"""A linear system `dx/dt = A x + B u` (y = x): the case whose derivative lifting closes exactly."""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .base import ControlAffineSystem
+
+
+class LinearParams(eqx.Module):
+    """A linear system has no unknown parameters: an empty pytree."""
+
+
+class LinearSystem(ControlAffineSystem):
+    """`dx/dt = A x + B u`; `A: (n, n)`, `B: (n, m)`; data sets sample states in [-box, box]^n."""
+
+    A: np.ndarray
+    B: np.ndarray
+    box: float = 1.0
+    u_max: float = 1.0
+
+    name: ClassVar[str] = "linear"
+    state_names: ClassVar[tuple[str, ...]] = ()
+    input_names: ClassVar[tuple[str, ...]] = ()
+    output_names: ClassVar[tuple[str, ...]] = ()
+    param_names: ClassVar[tuple[str, ...]] = ()
+
+    def __check_init__(self):
+        A, B = np.asarray(self.A), np.asarray(self.B)
+        if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+            raise ValueError(f"A must be (n, n) and B (n, m), got {A.shape} and {B.shape}")
+
+    # Names depend on the instance's size, so they are properties here, not class constants.
+    @property
+    def n_x(self):
+        return np.shape(self.A)[0]
+
+    @property
+    def n_u(self):
+        return np.shape(self.B)[1]
+
+    @property
+    def n_y(self):
+        return self.n_x
+
+    def drift(self, x, params):
+        return jnp.tensordot(jnp.asarray(self.A), x, axes=1)
+
+    def input_matrix(self, x, params):
+        return np.asarray(self.B, dtype=np.float64)
+
+    def make_params(self):
+        return LinearParams()
+
+    @property
+    def input_bounds(self):
+        return -self.u_max * np.ones(self.n_u), self.u_max * np.ones(self.n_u)
+
+    def state_box(self):
+        return -self.box * np.ones(self.n_x), self.box * np.ones(self.n_x)
