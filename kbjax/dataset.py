@@ -57,16 +57,25 @@ class Dataset:
         return self.u.shape[1]
 
 
+def _unit_uniform(key, n):
+    """`n` uniforms in (0, 1) from 32 random bits each: half the cost of float64 draws, and a
+    2^-32 resolution is far finer than anything the data set needs."""
+    bits = jax.random.bits(key, (n,), jnp.uint32)
+    return (bits.astype(jnp.float64) + 0.5) * 2.0**-32
+
+
 def _sample_chunk(system, param_ranges, steps, seed, start, size):
     """States `(size, n_x)`, inputs `(size, steps, m)`, params `{name: (size,)}` of trajectories
     `start .. start+size-1`."""
+    n_x, m, n_p = system.n_x, system.n_u, len(param_ranges)
+    u_low, u_high = system.input_bounds
 
     def one(i):
-        k_state, k_input, k_param = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), 3)
-        ranges = list(param_ranges.values())
-        r = jax.random.uniform(k_param, (len(ranges),))
-        p = [lo + (hi - lo) * r[j] for j, (lo, hi) in enumerate(ranges)]
-        return system.sample_state(k_state), system.sample_inputs(k_input, steps), p
+        r = _unit_uniform(jax.random.fold_in(jax.random.key(seed), i), n_x + steps * m + n_p)
+        x0 = system.state_from_unit(r[:n_x])
+        us = u_low + (u_high - u_low) * r[n_x : n_x + steps * m].reshape(steps, m)
+        p = [lo + (hi - lo) * r[n_x + steps * m + j] for j, (lo, hi) in enumerate(param_ranges.values())]
+        return x0, us, p
 
     x0, us, p = jax.vmap(one)(start + jnp.arange(size))
     return x0, us, dict(zip(param_ranges, p))

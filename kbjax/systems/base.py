@@ -126,15 +126,20 @@ class ControlAffineSystem(eqx.Module):
     def state_box(self):
         """`(low, high)`, each `(n_x,)`: the box initial states of data sets are drawn from."""
 
-    def sample_state(self, key):
-        """One initial state `(n_x,)`, uniform in `state_box` (subclasses may restrict it)."""
+    def state_from_unit(self, r):
+        """Map `r: (n_x,)` uniform in [0, 1) to an initial state; uniform in `state_box`
+        by default (subclasses may restrict the domain)."""
         low, high = self.state_box()
-        return jax.random.uniform(key, (len(low),), minval=low, maxval=high)
+        return low + (high - low) * r
+
+    def sample_state(self, key):
+        """One initial state `(n_x,)` drawn with `state_from_unit`."""
+        return self.state_from_unit(jax.random.uniform(key, (self.n_x,)))
 
     def sample_inputs(self, key, steps):
         """An input sequence `(steps, m)`, each step uniform in `input_bounds` (zero-order hold)."""
         low, high = self.input_bounds
-        return jax.random.uniform(key, (steps, len(low)), minval=low, maxval=high)
+        return low + (high - low) * jax.random.uniform(key, (steps, len(low)))
 
     @property
     def n_x(self):

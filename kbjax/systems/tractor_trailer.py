@@ -10,7 +10,6 @@ import math
 from typing import ClassVar
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -109,13 +108,13 @@ class TractorTrailer(ControlAffineSystem):
         low = np.array([-r, -r, -math.pi, -math.pi - self.jackknife_max, -tan_max, -self.v_max])
         return low, -low
 
-    def sample_state(self, key):
+    def state_from_unit(self, r):
         """Uniform position, heading, jack-knife angle, tan(phi) and speed inside Table I.
 
         theta0 ~ U[-pi, pi] and the jack-knife angle theta0 - theta1 ~ U[-jk_max, jk_max]
         independently, so theta1 = theta0 - (theta0 - theta1).
         """
-        r, tan_max, jk = self.position_range, math.tan(self.phi_max), self.jackknife_max
-        low = jnp.array([-r, -r, -math.pi, -jk, -tan_max, -self.v_max])
-        s = jax.random.uniform(key, (6,), minval=low, maxval=-low)
+        r_pos, tan_max, jk = self.position_range, math.tan(self.phi_max), self.jackknife_max
+        low = jnp.array([-r_pos, -r_pos, -math.pi, -jk, -tan_max, -self.v_max])
+        s = low - 2.0 * low * r
         return s.at[3].set(s[2] - s[3])
