@@ -1,0 +1,105 @@
+"""Bilinear EDMD (eq. 8 and 12) as a streamed least-squares solve.
+
+The regression is `z_{k+1} ~= K^T phi_k` with regressors
+
+    phi = [z, u_1 z, ..., u_m z, u]        (D = N + m N + m entries),
+
+the paper's `psi(x, u) = [psi_x, u (x) [psi_x, 1]]` up to the order of its blocks, so that
+`K^T = [A, H_1, ..., H_m, B]`. The normal equations `G = sum phi phi^T`, `R = sum phi z+^T`
+are accumulated chunk by chunk under `jit` (memory bounded by one chunk whatever the data set
+size) and solved once in float64, with the columns scaled to unit diagonal (Jacobi) and an
+optional Tikhonov term `ridge * I` on the scaled problem.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import InvalidInputError
+
+
+def regressors(z, u):
+    """`phi: (N + m N + m, *batch)` from `z: (N, *batch)`, `u: (m, *batch)`."""
+    return jnp.concatenate([z] + [u[j][None] * z for j in range(u.shape[0])] + [u], axis=0)
+
+
+class NormalEquations:
+    """Running sums `G = sum phi phi^T (D, D)`, `R = sum phi z+^T (D, N)`, `T = sum z+ z+^T`
+    (for the residuals) and the sample count. Add chunks with `add`, then `solve`."""
+
+    def __init__(self, N, m):
+        D = N + m * N + m
+        self.N, self.m = N, m
+        self.G, self.R, self.T = np.zeros((D, D)), np.zeros((D, N)), np.zeros((N, N))
+        self.count = 0
+
+    def add(self, sums, count):
+        G, R, T = (np.asarray(s) for s in sums)
+        self.G += G
+        self.R += R
+        self.T += T
+        self.count += int(count)
+
+    def solve(self, ridge=0.0):
+        """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`."""
+        if self.count == 0:
+            raise InvalidInputError("no samples were accumulated")
+        if ridge < 0 or not np.isfinite(ridge):
+            raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
+        d = np.sqrt(np.diag(self.G))
+        d = np.where(d > 0, d, 1.0)
+        Gs = self.G / np.outer(d, d)
+        eig = np.linalg.eigvalsh(Gs)
+        Ws = np.linalg.solve(Gs + ridge * np.eye(len(d)), self.R / d[:, None])
+        W = Ws / d[:, None]
+        sse = np.diag(self.T) - 2 * np.sum(W * self.R, axis=0) + np.sum(W * (self.G @ W), axis=0)
+        rms = np.sqrt(np.maximum(sse, 0.0) / self.count)
+        target_rms = np.sqrt(np.diag(self.T) / self.count)
+        N, m = self.N, self.m
+        K = W.T  # (N, D)
+        A = K[:, :N]
+        H = np.stack([K[:, N + j * N : N + (j + 1) * N] for j in range(m)])
+        B = K[:, N + m * N :]
+        cond = float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
+        return BilinearFit(A, B, H, rms, rms / np.where(target_rms > 0, target_rms, 1.0), cond, self.count)
+
+
+@dataclasses.dataclass(frozen=True)
+class BilinearFit:
+    """`A: (N, N)`, `B: (N, m)`, `H: (m, N, N)`; per-observable one-step residual RMS and its
+    ratio to the observable's RMS; condition number of the (scaled) Gram matrix; samples."""
+
+    A: np.ndarray
+    B: np.ndarray
+    H: np.ndarray
+    residual_rms: np.ndarray
+    relative_residual: np.ndarray
+    condition_number: float
+    n_samples: int
+
+
+@jax.jit
+def chunk_sums(z, u, z_next, mask):
+    """Normal-equation sums of one chunk: `z, z_next: (N, M)`, `u: (m, M)`, `mask: (M,)` 0/1."""
+    phi = regressors(z, u) * mask
+    z_next = z_next * mask
+    return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T
+
+
+def fit_bilinear(z, u, z_next, ridge=0.0, chunk=100_000):
+    """Fit `z+ = A z + B u + sum_j u_j H_j z` to samples `z, z_next: (M, N)`, `u: (M, m)`,
+    streaming `chunk` samples at a time. Returns a `BilinearFit`."""
+    z, u, z_next = (np.asarray(a, np.float64) for a in (z, u, z_next))
+    if z.ndim != 2 or z_next.shape != z.shape or u.ndim != 2 or u.shape[0] != z.shape[0]:
+        raise InvalidInputError(f"z, z_next must be (M, N) and u (M, m); got {z.shape}, {z_next.shape}, {u.shape}")
+    eqs = NormalEquations(z.shape[1], u.shape[1])
+    chunk = max(1, min(chunk, z.shape[0]))
+    for s in range(0, z.shape[0], chunk):
+        sl = slice(s, s + chunk)
+        n = z[sl].shape[0]
+        pad = lambda a: np.pad(a, ((0, chunk - n), (0, 0))).T  # noqa: E731
+        mask = np.arange(chunk) < n
+        eqs.add(chunk_sums(pad(z[sl]), pad(u[sl]), pad(z_next[sl]), mask.astype(np.float64)), n)
+    return eqs.solve(ridge)

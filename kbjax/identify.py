@@ -1,0 +1,73 @@
+"""Identification of a Koopman bilinear model from a data set: lifting + streamed EDMD.
+
+`identify(data, rho)` builds the pruned derivative lifting of the data's system (deciding
+pruning on states of the data set), lifts every state of the data set chunk by chunk, and
+accumulates the EDMD normal equations for all pairs `(x_k, u_k, x_{k+1})`; each chunk is one
+jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once.
+"""
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from .edmd import NormalEquations, regressors
+from .errors import InvalidInputError
+from .lifting import build_lifting
+from .models import KBM
+from .systems import get_system
+
+
+@eqx.filter_jit
+def _chunk_sums(lifting, x, u, mask):
+    """Sums of one chunk of trajectories `x: (C, S+1, n_x)`, `u: (C, S, m)`, `mask: (C,)`."""
+    C, S1, n_x = x.shape
+    z = lifting.lift(x.reshape(-1, n_x).T).reshape(-1, C, S1)  # (N, C, S+1)
+    w = jnp.repeat(mask, S1 - 1)
+    z_now = z[:, :, :-1].reshape(z.shape[0], -1)
+    z_next = z[:, :, 1:].reshape(z.shape[0], -1) * w
+    phi = regressors(z_now, jnp.moveaxis(u, 2, 0).reshape(u.shape[2], -1)) * w
+    return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T
+
+
+def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False):
+    """Identify a `KBM` of order `rho` from a `Dataset`.
+
+    Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
+    number, the number of samples, and the time of each stage in seconds.
+    """
+    system = get_system(data.system)
+    if data.n_trajectories == 0:
+        raise InvalidInputError("the data set holds no trajectories")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    flat = data.x.reshape(-1, system.n_x)
+    samples = flat[rng.choice(len(flat), size=min(n_prune_samples, len(flat)), replace=False)]
+    lifting = build_lifting(system, rho, samples=samples)
+    t1 = time.perf_counter()
+    eqs = NormalEquations(lifting.N, system.n_u)
+    K = data.n_trajectories
+    chunk = max(1, min(chunk, K))
+    for start in tqdm(range(0, K, chunk), desc="identify", unit="chunk", disable=not progress):
+        n = min(chunk, K - start)
+        x, u = data.x[start : start + n], data.u[start : start + n]
+        if n < chunk:  # pad so every chunk has the compiled shape
+            x = np.concatenate([x, np.repeat(x[:1], chunk - n, axis=0)])
+            u = np.concatenate([u, np.repeat(u[:1], chunk - n, axis=0)])
+        mask = (np.arange(chunk) < n).astype(np.float64)
+        eqs.add(_chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u), jnp.asarray(mask)), n * data.steps)
+    t2 = time.perf_counter()
+    fit = eqs.solve(ridge)
+    t3 = time.perf_counter()
+    model = KBM(jnp.asarray(fit.A), jnp.asarray(fit.B), jnp.asarray(fit.H), lifting, float(data.dt))
+    report = {
+        "N": lifting.N, "n_raw": lifting.n_raw, "rho": int(rho), "n_samples": fit.n_samples,
+        "condition_number": fit.condition_number,
+        "residual_rms_outputs": fit.residual_rms[: system.n_y].tolist(),
+        "relative_residual_max": float(np.max(fit.relative_residual)),
+        "lifting_s": t1 - t0, "edmd_accumulate_s": t2 - t1, "solve_s": t3 - t2,
+    }
+    return model, report
