@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import generate
+from . import generate, identify, plan
 
-COMMANDS = [generate]
+COMMANDS = [generate, identify, plan]
 
 
 def build_parser():

@@ -1,0 +1,61 @@
+"""`kbjax plan`: plan a reference trajectory (see `kbjax.planning`) and save it as .npz."""
+
+from pathlib import Path
+
+from ..errors import InvalidInputError, KbjaxError
+from ..io import atomic_path, check_writable
+from ..planning import SCENARIOS, plan, save_reference
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "plan",
+        help="plan a reference trajectory (multiple shooting at 0.5 s, resampled to 0.05 s)",
+        description="Plan the reference of a scenario with the nominal tractor-trailer (RK4 at "
+        "0.5 s nodes, limits at 90%, footprints clear of the walls), interpolate it to 0.05 s and "
+        "save it as .npz (t, x, y, u, x0, dt, scenario, walls, the plan's nodes and its report). "
+        "Prints the planning time and the reference's dynamic defect at 0.05 s.",
+    )
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="parking",
+                   help="scenario (default parking)")
+    p.add_argument("--out", required=True, help="output .npz file")
+    p.add_argument("--plot", help="also draw the reference to this image file (needs matplotlib)")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    check_writable(args.out)
+    if args.plot is not None:
+        check_writable(args.plot)
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            from matplotlib.figure import Figure
+        except ImportError:
+            raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
+        formats = Figure().canvas.get_supported_filetypes()
+        if Path(args.plot).suffix.lstrip(".").lower() not in formats:
+            raise InvalidInputError(
+                f"--plot {args.plot!r}: the suffix must be one of {sorted(formats)}")
+    ref = plan(args.scenario)
+    r = ref.report
+    if not r["converged"]:
+        raise KbjaxError(f"planning {args.scenario} did not converge: constraint violation "
+                         f"{max(r['node_defect'], r['violation'], r['goal_error']):.2g}")
+    save_reference(args.out, ref)
+    print(f"wrote {args.out}: {ref.scenario}, {ref.t[-1]:.1f} s, {len(ref.t)} samples every "
+          f"{ref.dt} s; "
+          f"planned in {r['plan_time']:.1f} s (node defect {r['node_defect']:.1e}, "
+          f"constraint violation {r['violation']:.1e}, wall clearance {r['clearance']:.2f} m)")
+    print(f"dynamic defect at {ref.dt} s: max {r['defect_max']:.2e}, mean {r['defect_mean']:.2e}")
+    if args.plot is not None:
+        import matplotlib.pyplot as plt
+
+        from ..planning.plot import plot_reference
+
+        fig = plot_reference(ref)
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, format=Path(args.plot).suffix.lstrip(".").lower(), dpi=150)
+        plt.close(fig)
+        print(f"wrote {args.plot}")
