@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import generate, identify, plan
+from . import generate, plan
 
-COMMANDS = [generate, identify, plan]
+COMMANDS = [generate, plan]
 
 
 def build_parser():
