@@ -1,0 +1,131 @@
+"""Save and restore identified models with orbax-checkpoint.
+
+A checkpoint is a directory:
+
+- `arrays/`: the model's matrices `A (N, N)`, `B (N, m)`, `H (m, N, N)`, written by orbax;
+- `kbjax.json`: everything needed to rebuild the lifting exactly and to check compatibility:
+  format version, kbjax version, system name and constants, nominal parameters, `rho`, the kept
+  observables `[[base, [word...]], ...]`, `dt`, the data set's seed and size, the fit report,
+  and a SHA-256 of the arrays so that a damaged or edited checkpoint is detected.
+
+The directory is assembled beside its destination and renamed into place, so a checkpoint is
+either complete or absent.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from . import __version__
+from .errors import CheckpointError
+from .lifting import Lifting, Observable
+from .models import KBM
+from .systems import get_system
+
+FORMAT_VERSION = 1
+
+
+def _digest(arrays):
+    h = hashlib.sha256()
+    for name in ("A", "B", "H"):
+        a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
+        h.update(name.encode() + str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
+def _system_constants(system):
+    return {k: float(v) for k, v in vars(system).items() if isinstance(v, int | float)}
+
+
+def save_model(path, model, info=None):
+    """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it exists).
+
+    `info` is a dict stored alongside (e.g. the data set's `seed` and `n_trajectories`, and
+    the identification report).
+    """
+    path = Path(path).absolute()
+    if not path.parent.is_dir():
+        raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} does not exist")
+    arrays = {"A": np.asarray(model.A), "B": np.asarray(model.B), "H": np.asarray(model.H)}
+    lifting = model.lifting
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "kbjax_version": __version__,
+        "model": "KBM",
+        "system": lifting.system.name,
+        "system_constants": _system_constants(lifting.system),
+        "nominal_params": {k: float(getattr(lifting.system.nominal_params(), k))
+                           for k in lifting.system.param_names},
+        "rho": lifting.rho,
+        "n_raw": lifting.n_raw,
+        "N": lifting.N,
+        "observables": [[o.base, list(o.word)] for o in lifting.observables],
+        "observable_names": lifting.names(),
+        "dt": model.dt,
+        "info": info or {},
+        "sha256": _digest(arrays),
+    }
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            ckpt.save(tmp / "arrays", arrays)
+            ckpt.wait_until_finished()
+        (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def load_model(path, system=None):
+    """Restore a `KBM` from `path`; returns `(model, meta)`.
+
+    Raises `CheckpointError` if the directory is missing or damaged, was written by an
+    incompatible format or for another system (`system`, if given), or its arrays do not
+    match their recorded shapes and checksum.
+    """
+    path = Path(path).absolute()
+    meta_file = path / "kbjax.json"
+    if not meta_file.is_file():
+        raise CheckpointError(f"{str(path)!r} is not a kbjax checkpoint (no kbjax.json)")
+    try:
+        meta = json.loads(meta_file.read_text())
+        fmt, name = meta["format_version"], meta["system"]
+        observables = tuple(Observable(int(b), tuple(int(i) for i in w)) for b, w in meta["observables"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json ({err})") from None
+    if fmt != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt}; this kbjax reads {FORMAT_VERSION}")
+    if system is not None and system.name != name:
+        raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
+    system = get_system(name) if system is None else system
+    if _system_constants(system) != meta.get("system_constants"):
+        raise CheckpointError(f"checkpoint {str(path)!r} was identified for other {name} constants "
+                              f"{meta.get('system_constants')}")
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            arrays = ckpt.restore(path / "arrays")
+    except Exception as err:  # orbax/tensorstore raise many types for damaged files
+        raise CheckpointError(f"checkpoint {str(path)!r}: cannot read its arrays ({type(err).__name__}: {err})") from None
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    N, m = len(observables), system.n_u
+    shapes = {"A": (N, N), "B": (N, m), "H": (m, N, N)}
+    for k, shape in shapes.items():
+        if k not in arrays or arrays[k].shape != shape:
+            raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape {shape}")
+    if _digest(arrays) != meta.get("sha256"):
+        raise CheckpointError(f"checkpoint {str(path)!r}: arrays do not match their checksum (damaged or edited)")
+    lifting = Lifting(system, int(meta["rho"]), observables, int(meta["n_raw"]))
+    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting,
+                float(meta["dt"]))
+    return model, meta
