@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import generate, plan
+from . import generate, identify, plan
 
-COMMANDS = [generate, plan]
+COMMANDS = [generate, identify, plan]
 
 
 def build_parser():
