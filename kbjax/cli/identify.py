@@ -7,20 +7,7 @@ import time
 from ..checkpoint import save_model
 from ..dataset import load_dataset
 from ..identify import identify
-from ._types import nonnegative_int, positive_int
-
-
-def _nonnegative_float(text):
-    import argparse
-    import math
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
+from ._types import nonnegative_float, nonnegative_int, positive_int
 
 
 def add_parser(sub):
@@ -33,7 +20,7 @@ def add_parser(sub):
     )
     p.add_argument("--data", required=True, help="data set .npz written by `kbjax generate`")
     p.add_argument("--order", type=nonnegative_int, default=2, help="derivative order rho (default 2)")
-    p.add_argument("--ridge", type=_nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
+    p.add_argument("--ridge", type=nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
     p.add_argument("--chunk", type=positive_int, default=1000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output checkpoint directory (replaced if it exists)")
     p.set_defaults(run=run)
