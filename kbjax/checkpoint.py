@@ -116,7 +116,8 @@ def load_model(path, system=None):
         with ocp.StandardCheckpointer() as ckpt:
             arrays = ckpt.restore(path / "arrays")
     except Exception as err:  # orbax/tensorstore raise many types for damaged files
-        raise CheckpointError(f"checkpoint {str(path)!r}: cannot read its arrays ({type(err).__name__}: {err})") from None
+        reason = f"{type(err).__name__}: {err}"
+        raise CheckpointError(f"checkpoint {str(path)!r}: cannot read its arrays ({reason})") from None
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     N, m = len(observables), system.n_u
     shapes = {"A": (N, N), "B": (N, m), "H": (m, N, N)}

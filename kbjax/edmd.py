@@ -99,7 +99,7 @@ def fit_bilinear(z, u, z_next, ridge=0.0, chunk=100_000):
     for s in range(0, z.shape[0], chunk):
         sl = slice(s, s + chunk)
         n = z[sl].shape[0]
-        pad = lambda a: np.pad(a, ((0, chunk - n), (0, 0))).T  # noqa: E731
-        mask = np.arange(chunk) < n
-        eqs.add(chunk_sums(pad(z[sl]), pad(u[sl]), pad(z_next[sl]), mask.astype(np.float64)), n)
+        padded = [np.pad(a[sl], ((0, chunk - n), (0, 0))).T for a in (z, u, z_next)]
+        mask = (np.arange(chunk) < n).astype(np.float64)
+        eqs.add(chunk_sums(*padded, mask), n)
     return eqs.solve(ridge)

@@ -9,7 +9,6 @@ jitted call (lift + regressors + Gram), padded to a fixed size so it compiles on
 import time
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
