@@ -3,7 +3,6 @@
 import sys
 import time
 
-from ..dataset import generate_dataset, save_dataset
 from ..io import check_writable
 from ..systems import SYSTEMS, get_system
 from ._types import nonnegative_int, positive_float, positive_int
@@ -28,6 +27,8 @@ def add_parser(sub):
 
 
 def run(args):
+    from ..dataset import generate_dataset, save_dataset
+
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,

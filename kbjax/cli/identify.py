@@ -4,9 +4,6 @@ import json
 import sys
 import time
 
-from ..checkpoint import save_model
-from ..dataset import load_dataset
-from ..identify import identify
 from ._types import nonnegative_float, nonnegative_int, positive_int
 
 
@@ -27,6 +24,10 @@ def add_parser(sub):
 
 
 def run(args):
+    from ..checkpoint import save_model
+    from ..dataset import load_dataset
+    from ..identify import identify
+
     start = time.perf_counter()
     data = load_dataset(args.data)
     model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=sys.stderr.isatty())
