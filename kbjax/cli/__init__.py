@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import generate, identify, plan
+from . import fit_params, generate, identify, plan
 
-COMMANDS = [generate, identify, plan]
+COMMANDS = [generate, identify, plan, fit_params]
 
 
 def build_parser():
