@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import fit_params, generate, identify, plan
+from . import evaluate, fit_params, generate, identify, plan, predict
 
-COMMANDS = [generate, identify, plan, fit_params]
+COMMANDS = [generate, identify, plan, predict, evaluate, fit_params]
 
 
 def build_parser():

@@ -1,0 +1,87 @@
+"""`kbjax evaluate`: the open-loop prediction study (paper Table II, Fig. 2) of a checkpoint."""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..errors import InvalidInputError
+from ._types import nonnegative_int, positive_int
+
+
+def _orders(text):
+    try:
+        orders = sorted({int(t) for t in text.split(",")})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated orders such as 0,1,2,3, got {text!r}") from None
+    if orders[0] < 0:
+        raise argparse.ArgumentTypeError(f"orders must be non-negative, got {text!r}")
+    return orders
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "evaluate",
+        help="open-loop prediction study of a model (paper Table II and Fig. 2)",
+        description="Predict N fresh random trajectories of STEPS steps (the training distribution, "
+        "another seed) with KBM, LKBM, NM, LLNM and the calibrated nominal model, and write table.md, "
+        "openloop.json and error_propagation.png to DIR. With --orders, also identify KBMs of those "
+        "derivative orders from --train-n trajectories drawn like the checkpoint's training set (its "
+        "recorded seed and steps) and write order_sweep.md and order_sweep.png.",
+    )
+    p.add_argument("--model", required=True, help="checkpoint directory written by `kbjax identify`")
+    p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
+    p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
+    p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
+    p.add_argument("--orders", type=_orders, default=None, help="derivative orders to sweep, e.g. 0,1,2,3")
+    p.add_argument("--train-n", type=positive_int, default=10_000,
+                   help="training trajectories for the order sweep (default 10000)")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    from ..checkpoint import load_model
+    from ..dataset import generate_dataset
+    from ..io import write_text
+    from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
+    from ..plots import plot_error_propagation, plot_order_sweep
+
+    start = time.perf_counter()
+    kbm, meta = load_model(args.model)
+    system, info = kbm.lifting.system, meta.get("info", {})
+    train_seed = info.get("data_seed")
+    if train_seed is not None and args.seed == train_seed:
+        raise InvalidInputError(f"--seed {args.seed} is the training data's seed: the test set would "
+                                "repeat training trajectories; choose another")
+    ranges = info.get("data_param_ranges") or system.training_param_ranges()
+    ranges = {k: tuple(v) for k, v in ranges.items()}
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"--out {str(out)!r} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+
+    cal = calibrated_params(system, ranges)
+    result = run_openloop(kbm, args.n, args.steps, args.seed, ranges)
+    config = {"model": str(args.model), "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
+              "n": args.n, "steps": args.steps, "seed": args.seed, "train_seed": train_seed,
+              "train_trajectories": info.get("data_trajectories"), "param_ranges": ranges,
+              "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
+    report = openloop_json(result, config)
+    table = openloop_table(result, config)
+    plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
+    written = ["table.md", "openloop.json", "error_propagation.png"]
+    if args.orders is not None:
+        train = generate_dataset(system, args.train_n, info.get("data_steps", 40), kbm.dt,
+                                 train_seed if train_seed is not None else 0, param_ranges=ranges)
+        sweep = order_sweep(train, result.data, args.orders, progress=sys.stderr.isatty())
+        floor = result.per_step["calibrated nominal"]
+        report["order_sweep"] = sweep
+        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
+        plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
+        written += ["order_sweep.md", "order_sweep.png"]
+    write_text(out / "table.md", table)
+    write_text(out / "openloop.json", json.dumps(report, indent=1))
+    print(table)
+    print(f"wrote {', '.join(str(out / f) for f in written)} ({time.perf_counter() - start:.1f} s)")

@@ -1,0 +1,151 @@
+"""`kbjax predict` and `kbjax evaluate`: outputs against the library, files written, bad inputs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from kbjax.checkpoint import save_model
+from kbjax.cli import main
+from kbjax.dataset import generate_dataset
+from kbjax.identify import identify
+from kbjax.openloop import MODEL_ORDER, predict_batch
+
+
+def run_cli(capsys, *argv):
+    """`(exit status, stdout, stderr)` of `kbjax argv` run in this process."""
+    try:
+        status = main([str(a) for a in argv])
+    except SystemExit as exit_:  # argparse usage errors
+        status = exit_.code
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def assert_one_error_line(err, *words):
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    for word in words:
+        assert word in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, small_dataset):
+    kbm, report = identify(small_dataset, rho=1)
+    path = tmp_path_factory.mktemp("ckpt") / "kbm"
+    info = {"data_seed": small_dataset.seed, "data_trajectories": small_dataset.n_trajectories,
+            "data_steps": small_dataset.steps, "data_param_ranges": small_dataset.param_ranges}
+    save_model(path, kbm, info)
+    return path, kbm
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, tractor):
+    data = generate_dataset(tractor, 5, 6, 0.05, seed=3)
+    path = tmp_path_factory.mktemp("in") / "in.npz"
+    np.savez(path, x0=data.x[:, 0], u=data.u)
+    return path, data
+
+
+def test_predict_kbm_equals_the_library(capsys, tmp_path, checkpoint, inputs):
+    (ckpt, kbm), (in_file, data) = checkpoint, inputs
+    out = tmp_path / "y.npz"
+    status, stdout, err = run_cli(capsys, "predict", "--model", ckpt, "--predictor", "kbm",
+                                  "--inputs", in_file, "--out", out)
+    assert status == 0, err
+    assert "(5, 7, 8)" in stdout
+    with np.load(out) as f:
+        assert list(f.files) == ["y"]
+        y = f["y"]
+    np.testing.assert_array_equal(y, predict_batch(kbm, data.x[:, 0], data.u))
+
+
+def test_predict_nm_equals_numpy_rk4(capsys, tmp_path, checkpoint, inputs, numpy_reference):
+    rhs, rk4 = numpy_reference
+    (ckpt, _), (in_file, data) = checkpoint, inputs
+    out = tmp_path / "y.npz"
+    status, _, err = run_cli(capsys, "predict", "--model", ckpt, "--predictor", "nm",
+                             "--inputs", in_file, "--out", out)
+    assert status == 0, err
+    xs = rk4(rhs, data.x[:, 0], data.u, 0.05)
+    with np.load(out) as f:
+        np.testing.assert_allclose(f["y"][..., :6], xs, rtol=0, atol=1e-12)
+
+
+def _bad_inputs(data):
+    x0, u = data.x[:, 0], data.u
+    nan = x0.copy()
+    nan[1, 2] = np.nan
+    return {
+        "missing": ({"x0": x0}, "missing arrays ['u']"),
+        "x0 width": ({"x0": x0[:, :5], "u": u}, "x0 must have shape"),
+        "u count": ({"x0": x0, "u": u[:3]}, "u must have shape"),
+        "u zero steps": ({"x0": x0, "u": u[:, :0]}, "u must have shape"),
+        "nan": ({"x0": nan, "u": u}, "x0 contains NaN"),
+        "text": ({"x0": np.array(["a", "b"]), "u": u}, "must be numeric"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing", "x0 width", "u count", "u zero steps", "nan", "text"])
+def test_predict_rejects_bad_inputs(capsys, tmp_path, checkpoint, inputs, case):
+    arrays, message = _bad_inputs(inputs[1])[case]
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    out = tmp_path / "y.npz"
+    status, _, err = run_cli(capsys, "predict", "--model", checkpoint[0], "--inputs", bad, "--out", out)
+    assert status == 2
+    assert_one_error_line(err, message)
+    assert not out.exists()
+
+
+def test_predict_rejects_unreadable_files_and_options(capsys, tmp_path, checkpoint, inputs):
+    ckpt, in_file, out = checkpoint[0], inputs[0], tmp_path / "y.npz"
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_text("not a zip")
+    for argv, words in (
+        (["--model", ckpt, "--inputs", tmp_path / "none.npz", "--out", out], ["does not exist"]),
+        (["--model", ckpt, "--inputs", garbage, "--out", out], ["not a readable .npz"]),
+        (["--model", tmp_path, "--inputs", in_file, "--out", out], ["not a kbjax checkpoint"]),
+        (["--model", ckpt, "--inputs", in_file, "--out", tmp_path / "no" / "y.npz"], ["does not exist"]),
+        (["--model", ckpt, "--predictor", "mpc", "--inputs", in_file, "--out", out], ["--predictor"]),
+    ):
+        status, _, err = run_cli(capsys, "predict", *argv)
+        assert status == 2
+        assert_one_error_line(err, *words)
+    assert not out.exists()
+
+
+def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
+    out = tmp_path / "results" / "openloop"
+    status, stdout, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--n", 6, "--steps", 4,
+                                  "--seed", 1, "--orders", 0, "--train-n", 16, "--out", out)
+    assert status == 0, err
+    files = {"table.md", "openloop.json", "error_propagation.png", "order_sweep.md", "order_sweep.png"}
+    assert {p.name for p in out.iterdir()} == files  # no temporary files left
+    report = json.loads((out / "openloop.json").read_text())
+    assert list(report["mean"]) == list(MODEL_ORDER)
+    assert len(report["per_step"]["KBM"]["e_x0y0"]) == 4
+    assert report["config"]["calibrated_params"] == {"mu": pytest.approx(0.98), "kappa": pytest.approx(0.94)}
+    assert report["order_sweep"]["train_trajectories"] == 16 and list(report["order_sweep"]["orders"]) == ["0"]
+    table = (out / "table.md").read_text()
+    for name in MODEL_ORDER:
+        assert f"| {name} |" in table
+    assert table in stdout
+    for png in ("error_propagation.png", "order_sweep.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The calibrated nominal row is NM at the training distribution's midpoint.
+    nm = report["mean"]["NM"]["e_x0y0"]
+    assert 0 < report["mean"]["calibrated nominal"]["e_x0y0"] < nm
+
+
+def test_evaluate_rejects_the_training_seed_and_bad_orders(capsys, tmp_path, checkpoint):
+    out = tmp_path / "r"
+    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--seed", 0, "--out", out)
+    assert status == 2
+    assert_one_error_line(err, "training data's seed")
+    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--orders", "1,x", "--out", out)
+    assert status == 2
+    assert_one_error_line(err, "--orders")
+    assert not out.exists()
+
