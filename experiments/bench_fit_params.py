@@ -5,7 +5,8 @@ else generated with seed 0).
 Prints one JSON object (times in seconds, compilation included):
 
 - `cli_wall_s`, `cli_peak_rss_mb`: the whole command `kbjax fit-params --data <npz> --out <tmp>
-  --per-trajectory` in a subprocess (import, load, global fit, per-trajectory fit, write);
+  --per-trajectory` in a subprocess (import, load, global fit, per-trajectory fit, write), with
+  the persistent compilation cache off (`KBJAX_CACHE_DIR=`), so it compiles from scratch;
 - `global`: the global fit of (mu, kappa): estimates, passes, time;
 - `per_trajectory`: mu per trajectory with kappa global, started from the global fit: time,
   passes, the spread of the estimates and their errors against the true mu (MAE, max, corr),
@@ -93,7 +94,7 @@ def main():
             [sys.executable, "-c", "import resource, sys; from kbjax.cli import main; rc = main(sys.argv[1:]); "
              "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)",
              "fit-params", "--data", path, "--out", os.path.join(tmp, "fit.json"), "--per-trajectory"],
-            capture_output=True, text=True, check=True)
+            capture_output=True, text=True, check=True, env={**os.environ, "KBJAX_CACHE_DIR": ""})
         result["cli_wall_s"] = time.perf_counter() - start
         result["cli_peak_rss_mb"] = int(proc.stderr.strip().splitlines()[-1]) / 1024
         result["cli_stdout"] = json.loads(proc.stdout)
