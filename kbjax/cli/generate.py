@@ -3,6 +3,7 @@
 import sys
 import time
 
+from ..dataset import generate_dataset, save_dataset
 from ..io import check_writable
 from ..systems import SYSTEMS, get_system
 from ._types import nonnegative_int, positive_float, positive_int
@@ -27,8 +28,6 @@ def add_parser(sub):
 
 
 def run(args):
-    from ..dataset import generate_dataset, save_dataset
-
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,
