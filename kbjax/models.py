@@ -9,8 +9,12 @@
 - `LLNM`: the nominal model linearized at `(x_0, u_0)` and discretized exactly (zero-order
   hold, matrix exponential of the affine continuous-time linearization); `y = h(x)`.
 
-For the two linearized models `u_0` is the first input of the sequence being predicted, the
-input that is applied at the linearization instant (`predict(x0, us)` uses `us[0]`).
+Choice of `u_0`. LKBM linearizes at `u_0 = 0` by default, Bruder et al.'s form
+`z+ = A z + (B + [H_j z_0]) u`: with inputs that change every step, the first input predicts
+the later ones worse than 0 does (open-loop study, 1000 random sequences: e_x0y0 17.1e-4 m
+at `u_0 = 0` against 33.7e-4 m at `u_0 = us[0]`); `LKBM(kbm, u0="first")` uses `us[0]`.
+LLNM linearizes at `u_0 = us[0]`; for a system with a constant input matrix g (the
+tractor-trailer) the result does not depend on `u_0`, since the dynamics are affine in u.
 
 All methods work on one sample (`x: (n_x,)`, `z: (N,)`, `u: (m,)`); callers `vmap`.
 """
@@ -99,13 +103,20 @@ class AffineModel(PredictionModel):
 
 
 class LKBM(PredictionModel):
-    """KBM linearized once at `(lift(x0), us[0])` of each prediction."""
+    """KBM linearized once at `(lift(x0), u0)` of each prediction; `u0` is `"zero"` (default)
+    or `"first"` (the first input of the sequence)."""
 
     kbm: KBM
+    u0: str = eqx.field(static=True, default="zero")
+
+    def __check_init__(self):
+        if self.u0 not in ("zero", "first"):
+            raise ValueError(f"u0 must be 'zero' or 'first', got {self.u0!r}")
 
     def predict(self, x0, us):
         z0 = self.kbm.lift(x0)
-        return self.kbm.linearize_at(z0, us[0]).predict(x0, us)
+        u0 = jnp.zeros_like(us[0]) if self.u0 == "zero" else us[0]
+        return self.kbm.linearize_at(z0, u0).predict(x0, us)
 
 
 class NM(PredictionModel):
