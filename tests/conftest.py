@@ -72,3 +72,32 @@ def numpy_reference():
 def small_dataset(tractor):
     """A 256-trajectory, 40-step tractor-trailer data set (seed 0, two chunks)."""
     return generate_dataset(tractor, SMALL_N, SMALL_STEPS, SMALL_DT, seed=0, chunk=SMALL_CHUNK)
+
+
+@pytest.fixture(scope="session")
+def tractor_kbm(small_dataset):
+    """`(model, report)`: the rho = 2 KBM identified from `small_dataset`, built once (~30 s)."""
+    from kbjax.identify import identify
+
+    return identify(small_dataset, rho=2)
+
+
+@pytest.fixture(scope="session")
+def tractor_test_set(tractor):
+    """Held-out trajectories of the true plant (seed 1; mu ~ U[0.97, 0.99], kappa = 0.94), with
+    the shapes of `small_dataset` so nothing recompiles."""
+    return generate_dataset(tractor, SMALL_N, SMALL_STEPS, SMALL_DT, seed=1, chunk=SMALL_CHUNK)
+
+
+@pytest.fixture(scope="session")
+def kbm_rollout():
+    """`f(model, x0: (M, n_x), us: (M, S, m)) -> zs: (M, S+1, N)`, the lifted trajectories
+    `rollout(lift(x0), us)` (a KBM's outputs are `zs[..., :n_y]`); one jitted function for the
+    session, so tests that share a lifting compile it once."""
+    import equinox as eqx
+
+    @eqx.filter_jit
+    def f(model, x0, us):
+        return jax.vmap(lambda x, u: model.rollout(model.lift(x), u))(x0, us)
+
+    return f

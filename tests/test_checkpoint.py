@@ -1,0 +1,188 @@
+"""Checkpoints: a bit-identical round trip, atomic replacement, and a clear `CheckpointError`
+for every missing, truncated, edited or incompatible checkpoint."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from kbjax import CheckpointError
+from kbjax.checkpoint import load_model, save_model
+from kbjax.systems import Pendulum, TractorTrailer
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
+
+
+@pytest.fixture(scope="module")
+def saved(tractor_kbm, tmp_path_factory):
+    model, report = tractor_kbm
+    path = tmp_path_factory.mktemp("ckpt") / "kbm"
+    save_model(path, model, {"seed": 0, "n_trajectories": 256, "report": report})
+    return path
+
+
+@pytest.fixture
+def copy(saved, tmp_path):
+    """A scratch copy of the saved checkpoint to damage."""
+    return Path(shutil.copytree(saved, tmp_path / "kbm"))
+
+
+def edit_json(path, edit):
+    meta = json.loads((path / "kbjax.json").read_text())
+    edit(meta)
+    (path / "kbjax.json").write_text(json.dumps(meta))
+
+
+def resave_arrays(path, edit):
+    """Rewrite `arrays/` as a valid orbax checkpoint holding edited matrices."""
+    with ocp.StandardCheckpointer() as ckpt:
+        arrays = {k: np.asarray(v) for k, v in ckpt.restore(path / "arrays").items()}
+    edit(arrays)
+    shutil.rmtree(path / "arrays")
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(path / "arrays", arrays)
+        ckpt.wait_until_finished()
+
+
+def test_round_trip_is_bit_identical(saved, tractor_kbm, tractor_test_set, kbm_rollout):
+    model, report = tractor_kbm
+    loaded, meta = load_model(saved)
+    for name in ("A", "B", "H"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(model, name))
+    assert loaded.lifting == model.lifting and loaded.dt == model.dt
+    x0, us = tractor_test_set.x[:, 0], tractor_test_set.u[:, :20]
+    np.testing.assert_array_equal(kbm_rollout(loaded, x0, us), kbm_rollout(model, x0, us))
+    assert meta["system"] == "tractor_trailer" and meta["rho"] == 2 and meta["N"] == model.lifting.N
+    assert meta["info"]["seed"] == 0 and meta["info"]["report"]["N"] == report["N"]
+    assert meta["observable_names"] == model.lifting.names()
+    assert load_model(saved, system=TractorTrailer())[0].lifting == model.lifting
+
+
+def test_save_replaces_atomically(tractor_kbm, tmp_path):
+    model, _ = tractor_kbm
+    path = tmp_path / "kbm"
+    save_model(path, model, {"seed": 1})
+    save_model(path, model, {"seed": 2})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kbm"]  # no temporary left behind
+    assert load_model(path)[1]["info"] == {"seed": 2}
+    with pytest.raises(CheckpointError, match="parent directory"):
+        save_model(tmp_path / "missing" / "kbm", model)
+
+
+def test_the_shipped_default_model_loads():
+    model, meta = load_model(SHIPPED, system=TractorTrailer())
+    assert meta["rho"] == 2 and model.lifting.N == meta["N"] == len(meta["observables"])
+    assert model.lifting.n_raw == 554 and model.dt == 0.05
+    assert all(np.all(np.isfinite(np.asarray(getattr(model, k)))) for k in ("A", "B", "H"))
+
+
+def test_missing_or_empty_directory(tmp_path):
+    with pytest.raises(CheckpointError, match="not a kbjax checkpoint"):
+        load_model(tmp_path / "nowhere")
+    with pytest.raises(CheckpointError, match="not a kbjax checkpoint"):
+        load_model(tmp_path)
+
+
+def test_other_system_or_constants(saved):
+    with pytest.raises(CheckpointError, match="'tractor_trailer', not 'pendulum'"):
+        load_model(saved, system=Pendulum())
+    with pytest.raises(CheckpointError, match="constants"):
+        load_model(saved, system=TractorTrailer(l1=5.0))
+
+
+EDITS = {
+    "bad JSON": None,
+    "format version": (lambda m: m.update(format_version=2), "format 2"),
+    "other system": (lambda m: m.update(system="pendulum"), "constants"),
+    "unknown system": (lambda m: m.update(system="no_such_system"), "no_such_system"),
+    "wrong N": (lambda m: m.update(N=m["N"] + 1), "inconsistent"),
+    "observable removed": (lambda m: m["observables"].pop(), "inconsistent"),
+    "observable not in the raw lifting": (lambda m: m["observables"][-1].__setitem__(0, 99), "inconsistent"),
+    "outputs not first": (lambda m: m["observables"].insert(0, m["observables"].pop(8)), "inconsistent"),
+    "wrong rho": (lambda m: m.update(rho=1), "inconsistent"),
+    "negative rho": (lambda m: m.update(rho=-1), "inconsistent"),
+    "dt not a number": (lambda m: m.update(dt="fast"), "damaged kbjax.json"),
+    "missing key": (lambda m: m.pop("observables"), "damaged kbjax.json"),
+}
+
+
+@pytest.mark.parametrize("edit", list(EDITS))
+def test_edited_metadata_fails(copy, edit):
+    if edit == "bad JSON":
+        text = (copy / "kbjax.json").read_text()
+        (copy / "kbjax.json").write_text(text[: len(text) // 2])
+        match = "damaged kbjax.json"
+    else:
+        change, match = EDITS[edit]
+        edit_json(copy, change)
+    with pytest.raises(CheckpointError, match=match):
+        load_model(copy)
+
+
+def array_files(path):
+    return sorted(str(p.relative_to(path)) for p in (path / "arrays").rglob("*") if p.is_file())
+
+
+def damage(file, how):
+    data = file.read_bytes()
+    if how == "delete":
+        file.unlink()
+    elif how == "truncate":
+        file.write_bytes(data[: len(data) // 2])
+    else:  # flip one bit in the middle
+        i = len(data) // 2
+        file.write_bytes(data[:i] + bytes([data[i] ^ 1]) + data[i + 1 :])
+
+
+# A failed orbax restore leaves callbacks that fire on a closed event loop ("Exception ignored").
+ORBAX_NOISE = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+
+
+@ORBAX_NOISE
+def test_every_damaged_array_file_fails_or_restores_the_same_arrays(saved, tractor_kbm, tmp_path):
+    """Orbax keeps files the restore does not read (per-process copies, commit markers): damage
+    there is harmless; damage to anything read must raise, never restore other matrices."""
+    model, _ = tractor_kbm
+    failed = []
+    for i, name in enumerate(array_files(saved)):
+        for how in ("delete", "truncate", "flip"):
+            path = Path(shutil.copytree(saved, tmp_path / f"{i}-{how}"))
+            damage(path / name, how)
+            try:
+                loaded, _ = load_model(path)
+            except CheckpointError:
+                failed.append((name, how))
+                continue
+            for k in ("A", "B", "H"):
+                np.testing.assert_array_equal(getattr(loaded, k), getattr(model, k), err_msg=f"{name} {how}")
+    assert {n for n, _ in failed} >= {"arrays/manifest.ocdbt", "arrays/_METADATA"}, failed
+
+
+@ORBAX_NOISE
+def test_truncated_or_edited_array_data_fails(copy):
+    data = max((p for p in (copy / "arrays" / "d").iterdir()), key=lambda p: p.stat().st_size)
+    original = data.read_bytes()
+    for how in ("truncate", "flip", "delete"):
+        damage(data, how)
+        with pytest.raises(CheckpointError, match="cannot read its arrays"):
+            load_model(copy)
+        data.write_bytes(original)
+    load_model(copy)  # restored: the damage, not the copy, made it fail
+    shutil.rmtree(copy / "arrays")
+    with pytest.raises(CheckpointError, match="cannot read its arrays"):
+        load_model(copy)
+
+
+def test_consistently_rewritten_arrays_fail_the_checksum_or_shape(copy):
+    def nudge(a):
+        a["A"][0, 0] += 1e-12
+
+    resave_arrays(copy, nudge)
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_model(copy)
+    resave_arrays(copy, lambda a: a.update(H=a["H"][:, :-1]))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_model(copy)
