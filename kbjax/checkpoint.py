@@ -24,8 +24,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from . import __version__
-from .errors import CheckpointError
-from .lifting import Lifting, Observable
+from .errors import CheckpointError, InvalidInputError
+from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
 
@@ -101,6 +101,7 @@ def load_model(path, system=None):
     try:
         meta = json.loads(meta_file.read_text())
         fmt, name = meta["format_version"], meta["system"]
+        rho, n_raw, n_kept, dt = int(meta["rho"]), int(meta["n_raw"]), int(meta["N"]), float(meta["dt"])
         observables = tuple(Observable(int(b), tuple(int(i) for i in w)) for b, w in meta["observables"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json ({err})") from None
@@ -108,10 +109,20 @@ def load_model(path, system=None):
         raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt}; this kbjax reads {FORMAT_VERSION}")
     if system is not None and system.name != name:
         raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
-    system = get_system(name) if system is None else system
+    if system is None:
+        try:
+            system = get_system(name)
+        except InvalidInputError as err:
+            raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
     if _system_constants(system) != meta.get("system_constants"):
         raise CheckpointError(f"checkpoint {str(path)!r} was identified for other {name} constants "
                               f"{meta.get('system_constants')}")
+    raw = set(raw_observables(system, rho)) if rho >= 0 else set()
+    outputs = tuple(Observable(i, ()) for i in range(system.n_y))
+    if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs
+            and set(observables) <= raw):
+        raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables are "
+                              f"inconsistent for system {name!r} (damaged or edited)")
     try:
         with ocp.StandardCheckpointer() as ckpt:
             arrays = ckpt.restore(path / "arrays")
@@ -126,7 +137,6 @@ def load_model(path, system=None):
             raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape {shape}")
     if _digest(arrays) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {str(path)!r}: arrays do not match their checksum (damaged or edited)")
-    lifting = Lifting(system, int(meta["rho"]), observables, int(meta["n_raw"]))
-    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting,
-                float(meta["dt"]))
+    lifting = Lifting(system, rho, observables, n_raw)
+    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt)
     return model, meta

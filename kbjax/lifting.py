@@ -174,11 +174,13 @@ def select_observables(values, n_keep_first, zero_tol=1e-10, dependence_tol=1e-7
         unit = col / max(rms[r], 1e-300)
         resid = unit - basis @ (basis.T @ unit)
         resid = resid - basis @ (basis.T @ resid)  # re-orthogonalize once (Gram-Schmidt twice)
-        rel = np.linalg.norm(resid) / np.linalg.norm(unit)
+        norm = np.linalg.norm(resid)
+        rel = norm / max(np.linalg.norm(unit), 1e-300)
         if r >= n_keep_first and rel <= dependence_tol:
             continue
         keep.append(r)
-        basis = np.column_stack([basis, resid / np.linalg.norm(resid)])
+        if rel > dependence_tol:  # a forced (output) column in the span adds no direction
+            basis = np.column_stack([basis, resid / norm])
     return keep
 
 

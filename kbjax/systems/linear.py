@@ -13,18 +13,24 @@ class LinearParams(eqx.Module):
     """A linear system has no unknown parameters: an empty pytree."""
 
 
-class LinearSystem(ControlAffineSystem):
-    """`dx/dt = A x + B u`; `A: (n, n)`, `B: (n, m)`; data sets sample states in [-box, box]^n."""
+def _frozen(a):
+    """A nested-tuple copy of an array: hashable, so the system can be static under `jit`."""
+    a = np.asarray(a, dtype=np.float64)
+    return tuple(_frozen(row) for row in a) if a.ndim else float(a)
 
-    A: np.ndarray
-    B: np.ndarray
+
+class LinearSystem(ControlAffineSystem):
+    """`dx/dt = A x + B u`; `A: (n, n)`, `B: (n, m)`; data sets sample states in [-box, box]^n.
+
+    `A` and `B` are stored as nested tuples, not arrays: as static fields (a model's `system`)
+    and `jit` arguments the system must be hashable and hold no array leaves."""
+
+    A: tuple = eqx.field(static=True, converter=_frozen)
+    B: tuple = eqx.field(static=True, converter=_frozen)
     box: float = 1.0
     u_max: float = 1.0
 
     name: ClassVar[str] = "linear"
-    state_names: ClassVar[tuple[str, ...]] = ()
-    input_names: ClassVar[tuple[str, ...]] = ()
-    output_names: ClassVar[tuple[str, ...]] = ()
     param_names: ClassVar[tuple[str, ...]] = ()
 
     def __check_init__(self):
@@ -33,6 +39,18 @@ class LinearSystem(ControlAffineSystem):
             raise ValueError(f"A must be (n, n) and B (n, m), got {A.shape} and {B.shape}")
 
     # Names depend on the instance's size, so they are properties here, not class constants.
+    @property
+    def state_names(self):
+        return tuple(f"x{i}" for i in range(self.n_x))
+
+    @property
+    def input_names(self):
+        return tuple(f"u{j}" for j in range(self.n_u))
+
+    @property
+    def output_names(self):
+        return self.state_names
+
     @property
     def n_x(self):
         return np.shape(self.A)[0]
