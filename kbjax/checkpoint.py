@@ -6,7 +6,8 @@ A checkpoint is a directory:
 - `kbjax.json`: everything needed to rebuild the lifting exactly and to check compatibility:
   format version, kbjax version, system name and constants, nominal parameters, `rho`, the kept
   observables `[[base, [word...]], ...]`, `dt`, the data set's seed and size, the fit report,
-  and a SHA-256 of the arrays so that a damaged or edited checkpoint is detected.
+  and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
+  edited checkpoint is detected.
 
 The directory is assembled beside its destination and renamed into place, so a checkpoint is
 either complete or absent.
@@ -32,8 +33,13 @@ from .systems import get_system
 FORMAT_VERSION = 1
 
 
-def _digest(arrays):
-    h = hashlib.sha256()
+_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt")
+
+
+def _digest(arrays, meta):
+    """SHA-256 of the matrices and of the fields that define the model (an edited `dt` or a
+    swapped observable must not load silently)."""
+    h = hashlib.sha256(json.dumps({k: meta[k] for k in _DIGESTED_FIELDS}, sort_keys=True).encode())
     for name in ("A", "B", "H"):
         a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
         h.update(name.encode() + str(a.shape).encode() + a.tobytes())
@@ -70,8 +76,8 @@ def save_model(path, model, info=None):
         "observable_names": lifting.names(),
         "dt": model.dt,
         "info": info or {},
-        "sha256": _digest(arrays),
     }
+    meta["sha256"] = _digest(arrays, meta)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
     try:
         with ocp.StandardCheckpointer() as ckpt:
@@ -135,8 +141,9 @@ def load_model(path, system=None):
     for k, shape in shapes.items():
         if k not in arrays or arrays[k].shape != shape:
             raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape {shape}")
-    if _digest(arrays) != meta.get("sha256"):
-        raise CheckpointError(f"checkpoint {str(path)!r}: arrays do not match their checksum (damaged or edited)")
+    if _digest(arrays, meta) != meta.get("sha256"):
+        raise CheckpointError(f"checkpoint {str(path)!r}: arrays or model fields do not match their checksum "
+                              "(damaged or edited)")
     lifting = Lifting(system, rho, observables, n_raw)
     model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt)
     return model, meta

@@ -186,3 +186,18 @@ def test_consistently_rewritten_arrays_fail_the_checksum_or_shape(copy):
     resave_arrays(copy, lambda a: a.update(H=a["H"][:, :-1]))
     with pytest.raises(CheckpointError, match="shape"):
         load_model(copy)
+
+
+@pytest.mark.parametrize("field", ["dt", "observables"])
+def test_edited_model_fields_fail_the_checksum(copy, field):
+    """Fields that change the model without touching its matrices are covered by the checksum."""
+
+    def edit(meta):
+        if field == "dt":
+            meta["dt"] = 0.1
+        else:  # swap two kept non-output observables: still a valid, consistent lifting
+            meta["observables"][8], meta["observables"][9] = meta["observables"][9], meta["observables"][8]
+
+    edit_json(copy, edit)
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_model(copy)
