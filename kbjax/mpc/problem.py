@@ -1,0 +1,155 @@
+"""The MPC problem of eq. (14): weights, horizon, iteration limits and linear constraints.
+
+Cost over the horizon, with the reference window `y_ref: (N_p, n_y)` holding `y^r_1 .. y^r_Np`:
+
+    J = sum_{k=1}^{N_p-1} e_k' Q e_k + e_Np' Q_N e_Np + sum_{k=0}^{N_p-1} u_k' R u_k,
+    e_k = y_k - y^r_k.
+
+The `k = 0` tracking term of eq. (14) is left out: `y_0` is measured, so it is a constant.
+
+Constraints `lower <= E y_k + F u_k <= upper` (the two-sided form of `E_k y_k + F_k u_k <= l_k`).
+A row that involves the input (`F` row nonzero) applies at `k = 0 .. N_p-1`; a row on the output
+alone applies at `k = 1 .. N_p` (at `k = 0` it would constrain the measured output, which no
+input can change, and would make the QP infeasible whenever the plant is slightly outside).
+"""
+
+import equinox as eqx
+import numpy as np
+
+from ..errors import InvalidInputError
+from ..validation import check_positive
+
+# The paper's tuning (section V-B) for the tractor-trailer's output
+# [x0, y0, theta0, theta1, tan_phi, v, x1, y1] and input [omega, a].
+PAPER_Q = (10.0, 10.0, 1.0, 1.0, 0.0, 0.0, 10.0, 10.0)
+PAPER_R = (0.01, 1.0)
+
+
+def _weight(name, value, *, definite):
+    """A symmetric weight matrix from a diagonal `(n,)` or a matrix `(n, n)`; checked."""
+    w = np.asarray(value, dtype=np.float64)
+    if w.ndim == 1:
+        w = np.diag(w)
+    if w.ndim != 2 or w.shape[0] != w.shape[1]:
+        raise InvalidInputError(f"{name} must be a diagonal (n,) or a matrix (n, n), got shape {w.shape}")
+    if not np.all(np.isfinite(w)):
+        raise InvalidInputError(f"{name} contains NaN/inf")
+    if not np.allclose(w, w.T, rtol=0.0, atol=1e-12 * max(np.abs(w).max(), 1.0)):
+        raise InvalidInputError(f"{name} must be symmetric")
+    smallest = np.linalg.eigvalsh(w).min() if w.size else 1.0
+    if smallest < (1e-12 if definite else -1e-12) * max(np.abs(w).max(), 1.0):
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise InvalidInputError(f"{name} must be {kind}, smallest eigenvalue {smallest:.3g}")
+    return w
+
+
+class MPCConfig(eqx.Module):
+    """Tuning of the iterative MPC; the defaults are the paper's (section V-B).
+
+    **Fields:** `horizon` N_p; `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (each given as a
+    matrix or its diagonal; `Q_N = 10 Q` if omitted); `iter_max` the cap on QP iterations per
+    step; `tol` the convergence test `max |du| < tol` on the input increment.
+    """
+
+    horizon: int = eqx.field(static=True)
+    Q: np.ndarray
+    R: np.ndarray
+    Q_N: np.ndarray
+    iter_max: int = eqx.field(static=True)
+    tol: float = eqx.field(static=True)
+
+    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4):
+        self.horizon = check_positive("horizon", horizon, integer=True)
+        self.Q = _weight("Q", Q, definite=False)
+        self.R = _weight("R", R, definite=True)
+        self.Q_N = 10.0 * self.Q if Q_N is None else _weight("Q_N", Q_N, definite=False)
+        if self.Q_N.shape != self.Q.shape:
+            raise InvalidInputError(f"Q_N must have the shape of Q {self.Q.shape}, got {self.Q_N.shape}")
+        self.iter_max = check_positive("iter_max", iter_max, integer=True)
+        self.tol = check_positive("tol", tol)
+
+    def check_sizes(self, n_y, m):
+        """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
+        if self.Q.shape != (n_y, n_y):
+            raise InvalidInputError(f"Q must be ({n_y}, {n_y}) for this system, got {self.Q.shape}")
+        if self.R.shape != (m, m):
+            raise InvalidInputError(f"R must be ({m}, {m}) for this system, got {self.R.shape}")
+
+
+class Constraints(eqx.Module):
+    """Linear stage constraints `lower <= E y_k + F u_k <= upper` (see the module docstring).
+
+    **Fields:** `E: (n_c, n_y)`, `F: (n_c, m)`, `lower, upper: (n_c,)` (`-inf`/`inf` allowed),
+    `names`: one per row. Rows that involve inputs come first; `n_input_rows` counts them.
+    """
+
+    E: np.ndarray
+    F: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    names: tuple[str, ...] = eqx.field(static=True)
+    n_input_rows: int = eqx.field(static=True)
+
+    def __init__(self, E, F, lower, upper, names=None):
+        E, F = np.atleast_2d(np.asarray(E, np.float64)), np.atleast_2d(np.asarray(F, np.float64))
+        lower, upper = np.asarray(lower, np.float64).ravel(), np.asarray(upper, np.float64).ravel()
+        n_c = E.shape[0]
+        if F.shape[0] != n_c or lower.shape != (n_c,) or upper.shape != (n_c,):
+            raise InvalidInputError(f"E {E.shape}, F {F.shape}, lower {lower.shape} and upper "
+                                    f"{upper.shape} must have the same number of rows")
+        if not (np.all(np.isfinite(E)) and np.all(np.isfinite(F))):
+            raise InvalidInputError("constraint matrices E and F contain NaN/inf")
+        if np.any(np.isnan(lower)) or np.any(np.isnan(upper)) or np.any(lower > upper):
+            raise InvalidInputError("constraint bounds must satisfy lower <= upper (no NaN)")
+        names = tuple(f"c{i}" for i in range(n_c)) if names is None else tuple(names)
+        if len(names) != n_c:
+            raise InvalidInputError(f"names must have one entry per row ({n_c}), got {len(names)}")
+        order = np.argsort(~np.any(F != 0, axis=1), kind="stable")  # input rows first
+        self.E, self.F, self.lower, self.upper = E[order], F[order], lower[order], upper[order]
+        self.names = tuple(names[i] for i in order)
+        self.n_input_rows = int(np.count_nonzero(np.any(F != 0, axis=1)))
+
+    @property
+    def n_output_rows(self):
+        return self.E.shape[0] - self.n_input_rows
+
+    def check_sizes(self, n_y, m):
+        if self.E.shape[1] != n_y or self.F.shape[1] != m:
+            raise InvalidInputError(f"constraints must have E (n_c, {n_y}) and F (n_c, {m}), "
+                                    f"got {self.E.shape} and {self.F.shape}")
+
+    def violation(self, y, u=None):
+        """Largest violation `(0 if none)` of the rows on outputs `y: (T, n_y)` and, if given,
+        of the input rows on `(y[:-1], u: (T-1, m))`."""
+        y = np.asarray(y, np.float64)
+        k = self.n_input_rows
+        g = y @ self.E[k:].T
+        worst = max(np.max(g - self.upper[k:], initial=0.0), np.max(self.lower[k:] - g, initial=0.0))
+        if u is not None:
+            g = y[: len(u)] @ self.E[:k].T + np.asarray(u, np.float64) @ self.F[:k].T
+            worst = max(worst, np.max(g - self.upper[:k], initial=0.0),
+                        np.max(self.lower[:k] - g, initial=0.0))
+        return float(worst)
+
+
+def constraints_from_system(system, input_bounds=None, output_constraints=None):
+    """The input box and the output constraints of `system` as `Constraints`.
+
+    `input_bounds = (u_min, u_max)` and `output_constraints` (a `LinearConstraints`) override the
+    system's (`system.input_bounds`, `system.output_constraints`); for the tractor-trailer these
+    are `|omega| <= omega_max`, `|a| <= a_max`, `|tan phi| <= tan phi_max`, `|v| <= v_max` and
+    `|theta0 - theta1| <= jackknife_max`.
+    """
+    n_y, m = system.n_y, system.n_u
+    u_min, u_max = system.input_bounds if input_bounds is None else input_bounds
+    u_min, u_max = np.asarray(u_min, np.float64), np.asarray(u_max, np.float64)
+    if u_min.shape != (m,) or u_max.shape != (m,):
+        raise InvalidInputError(f"input_bounds must be two ({m},) arrays, got {u_min.shape}, {u_max.shape}")
+    out = system.output_constraints if output_constraints is None else output_constraints
+    G = np.asarray(out.G, np.float64).reshape(-1, n_y)
+    n_c = G.shape[0]
+    E = np.concatenate([np.zeros((m, n_y)), G])
+    F = np.concatenate([np.eye(m), np.zeros((n_c, m))])
+    names = (tuple(system.input_names) or tuple(f"u{j}" for j in range(m))) + tuple(out.names)
+    return Constraints(E, F, np.concatenate([u_min, out.lower]), np.concatenate([u_max, out.upper]),
+                       names)
