@@ -1,0 +1,134 @@
+"""Condensing the linearized MPC problem (eq. 17) into a dense QP in the input increments.
+
+The decision variable is `du = vec(du_0, ..., du_{N_p-1})` (`n = N_p m`, stage-major). The
+linear model of `linearize` gives the lifted increments `dz_k = Z_k du + w_k` (`Z_k` nonzero only
+in the columns of `du_0 .. du_{k-1}`: causality), hence the outputs `y_k = y_lin_k + S_k du` with
+`S_k = C_k Z_k`, `y_lin_k = y_hat_k + C_k w_k`. Substituting into the cost and the constraints
+of `problem` gives
+
+    min 1/2 du' P du + q' du   s.t.   l <= A du <= u,
+
+`P = 2 (sum_k S_k' W_k S_k + R_bar)`, `q = 2 (sum_k S_k' W_k (y_lin_k - y^r_k) + R_bar u_hat)`
+(`W_k = Q`, `W_Np = Q_N`), and the constant `J_0` such that `J(du) = 1/2 du'P du + q'du + J_0`.
+
+Constraint rows, in this order: the input rows of `Constraints` at stages `0 .. N_p-1` (stage-
+major), then its output rows at stages `1 .. N_p`. `constraint_pattern` gives the structurally
+nonzero entries of `A`, so a sparse solver can be set up once with a fixed pattern.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class QP(eqx.Module):
+    """`min 1/2 x'Px + q'x  s.t.  l <= A x <= u`: `P: (n, n)` symmetric, `q: (n,)`,
+    `A: (n_c, n)`, `l, u: (n_c,)` (infinite entries allowed)."""
+
+    P: jax.Array
+    q: jax.Array
+    A: jax.Array
+    l: jax.Array
+    u: jax.Array
+
+    def objective(self, x):
+        return 0.5 * x @ self.P @ x + self.q @ x
+
+
+class Sensitivities(eqx.Module):
+    """Condensed linear model `dz_k = Z[k] du + w[k]`: `Z: (N_p+1, N, N_p m)`, `w: (N_p+1, N)`."""
+
+    Z: jax.Array
+    w: jax.Array
+
+    def dz(self, du):
+        """Lifted increments `(N_p+1, N)` for the stacked input increment `du: (N_p m,)`."""
+        return self.Z @ du + self.w
+
+
+def state_sensitivities(lin):
+    """`Sensitivities` of the linearization `lin` by forward recursion.
+
+    The recursion is unrolled over the horizon; the free response `w_k` rides along as the
+    last column of `[Z_k | w_k]`, which is only as wide as its nonzero columns (`k m + 1`):
+    on CPU these small products are bound by the number of operations more than by flops.
+    """
+    horizon, N, m = lin.B.shape
+    n = horizon * m
+    Zw = lin.dz0[:, None]  # columns du_0 .. du_{k-1}, then w_k
+    out = jnp.zeros((horizon + 1, N, n + 1)).at[0, :, n].set(lin.dz0)
+    for k in range(horizon):
+        p = lin.A[k] @ Zw
+        Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
+        out = out.at[k + 1, :, : (k + 1) * m].set(Zw[:, :-1]).at[k + 1, :, n].set(Zw[:, -1])
+    return Sensitivities(out[:, :, :n], out[:, :, n])
+
+
+def condense(lin, sens, u_hat, y_ref, Q, R, Q_N, constraints):
+    """The dense QP of the increment `du` (module docstring) and its constant `J_0`.
+
+    **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`), `u_hat: (N_p, m)`,
+    `y_ref: (N_p, n_y)` (`y^r_1 .. y^r_Np`), weights `Q, Q_N: (n_y, n_y)`, `R: (m, m)`,
+    `constraints` (`Constraints`).
+
+    **Returns:** `(QP, J_0)`.
+    """
+    horizon, m = u_hat.shape
+    n = horizon * m
+    if lin.leading_output:  # C = [I, 0]: a slice, not a product
+        n_y = lin.C.shape[0]
+        S, y_lin = sens.Z[:, :n_y], lin.y_hat + sens.w[:, :n_y]
+    elif lin.C.ndim == 2:  # a linear output map: one product for the whole horizon
+        S = jnp.einsum("yn,knd->kyd", lin.C, sens.Z)
+        y_lin = lin.y_hat + sens.w @ lin.C.T
+    else:
+        S = jnp.einsum("kyn,knd->kyd", lin.C, sens.Z)  # (N_p+1, n_y, n)
+        y_lin = lin.y_hat + jnp.einsum("kyn,kn->ky", lin.C, sens.w)
+    n_y = y_lin.shape[1]
+    e = y_lin[1:] - y_ref
+    # W_k S_k and W_k e_k with W_k = Q, and Q_N at the last stage.
+    WS = jnp.concatenate([jnp.einsum("ab,kbd->kad", Q, S[1:-1]), (Q_N @ S[-1])[None]])
+    We = jnp.concatenate([e[:-1] @ Q, (e[-1] @ Q_N)[None]])
+    S_flat, WS_flat = S[1:].reshape(horizon * n_y, n), WS.reshape(horizon * n_y, n)
+    R_bar = jnp.kron(jnp.eye(horizon), R)
+    u_flat = u_hat.reshape(-1)
+    P = 2.0 * (S_flat.T @ WS_flat + R_bar)
+    q = 2.0 * (S_flat.T @ We.reshape(-1) + R_bar @ u_flat)
+    J0 = jnp.sum(e * We) + u_flat @ R_bar @ u_flat
+
+    n_in = constraints.n_input_rows
+    E_in, F_in, E_out = constraints.E[:n_in], constraints.F[:n_in], constraints.E[n_in:]
+    # Input rows at k = 0..N_p-1: E S_k + F (selecting du_k); offsets E y_lin_k + F u_hat_k.
+    F_sel = jnp.einsum("kj,rm->krjm", jnp.eye(horizon), F_in).reshape(horizon * n_in, n)
+    A_in = jnp.einsum("ry,kyd->krd", E_in, S[:-1]).reshape(-1, n) + F_sel
+    off_in = y_lin[:-1] @ E_in.T + u_hat @ F_in.T
+    # Output rows at k = 1..N_p.
+    A_out = jnp.einsum("ry,kyd->krd", E_out, S[1:]).reshape(-1, n)
+    off_out = y_lin[1:] @ E_out.T
+    offset = jnp.concatenate([off_in.reshape(-1), off_out.reshape(-1)])
+    lower = jnp.concatenate([jnp.tile(constraints.lower[:n_in], horizon),
+                             jnp.tile(constraints.lower[n_in:], horizon)])
+    upper = jnp.concatenate([jnp.tile(constraints.upper[:n_in], horizon),
+                             jnp.tile(constraints.upper[n_in:], horizon)])
+    A = jnp.concatenate([A_in, A_out])
+    return QP(0.5 * (P + P.T), q, A, lower - offset, upper - offset), J0
+
+
+def constraint_pattern(constraints, horizon):
+    """Boolean `(n_c, N_p m)`: the entries of `condense`'s `A` that can be nonzero.
+
+    An input row at stage `k` depends on `du_j`, `j < k`, through `E` (if its `E` row is nonzero)
+    and on `du_k` through the nonzero entries of its `F` row; an output row at stage `k` on
+    `du_j`, `j < k`.
+    """
+    E, F = np.asarray(constraints.E), np.asarray(constraints.F)
+    n_in, m = constraints.n_input_rows, F.shape[1]
+    stage = np.repeat(np.arange(horizon), m)  # the stage of each column
+    blocks = []
+    for k in range(horizon):
+        past = np.any(E[:n_in] != 0, axis=1)[:, None] & (stage < k)[None]
+        blocks.append(past | ((stage == k)[None] & np.tile(F[:n_in] != 0, horizon)))
+    for k in range(1, horizon + 1):
+        blocks.append(np.broadcast_to((stage < k)[None], (E.shape[0] - n_in, stage.size)))
+    return np.concatenate(blocks)

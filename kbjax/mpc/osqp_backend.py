@@ -1,0 +1,122 @@
+"""The OSQP backend: a dense QP with a fixed sparsity pattern, set up once, updated per solve.
+
+OSQP keeps the factorization's symbolic analysis from `setup`, so every later QP must have the
+same sparsity pattern: the pattern here holds every entry that can ever be nonzero (the full
+upper triangle of `P`, `condense.constraint_pattern` for `A`), explicit zeros included, and
+each solve passes the values in that CSC order (`CSCPacker`, a pure function that runs inside
+the controller's `jit`). This object is the one stateful part of a controller: it owns the
+OSQP workspace. The warm start is passed in with every solve, so a solve depends only on its
+arguments (OSQP's adapted step size `rho` is the exception; it changes iteration counts within
+the tolerances, not solutions).
+"""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from ..errors import InvalidInputError
+
+SOLVED, INACCURATE, FAILED = "solved", "solved_inaccurate", "failed"
+
+# OSQP settings for the increments of K-BMPC and LMPC. Warm-started QPs converge in a few ADMM
+# iterations, so termination is checked every 5 (OSQP's default 25 would be the minimum).
+DEFAULT_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 4000, "check_termination": 5,
+                    "polishing": False, "warm_starting": True, "verbose": False}
+
+
+class QPSolution(NamedTuple):
+    """`x: (n,)` primal, `y: (n_c,)` dual, `status` (`SOLVED`, `INACCURATE` or `FAILED`),
+    `detail` (OSQP's status string), `iterations` (ADMM iterations)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    status: str
+    detail: str
+    iterations: int
+
+
+def _csc_order(pattern):
+    """Row and column indices `(nnz,)` of the True entries of `pattern` in CSC order."""
+    csc = sp.csc_matrix(pattern.astype(np.float64))
+    csc.sort_indices()
+    cols = np.repeat(np.arange(pattern.shape[1]), np.diff(csc.indptr))
+    return csc.indices.astype(np.int32), cols.astype(np.int32), csc
+
+
+class CSCPacker(eqx.Module):
+    """Maps a dense `QP` to OSQP's data `(Px, Ax, q, l, u)` in the fixed CSC order."""
+
+    P_rows: jax.Array
+    P_cols: jax.Array
+    A_rows: jax.Array
+    A_cols: jax.Array
+
+    def __call__(self, qp):
+        return (qp.P[self.P_rows, self.P_cols], qp.A[self.A_rows, self.A_cols], qp.q, qp.l, qp.u)
+
+
+class OSQPBackend:
+    """OSQP 1.x for QPs of `n` variables whose constraint matrix has the pattern `A_pattern`.
+
+    **Arguments:** `n`; `A_pattern: (n_c, n)` bool, the entries of `A` that may be nonzero;
+    `settings`: OSQP settings overriding `DEFAULT_SETTINGS`.
+
+    `packer` turns a `QP` into the values `solve` takes; `solve(data, y_warm)` returns a
+    `QPSolution` and never raises on a failed or infeasible QP.
+    """
+
+    def __init__(self, n, A_pattern, **settings):
+        A_pattern = np.asarray(A_pattern, bool)
+        if A_pattern.ndim != 2 or A_pattern.shape[1] != n:
+            raise InvalidInputError(f"A_pattern must be (n_c, {n}), got {A_pattern.shape}")
+        self.n, self.n_c = n, A_pattern.shape[0]
+        self.settings = {**DEFAULT_SETTINGS, **settings}
+        P_rows, P_cols, P = _csc_order(np.triu(np.ones((n, n), bool)))
+        A_rows, A_cols, A = _csc_order(A_pattern)
+        self.packer = CSCPacker(*(jnp.asarray(i) for i in (P_rows, P_cols, A_rows, A_cols)))
+        # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are
+        # replaced by every solve; only the pattern matters here.
+        P.data = (P_rows == P_cols).astype(np.float64)
+        A.data = np.zeros(A.nnz)
+        self._solver = osqp.OSQP()
+        self._solver.setup(P, np.zeros(n), A, -np.ones(self.n_c), np.ones(self.n_c), **self.settings)
+        self._x0 = np.zeros(n)
+
+    def solve(self, data, y_warm):
+        """Solve the QP `data = (Px, Ax, q, l, u)` (numpy, from `packer`), warm-started from the
+        primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
+        Px, Ax, q, l, u = data
+        if not all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) or np.any(np.isnan(l)) or np.any(np.isnan(u)):
+            return QPSolution(self._x0, y_warm, FAILED, "non-finite QP data", 0)
+        try:
+            self._solver.update(Px=Px, Ax=Ax, q=q, l=l, u=u)
+            self._solver.warm_start(x=self._x0, y=y_warm)
+            res = self._solver.solve(raise_error=False)
+        except (ValueError, osqp.OSQPException) as err:  # e.g. a non-convex P after an update
+            return QPSolution(self._x0, y_warm, FAILED, f"osqp error: {err}", 0)
+        info = res.info
+        if info.status_val == osqp.SolverStatus.OSQP_SOLVED:
+            status = SOLVED
+        elif info.status_val == osqp.SolverStatus.OSQP_SOLVED_INACCURATE:
+            status = INACCURATE
+        else:
+            status = FAILED
+        if status != FAILED and not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.y))):
+            status = FAILED
+        return QPSolution(res.x, res.y, status, str(info.status), int(info.iter))
+
+
+def shift_duals(y, n_input_rows, n_output_rows, horizon):
+    """Duals `(n_c,)` of `condense`'s row layout moved one stage earlier (last stage repeated),
+    the warm start matching the shifted estimate of eq. (19)."""
+    split = n_input_rows * horizon
+    parts = []
+    for block, rows in ((y[:split], n_input_rows), (y[split:], n_output_rows)):
+        parts.append(np.concatenate([block[rows:], block[len(block) - rows:]]) if rows else block)
+    return np.concatenate(parts)
+
