@@ -1,0 +1,28 @@
+"""Model predictive control by iterated QPs: K-BMPC (paper section IV) and its baselines.
+
+Notation as in `kbjax`: `N_p` horizon, `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` the estimate the
+problem is linearized along, `du: (N_p m,)` the stacked input increment of the QP. The data
+flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` (dense QP) ->
+`osqp_backend` (solve) -> `controllers` (Algorithm 1, LMPC, NMPC).
+"""
+
+from .condense import QP as QP
+from .condense import Sensitivities as Sensitivities
+from .condense import condense as condense
+from .condense import constraint_pattern as constraint_pattern
+from .condense import state_sensitivities as state_sensitivities
+from .controllers import CONTROLLERS as CONTROLLERS
+from .controllers import IterativeMPC as IterativeMPC
+from .controllers import MPCState as MPCState
+from .controllers import StepInfo as StepInfo
+from .controllers import kbmpc as kbmpc
+from .controllers import lmpc as lmpc
+from .controllers import nmpc as nmpc
+from .linearize import Linearization as Linearization
+from .linearize import linearize as linearize
+from .linearize import step_jacobians as step_jacobians
+from .osqp_backend import OSQPBackend as OSQPBackend
+from .osqp_backend import QPSolution as QPSolution
+from .problem import Constraints as Constraints
+from .problem import MPCConfig as MPCConfig
+from .problem import constraints_from_system as constraints_from_system

@@ -1,0 +1,232 @@
+"""The iterative-QP controllers: fixed points, exact tracking with the true model, the OSQP
+failure path, input clipping, no recompilation, and NMPC against CasADi + IPOPT."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_mpc_linearize import random_kbm
+
+from kbjax.mpc import Constraints, MPCConfig, constraints_from_system, kbmpc, nmpc
+from kbjax.mpc import controllers as controllers_module
+
+N, M, HORIZON = 4, 2, 10
+
+
+def stable_kbm(seed=5):
+    kbm = random_kbm(n=N, m=M, seed=seed)
+    rng = np.random.default_rng(seed)
+    A = 0.97 * np.eye(N) + 0.05 * rng.normal(size=(N, N))
+    return type(kbm)(jnp.asarray(A), kbm.B, 0.5 * kbm.H, kbm.lifting, kbm.dt)
+
+
+def bilinear_controller(model, constraints=None, R=1e-6):
+    config = MPCConfig(horizon=HORIZON, Q=np.ones(N), R=R * np.ones(M), Q_N=np.ones(N), iter_max=10,
+                       tol=1e-9)
+    settings = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
+    return kbmpc(model, config, constraints, osqp_settings=settings)
+
+
+def bilinear_reference(model, steps, seed=0):
+    rng = np.random.default_rng(seed)
+    us = 0.5 * np.sin(0.2 * np.arange(steps)[:, None] + rng.uniform(0, 6, size=M))
+    z = [np.array([0.3, -0.2, 0.1, 0.4])]
+    for u in us:
+        z.append(np.asarray(model.step(jnp.asarray(z[-1]), jnp.asarray(u))))
+    return np.array(z), us
+
+
+def window(y_ref, t):
+    return y_ref[np.minimum(np.arange(t + 1, t + 1 + HORIZON), len(y_ref) - 1)]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return stable_kbm()
+
+
+@pytest.fixture(scope="module")
+def controller(model):
+    return bilinear_controller(model)
+
+
+def test_bilinear_kbmpc_tracks_a_reachable_reference(model, controller):
+    """Plant = prediction model; the reference is one of its trajectories; R ~ 0: the iterated
+    QPs must reproduce the reference inputs and track it exactly."""
+    z_ref, us = bilinear_reference(model, 40)
+    x = z_ref[0]
+    state = controller.init(x)
+    errors, inputs = [], []
+    for t in range(30):
+        u, state, info = controller.step(state, x, window(z_ref, t))
+        assert info.converged and info.qp_failures == 0
+        x = np.asarray(model.step(jnp.asarray(x), jnp.asarray(u)))
+        errors.append(np.max(np.abs(x - z_ref[t + 1])))
+        inputs.append(u)
+    assert max(errors) < 1e-5
+    np.testing.assert_allclose(inputs, us[:30], atol=1e-4)
+
+
+def test_converged_estimate_is_a_fixed_point(model, controller):
+    z_ref, _ = bilinear_reference(model, 20, seed=1)
+    x = z_ref[0] + 0.05
+    plan, info = controller.solve(controller.init(x), x, window(z_ref, 0))
+    assert info.converged and info.iterations > 1
+    again, info2 = controller.solve(plan, x, window(z_ref, 0))
+    assert info2.iterations == 1 and info2.step_norm < 1e-8
+    np.testing.assert_allclose(again.u_hat, plan.u_hat, atol=1e-8)
+    np.testing.assert_allclose(again.z_hat, plan.z_hat, atol=1e-8)
+    # the converged estimate is a trajectory of the model from lift(x)
+    z = np.asarray(plan.z_hat)
+    np.testing.assert_allclose(z[0], x, atol=1e-12)
+    f = jax.vmap(model.step)(plan.z_hat[:-1], plan.u_hat)
+    np.testing.assert_allclose(z[1:], f, atol=1e-9)
+
+
+def test_infeasible_qp_falls_back_to_the_shifted_plan(model):
+    """An extra row `omega >= 2` contradicts the box `|omega| <= 1`: every QP is infeasible."""
+    base = constraints_from_system(model.lifting.system)
+    E = np.concatenate([base.E, np.zeros((1, N))])
+    F = np.concatenate([base.F, [[1.0, 0.0]]])
+    cons = Constraints(E, F, np.append(base.lower, 2.0), np.append(base.upper, np.inf))
+    ctrl = bilinear_controller(model, cons)
+    z_ref, _ = bilinear_reference(model, 20)
+    plan0 = np.array([[0.5, -3.0]] * HORIZON) + np.arange(HORIZON)[:, None] * [0.01, 0.0]
+    state = ctrl.init(z_ref[0])
+    state = controllers_module.MPCState(state.z_hat, jnp.asarray(plan0), state.y_dual)
+    x = z_ref[0]
+    for t in range(3):
+        u, state, info = ctrl.step(state, x, window(z_ref, t))
+        assert info.qp_failures == 1 and info.iterations == 0 and not info.converged
+        assert info.status == "primal infeasible"
+        np.testing.assert_array_equal(u, np.clip(plan0[min(t, HORIZON - 1)], -1.0, 1.0))
+        x = np.asarray(model.step(jnp.asarray(x), jnp.asarray(u)))
+        assert np.all(np.isfinite(x))
+
+
+def test_non_finite_state_is_a_counted_failure(model, controller):
+    z_ref, _ = bilinear_reference(model, 20)
+    state = controller.init(z_ref[0])
+    u0, state, _ = controller.step(state, z_ref[0], window(z_ref, 0))
+    planned = np.asarray(state.u_hat[0])
+    u, state, info = controller.step(state, np.full(N, np.nan), window(z_ref, 1))
+    assert info.qp_failures == 1 and info.status == "non-finite QP data"
+    np.testing.assert_array_equal(u, np.clip(planned, -1.0, 1.0))
+    assert np.all(np.isfinite(np.asarray(state.z_hat)))
+    # the next finite measurement is solved normally again
+    _, _, info = controller.step(state, z_ref[1], window(z_ref, 1))
+    assert info.qp_failures == 0 and info.converged
+
+
+def test_inputs_are_clipped_to_the_physical_limits(model):
+    """The QP's input rows allow |u| <= 5, the system's limits are 1: the plan may exceed them,
+    the applied input never does."""
+    system = model.lifting.system
+    cons = constraints_from_system(system, input_bounds=(-5 * np.ones(M), 5 * np.ones(M)))
+    ctrl = bilinear_controller(model, cons)
+    z_ref = np.array([[3.0, -3.0, 2.0, 1.0]] * (HORIZON + 1))
+    state = ctrl.init(np.zeros(N))
+    u, state, info = ctrl.step(state, np.zeros(N), window(z_ref, 0))
+    plan, _ = ctrl.solve(ctrl.init(np.zeros(N)), np.zeros(N), window(z_ref, 0))
+    assert np.max(np.abs(np.asarray(plan.u_hat[0]))) > 1.0
+    np.testing.assert_array_equal(u, np.clip(np.asarray(plan.u_hat[0]), -1.0, 1.0))
+
+
+def test_no_recompilation_across_steps(model, controller):
+    z_ref, _ = bilinear_reference(model, 20)
+    state, x = controller.init(z_ref[0]), z_ref[0]
+    for t in range(2):
+        _, state, _ = controller.step(state, x, window(z_ref, t))
+    sizes = (controllers_module._iterate._cache_size(), controllers_module._finish._cache_size())
+    for t in range(2, 6):
+        _, state, _ = controller.step(state, z_ref[t] + 0.01 * t, window(z_ref, t))
+    assert (controllers_module._iterate._cache_size(), controllers_module._finish._cache_size()) == sizes
+
+
+# --- NMPC on the tractor-trailer ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tractor_nmpc(tractor):
+    return nmpc(tractor)
+
+
+def tractor_problems(tractor):
+    """`(x0, y_ref (20, 8))`: a turn from a perturbed start; one asking for v above v_max and a
+    large steering angle (constraints active); one reversing."""
+    out = []
+    for x0, v_ref, turn in [((0.0, 0.0, 0.1, 0.0, 0.05, 0.5), 0.6, 0.3),
+                            ((1.0, -0.5, 0.3, 0.2, 0.0, 0.8), 1.4, 1.2),
+                            ((0.0, 0.0, 0.0, 0.1, 0.0, -0.4), -0.6, -0.4)]:
+        t = 0.05 * np.arange(1, 21)
+        heading = x0[2] + turn * t / t[-1]
+        xs = np.stack([x0[0] + v_ref * t * np.cos(heading), x0[1] + v_ref * t * np.sin(heading),
+                       heading, heading - 0.05, np.full(20, 0.1), np.full(20, v_ref)], axis=1)
+        y = np.asarray(jax.vmap(tractor.output)(jnp.asarray(xs)))
+        out.append((np.array(x0), y))
+    return out
+
+
+def test_nmpc_fixed_point(tractor, tractor_nmpc):
+    x0, y_ref = tractor_problems(tractor)[0]
+    plan, info = tractor_nmpc.solve(tractor_nmpc.init(x0), x0, y_ref)
+    assert info.converged
+    again, info2 = tractor_nmpc.solve(plan, x0, y_ref)
+    assert info2.iterations == 1 and info2.step_norm < 1e-6
+    np.testing.assert_allclose(again.u_hat, plan.u_hat, atol=1e-6)
+
+
+def casadi_nmpc(tractor, x0, y_ref, config):
+    """The same NLP (eq. 14 with the nominal RK4 model) by multiple shooting in CasADi + IPOPT."""
+    ca = pytest.importorskip("casadi")
+    l0, lH, l1, dt = tractor.l0, tractor.lH, tractor.l1, 0.05
+
+    def f(x, u):
+        th0, th1, tp, v = x[2], x[3], x[4], x[5]
+        return ca.vertcat(v * ca.cos(th0), v * ca.sin(th0), v * tp / l0,
+                          v * (ca.sin(th0 - th1) - tp * ca.cos(th0 - th1) * lH / l0) / l1, u[0], u[1])
+
+    def rk4(x, u):
+        k1 = f(x, u)
+        k2 = f(x + dt / 2 * k1, u)
+        k3 = f(x + dt / 2 * k2, u)
+        k4 = f(x + dt * k3, u)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def h(x):
+        return ca.vertcat(x, x[0] - lH * ca.cos(x[2]) - l1 * ca.cos(x[3]),
+                          x[1] - lH * ca.sin(x[2]) - l1 * ca.sin(x[3]))
+
+    opti = ca.Opti()
+    X, U = opti.variable(6, HORIZON_T + 1), opti.variable(2, HORIZON_T)
+    opti.subject_to(X[:, 0] == x0)
+    J = 0
+    for k in range(HORIZON_T):
+        opti.subject_to(X[:, k + 1] == rk4(X[:, k], U[:, k]))
+        opti.subject_to(opti.bounded(-tractor.omega_max, U[0, k], tractor.omega_max))
+        opti.subject_to(opti.bounded(-tractor.a_max, U[1, k], tractor.a_max))
+        J += ca.mtimes([U[:, k].T, config.R, U[:, k]])
+        x = X[:, k + 1]
+        opti.subject_to(opti.bounded(-np.tan(tractor.phi_max), x[4], np.tan(tractor.phi_max)))
+        opti.subject_to(opti.bounded(-tractor.v_max, x[5], tractor.v_max))
+        opti.subject_to(opti.bounded(-tractor.jackknife_max, x[2] - x[3], tractor.jackknife_max))
+        e = h(x) - y_ref[k]
+        J += ca.mtimes([e.T, config.Q_N if k == HORIZON_T - 1 else config.Q, e])
+    opti.minimize(J)
+    opti.set_initial(X, np.tile(x0[:, None], (1, HORIZON_T + 1)))
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "tol": 1e-12, "sb": "yes"})
+    sol = opti.solve()
+    return float(sol.value(J)), np.asarray(sol.value(U)).T
+
+
+HORIZON_T = 20
+
+
+def test_nmpc_matches_casadi_ipopt(tractor, tractor_nmpc):
+    pytest.importorskip("casadi")
+    for x0, y_ref in tractor_problems(tractor):
+        plan, info = tractor_nmpc.solve(tractor_nmpc.init(x0), x0, y_ref)
+        assert info.converged and info.qp_failures == 0
+        cost_ref, u_ref = casadi_nmpc(tractor, x0, y_ref, tractor_nmpc.config)
+        assert abs(info.cost - cost_ref) <= 1e-4 * max(1.0, cost_ref)
+        np.testing.assert_allclose(plan.u_hat, u_ref, atol=1e-3)
