@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from ..errors import KbjaxError
-from . import evaluate, fit_params, generate, identify, plan, predict
+from . import evaluate, fit_params, generate, identify, plan, predict, track
 
-COMMANDS = [generate, identify, plan, predict, evaluate, fit_params]
+COMMANDS = [generate, identify, plan, predict, evaluate, fit_params, track]
 
 
 def build_parser():

@@ -1,0 +1,104 @@
+"""`kbjax track`: closed-loop tracking of a reference by K-BMPC, LMPC or NMPC (`kbjax.closed_loop`)."""
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import InvalidInputError
+from ..io import atomic_path, check_writable, write_text
+from ._types import nonnegative_int, positive_float, positive_int
+
+CONTROLLER_NAMES = ("kbmpc", "lmpc", "nmpc")
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "track",
+        help="track a reference in closed loop with K-BMPC, LMPC or NMPC and write the metrics",
+        description="Run a controller against the RK4 tractor-trailer plant with slip (mu, kappa) "
+        "along a reference written by `kbjax plan`, every 0.05 s, and write the tracking metrics "
+        "(e_x0y0, e_x1y1 in m, e_th0, e_th1 in rad, mean_cost, solve_ms_median/p95/max, "
+        "qp_failures, max_constraint_violation, steps, ...) as JSON.",
+    )
+    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES,
+                   help="kbmpc: the identified KBM (needs --model); lmpc, nmpc: the nominal model")
+    p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
+    p.add_argument("--mu", type=positive_float, help="plant's longitudinal slip (default: drawn from U[0.97, 0.99])")
+    p.add_argument("--kappa", type=positive_float, default=0.94, help="plant's side slip (default 0.94)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the drawn mu (default 0)")
+    p.add_argument("--oracle", action="store_true",
+                   help="lmpc/nmpc predict with the plant's true mu, kappa (a lower bound)")
+    p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
+    p.add_argument("--out", required=True, help="output .json file")
+    p.add_argument("--plot", help="also draw paths, errors, inputs, cost and solve time to this image file")
+    p.set_defaults(run=run)
+
+
+def _check_args(args):
+    check_writable(args.out)
+    if args.controller == "kbmpc" and args.model is None:
+        raise InvalidInputError("--controller kbmpc needs --model CKPT_DIR (e.g. checkpoints/tractor_trailer_rho2)")
+    if args.controller != "kbmpc" and args.model is not None:
+        raise InvalidInputError(f"--model applies to --controller kbmpc only, not {args.controller}")
+    if args.oracle and args.controller == "kbmpc":
+        raise InvalidInputError("--oracle applies to lmpc and nmpc only")
+    if args.plot is not None:
+        check_writable(args.plot)
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            from matplotlib.figure import Figure
+        except ImportError:
+            raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
+        formats = Figure().canvas.get_supported_filetypes()
+        if Path(args.plot).suffix.lstrip(".").lower() not in formats:
+            raise InvalidInputError(f"--plot {args.plot!r}: the suffix must be one of {sorted(formats)}")
+
+
+def run(args):
+    _check_args(args)
+    from ..closed_loop import draw_params, run_closed_loop
+    from ..mpc import kbmpc, lmpc, nmpc
+    from ..planning import load_reference
+    from ..systems import TractorTrailer
+
+    ref = load_reference(args.reference)
+    if args.controller == "kbmpc":
+        from ..checkpoint import load_model
+
+        model, _ = load_model(args.model, TractorTrailer())
+        if abs(model.dt - ref.dt) > 1e-12:
+            raise InvalidInputError(f"the model's dt {model.dt} s differs from the reference's {ref.dt} s")
+        system = model.lifting.system
+    else:
+        system = TractorTrailer()
+    params, values = draw_params(system, args.seed, mu=args.mu, kappa=args.kappa)
+    if args.controller == "kbmpc":
+        controller = kbmpc(model)
+    else:
+        make = lmpc if args.controller == "lmpc" else nmpc
+        controller = make(system, ref.dt, params=params if args.oracle else None)
+    result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps,
+                             progress=sys.stderr.isatty())
+    m = result.metrics
+    summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
+               "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
+               "horizon": controller.horizon, "dt": ref.dt}
+    write_text(args.out, json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {args.out}: {args.controller} on {ref.scenario} ({m['steps']} steps), plant mu={values['mu']:.4f} "
+          f"kappa={values['kappa']:.4f}: e_x0y0 {m['e_x0y0']:.4f} m, e_x1y1 {m['e_x1y1']:.4f} m, "
+          f"e_th0 {m['e_th0']:.4f} rad, e_th1 {m['e_th1']:.4f} rad, mean cost {m['mean_cost']:.4g}, "
+          f"solve {m['solve_ms_median']:.2f} ms median ({m['solve_ms_p95']:.2f} p95), "
+          f"{m['qp_failures']} QP failures")
+    if args.plot is not None:
+        import matplotlib.pyplot as plt
+
+        from ..closed_loop import plot_closed_loop
+
+        fig = plot_closed_loop(result, walls=ref.walls)
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, format=Path(args.plot).suffix.lstrip(".").lower(), dpi=150)
+        plt.close(fig)
+        print(f"wrote {args.plot}")

@@ -1,0 +1,213 @@
+"""Closed-loop tracking: a controller against the RK4 plant with the true parameters.
+
+At each sample `t = 0 .. T-2` the controller sees the plant's state `x_t` and the reference
+window `y_ref[t+1 .. t+N_p]` (padded with the last sample past the end), returns `u_t`, and the
+plant (RK4 of the system with the true parameters, `dt` s, zero-order hold) moves to `x_{t+1}`.
+The solve time of a step is the wall time of the whole controller step (lifting, linearization,
+QPs, shift); the controller is called once before the loop so compilation is not counted.
+
+Metrics (`tracking_metrics`), over the samples `t = 0 .. T-1` of the closed-loop trajectory:
+`e_x0y0`, `e_x1y1` the mean Euclidean tractor and trailer position errors (m); `e_th0`, `e_th1`
+the mean absolute heading errors (rad, wrapped to [-pi, pi]) (each only for a system with those
+outputs); `e_max` the largest absolute output error; `mean_cost` the mean MPC cost (eq. 14) of
+the controller's plans, each under its own prediction model; `mean_stage_cost` the mean
+realized stage cost `e_{t+1}' Q e_{t+1} + u_t' R u_t` on the plant (the controller's `Q`, `R`);
+`solve_ms_median`, `solve_ms_p95`, `solve_ms_max`; `qp_failures`
+(steps on the fallback input) and `qp_inaccurate`; `mean_iterations` (QPs per step);
+`max_constraint_violation` of the system's output constraints on the plant's outputs and
+`max_input_violation` of its input bounds; `steps`.
+"""
+
+import dataclasses
+import time
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from .errors import InvalidInputError
+from .simulate import rk4_step
+from .validation import check_array, check_positive
+
+_plant_step = eqx.filter_jit(rk4_step)
+_output = eqx.filter_jit(lambda system, x: system.output(x.T).T)
+
+_POSITION_ERRORS = {"e_x0y0": ("x0", "y0"), "e_x1y1": ("x1", "y1")}
+_ANGLE_ERRORS = {"e_th0": "theta0", "e_th1": "theta1"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopResult:
+    """A closed-loop run: `t (T,)`, plant states `x (T, n_x)` and outputs `y (T, n_y)`, inputs
+    `u (T-1, m)`, the reference `y_ref (T, n_y)`; per step `cost`, `solve_ms`, `iterations`,
+    `failures` (each `(T-1,)`); the plant's `params` (`{name: value}`), the `controller`'s name,
+    and `metrics` (module docstring)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    y_ref: np.ndarray
+    cost: np.ndarray
+    solve_ms: np.ndarray
+    iterations: np.ndarray
+    failures: np.ndarray
+    params: dict
+    controller: str
+    metrics: dict
+
+
+def reference_window(y_ref, t, horizon):
+    """`y_ref[t+1 .. t+horizon]`, `(horizon, n_y)`, the last sample repeated past the end."""
+    return y_ref[np.minimum(np.arange(t + 1, t + 1 + horizon), len(y_ref) - 1)]
+
+
+def draw_params(system, seed=0, **given):
+    """The plant's parameters: each of `system.param_names` from `given`, else uniform in
+    `system.training_param_ranges()` (tractor-trailer: mu ~ U[0.97, 0.99], kappa = 0.94) from
+    `seed`. Returns `(params pytree, {name: float})`."""
+    unknown = set(given) - set(system.param_names)
+    if unknown:
+        raise InvalidInputError(f"unknown parameters {sorted(unknown)}; {system.name} has {system.param_names}")
+    rng = np.random.default_rng(seed)
+    ranges = system.training_param_ranges()
+    values = {}
+    for name in system.param_names:
+        if given.get(name) is not None:
+            values[name] = float(given[name])
+        else:
+            low, high = ranges[name]
+            values[name] = float(rng.uniform(low, high))
+    params = system.make_params(**values)
+    system.check_params(params)
+    return params, values
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations, Q, R):
+    """The metrics of the module docstring from a run's arrays (`y, y_ref: (T, n_y)`,
+    `u: (T-1, m)`, per-step `cost, solve_ms, failures, inaccurate, iterations: (T-1,)`) and the
+    weights `Q: (n_y, n_y)`, `R: (m, m)` of the stage cost."""
+    names = list(system.output_names)
+    err = y - y_ref
+    metrics = {}
+    for key, (a, b) in _POSITION_ERRORS.items():
+        if a in names and b in names:
+            metrics[key] = float(np.mean(np.hypot(err[:, names.index(a)], err[:, names.index(b)])))
+    for key, a in _ANGLE_ERRORS.items():
+        if a in names:
+            metrics[key] = float(np.mean(np.abs(_wrap(err[:, names.index(a)]))))
+    u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+    metrics.update(
+        e_max=float(np.max(np.abs(err))),
+        mean_cost=float(np.mean(cost)),
+        mean_stage_cost=float(np.mean(np.einsum("ta,ab,tb->t", err[1:], Q, err[1:])
+                                      + np.einsum("ta,ab,tb->t", u, R, u))),
+        solve_ms_median=float(np.median(solve_ms)),
+        solve_ms_p95=float(np.percentile(solve_ms, 95)),
+        solve_ms_max=float(np.max(solve_ms)),
+        qp_failures=int(np.sum(failures)),
+        qp_inaccurate=int(np.sum(inaccurate)),
+        mean_iterations=float(np.mean(iterations)),
+        max_constraint_violation=float(system.output_constraints.violation(y)),
+        max_input_violation=float(max(np.max(u - u_max, initial=0.0), np.max(u_min - u, initial=0.0))),
+        steps=int(len(u)),
+    )
+    return metrics
+
+
+def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None, steps=None,
+                    progress=False):
+    """Track `y_ref: (T, n_y)` from the plant state `x0: (n_x,)` with `controller` (an
+    `IterativeMPC` or anything with its `init`, `step`, `horizon`, `config` and `name`).
+
+    `params`: the plant's true parameters (nominal if omitted); `dt`: the sampling time (s);
+    `u0: (m,)` the controller's initial input guess (zeros if omitted); `steps`: run only the
+    first `steps` steps (all `T-1` if omitted; the windows still see the reference beyond).
+    Returns a `ClosedLoopResult` whose arrays cover the steps run.
+    """
+    y_ref = check_array("y_ref", y_ref, (None, system.n_y))
+    if len(y_ref) < 2:
+        raise InvalidInputError(f"y_ref must hold at least 2 samples, got {len(y_ref)}")
+    x0 = check_array("x0", x0, (system.n_x,))
+    dt = check_positive("dt", dt)
+    params = system.nominal_params() if params is None else params
+    system.check_params(params)
+    horizon, total = controller.horizon, len(y_ref) - 1
+    steps = total if steps is None else check_positive("steps", steps, integer=True)
+    if steps > total:
+        raise InvalidInputError(f"steps must be at most len(y_ref) - 1 = {total}, got {steps}")
+    state = controller.init(x0, u0)
+    controller.step(state, x0, reference_window(y_ref, 0, horizon))  # compile outside the timing
+
+    x = np.empty((steps + 1, system.n_x))
+    u = np.empty((steps, system.n_u))
+    per_step = np.zeros((5, steps))  # cost, solve_ms, iterations, failures, inaccurate
+    x[0] = x0
+    dt_j = jnp.float64(dt)
+    for t in tqdm(range(steps), desc=controller.name, unit="step", disable=not progress):
+        window = reference_window(y_ref, t, horizon)
+        start = time.perf_counter()
+        u[t], state, info = controller.step(state, x[t], window)
+        per_step[:, t] = (info.cost, 1e3 * (time.perf_counter() - start), info.iterations,
+                          info.qp_failures, info.qp_inaccurate)
+        x[t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[t]), jnp.asarray(u[t]), params, dt_j))
+    y = np.asarray(_output(system, jnp.asarray(x)))
+    cost, solve_ms, iterations, failures, inaccurate = per_step
+    y_ref = y_ref[: steps + 1]
+    metrics = tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations,
+                               controller.config.Q, controller.config.R)
+    values = {name: float(np.asarray(getattr(params, name))) for name in system.param_names}
+    return ClosedLoopResult(np.arange(steps + 1) * dt, x, y, u, y_ref, cost, solve_ms,
+                            iterations.astype(int), failures.astype(int), values, controller.name,
+                            metrics)
+
+
+def plot_closed_loop(result, walls=None):
+    """A matplotlib figure of a tractor-trailer `ClosedLoopResult`: the tractor and trailer
+    paths against the reference (and `walls: (n, k, 2)` polygons, if given), the position and
+    heading errors, the inputs, and the per-step cost and solve time."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    r, y, ref = result, result.y, result.y_ref
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
+    ax = axes[0, 0]
+    for wall in [] if walls is None else walls:
+        ax.add_patch(Polygon(wall, closed=True, facecolor="0.8", edgecolor="0.5"))
+    ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+    ax.plot(ref[:, 6], ref[:, 7], "k:", lw=1)
+    ax.plot(y[:, 0], y[:, 1], color="C0", label="tractor")
+    ax.plot(y[:, 6], y[:, 7], color="C3", label="trailer")
+    ax.set_aspect("equal")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{r.controller}: path")
+    ax.legend(fontsize=8)
+    err = y - ref
+    ax = axes[0, 1]
+    ax.plot(r.t, np.hypot(err[:, 0], err[:, 1]), label="tractor position (m)")
+    ax.plot(r.t, np.hypot(err[:, 6], err[:, 7]), label="trailer position (m)")
+    ax.plot(r.t, np.abs(_wrap(err[:, 2])), label="theta0 (rad)")
+    ax.plot(r.t, np.abs(_wrap(err[:, 3])), label="theta1 (rad)")
+    ax.set(xlabel="t (s)", title="tracking errors")
+    ax.legend(fontsize=8)
+    ax = axes[1, 0]
+    ax.step(r.t[:-1], r.u[:, 0], where="post", label="omega (rad/s)")
+    ax.step(r.t[:-1], r.u[:, 1], where="post", label="a (m/s^2)")
+    ax.set(xlabel="t (s)", title="inputs")
+    ax.legend(fontsize=8)
+    ax = axes[1, 1]
+    ax.plot(r.t[:-1], r.cost, color="C0")
+    ax.set(xlabel="t (s)", ylabel="MPC cost", title="cost and solve time",
+           yscale="log" if np.all(r.cost > 0) else "linear")
+    twin = ax.twinx()
+    twin.plot(r.t[:-1], r.solve_ms, color="C1", lw=0.6)
+    twin.set_ylabel("solve time (ms)", color="C1")
+    m = r.metrics
+    fig.suptitle(f"{r.controller}, plant {r.params}: e_x0y0 {m.get('e_x0y0', np.nan):.3f} m, "
+                 f"e_x1y1 {m.get('e_x1y1', np.nan):.3f} m, solve {m['solve_ms_median']:.2f} ms median",
+                 fontsize=9)
+    return fig

@@ -1,0 +1,177 @@
+"""Closed-loop tracking: metrics against hand-computed values, exact tracking with the true
+model, K-BMPC on a planner-like reference with the identified model, and `kbjax track`."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kbjax.cli import main
+from kbjax.closed_loop import draw_params, reference_window, run_closed_loop, tracking_metrics
+from kbjax.models import KBM
+from kbjax.mpc import MPCConfig, kbmpc, lmpc
+from kbjax.planning import REPORT_KEYS, Reference, resample, save_reference
+from kbjax.planning.geometry import Footprint
+from kbjax.simulate import simulate
+from kbjax.systems import LinearSystem
+
+CHECKPOINT = Path(__file__).parent.parent / "checkpoints" / "tractor_trailer_rho2"
+X0 = np.array([0.0, 0.0, 0.2, 0.15, 0.0, 0.4])
+
+
+def smooth_inputs(steps, dt, scale=1.0):
+    t = dt * np.arange(steps)
+    return scale * np.stack([0.12 * np.sin(0.4 * t), 0.12 * np.cos(0.25 * t)], axis=1)
+
+
+def planner_like_reference(system, x0, steps_plan, dt_plan=0.5, dt=0.05):
+    """A `Reference` made like the planner's: nominal RK4 nodes every 0.5 s, then linearly
+    interpolated to 0.05 s (so it does not satisfy the dynamics at 0.05 s)."""
+    u_plan = smooth_inputs(steps_plan, dt_plan)
+    u_plan[steps_plan // 2:, 1] -= 0.1  # slow down and reverse in the second half
+    x_plan = simulate(system, x0[None], u_plan[None], dt=dt_plan)[0]
+    t, x, u, y = resample(system, np.asarray(x_plan), u_plan, dt_plan, dt)
+    report = dict.fromkeys(REPORT_KEYS, 0.0) | {"converged": 1.0}
+    return Reference(t, x, y, u, dt, "test", np.zeros((0, 4, 2)), Footprint().extents(system),
+                     np.asarray(x_plan), u_plan, dt_plan, report)
+
+
+def test_metrics_by_hand(tractor):
+    T = 5
+    y_ref = np.zeros((T, 8))
+    y = y_ref.copy()
+    y[:, 0], y[:, 1] = 3.0, 4.0  # tractor 5 m off
+    y[:, 6] = np.arange(T)  # trailer 0, 1, .., 4 m off
+    y[:, 2] = 2 * np.pi + 0.1  # one turn and 0.1 rad: wraps to 0.1
+    y[:, 3] = 2 * np.pi - 0.2  # jack-knife angle 0.3 rad: within its limit
+    y[2, 5] = 1.5  # v 0.5 above v_max at one sample
+    u = np.zeros((T - 1, 2))
+    u[1, 0] = 2.5  # 0.5 above omega_max
+    Q, R = np.diag([1.0, 0, 0, 0, 0, 0, 0, 0]), np.diag([1.0, 0.0])
+    m = tracking_metrics(tractor, y, y_ref, u, cost=np.arange(4.0), solve_ms=np.array([1.0, 2, 3, 10]),
+                         failures=np.array([0, 1, 0, 1]), inaccurate=np.zeros(4), iterations=np.full(4, 3),
+                         Q=Q, R=R)
+    assert m["e_x0y0"] == pytest.approx(5.0)
+    assert m["e_x1y1"] == pytest.approx(2.0)
+    assert m["e_th0"] == pytest.approx(0.1)
+    assert m["e_th1"] == pytest.approx(0.2)
+    assert m["mean_cost"] == pytest.approx(1.5)
+    assert m["mean_stage_cost"] == pytest.approx(9.0 + 2.5**2 / 4)  # x0 error 3 each step, one omega
+    assert m["solve_ms_median"] == pytest.approx(2.5)
+    assert m["solve_ms_max"] == 10.0
+    assert m["qp_failures"] == 2 and m["steps"] == 4
+    assert m["max_constraint_violation"] == pytest.approx(0.5)
+    assert m["max_input_violation"] == pytest.approx(0.5)
+
+
+def test_reference_window_pads_with_the_last_sample():
+    y_ref = np.arange(10.0)[:, None] * np.ones((1, 3))
+    np.testing.assert_array_equal(reference_window(y_ref, 0, 4)[:, 0], [1, 2, 3, 4])
+    np.testing.assert_array_equal(reference_window(y_ref, 7, 4)[:, 0], [8, 9, 9, 9])
+
+
+def test_draw_params(tractor):
+    p, values = draw_params(tractor, seed=3, kappa=0.9)
+    assert values["kappa"] == 0.9 and 0.97 <= values["mu"] <= 0.99
+    assert draw_params(tractor, seed=3)[1]["mu"] == values["mu"]
+    assert draw_params(tractor, seed=4)[1]["mu"] != values["mu"]
+    _, given = draw_params(tractor, mu=0.98, kappa=0.94)
+    assert given == {"mu": 0.98, "kappa": 0.94}
+    with pytest.raises(ValueError, match="unknown parameters"):
+        draw_params(tractor, slip=1.0)
+    with pytest.raises(ValueError, match="mu"):
+        draw_params(tractor, mu=-1.0)
+
+
+def test_lmpc_with_the_true_model_tracks_a_feasible_reference(tractor):
+    """Prediction model = plant (mu = 0.98, kappa = 0.94) and a reference that is a plant
+    trajectory at 0.05 s; with a negligible input weight the tracking error vanishes."""
+    params, _ = draw_params(tractor, mu=0.98, kappa=0.94)
+    steps = 60  # the reference runs one horizon further, so no window is padded
+    xs = simulate(tractor, X0[None], smooth_inputs(steps + 20, 0.05)[None], params, 0.05)[0]
+    y_ref = np.asarray(jax.vmap(tractor.output)(xs))
+    config = MPCConfig(R=[1e-6, 1e-6], iter_max=5, tol=1e-8)
+    settings = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}
+    ctrl = lmpc(tractor, config=config, params=params, osqp_settings=settings)
+    r = run_closed_loop(ctrl, tractor, y_ref, X0, params, steps=steps)
+    assert r.metrics["steps"] == steps and r.metrics["qp_failures"] == 0
+    assert r.metrics["e_max"] < 2e-4 and r.metrics["max_input_violation"] == 0.0
+    # the nominal model on the same plant does not: the slip is what it misses
+    r_nominal = run_closed_loop(lmpc(tractor, config=config, osqp_settings=settings), tractor, y_ref, X0,
+                                params, steps=steps)
+    assert r_nominal.metrics["e_max"] > 10 * r.metrics["e_max"]
+
+
+def test_kbm_of_a_linear_system_tracks_exactly():
+    """The KBM of a linear plant with the RK4 discretization (lifting = identity, H = 0)."""
+    Ac = np.array([[0.0, 1.0], [-1.0, -0.2]])
+    Bc = np.array([[0.0], [1.0]])
+    system = LinearSystem(Ac, Bc)
+    dt, Ad = 0.05, Ac * 0.05
+    A = np.eye(2) + Ad + Ad @ Ad / 2 + Ad @ Ad @ Ad / 6 + Ad @ Ad @ Ad @ Ad / 24
+    B = (np.eye(2) + Ad / 2 + Ad @ Ad / 6 + Ad @ Ad @ Ad / 24) @ Bc * dt
+    from test_mpc_linearize import IdentityLifting
+
+    model = KBM(jnp.asarray(A), jnp.asarray(B), jnp.zeros((1, 2, 2)), IdentityLifting(system), dt)
+    us = 0.5 * np.sin(0.3 * np.arange(75))[:, None]
+    xs = simulate(system, np.array([[0.5, 0.0]]), us[None], dt=dt)[0]
+    config = MPCConfig(horizon=15, Q=[1.0, 1.0], R=[1e-8], Q_N=[1.0, 1.0], tol=1e-9)
+    ctrl = kbmpc(model, config, osqp_settings={"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000})
+    r = run_closed_loop(ctrl, system, np.asarray(xs), np.array([0.5, 0.0]), dt=dt, steps=60)
+    assert r.metrics["e_max"] < 1e-6 and r.metrics["qp_failures"] == 0
+    np.testing.assert_allclose(r.u[:, 0], us[:60, 0], atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def identified():
+    if not (CHECKPOINT / "kbjax.json").is_file():
+        pytest.skip("the default checkpoint is not in this checkout")
+    from kbjax.checkpoint import load_model
+
+    return load_model(CHECKPOINT)[0]
+
+
+@pytest.mark.slow
+def test_kbmpc_tracks_a_planner_like_reference(tractor, identified):
+    """K-BMPC with the identified model on a 30 s planner-like reference (forward, then
+    reversing), plant mu = 0.98, kappa = 0.94: no failure, limits kept, small errors."""
+    ref = planner_like_reference(tractor, X0, 60)
+    params, _ = draw_params(tractor, mu=0.98, kappa=0.94)
+    r = run_closed_loop(kbmpc(identified), tractor, ref.y, ref.x0, params)
+    m = r.metrics
+    assert m["steps"] == 600 and m["qp_failures"] == 0
+    assert m["max_input_violation"] == 0.0 and m["max_constraint_violation"] <= 1e-6
+    assert m["e_x0y0"] < 0.05 and m["e_x1y1"] < 0.05 and m["e_th0"] < 0.02 and m["e_th1"] < 0.02
+    assert np.all(np.isfinite(r.u)) and np.all(r.iterations >= 1)
+
+
+def test_cli_track_writes_the_metrics(tmp_path, tractor):
+    ref = planner_like_reference(tractor, X0, 4)
+    save_reference(tmp_path / "ref.npz", ref)
+    out = tmp_path / "result.json"
+    rc = main(["track", "--reference", str(tmp_path / "ref.npz"), "--controller", "lmpc", "--mu", "0.98",
+               "--out", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    for key in ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "solve_ms_median", "solve_ms_p95",
+                "solve_ms_max", "qp_failures", "max_constraint_violation", "steps"):
+        assert key in result, key
+    assert result["steps"] == 40 and result["max_input_violation"] == 0.0
+    assert result["plant"] == {"mu": 0.98, "kappa": 0.94} and result["controller"] == "lmpc"
+
+
+def test_cli_track_errors(tmp_path, tractor, capsys):
+    ref = planner_like_reference(tractor, X0, 2)
+    save_reference(tmp_path / "ref.npz", ref)
+    args = ["track", "--reference", str(tmp_path / "ref.npz"), "--out", str(tmp_path / "r.json")]
+    assert main([*args, "--controller", "kbmpc"]) == 2
+    assert "--model" in capsys.readouterr().err
+    assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 2
+    assert "--model" in capsys.readouterr().err
+    assert main(["track", "--reference", str(tmp_path / "missing.npz"), "--controller", "lmpc",
+                 "--out", str(tmp_path / "r.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
