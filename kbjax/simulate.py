@@ -38,8 +38,14 @@ def rollout(system, x0, us, params, dt):
 
 @eqx.filter_jit
 def _simulate(system, x0, us, params, dt):
-    xs = rollout(system, x0.T, jnp.moveaxis(us, 0, -1), params, dt)  # (S+1, n_x, K)
-    return jnp.transpose(xs, (2, 0, 1))
+    # The scan runs on (n_x, K) states and emits each step as (K, n_x): transposing one small
+    # step at a time is cheaper than transposing the whole (S+1, n_x, K) result at the end.
+    def step(x, u):
+        x_next = rk4_step(system, x, u, params, dt)
+        return x_next, x_next.T
+
+    _, xs = jax.lax.scan(step, x0.T, jnp.transpose(us, (1, 2, 0)))  # (S, K, n_x)
+    return jnp.swapaxes(jnp.concatenate([x0[None], xs]), 0, 1)
 
 
 def check_batch_params(system, params, batch):

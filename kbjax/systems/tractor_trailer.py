@@ -57,11 +57,14 @@ class TractorTrailer(ControlAffineSystem):
         sin_d, cos_d = fastmath.sincos(th0 - th1)
         zero = jnp.zeros_like(v)
         mv = mu * v
+        # Multiplications by reciprocals of the constant lengths: a division does not vectorize
+        # as cheaply, and the RK4 evaluates these rows 4 times per step.
+        inv_l0, inv_l1, ratio = 1.0 / self.l0, 1.0 / self.l1, self.lH / self.l0
         return jnp.stack([
             mv * cos0,
             mv * sin0,
-            mv * tan_kphi / self.l0,
-            mv * (sin_d - tan_kphi * cos_d * self.lH / self.l0) / self.l1,
+            mv * tan_kphi * inv_l0,
+            mv * (sin_d - tan_kphi * cos_d * ratio) * inv_l1,
             zero,
             zero,
         ])
