@@ -1,18 +1,20 @@
 """The `kbjax` command line: one subcommand module each, registered in `COMMANDS`.
 
-Each subcommand module defines `add_parser(subparsers)` and `run(args)`. Errors from kbjax
+Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
+parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Errors from kbjax
 (bad input, unreadable files) print one line `kbjax: error: ...` and exit with status 2; an
 interrupted command exits with 130. Outputs are written atomically, so neither leaves a
 half-written file.
 """
 
 import argparse
+import os
 import sys
 
 from ..errors import KbjaxError
-from . import evaluate, fit_params, generate, identify, plan, predict, track
+from . import compare, evaluate, fit_params, generate, identify, plan, predict, track
 
-COMMANDS = [generate, identify, plan, predict, evaluate, fit_params, track]
+COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track]
 
 
 def build_parser():
@@ -26,9 +28,22 @@ def build_parser():
     return parser
 
 
+def _enable_compilation_cache():
+    """Keep XLA's compiled programs across runs (`$KBJAX_CACHE_DIR`, default
+    `~/.cache/kbjax/xla`; set it empty to disable): a second `kbjax identify` or `kbjax track`
+    then skips most of its compile time."""
+    import jax
+
+    path = os.environ.get("KBJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "kbjax", "xla"))
+    if path:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    _enable_compilation_cache()
     try:
         args.run(args)
     except KeyboardInterrupt:

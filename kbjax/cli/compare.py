@@ -1,0 +1,39 @@
+"""`kbjax compare`: the closed-loop tracking study (paper Table III, Fig. 3-4)."""
+
+import time
+
+from ._types import positive_float
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "compare",
+        help="closed-loop tracking study: K-BMPC, NMPC, LMPC and the oracle NMPC on one reference",
+        description="Track a reference with K-BMPC (the identified model), nominal NMPC, LMPC and an "
+        "oracle NMPC that knows the plant's mu and kappa; write table.md, tracking.json and figures.",
+    )
+    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--model", default="checkpoints/tractor_trailer_rho2", help="KBM checkpoint directory")
+    p.add_argument("--mu", type=positive_float, default=0.98, help="plant's longitudinal slip (default 0.98)")
+    p.add_argument("--kappa", type=positive_float, default=0.94, help="plant's side slip (default 0.94)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    import sys
+
+    from ..checkpoint import load_model
+    from ..planning import load_reference
+    from ..systems import TractorTrailer
+    from ..tracking_study import run_tracking_study, write_study
+
+    start = time.perf_counter()
+    system = TractorTrailer()
+    system.check_params(system.make_params(mu=args.mu, kappa=args.kappa))
+    reference = load_reference(args.reference)
+    kbm, _ = load_model(args.model, system=system)
+    results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, progress=sys.stderr.isatty())
+    print(write_study(results, args.out, walls=reference.walls, footprint=reference.footprint))
+    print(f"wrote {args.out}/table.md, tracking.json, path.png, errors.png, inputs.png, cost_time.png "
+          f"({time.perf_counter() - start:.0f} s)")

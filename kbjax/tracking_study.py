@@ -1,0 +1,105 @@
+"""The closed-loop tracking study (paper V-B, Table III, Fig. 3-4).
+
+K-BMPC (the identified KBM), nominal NMPC, LMPC, and an *oracle* NMPC that knows the plant's
+true mu and kappa (the lower bound), each tracking the same reference with the same plant
+(RK4, true mu and kappa, Ts = 0.05 s). Besides the paper's figures (mean tracking errors, the
+mean MPC cost of each controller's own plans, solve times) the study reports the *realized*
+cost, eq. 14's stage cost evaluated on the plant's actual outputs and inputs,
+`mean_t (y_t - y_ref_t)' Q (y_t - y_ref_t) + u_t' R u_t`: a controller's planned cost is measured
+with its own model (a nominal model believes it tracks perfectly), the realized one is not.
+"""
+
+import json
+
+import numpy as np
+
+from .closed_loop import run_closed_loop
+from .io import write_text
+from .mpc.controllers import kbmpc, lmpc, nmpc
+from .mpc.problem import MPCConfig
+
+PAPER_TABLE_III = {
+    "K-BMPC": {"e_x0y0": 0.0861, "e_x1y1": 0.1783, "e_th0": 0.0347, "e_th1": 0.0213},
+    "NMPC": {"e_x0y0": 0.0627, "e_x1y1": 0.1903, "e_th0": 0.0281, "e_th1": 0.0223},
+    "LMPC": {"e_x0y0": 0.614, "e_x1y1": 0.2389, "e_th0": 0.0283, "e_th1": 0.0303},
+}
+ROWS = ("K-BMPC", "NMPC", "LMPC", "oracle NMPC")
+COLUMNS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1")
+
+
+def realized_cost(result, config):
+    """Mean over steps of `(y - y_ref)' Q (y - y_ref) + u' R u` on the plant's trajectory."""
+    err = result.y[1:] - result.y_ref[1:]
+    Q, R = np.asarray(config.Q), np.asarray(config.R)
+    return float(np.mean(np.einsum("ti,ij,tj->t", err, Q, err) + np.einsum("ti,ij,tj->t", result.u, R, result.u)))
+
+
+def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False):
+    """Run the four controllers on `reference` (a `kbjax.planning.Reference`) against the plant
+    with `mu`, `kappa`. Returns `{row: ClosedLoopResult}` with `realized_cost` added to each
+    result's metrics."""
+    config = MPCConfig() if config is None else config
+    true = system.make_params(mu=mu, kappa=kappa)
+    controllers = {
+        "K-BMPC": kbmpc(kbm, config=config),
+        "NMPC": nmpc(system, dt=reference.dt, config=config),
+        "LMPC": lmpc(system, dt=reference.dt, config=config),
+        "oracle NMPC": nmpc(system, dt=reference.dt, config=config, params=true),
+    }
+    results = {}
+    for name, controller in controllers.items():
+        result = run_closed_loop(controller, system, reference.y, reference.x0, params=true, dt=reference.dt,
+                                 progress=progress)
+        result.metrics["realized_cost"] = realized_cost(result, config)
+        results[name] = result
+    return results
+
+
+def tracking_table(results, title="Closed-loop tracking (paper Table III)"):
+    """Markdown: Table III's columns (ours, paper's in parentheses), then cost and solve time."""
+    lines = [f"# {title}", "",
+             "| controller | e_x0y0 (m) | e_x1y1 (m) | e_theta0 (rad) | e_theta1 (rad) | MPC cost (plans) "
+             "| realized cost | solve ms median / p95 / max | QP failures |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in ROWS:
+        m = results[row].metrics
+        paper = PAPER_TABLE_III.get(row, {})
+        cells = [f"{m[c]:.4f} ({paper[c]:.4f})" if c in paper else f"{m[c]:.4f} (-)" for c in COLUMNS]
+        cells += [f"{m['mean_cost']:.4f}", f"{m['realized_cost']:.4f}",
+                  f"{m['solve_ms_median']:.2f} / {m['solve_ms_p95']:.2f} / {m['solve_ms_max']:.2f}",
+                  str(m["qp_failures"])]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def target_checks(results):
+    """The issue's closed-loop targets, as booleans with the numbers behind them."""
+    kb, nm, lm = (results[r].metrics for r in ("K-BMPC", "NMPC", "LMPC"))
+    return {
+        "kbmpc_beats_nmpc_and_lmpc_on_positions": all(kb[c] < min(nm[c], lm[c]) for c in ("e_x0y0", "e_x1y1")),
+        "lmpc_cost_above_kbmpc_planned": lm["mean_cost"] > kb["mean_cost"],
+        "lmpc_cost_above_kbmpc_realized": lm["realized_cost"] > kb["realized_cost"],
+        "kbmpc_solve_ms_median": kb["solve_ms_median"],
+        "max_input_violation": max(r.metrics["max_input_violation"] for r in results.values()),
+        "max_output_violation": max(r.metrics["max_constraint_violation"] for r in results.values()),
+    }
+
+
+def write_study(results, out_dir, walls=None, footprint=None):
+    """Write `table.md`, `tracking.json` and the figures `path.png`, `errors.png`, `inputs.png`,
+    `cost_time.png` into `out_dir` (each atomically)."""
+    from pathlib import Path
+
+    from .plots import plot_tracking
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    checks = target_checks(results)
+    text = tracking_table(results) + "\n## Targets\n\n" + "\n".join(f"- {k}: {v}" for k, v in checks.items()) + "\n"
+    write_text(out / "table.md", text)
+    payload = {row: {"params": r.params, "metrics": r.metrics} for row, r in results.items()}
+    payload["paper"] = PAPER_TABLE_III
+    payload["targets"] = checks
+    write_text(out / "tracking.json", json.dumps(payload, indent=1, default=float))
+    plot_tracking(results, out, walls=walls, footprint=footprint)
+    return text
