@@ -75,11 +75,11 @@ def arctan(x):
     sign = jnp.where(x < 0, -1.0, 1.0)
     a = sign * x
     big, mid = a > _T3P8, a > 0.66
-    # Each branch divides by a denominator that is safe everywhere, so that the unused
-    # branches of `where` have finite values and tangents.
-    reduced = jnp.where(
-        big, -1.0 / jnp.where(big, a, 1.0), jnp.where(mid, (a - 1.0) / (a + 1.0), a)
-    )
+    # One division for the three branches (-1/a, (a-1)/(a+1), a/1); its denominator is >= 1
+    # everywhere, so no branch has infinite values or tangents.
+    numerator = jnp.where(big, -1.0, jnp.where(mid, a - 1.0, a))
+    denominator = jnp.where(big, a, jnp.where(mid, a + 1.0, 1.0))
+    reduced = numerator / denominator
     offset = jnp.where(big, math.pi / 2 + _MOREBITS, jnp.where(mid, math.pi / 4 + 0.5 * _MOREBITS, 0.0))
     z = reduced * reduced
     t = reduced + reduced * z * _horner(z, _ATAN_P) / _horner(z, _ATAN_Q, leading_one=True)
