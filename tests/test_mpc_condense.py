@@ -165,7 +165,7 @@ def test_condensed_qp_solution_equals_stacked(seed):
     sens = sensitivities_jit(lin)
     qp, J0 = condense_jit(lin, sens, *args[1:])
     backend = OSQPBackend(N_P * M, constraint_pattern(cons, N_P), **TIGHT)
-    sol = backend.solve([np.asarray(a) for a in backend.packer(qp)], np.zeros(backend.n_c))
+    sol = backend.solve(qp, np.zeros(backend.n_c))
     assert sol.status == "solved"
     du_ref, n_active = solve_stacked(*args)
     assert n_active > 0  # the test exercises active constraints

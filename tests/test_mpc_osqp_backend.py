@@ -24,10 +24,6 @@ def random_qp(rng, n=6, n_c=8, pattern=None):
     return QP(*(jnp.asarray(a) for a in (P, 3 * rng.normal(size=n), A, l, u)))
 
 
-def data(backend, qp):
-    return [np.asarray(a) for a in backend.packer(qp)]
-
-
 def test_updates_solve_each_qp_like_a_fresh_osqp():
     rng = np.random.default_rng(0)
     pattern = rng.uniform(size=(8, 6)) < 0.6
@@ -35,7 +31,7 @@ def test_updates_solve_each_qp_like_a_fresh_osqp():
     y = np.zeros(8)
     for _ in range(4):  # the same workspace, new numbers every time (some entries exactly zero)
         qp = random_qp(rng, pattern=pattern)
-        sol = backend.solve(data(backend, qp), y)
+        sol = backend.solve(qp, y)
         assert sol.status == SOLVED and sol.detail == "solved"
         fresh = osqp.OSQP()
         A = np.asarray(qp.A)
@@ -64,8 +60,8 @@ def test_dual_warm_start_is_used():
     u[[0, 2]], l[[1, 3]] = 0.0, 0.0
     qp = QP(*(jnp.asarray(a) for a in (P, -A.T @ y_star, A, l, u)))
     backend = OSQPBackend(n, np.ones((n_c, n), bool), check_termination=1)
-    cold = backend.solve(data(backend, qp), np.zeros(n_c))
-    warm = backend.solve(data(backend, qp), y_star)
+    cold = backend.solve(qp, np.zeros(n_c))
+    warm = backend.solve(qp, y_star)
     assert cold.status == warm.status == SOLVED
     np.testing.assert_allclose(warm.x, 0.0, atol=1e-4)
     assert warm.iterations < cold.iterations
@@ -75,14 +71,18 @@ def test_infeasible_and_non_finite_qps_fail_without_raising():
     backend = OSQPBackend(2, np.ones((2, 2), bool))
     # x0 + x1 >= 1 and x0 + x1 <= -1
     qp = QP(jnp.eye(2), jnp.zeros(2), jnp.ones((2, 2)), jnp.array([1.0, -np.inf]), jnp.array([np.inf, -1.0]))
-    sol = backend.solve(data(backend, qp), np.zeros(2))
+    sol = backend.solve(qp, np.zeros(2))
     assert sol.status == FAILED and sol.detail == "primal infeasible"
     bad = QP(jnp.eye(2), jnp.array([np.nan, 0.0]), jnp.eye(2), -jnp.ones(2), jnp.ones(2))
-    sol = backend.solve(data(backend, bad), np.zeros(2))
+    sol = backend.solve(bad, np.zeros(2))
     assert sol.status == FAILED and sol.detail == "non-finite QP data" and np.all(np.isfinite(sol.x))
+    # a non-convex P is rejected at the update (OSQP's public wrapper would solve the previous QP)
+    nonconvex = QP(-jnp.eye(2), jnp.zeros(2), jnp.eye(2), -jnp.ones(2), jnp.ones(2))
+    sol = backend.solve(nonconvex, np.zeros(2))
+    assert sol.status == FAILED and sol.detail == "QP data rejected by OSQP"
     # the workspace still solves a good QP afterwards
     good = QP(jnp.eye(2), jnp.array([1.0, -1.0]), jnp.eye(2), -10 * jnp.ones(2), 10 * jnp.ones(2))
-    sol = backend.solve(data(backend, good), np.zeros(2))
+    sol = backend.solve(good, np.zeros(2))
     assert sol.status == SOLVED
     np.testing.assert_allclose(sol.x, [-1.0, 1.0], atol=1e-4)
 

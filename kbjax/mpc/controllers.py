@@ -105,12 +105,12 @@ def shift_estimate(z_hat, u_hat):
 
 
 @jax.jit
-def _iterate(problem, packer, x, y_ref, z_hat, u_hat, sens, du):
+def _iterate(problem, x, y_ref, z_hat, u_hat, sens, du):
     """Apply the last increment (zero before the first QP), then build the next QP: one
     compiled function for every iteration."""
     z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
     qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat)
-    return packer(qp), sens, z_hat, u_hat
+    return qp, sens, z_hat, u_hat
 
 
 @functools.partial(jax.jit, static_argnames="shift")
@@ -182,13 +182,13 @@ class IterativeMPC:
         x, y_ref = jnp.asarray(x, jnp.float64), jnp.asarray(y_ref, jnp.float64)
         if y_ref.shape != (self.horizon, self.system.n_y):
             raise InvalidInputError(f"y_ref must be ({self.horizon}, {self.system.n_y}), got {y_ref.shape}")
-        problem, packer, cfg = self.problem, self.backend.packer, self.config
+        problem, cfg = self.problem, self.config
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
-        data, sens, z_hat, u_hat = _iterate(problem, packer, x, y_ref, z_hat, u_hat, *self._no_increment)
+        qp, sens, z_hat, u_hat = _iterate(problem, x, y_ref, z_hat, u_hat, *self._no_increment)
         failures = inaccurate = qp_iters = 0
         step_norm = np.inf
         for it in range(1, cfg.iter_max + 1):
-            sol = self.backend.solve([np.asarray(a) for a in data], y)
+            sol = self.backend.solve(qp, y)
             qp_iters += sol.iterations
             if sol.status == FAILED:
                 # Keep the estimate as it is (the shifted previous plan at the first iteration).
@@ -200,7 +200,7 @@ class IterativeMPC:
             step_norm = float(np.max(np.abs(du)))
             if step_norm < cfg.tol or it == cfg.iter_max:
                 break
-            data, sens, z_hat, u_hat = _iterate(problem, packer, x, y_ref, z_hat, u_hat, sens, du)
+            qp, sens, z_hat, u_hat = _iterate(problem, x, y_ref, z_hat, u_hat, sens, du)
         u, cost, z_hat, u_hat = _finish(problem, y_ref, z_hat, u_hat, sens, du, shift)
         if shift:
             y = shift_duals(y, *self._rows, self.horizon)

@@ -3,23 +3,20 @@
 OSQP keeps the factorization's symbolic analysis from `setup`, so every later QP must have the
 same sparsity pattern: the pattern here holds every entry that can ever be nonzero (the full
 upper triangle of `P`, `condense.constraint_pattern` for `A`), explicit zeros included, and
-each solve passes the values in that CSC order (`CSCPacker`, a pure function that runs inside
-the controller's `jit`). This object is the one stateful part of a controller: it owns the
-OSQP workspace. The warm start is passed in with every solve, so a solve depends only on its
+each solve gathers the dense QP's values in that CSC order (on the host: numpy's gather of a
+few thousand entries is faster than XLA's). This object is the one stateful part of a
+controller: it owns the OSQP workspace. The warm start is passed in with every solve, so a solve depends only on its
 arguments (OSQP's adapted step size `rho` is the exception; it changes iteration counts within
 the tolerances, not solutions).
 """
 
 from typing import NamedTuple
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, KbjaxError
 
 SOLVED, INACCURATE, FAILED = "solved", "solved_inaccurate", "failed"
 
@@ -48,26 +45,13 @@ def _csc_order(pattern):
     return csc.indices.astype(np.int32), cols.astype(np.int32), csc
 
 
-class CSCPacker(eqx.Module):
-    """Maps a dense `QP` to OSQP's data `(Px, Ax, q, l, u)` in the fixed CSC order."""
-
-    P_rows: jax.Array
-    P_cols: jax.Array
-    A_rows: jax.Array
-    A_cols: jax.Array
-
-    def __call__(self, qp):
-        return (qp.P[self.P_rows, self.P_cols], qp.A[self.A_rows, self.A_cols], qp.q, qp.l, qp.u)
-
-
 class OSQPBackend:
     """OSQP 1.x for QPs of `n` variables whose constraint matrix has the pattern `A_pattern`.
 
     **Arguments:** `n`; `A_pattern: (n_c, n)` bool, the entries of `A` that may be nonzero;
     `settings`: OSQP settings overriding `DEFAULT_SETTINGS`.
 
-    `packer` turns a `QP` into the values `solve` takes; `solve(data, y_warm)` returns a
-    `QPSolution` and never raises on a failed or infeasible QP.
+    `solve(qp, y_warm)` returns a `QPSolution` and never raises on a failed or infeasible QP.
     """
 
     def __init__(self, n, A_pattern, **settings):
@@ -78,7 +62,7 @@ class OSQPBackend:
         self.settings = {**DEFAULT_SETTINGS, **settings}
         P_rows, P_cols, P = _csc_order(np.triu(np.ones((n, n), bool)))
         A_rows, A_cols, A = _csc_order(A_pattern)
-        self.packer = CSCPacker(*(jnp.asarray(i) for i in (P_rows, P_cols, A_rows, A_cols)))
+        self._P_index, self._A_index = (P_rows, P_cols), (A_rows, A_cols)
         # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are
         # replaced by every solve; only the pattern matters here.
         P.data = (P_rows == P_cols).astype(np.float64)
@@ -86,29 +70,41 @@ class OSQPBackend:
         self._solver = osqp.OSQP()
         self._solver.setup(P, np.zeros(n), A, -np.ones(self.n_c), np.ones(self.n_c), **self.settings)
         self._x0 = np.zeros(n)
+        self._infinity = self._solver.constant("OSQP_INFTY")
+        # Talk to the C extension object of OSQP 1.x's Python wrapper directly: the wrapper
+        # ignores the return code of a rejected data update (it then solves the previous QP
+        # and reports it solved), and spends about 0.1 ms per solve around the C solver (a
+        # derivative cache, the info copied into a namespace), as much as the solve itself.
+        self._ext = getattr(self._solver, "_solver", None)
+        methods = ("update_data_mat", "update_data_vec", "warm_start", "solve", "solution", "info")
+        if not all(hasattr(self._ext, a) for a in methods):
+            raise KbjaxError(f"the OSQP backend needs the osqp 1.x interface, found osqp {osqp.__version__}")
 
-    def solve(self, data, y_warm):
-        """Solve the QP `data = (Px, Ax, q, l, u)` (numpy, from `packer`), warm-started from the
-        primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
-        Px, Ax, q, l, u = data
+    def solve(self, qp, y_warm):
+        """Solve the dense `QP` (leaves numpy arrays or arrays numpy can read), warm-started from
+        the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
+        P, A, q, l, u = (np.asarray(a) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
+        Px, Ax = P[self._P_index], A[self._A_index]
         if not all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) or np.any(np.isnan(l)) or np.any(np.isnan(u)):
             return QPSolution(self._x0, y_warm, FAILED, "non-finite QP data", 0)
-        try:
-            self._solver.update(Px=Px, Ax=Ax, q=q, l=l, u=u)
-            self._solver.warm_start(x=self._x0, y=y_warm)
-            res = self._solver.solve(raise_error=False)
-        except (ValueError, osqp.OSQPException) as err:  # e.g. a non-convex P after an update
-            return QPSolution(self._x0, y_warm, FAILED, f"osqp error: {err}", 0)
-        info = res.info
+        ext, inf = self._ext, self._infinity
+        # A nonzero return code is a rejected update (e.g. P no longer convex): the workspace
+        # then still holds the previous QP.
+        if (ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+                or ext.update_data_vec(q=q, l=np.maximum(l, -inf), u=np.minimum(u, inf))
+                or ext.warm_start(self._x0, y_warm)):
+            return QPSolution(self._x0, y_warm, FAILED, "QP data rejected by OSQP", 0)
+        ext.solve()
+        x, y, info = ext.solution.x, ext.solution.y, ext.info
         if info.status_val == osqp.SolverStatus.OSQP_SOLVED:
             status = SOLVED
         elif info.status_val == osqp.SolverStatus.OSQP_SOLVED_INACCURATE:
             status = INACCURATE
         else:
             status = FAILED
-        if status != FAILED and not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.y))):
+        if status != FAILED and not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             status = FAILED
-        return QPSolution(res.x, res.y, status, str(info.status), int(info.iter))
+        return QPSolution(x, y, status, str(info.status), int(info.iter))
 
 
 def shift_duals(y, n_input_rows, n_output_rows, horizon):
