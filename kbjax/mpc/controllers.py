@@ -21,7 +21,9 @@ The controller state `MPCState` (estimate and the QP's dual warm start) is an ex
 the one stateful part. A QP that OSQP does not solve (infeasible, iteration limit, non-finite
 data) ends the step's iterations: the controller keeps the estimate it had (at the first
 iteration, the shifted previous plan), applies its first input clipped to the bounds, and
-counts the failure in `info`.
+counts the failure in `info`. The pure pieces of a step (`build_qp`, `apply_increment`,
+`objective`, `shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the
+same iteration inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
 """
 
 import functools

@@ -11,6 +11,8 @@ Constraints `lower <= E y_k + F u_k <= upper` (the two-sided form of `E_k y_k + 
 A row that involves the input (`F` row nonzero) applies at `k = 0 .. N_p-1`; a row on the output
 alone applies at `k = 1 .. N_p` (at `k = 0` it would constrain the measured output, which no
 input can change, and would make the QP infeasible whenever the plant is slightly outside).
+Soft output constraints (an exact-penalty slack per output row) would extend `condense`'s QP
+with slack variables; the backends take any `QP`, so nothing else changes.
 """
 
 import equinox as eqx
