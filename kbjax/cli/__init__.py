@@ -17,8 +17,15 @@ from . import compare, evaluate, fit_params, generate, identify, plan, predict, 
 COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argparse parser whose usage errors are one line (`kbjax COMMAND: error: ...`)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser():
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="kbjax",
         description="Koopman bilinear identification and K-BMPC for control-affine systems.",
     )
