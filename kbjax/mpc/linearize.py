@@ -58,13 +58,14 @@ def linearize(model, x0, z_hat, u_hat):
 
 
 def _linearize_bilinear(model, dz0, z_hat, u_hat):
-    """Eq. (16) for every stage at once, as plain matrix products: `jacfwd` would push N basis
-    tangents through `A @ z` (N^3 work per stage) and XLA's small batched products are slow."""
-    (horizon, m), N = u_hat.shape, z_hat.shape[1]
+    """Eq. (16) for every stage at once: `jacfwd` would push N basis tangents through `A @ z`
+    (N^3 work per stage). `A_k` is a multiply-add over the few inputs (one fused loop, not a
+    product with an inner dimension of m)."""
+    m, n_y = u_hat.shape[1], model.n_y
     z = z_hat[:-1]
-    A = model.A + (u_hat @ model.H.reshape(m, N * N)).reshape(horizon, N, N)
-    Hz = (z @ model.H.reshape(m * N, N).T).reshape(horizon, m, N)  # [H_j z_k]
-    B = model.B + jnp.swapaxes(Hz, 1, 2)
-    c = z @ model.A.T + u_hat @ model.B.T + jnp.einsum("kj,kjn->kn", u_hat, Hz) - z_hat[1:]
-    n_y = model.n_y
-    return Linearization(A, B, c, dz0, jnp.eye(n_y, N), z_hat[:, :n_y], leading_output=True)
+    A = model.A + sum(u_hat[:, j, None, None] * model.H[j] for j in range(m))
+    Hz = jnp.einsum("jnk,tk->tnj", model.H, z)  # [H_1 z_k, ..., H_m z_k]
+    c = (jnp.einsum("nk,tk->tn", model.A, z) + u_hat @ model.B.T + jnp.einsum("tj,tnj->tn", u_hat, Hz)
+         - z_hat[1:])
+    N = z.shape[1]
+    return Linearization(A, model.B + Hz, c, dz0, jnp.eye(n_y, N), z_hat[:, :n_y], leading_output=True)
