@@ -22,3 +22,23 @@ positive_int = _number(int, 0, True, "a positive integer")
 nonnegative_int = _number(int, 0, False, "a non-negative integer")
 positive_float = _number(float, 0.0, True, "a positive finite number")
 nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
+
+
+def check_plot_path(path):
+    """Check that `path` can take a figure: writable, matplotlib installed, a suffix it can save."""
+    from pathlib import Path
+
+    from ..errors import InvalidInputError
+    from ..io import check_writable
+
+    check_writable(path)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
+    formats = Figure().canvas.get_supported_filetypes()
+    if Path(path).suffix.lstrip(".").lower() not in formats:
+        raise InvalidInputError(f"--plot {path!r}: the suffix must be one of {sorted(formats)}")

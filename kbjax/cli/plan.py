@@ -2,9 +2,10 @@
 
 from pathlib import Path
 
-from ..errors import InvalidInputError, KbjaxError
+from ..errors import KbjaxError
 from ..io import atomic_path, check_writable
 from ..planning import SCENARIOS, plan, save_reference
+from ._types import check_plot_path
 
 
 def add_parser(sub):
@@ -26,18 +27,7 @@ def add_parser(sub):
 def run(args):
     check_writable(args.out)
     if args.plot is not None:
-        check_writable(args.plot)
-        try:
-            import matplotlib
-
-            matplotlib.use("Agg")
-            from matplotlib.figure import Figure
-        except ImportError:
-            raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
-        formats = Figure().canvas.get_supported_filetypes()
-        if Path(args.plot).suffix.lstrip(".").lower() not in formats:
-            raise InvalidInputError(
-                f"--plot {args.plot!r}: the suffix must be one of {sorted(formats)}")
+        check_plot_path(args.plot)
     ref = plan(args.scenario)
     r = ref.report
     if not r["converged"]:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
-from ._types import nonnegative_int, positive_float, positive_int
+from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
 CONTROLLER_NAMES = ("kbmpc", "lmpc", "nmpc")
 
@@ -44,17 +44,7 @@ def _check_args(args):
     if args.oracle and args.controller == "kbmpc":
         raise InvalidInputError("--oracle applies to lmpc and nmpc only")
     if args.plot is not None:
-        check_writable(args.plot)
-        try:
-            import matplotlib
-
-            matplotlib.use("Agg")
-            from matplotlib.figure import Figure
-        except ImportError:
-            raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
-        formats = Figure().canvas.get_supported_filetypes()
-        if Path(args.plot).suffix.lstrip(".").lower() not in formats:
-            raise InvalidInputError(f"--plot {args.plot!r}: the suffix must be one of {sorted(formats)}")
+        check_plot_path(args.plot)
 
 
 def run(args):
