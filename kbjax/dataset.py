@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .errors import DataFileError, InvalidInputError
-from .io import save_npz
+from .io import load_npz, save_npz
 from .simulate import _simulate
 from .systems import get_system
 from .validation import check_positive
@@ -143,13 +143,7 @@ def save_dataset(path, data):
 
 def load_dataset(path):
     """Read and check a data set written by `save_dataset`; raise `DataFileError` if it is not one."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-    except FileNotFoundError:
-        raise DataFileError(f"data file {str(path)!r} does not exist") from None
-    except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
-        raise DataFileError(f"data file {str(path)!r} is not a readable .npz file ({err})") from None
+    arrays = load_npz(path, "data file")
     required = ["x", "u", "dt", "seed", "system", "meta",
                 "state_low", "state_high", "input_low", "input_high"]
     missing = [k for k in required if k not in arrays]

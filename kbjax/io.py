@@ -48,3 +48,18 @@ def write_text(path, text):
     """Write `text` to `path` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
+
+
+def load_npz(path, what):
+    """All arrays of the `.npz` file `path` as a dict; `DataFileError` naming `what` (e.g.
+    "data file") if it is missing or not a readable `.npz` file."""
+    from .errors import DataFileError
+
+    name = f"{what} {str(path)!r}"
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except FileNotFoundError:
+        raise DataFileError(f"{name} does not exist") from None
+    except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
+        raise DataFileError(f"{name} is not a readable .npz file ({err})") from None

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import DataFileError, InvalidInputError
-from ..io import save_npz
+from ..io import load_npz, save_npz
 from ..simulate import rk4_step
 from ..systems import TractorTrailer
 
@@ -114,13 +114,7 @@ def load_reference(path, dt=0.05):
     """Read and check a reference written by `save_reference`; it must be sampled every `dt`
     s. Raises `DataFileError` naming what is wrong."""
     name = f"reference file {str(path)!r}"
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            a = {k: f[k] for k in f.files}
-    except FileNotFoundError:
-        raise DataFileError(f"{name} does not exist") from None
-    except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
-        raise DataFileError(f"{name} is not a readable .npz file ({err})") from None
+    a = load_npz(path, "reference file")
     required = ("t", "x", "y", "u", "x0", "dt", "scenario", "walls", "footprint", "x_plan",
                 "u_plan", "dt_plan") + REPORT_KEYS
     missing = [k for k in required if k not in a]
