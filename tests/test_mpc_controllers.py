@@ -20,9 +20,9 @@ def stable_kbm(seed=5):
     return type(kbm)(jnp.asarray(A), kbm.B, 0.5 * kbm.H, kbm.lifting, kbm.dt)
 
 
-def bilinear_controller(model, constraints=None, R=1e-6):
+def bilinear_controller(model, constraints=None, R=1e-6, defect_tol=None):
     config = MPCConfig(horizon=HORIZON, Q=np.ones(N), R=R * np.ones(M), Q_N=np.ones(N), iter_max=10,
-                       tol=1e-9)
+                       tol=1e-9, defect_tol=defect_tol)
     settings = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
     return kbmpc(model, config, constraints, osqp_settings=settings)
 
@@ -83,6 +83,33 @@ def test_converged_estimate_is_a_fixed_point(model, controller):
     np.testing.assert_allclose(z[1:], f, atol=1e-9)
 
 
+def numpy_rollout(model, x, us):
+    """The bilinear model's trajectory from `x` under `us`, in numpy."""
+    A, B, H = (np.asarray(a) for a in (model.A, model.B, model.H))
+    z = [np.asarray(x, np.float64)]
+    for u in us:
+        z.append(A @ z[-1] + B @ u + np.einsum("j,jnk,k->n", u, H, z[-1]))
+    return np.array(z)
+
+
+def test_defect_test_stops_at_a_trajectory_of_the_model(model):
+    """With `defect_tol`, the iterations stop once the estimate is a trajectory of the model
+    to that tolerance: `info.defect` is the distance to an independent rollout of the plan."""
+    controller = bilinear_controller(model, defect_tol=1e-3)
+    z_ref, _ = bilinear_reference(model, 20, seed=1)
+    x = z_ref[0] + 0.05
+    plan, info = controller.solve(controller.init(x), x, window(z_ref, 0))
+    rollout = numpy_rollout(model, x, np.asarray(plan.u_hat))
+    deviation = np.max(np.abs(rollout - np.asarray(plan.z_hat)))  # C = I here
+    assert info.converged and info.step_norm > controller.config.tol
+    assert info.defect < 1e-3
+    assert info.defect == pytest.approx(deviation, rel=1e-9, abs=1e-14)
+    # Without the defect test the same problem takes more QPs, to a plan within the tolerance.
+    strict, info_strict = bilinear_controller(model).solve(controller.init(x), x, window(z_ref, 0))
+    assert info_strict.iterations > info.iterations
+    np.testing.assert_allclose(plan.z_hat, strict.z_hat, atol=2e-2)
+
+
 def test_infeasible_qp_falls_back_to_the_shifted_plan(model):
     """An extra row `omega >= 2` contradicts the box `|omega| <= 1`: every QP is infeasible."""
     base = constraints_from_system(model.lifting.system)
@@ -137,10 +164,11 @@ def test_no_recompilation_across_steps(model, controller):
     state, x = controller.init(z_ref[0]), z_ref[0]
     for t in range(2):
         _, state, _ = controller.step(state, x, window(z_ref, t))
-    sizes = (controllers_module._iterate._cache_size(), controllers_module._finish._cache_size())
+    jitted = (controllers_module._qp, controllers_module._update)
+    sizes = [f._cache_size() for f in jitted]
     for t in range(2, 6):
         _, state, _ = controller.step(state, z_ref[t] + 0.01 * t, window(z_ref, t))
-    assert (controllers_module._iterate._cache_size(), controllers_module._finish._cache_size()) == sizes
+    assert [f._cache_size() for f in jitted] == sizes
 
 
 # --- NMPC on the tractor-trailer ----------------------------------------------------------
@@ -230,3 +258,32 @@ def test_nmpc_matches_casadi_ipopt(tractor, tractor_nmpc):
         cost_ref, u_ref = casadi_nmpc(tractor, x0, y_ref, tractor_nmpc.config)
         assert abs(info.cost - cost_ref) <= 1e-4 * max(1.0, cost_ref)
         np.testing.assert_allclose(plan.u_hat, u_ref, atol=1e-3)
+
+
+def test_ipopt_nmpc_matches_the_handwritten_nlp_and_nmpc_with_slip(tractor):
+    """`IpoptNMPC` (the benchmark's baseline) solves the NLP written out above, and with slip
+    parameters the same problem as `nmpc(params=...)`."""
+    pytest.importorskip("casadi")
+    from kbjax.mpc.ipopt_nmpc import IpoptNMPC
+
+    ipopt = IpoptNMPC(tractor, 0.05, ipopt_options={"tol": 1e-12})
+    slip = tractor.make_params(mu=0.98, kappa=0.94)
+    ipopt_slip = IpoptNMPC(tractor, 0.05, params=slip, ipopt_options={"tol": 1e-12})
+    sqp_slip = nmpc(tractor, 0.05, params=slip)
+    for x0, y_ref in tractor_problems(tractor):
+        plan, info = ipopt.solve(ipopt.init(x0), x0, y_ref)
+        cost_ref, u_ref = casadi_nmpc(tractor, x0, y_ref, ipopt.config)
+        assert info.converged and info.cost == pytest.approx(cost_ref, rel=1e-8, abs=1e-10)
+        np.testing.assert_allclose(plan.u_hat, u_ref, atol=1e-6)
+        plan, info = ipopt_slip.solve(ipopt_slip.init(x0), x0, y_ref)
+        sqp_plan, sqp_info = sqp_slip.solve(sqp_slip.init(x0), x0, y_ref)
+        assert sqp_info.converged and abs(info.cost - sqp_info.cost) <= 1e-4 * max(1.0, info.cost)
+        np.testing.assert_allclose(plan.u_hat, sqp_plan.u_hat, atol=1e-3)
+
+
+def test_ipopt_nmpc_rejects_other_systems(model):
+    pytest.importorskip("casadi")
+    from kbjax.mpc.ipopt_nmpc import IpoptNMPC
+
+    with pytest.raises(NotImplementedError, match="tractor-trailer"):
+        IpoptNMPC(model.lifting.system)

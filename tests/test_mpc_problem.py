@@ -10,7 +10,8 @@ from kbjax.mpc.problem import Constraints, MPCConfig, constraints_from_system
 
 def test_paper_defaults():
     c = MPCConfig()
-    assert c.horizon == 20 and c.iter_max == 3
+    assert c.horizon == 20 and c.iter_max == 3 and c.defect_tol == 1e-3
+    assert MPCConfig(defect_tol=None).defect_tol is None
     np.testing.assert_array_equal(np.diag(c.Q), [10, 10, 1, 1, 0, 0, 10, 10])
     np.testing.assert_array_equal(c.R, np.diag([0.01, 1.0]))
     np.testing.assert_array_equal(c.Q_N, 10 * c.Q)
@@ -22,7 +23,7 @@ def test_paper_defaults():
     [({"horizon": 0}, "horizon"), ({"horizon": 2.5}, "horizon"), ({"R": [1.0, 0.0]}, "R must be positive definite"),
      ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"), ({"Q": [1.0, -1.0]}, "semidefinite"),
      ({"Q": [1.0, np.nan]}, "NaN"), ({"Q_N": [1.0]}, "Q_N must have the shape"), ({"iter_max": 0}, "iter_max"),
-     ({"tol": -1.0}, "tol"), ({"R": np.ones((2, 2, 2))}, "R must be")],
+     ({"tol": -1.0}, "tol"), ({"defect_tol": 0.0}, "defect_tol"), ({"R": np.ones((2, 2, 2))}, "R must be")],
 )
 def test_config_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):

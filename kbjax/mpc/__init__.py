@@ -18,6 +18,7 @@ from .controllers import StepInfo as StepInfo
 from .controllers import kbmpc as kbmpc
 from .controllers import lmpc as lmpc
 from .controllers import nmpc as nmpc
+from .controllers import nmpc_config as nmpc_config
 from .linearize import Linearization as Linearization
 from .linearize import linearize as linearize
 from .linearize import step_jacobians as step_jacobians

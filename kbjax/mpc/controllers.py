@@ -5,15 +5,18 @@ One step from the measured state `x` and the reference window `y_ref: (N_p, n_y)
 1. linearize the prediction model along the estimate `(z_hat, u_hat)` and condense the problem
    into a QP in the input increment `du` (`linearize`, `condense`; one jitted call);
 2. solve it (OSQP), update `u_hat += du*`, `z_hat += dz*` (eq. 18), and repeat from 1 until
-   `max |du*| < tol` or `iter_max` QPs;
+   the estimate has converged (`MPCConfig`: `max |du*| < tol`, or the estimate is a trajectory
+   of the model to `defect_tol`) or `iter_max` QPs;
 3. apply `u_hat_0`, clipped to the physical input limits, and shift the estimate (eq. 19).
+
+A step of K-BMPC that converges at its first QP is two jitted calls and one OSQP solve.
 
 The three controllers differ only in the prediction model and the iteration limits:
 
 - `kbmpc(model)`: the identified KBM, `iter_max = 3` (the paper's K-BMPC);
 - `lmpc(system)`: the nominal RK4 model, iteratively linearized the same way, `iter_max = 3`;
 - `nmpc(system)`: the nominal model iterated to convergence (Gauss-Newton SQP, full steps,
-  `max |du| < 1e-6`, at most 50 QPs, OSQP tolerances 1e-9); its fixed points are
+  `max |du| < 1e-6`, no defect test, at most 50 QPs, OSQP tolerances 1e-9); its fixed points are
   KKT points of the nonlinear problem (eq. 14).
 
 The controller state `MPCState` (estimate and the QP's dual warm start) is an explicit value:
@@ -22,7 +25,7 @@ the one stateful part. A QP that OSQP does not solve (infeasible, iteration limi
 data) ends the step's iterations: the controller keeps the estimate it had (at the first
 iteration, the shifted previous plan), applies its first input clipped to the bounds, and
 counts the failure in `info`. The pure pieces of a step (`build_qp`, `apply_increment`,
-`objective`, `shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the
+`estimate_defect`, `objective`, `shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the
 same iteration inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
 """
 
@@ -35,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..models import NM, PredictionModel
+from ..models import KBM, NM, PredictionModel
 from ..validation import check_array
 from .condense import Sensitivities, condense, constraint_pattern, state_sensitivities
 from .linearize import linearize
@@ -68,22 +71,25 @@ class MPCState(eqx.Module):
 class StepInfo(NamedTuple):
     """What one controller step did: `iterations` (QPs solved), `qp_failures` (0 or 1),
     `qp_inaccurate` (QPs OSQP solved only to its inaccurate tolerance, accepted), `converged`
-    (`max |du| < tol` reached), `step_norm` (the last `max |du|`), `cost` (eq. 14 at the final
-    estimate), `qp_iterations` (ADMM iterations, summed), `status` (the last OSQP status)."""
+    (`MPCConfig`'s `tol` or `defect_tol` test passed), `step_norm` (the last `max |du|`),
+    `defect` (`estimate_defect` of the final estimate), `cost` (eq. 14 at the final estimate),
+    `qp_iterations` (ADMM iterations, summed), `status` (the last OSQP status)."""
 
     iterations: int
     qp_failures: int
     qp_inaccurate: int
     converged: bool
     step_norm: float
+    defect: float
     cost: float
     qp_iterations: int
     status: str
 
 
-def build_qp(problem, x, y_ref, z_hat, u_hat):
-    """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`)."""
-    lin = linearize(problem.model, x, z_hat, u_hat)
+def build_qp(problem, x, y_ref, z_hat, u_hat, z0=None):
+    """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`);
+    `z0` is the lifted `x` if already computed."""
+    lin = linearize(problem.model, x, z_hat, u_hat, z0)
     sens = state_sensitivities(lin)
     qp, J0 = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
     return qp, J0, sens
@@ -101,33 +107,53 @@ def apply_increment(sens, z_hat, u_hat, du):
     return z_hat + sens.dz(du), u_hat + du.reshape(u_hat.shape)
 
 
+def estimate_defect(problem, z0, z_hat, u_hat):
+    """How far the estimate is from a trajectory of the model: the largest absolute difference
+    between the outputs of `z_hat: (N_p+1, N)` and of the model's rollout of `u_hat: (N_p, m)`
+    from the lifted measured state `z0: (N,)` (`MPCConfig.defect_tol`)."""
+    model = problem.model
+    # A KBM step is a few small products, cheaper than a `lax.scan` iteration's overhead on
+    # CPU: unrolled. Other models' steps are large programs: rolled, or compilation takes long.
+    unroll = len(u_hat) if isinstance(model, KBM) else 1
+    _, zs = jax.lax.scan(lambda z, u: (model.step(z, u),) * 2, z0, u_hat, unroll=unroll)
+    output = jax.vmap(model.output)
+    return jnp.max(jnp.abs(output(z_hat) - output(jnp.concatenate([z0[None], zs]))))
+
+
 def shift_estimate(z_hat, u_hat):
     """Eq. (19): the estimate one step later, its last stage repeated."""
     return (jnp.concatenate([z_hat[1:], z_hat[-1:]]), jnp.concatenate([u_hat[1:], u_hat[-1:]]))
 
 
-@jax.jit
-def _iterate(problem, x, y_ref, z_hat, u_hat, sens, du):
-    """Apply the last increment (zero before the first QP), then build the next QP: one
-    compiled function for every iteration."""
-    z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
-    qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat)
-    return qp, sens, z_hat, u_hat
+# The jitted parts of a step take the `MPCProblem` as its flat leaves and a static treedef:
+# flattening the equinox modules of the model on every call would cost more than the linear
+# algebra of a QP (about 70 us per call).
 
 
-@functools.partial(jax.jit, static_argnames="shift")
-def _finish(problem, y_ref, z_hat, u_hat, sens, du, shift):
+@functools.partial(jax.jit, static_argnums=0)
+def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
+    """The QP at the estimate, and the lifted measured state."""
+    problem = jax.tree.unflatten(treedef, leaves)
+    z0 = problem.model.lift(x)
+    qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
+    return qp, sens, z0
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _update(treedef, leaves, z0, y_ref, z_hat, u_hat, sens, du):
+    """Apply the increment (eq. 18); the new estimate's defect, cost (eq. 14) and first input
+    (clipped to the physical limits), and the estimate shifted for the next step (eq. 19)."""
+    problem = jax.tree.unflatten(treedef, leaves)
     z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
+    defect = estimate_defect(problem, z0, z_hat, u_hat)
     cost = objective(problem, z_hat, u_hat, y_ref)
     u = jnp.clip(u_hat[0], problem.u_min, problem.u_max)
-    if shift:
-        z_hat, u_hat = shift_estimate(z_hat, u_hat)
-    return u, cost, z_hat, u_hat
+    return (z_hat, u_hat), shift_estimate(z_hat, u_hat), u, cost, defect
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _init(problem, x0, u0, horizon):
-    z0 = problem.model.lift(x0)
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _init(treedef, leaves, x0, u0, horizon):
+    z0 = jax.tree.unflatten(treedef, leaves).model.lift(x0)
     return jnp.broadcast_to(z0, (horizon + 1, *z0.shape)), jnp.broadcast_to(u0, (horizon, *u0.shape))
 
 
@@ -155,6 +181,7 @@ class IterativeMPC:
             model, config.Q, config.R, config.Q_N, constraints, u_min, u_max))
         self.backend = OSQPBackend(self.horizon * self.m, constraint_pattern(constraints, self.horizon),
                                    **(osqp_settings or {}))
+        self._leaves, self._treedef = jax.tree.flatten(self.problem)
         self._rows = (constraints.n_input_rows, constraints.n_output_rows)
         N, n = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0], self.horizon * self.m
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
@@ -165,7 +192,7 @@ class IterativeMPC:
         omitted) at every stage; zero duals."""
         x0 = check_array("x0", x0, (self.system.n_x,))
         u0 = np.zeros(self.m) if u0 is None else check_array("u0", u0, (self.m,))
-        z_hat, u_hat = _init(self.problem, jnp.asarray(x0), jnp.asarray(u0), self.horizon)
+        z_hat, u_hat = _init(self._treedef, self._leaves, jnp.asarray(x0), jnp.asarray(u0), self.horizon)
         return MPCState(z_hat, u_hat, np.zeros(self.backend.n_c))
 
     def step(self, state, x, y_ref):
@@ -181,32 +208,41 @@ class IterativeMPC:
         return plan, info
 
     def _run(self, state, x, y_ref, shift):
-        x, y_ref = jnp.asarray(x, jnp.float64), jnp.asarray(y_ref, jnp.float64)
+        # numpy arrays go to the jitted calls as they are: `jnp.asarray` would cost a
+        # `device_put` (about 0.1 ms) each.
+        x, y_ref = np.asarray(x, np.float64), np.asarray(y_ref, np.float64)
         if y_ref.shape != (self.horizon, self.system.n_y):
             raise InvalidInputError(f"y_ref must be ({self.horizon}, {self.system.n_y}), got {y_ref.shape}")
-        problem, cfg = self.problem, self.config
+        cfg, tree, leaves = self.config, self._treedef, self._leaves
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
-        qp, sens, z_hat, u_hat = _iterate(problem, x, y_ref, z_hat, u_hat, *self._no_increment)
-        failures = inaccurate = qp_iters = 0
-        step_norm = np.inf
-        for it in range(1, cfg.iter_max + 1):
+        qp, sens, z0 = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
+        iterations = failures = inaccurate = qp_iters = 0
+        step_norm = defect = np.inf
+        converged, updated = False, None
+        while True:
             sol = self.backend.solve(qp, y)
             qp_iters += sol.iterations
-            if sol.status == FAILED:
-                # Keep the estimate as it is (the shifted previous plan at the first iteration).
-                failures, it = 1, it - 1
-                sens, du = self._no_increment
+            if sol.status == FAILED:  # keep the estimate as it is (see the module docstring)
+                failures = 1
                 break
+            iterations += 1
             inaccurate += sol.status == INACCURATE
-            du, y = sol.x, sol.y
-            step_norm = float(np.max(np.abs(du)))
-            if step_norm < cfg.tol or it == cfg.iter_max:
+            y = sol.y
+            step_norm = float(np.max(np.abs(sol.x)))
+            updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
+            (z_hat, u_hat), defect = updated[0], float(updated[4])
+            converged = step_norm < cfg.tol or (cfg.defect_tol is not None and defect < cfg.defect_tol)
+            if converged or iterations == cfg.iter_max:
                 break
-            qp, sens, z_hat, u_hat = _iterate(problem, x, y_ref, z_hat, u_hat, sens, du)
-        u, cost, z_hat, u_hat = _finish(problem, y_ref, z_hat, u_hat, sens, du, shift)
+            qp, sens, _ = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
+        if updated is None:  # the first QP failed: the shifted previous plan, unchanged
+            updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
+            defect = float(updated[4])
+        estimate, shifted, u, cost, _ = updated
+        z_hat, u_hat = shifted if shift else estimate
         if shift:
             y = shift_duals(y, *self._rows, self.horizon)
-        info = StepInfo(it, failures, int(inaccurate), step_norm < cfg.tol, step_norm, float(cost),
+        info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
                         qp_iters, sol.detail)
         return np.asarray(u), MPCState(z_hat, u_hat, y), info
 
@@ -226,11 +262,21 @@ def lmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_setti
 NMPC_OSQP_SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}
 
 
+# NMPC's iteration settings: SQP until the step is below 1e-6 (no defect test).
+NMPC_ITERATIONS = {"iter_max": 50, "tol": 1e-6, "defect_tol": None}
+
+
+def nmpc_config(config=None):
+    """`config`'s horizon and weights (the paper's if omitted) with `NMPC_ITERATIONS`."""
+    config = MPCConfig() if config is None else config
+    return MPCConfig(config.horizon, config.Q, config.R, config.Q_N, **NMPC_ITERATIONS)
+
+
 def nmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):
     """NMPC: the nominal model (or `params`, e.g. the plant's true ones for an oracle) solved to
-    convergence by SQP; `config` defaults to the paper's weights with `iter_max = 50`,
-    `tol = 1e-6`."""
-    config = MPCConfig(iter_max=50, tol=1e-6) if config is None else config
+    convergence by SQP; `config` defaults to `nmpc_config()` (the paper's weights, iterated to
+    convergence); a given `config` is used as it is."""
+    config = nmpc_config() if config is None else config
     settings = {**NMPC_OSQP_SETTINGS, **(osqp_settings or {})}
     return IterativeMPC(NM(system, dt, params), system, config, constraints, settings, name="nmpc")
 

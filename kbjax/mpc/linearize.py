@@ -46,10 +46,11 @@ def _twice(y):
     return y, y
 
 
-def linearize(model, x0, z_hat, u_hat):
+def linearize(model, x0, z_hat, u_hat, z0=None):
     """Linearize `model` (a `PredictionModel`) along `(z_hat: (N_p+1, N), u_hat: (N_p, m))`
-    from the measured state `x0: (n_x,)`. Returns a `Linearization`."""
-    dz0 = model.lift(x0) - z_hat[0]
+    from the measured state `x0: (n_x,)`, or its lifted state `z0 = model.lift(x0)` if given
+    (a step's later iterations reuse it). Returns a `Linearization`."""
+    dz0 = (model.lift(x0) if z0 is None else z0) - z_hat[0]
     if isinstance(model, KBM):
         return _linearize_bilinear(model, dz0, z_hat, u_hat)
     (A, B), f = jax.vmap(lambda z, u: step_jacobians(model, z, u))(z_hat[:-1], u_hat)

@@ -50,7 +50,15 @@ class MPCConfig(eqx.Module):
 
     **Fields:** `horizon` N_p; `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (each given as a
     matrix or its diagonal; `Q_N = 10 Q` if omitted); `iter_max` the cap on QP iterations per
-    step; `tol` the convergence test `max |du| < tol` on the input increment.
+    step. The iterations of a step stop when either test passes:
+
+    - `tol`: the input increment is small, `max |du| < tol`;
+    - `defect_tol` (`None` disables it): the estimate has become a trajectory of the model,
+      which is what the paper iterates for ("make z_hat approach z"): after the update, the
+      outputs of the estimate and of the model's rollout of `u_hat` from the measured state
+      differ by less than `defect_tol` at every stage (m, rad, ...; the output's own units).
+      Without it a step needs a second QP only to confirm that the first one's increment
+      was already the answer.
     """
 
     horizon: int = eqx.field(static=True)
@@ -59,8 +67,9 @@ class MPCConfig(eqx.Module):
     Q_N: np.ndarray
     iter_max: int = eqx.field(static=True)
     tol: float = eqx.field(static=True)
+    defect_tol: float | None = eqx.field(static=True)
 
-    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4):
+    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3):
         self.horizon = check_positive("horizon", horizon, integer=True)
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
@@ -69,6 +78,7 @@ class MPCConfig(eqx.Module):
             raise InvalidInputError(f"Q_N must have the shape of Q {self.Q.shape}, got {self.Q_N.shape}")
         self.iter_max = check_positive("iter_max", iter_max, integer=True)
         self.tol = check_positive("tol", tol)
+        self.defect_tol = None if defect_tol is None else check_positive("defect_tol", defect_tol)
 
     def check_sizes(self, n_y, m):
         """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
