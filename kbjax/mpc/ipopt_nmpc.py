@@ -1,0 +1,141 @@
+"""A reference NMPC for the tractor-trailer: the same problem (eq. 14) solved by CasADi + IPOPT.
+
+Multiple shooting with the nominal (or given) RK4 model at `dt`: the decision variables are
+the states `X: (N_p+1, n_x)` and inputs `U: (N_p, m)`, with `X_0 = x`,
+`X_{k+1} = RK4(X_k, U_k)`, the input box as variable bounds, the output constraint rows of
+`constraints_from_system` at `k = 1 .. N_p`, and eq. 14's cost. The NLP is built once per
+controller; each step warm-starts IPOPT from the previous solution shifted by one stage.
+
+This is the independent solver the tests compare `nmpc` with, and the baseline of
+`experiments/bench_control.py`; it needs the optional `casadi` package (`pip install casadi`,
+part of the `test` extra). It has the controller interface of `IterativeMPC` (`init`, `step`,
+`solve`, `horizon`, `config`, `name`), so `closed_loop.run_closed_loop` can drive it.
+"""
+
+import math
+
+import numpy as np
+
+from ..errors import KbjaxError
+from ..systems import TractorTrailer
+from ..validation import check_array
+from .controllers import MPCState, StepInfo
+from .problem import MPCConfig, constraints_from_system
+
+_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+DEFAULT_IPOPT_OPTIONS = {"print_level": 0, "sb": "yes", "tol": 1e-8}
+
+
+def _casadi():
+    try:
+        import casadi
+    except ImportError as err:  # an optional dependency
+        raise KbjaxError("IpoptNMPC needs casadi: pip install casadi (or kbjax[test])") from err
+    return casadi
+
+
+def _tractor_functions(ca, system, params, dt):
+    """CasADi RK4 step `(x, u) -> x+` and output `x -> y` of the tractor-trailer (eq. 1-2)."""
+    mu, kappa = float(params.mu), float(params.kappa)
+    l0, lH, l1 = system.l0, system.lH, system.l1
+    x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
+
+    def f(x, u):
+        th0, th1, tan_phi, v = x[2], x[3], x[4], x[5]
+        tan_kphi = tan_phi if kappa == 1.0 else ca.tan(kappa * ca.atan(tan_phi))
+        mv = mu * v
+        return ca.vertcat(mv * ca.cos(th0), mv * ca.sin(th0), mv * tan_kphi / l0,
+                          mv * (ca.sin(th0 - th1) - tan_kphi * ca.cos(th0 - th1) * lH / l0) / l1, u[0], u[1])
+
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    step = ca.Function("rk4", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    y = ca.vertcat(x, x[0] - lH * ca.cos(x[2]) - l1 * ca.cos(x[3]), x[1] - lH * ca.sin(x[2]) - l1 * ca.sin(x[3]))
+    return step, ca.Function("h", [x], [y])
+
+
+class IpoptNMPC:
+    """NMPC of the tractor-trailer by CasADi + IPOPT (module docstring).
+
+    **Arguments:** `system` (a `TractorTrailer`), `dt` (s), `config` (`MPCConfig`, the paper's
+    weights if omitted; its iteration settings do not apply), `params` (the model's mu and
+    kappa, nominal if omitted), `ipopt_options` overriding `DEFAULT_IPOPT_OPTIONS`.
+    """
+
+    def __init__(self, system, dt=0.05, config=None, params=None, ipopt_options=None, name="ipopt-nmpc"):
+        if not isinstance(system, TractorTrailer):
+            raise NotImplementedError(f"IpoptNMPC models the tractor-trailer only, not {type(system).__name__}")
+        ca = _casadi()
+        self.system, self.name, self.dt = system, name, dt
+        self.config = MPCConfig() if config is None else config
+        self.config.check_sizes(system.n_y, system.n_u)
+        params = system.nominal_params() if params is None else params
+        system.check_params(params)
+        N, n_x, m, n_y = self.config.horizon, system.n_x, system.n_u, system.n_y
+        self.horizon, self.m = N, m
+        step, output = _tractor_functions(ca, system, params, dt)
+        cons = constraints_from_system(system)
+        k = cons.n_input_rows
+        E_out, lo_out, hi_out = cons.E[k:], cons.lower[k:], cons.upper[k:]
+        Q, R, Q_N = (np.asarray(a) for a in (self.config.Q, self.config.R, self.config.Q_N))
+
+        X, U = ca.SX.sym("X", n_x, N + 1), ca.SX.sym("U", m, N)
+        x0, y_ref = ca.SX.sym("x0", n_x), ca.SX.sym("y_ref", n_y, N)
+        cost, g, lbg, ubg = 0, [X[:, 0] - x0], [0.0] * n_x, [0.0] * n_x
+        for i in range(N):
+            g.append(X[:, i + 1] - step(X[:, i], U[:, i]))
+            lbg += [0.0] * n_x
+            ubg += [0.0] * n_x
+            y = output(X[:, i + 1])
+            g.append(ca.mtimes(E_out, y))
+            lbg += list(lo_out)
+            ubg += list(hi_out)
+            e = y - y_ref[:, i]
+            cost += ca.mtimes([e.T, Q_N if i == N - 1 else Q, e]) + ca.mtimes([U[:, i].T, R, U[:, i]])
+        # Variables ordered [vec(X), vec(U)] column-major: stage by stage.
+        nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(x0, ca.vec(y_ref)), "f": cost,
+               "g": ca.vertcat(*g)}
+        options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
+        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": options})
+        u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+        self._u_min, self._u_max = u_min, u_max
+        big = np.full(n_x * (N + 1), np.inf)
+        self._lbx = np.concatenate([-big, np.tile(u_min, N)])
+        self._ubx = np.concatenate([big, np.tile(u_max, N)])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+
+    def init(self, x0, u0=None):
+        """First guess: `x0` held over the horizon, inputs `u0` (zeros if omitted)."""
+        x0 = check_array("x0", x0, (self.system.n_x,))
+        u0 = np.zeros(self.m) if u0 is None else check_array("u0", u0, (self.m,))
+        return MPCState(np.tile(x0, (self.horizon + 1, 1)), np.tile(u0, (self.horizon, 1)), None)
+
+    def solve(self, state, x, y_ref):
+        """Solve the NLP from `x: (n_x,)` for `y_ref: (N_p, n_y)` warm-started at `state`:
+        `(plan, StepInfo)`, the plan's `z_hat` the predicted states `(N_p+1, n_x)`."""
+        x = check_array("x", x, (self.system.n_x,))
+        y_ref = check_array("y_ref", y_ref, (self.horizon, self.system.n_y))
+        guess = np.concatenate([np.asarray(state.z_hat).ravel(), np.asarray(state.u_hat).ravel()])
+        sol = self._solver(x0=guess, p=np.concatenate([x, y_ref.ravel()]), lbx=self._lbx, ubx=self._ubx,
+                           lbg=self._lbg, ubg=self._ubg)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        split = self.system.n_x * (self.horizon + 1)
+        X, U = w[:split].reshape(self.horizon + 1, -1), w[split:].reshape(self.horizon, -1)
+        ok = stats["return_status"] in _SUCCESS and np.all(np.isfinite(w))
+        if not ok:  # keep the guess, as the iterative controllers do
+            X, U = np.asarray(state.z_hat), np.asarray(state.u_hat)
+        info = StepInfo(int(stats["iter_count"]), int(not ok), 0, bool(ok), math.nan, math.nan,
+                        float(sol["f"]), int(stats["iter_count"]), stats["return_status"])
+        return MPCState(X, U, None), info
+
+    def step(self, state, x, y_ref):
+        """One step: `(u: (m,), next state, StepInfo)`, the first input clipped to the limits and
+        the plan shifted by one stage as the next warm start."""
+        plan, info = self.solve(state, x, y_ref)
+        X, U = plan.z_hat, plan.u_hat
+        u = np.clip(U[0], self._u_min, self._u_max)
+        shifted = MPCState(np.concatenate([X[1:], X[-1:]]), np.concatenate([U[1:], U[-1:]]), None)
+        return u, shifted, info
