@@ -15,7 +15,7 @@ import numpy as np
 
 from .closed_loop import run_closed_loop
 from .io import write_text
-from .mpc.controllers import kbmpc, lmpc, nmpc
+from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
 
 PAPER_TABLE_III = {
@@ -36,15 +36,17 @@ def realized_cost(result, config):
 
 def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False):
     """Run the four controllers on `reference` (a `kbjax.planning.Reference`) against the plant
-    with `mu`, `kappa`. Returns `{row: ClosedLoopResult}` with `realized_cost` added to each
+    with `mu`, `kappa`; `config` (the paper's if omitted) for K-BMPC and LMPC, its horizon and
+    weights iterated to convergence (`nmpc_config`) for the two NMPCs.
+    Returns `{row: ClosedLoopResult}` with `realized_cost` added to each
     result's metrics."""
     config = MPCConfig() if config is None else config
     true = system.make_params(mu=mu, kappa=kappa)
     controllers = {
         "K-BMPC": kbmpc(kbm, config=config),
-        "NMPC": nmpc(system, dt=reference.dt, config=config),
+        "NMPC": nmpc(system, dt=reference.dt, config=nmpc_config(config)),
         "LMPC": lmpc(system, dt=reference.dt, config=config),
-        "oracle NMPC": nmpc(system, dt=reference.dt, config=config, params=true),
+        "oracle NMPC": nmpc(system, dt=reference.dt, config=nmpc_config(config), params=true),
     }
     results = {}
     for name, controller in controllers.items():

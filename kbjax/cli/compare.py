@@ -2,7 +2,7 @@
 
 import time
 
-from ._types import positive_float
+from ._types import positive_float, positive_int
 
 
 def add_parser(sub):
@@ -16,6 +16,8 @@ def add_parser(sub):
     p.add_argument("--model", default="checkpoints/tractor_trailer_rho2", help="KBM checkpoint directory")
     p.add_argument("--mu", type=positive_float, default=0.98, help="plant's longitudinal slip (default 0.98)")
     p.add_argument("--kappa", type=positive_float, default=0.94, help="plant's side slip (default 0.94)")
+    p.add_argument("--horizon", type=positive_int, default=20,
+                   help="prediction horizon N_p in steps (default 20, the paper's)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(run=run)
 
@@ -24,6 +26,7 @@ def run(args):
     import sys
 
     from ..checkpoint import load_model
+    from ..mpc import MPCConfig
     from ..planning import load_reference
     from ..systems import TractorTrailer
     from ..tracking_study import run_tracking_study, write_study
@@ -33,7 +36,8 @@ def run(args):
     system.check_params(system.make_params(mu=args.mu, kappa=args.kappa))
     reference = load_reference(args.reference)
     kbm, _ = load_model(args.model, system=system)
-    results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, progress=sys.stderr.isatty())
+    results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, config=MPCConfig(horizon=args.horizon),
+                                 progress=sys.stderr.isatty())
     print(write_study(results, args.out, walls=reference.walls, footprint=reference.footprint))
     print(f"wrote {args.out}/table.md, tracking.json, path.png, errors.png, inputs.png, cost_time.png "
           f"({time.perf_counter() - start:.0f} s)")

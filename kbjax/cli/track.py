@@ -30,6 +30,8 @@ def add_parser(sub):
     p.add_argument("--oracle", action="store_true",
                    help="lmpc/nmpc predict with the plant's true mu, kappa (a lower bound)")
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
+    p.add_argument("--horizon", type=positive_int, default=20,
+                   help="prediction horizon N_p in steps (default 20, the paper's)")
     p.add_argument("--out", required=True, help="output .json file")
     p.add_argument("--plot", help="also draw paths, errors, inputs, cost and solve time to this image file")
     p.set_defaults(run=run)
@@ -50,7 +52,7 @@ def _check_args(args):
 def run(args):
     _check_args(args)
     from ..closed_loop import draw_params, run_closed_loop
-    from ..mpc import kbmpc, lmpc, nmpc
+    from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
     from ..systems import TractorTrailer
 
@@ -65,11 +67,13 @@ def run(args):
     else:
         system = TractorTrailer()
     params, values = draw_params(system, args.seed, mu=args.mu, kappa=args.kappa)
+    config = MPCConfig(horizon=args.horizon)
     if args.controller == "kbmpc":
-        controller = kbmpc(model)
+        controller = kbmpc(model, config)
+    elif args.controller == "lmpc":
+        controller = lmpc(system, ref.dt, config, params=params if args.oracle else None)
     else:
-        make = lmpc if args.controller == "lmpc" else nmpc
-        controller = make(system, ref.dt, params=params if args.oracle else None)
+        controller = nmpc(system, ref.dt, nmpc_config(config), params=params if args.oracle else None)
     result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps,
                              progress=sys.stderr.isatty())
     m = result.metrics
