@@ -1,0 +1,133 @@
+"""Benchmark: per-step time of K-BMPC, LMPC, NMPC and a CasADi + IPOPT NMPC in closed loop.
+
+    python experiments/bench_control.py [--reference REF.npz] [--steps S] [--split-steps 400]
+
+Each controller tracks the reference (the planned parking manoeuvre if none is given) against
+the RK4 plant with mu = 0.98, kappa = 0.94, as `kbjax track` does; the step time is the wall
+time of the whole controller step (`closed_loop.run_closed_loop`), compilation excluded. For
+K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each step into
+
+- `qp_build`: the jitted linearization and condensing (`controllers._qp`), lifting included;
+- `lifting`: the lifting alone, timed separately on the same states (a part of `qp_build`);
+- `osqp`: the OSQP solves (update of the numbers, refactorization, ADMM);
+- `update`: the jitted increment, defect, cost and shift (`controllers._update`);
+- `python`: the rest of the step (the driver's Python, argument checks, conversions).
+
+The instrumented calls wait for their results, so the split's total is a little above the
+plain run's. Prints one JSON object; `kbmpc_speedup_vs_ipopt` is the ratio of the medians.
+"""
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from kbjax.checkpoint import load_model
+from kbjax.closed_loop import run_closed_loop
+from kbjax.mpc import controllers, kbmpc, lmpc, nmpc
+from kbjax.mpc.ipopt_nmpc import IpoptNMPC
+from kbjax.planning import SCENARIOS, load_reference, plan
+from kbjax.systems import TractorTrailer
+
+CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
+PARTS = ("qp_build", "osqp", "update")
+
+
+def distribution(ms):
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(np.max(ms)),
+            "mean": float(np.mean(ms))}
+
+
+class Timed:
+    """Wrap `fn`, adding its wall time (results waited for) to `totals[key]`."""
+
+    def __init__(self, fn, totals, key):
+        self.fn, self.totals, self.key = fn, totals, key
+
+    def __call__(self, *args):
+        start = time.perf_counter()
+        out = jax.block_until_ready(self.fn(*args))
+        self.totals[self.key] += time.perf_counter() - start
+        return out
+
+
+def split(controller, system, ref, params, steps):
+    """Median per-step milliseconds of each part (module docstring) over `steps` steps."""
+    per_step = {key: [] for key in (*PARTS, "total")}
+    totals = dict.fromkeys(PARTS, 0.0)
+    originals = controllers._qp, controllers._update, controller.backend.solve
+    controllers._qp = Timed(originals[0], totals, "qp_build")
+    controllers._update = Timed(originals[1], totals, "update")
+    controller.backend.solve = Timed(originals[2], totals, "osqp")
+    step = controller.step
+
+    def timed_step(state, x, y_ref):
+        for key in PARTS:
+            totals[key] = 0.0
+        start = time.perf_counter()
+        out = step(state, x, y_ref)
+        per_step["total"].append(time.perf_counter() - start)
+        for key in PARTS:
+            per_step[key].append(totals[key])
+        return out
+
+    controller.step = timed_step
+    try:
+        result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=steps)
+    finally:
+        controllers._qp, controllers._update, controller.backend.solve = originals
+        del controller.step
+    ms = {key: 1e3 * np.asarray(v[1:]) for key, v in per_step.items()}  # [0]: the compiling call
+    ms["python"] = ms["total"] - sum(ms[key] for key in PARTS)
+    model = controller.problem.model
+    lift = jax.jit(lambda model, x: model.lift(x))
+    lift(model, result.x[0]).block_until_ready()
+    lift_ms = []
+    for x in result.x[:steps]:
+        start = time.perf_counter()
+        lift(model, x).block_until_ready()
+        lift_ms.append(1e3 * (time.perf_counter() - start))
+    out = {key: float(np.median(v)) for key, v in ms.items()}
+    out["lifting"] = float(np.median(lift_ms))
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reference", help="reference .npz from `kbjax plan` (default: plan parking)")
+    parser.add_argument("--steps", type=int, help="steps of the closed loop (default: the whole reference)")
+    parser.add_argument("--split-steps", type=int, default=400, help="steps of the instrumented runs")
+    args = parser.parse_args()
+    system = TractorTrailer()
+    start = time.perf_counter()
+    ref = load_reference(args.reference) if args.reference else plan(SCENARIOS["parking"])
+    plan_s = time.perf_counter() - start
+    params = system.make_params(mu=0.98, kappa=0.94)
+    kbm, _ = load_model(CHECKPOINT, system)
+    make = {
+        "kbmpc": lambda: kbmpc(kbm),
+        "lmpc": lambda: lmpc(system, ref.dt),
+        "nmpc": lambda: nmpc(system, ref.dt),
+        "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt),
+    }
+    out = {"reference": args.reference or "planned parking", "plan_s": round(plan_s, 2),
+           "steps": args.steps or len(ref.y) - 1, "load_avg_1min_start": os.getloadavg()[0]}
+    for name, build in make.items():
+        result = run_closed_loop(build(), system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
+        m = result.metrics
+        out[name] = {"step_ms": distribution(result.solve_ms), "mean_iterations": m["mean_iterations"],
+                     "qp_failures": m["qp_failures"], "e_x0y0": m["e_x0y0"], "e_x1y1": m["e_x1y1"]}
+    for name in ("kbmpc", "lmpc"):
+        out[name]["split_median_ms"] = split(make[name](), system, ref, params, min(args.split_steps, out["steps"]))
+    out["kbmpc_speedup_vs_ipopt"] = out["ipopt_nmpc"]["step_ms"]["median"] / out["kbmpc"]["step_ms"]["median"]
+    out["kbmpc_speedup_vs_nmpc"] = out["nmpc"]["step_ms"]["median"] / out["kbmpc"]["step_ms"]["median"]
+    out["load_avg_1min_end"] = os.getloadavg()[0]
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
