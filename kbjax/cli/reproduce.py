@@ -1,0 +1,37 @@
+"""`kbjax reproduce`: the whole study, data to Tables II and III and the figures (`kbjax.reproduce`)."""
+
+import time
+
+from ._types import nonnegative_int
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "reproduce",
+        help="the whole study: data, identification, open-loop study, planning, tracking (Tables II-III)",
+        description="Generate the identification data (50000 x 40 steps), identify the KBM (rho = 2), run "
+        "the open-loop study (Table II, Fig. 2), plan the parking reference and track it with K-BMPC, "
+        "NMPC, LMPC and the oracle NMPC (Table III, Fig. 3-4). Writes summary.md (the tables beside the "
+        "paper's, the solve and stage times), reproduce.json, the figures and the model to DIR. "
+        "--quick uses the shipped checkpoint, 200 open-loop trajectories and the first "
+        "400 steps (20 s) of the reference.",
+    )
+    p.add_argument("--out", default="results", help="output directory (default results)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="training data seed (default 0)")
+    p.add_argument("--quick", action="store_true", help="shipped checkpoint, smaller study (under a minute)")
+    p.add_argument("--model", help="with --quick: the checkpoint to use (default: the shipped one)")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    from ..errors import InvalidInputError
+    from ..reproduce import reproduce
+
+    if args.model is not None and not args.quick:
+        raise InvalidInputError("--model applies to --quick only (the full run identifies its own model)")
+    start = time.perf_counter()
+    result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=True, model=args.model)
+    print(result["tables"])
+    print(result["timing"])
+    print(f"wrote {len(result['files'])} files to {args.out}/ (summary.md, reproduce.json, openloop/, "
+          f"tracking/, ...) in {time.perf_counter() - start:.0f} s")

@@ -1,0 +1,278 @@
+"""`reproduce`: the paper's whole study in one call (what `kbjax reproduce` runs).
+
+Stages, each timed:
+
+1. `generate`: the identification data set (`kbjax.dataset`, 50000 trajectories x 40 steps of
+   0.05 s from `seed`), kept in memory, not written;
+2. `identify`: the KBM of order rho = 2 (`kbjax.identify`), saved to `out_dir/model`;
+3. `openloop`: the open-loop study (Table II, Fig. 2; `kbjax.openloop`) on 1000 fresh
+   trajectories x 20 steps from the seed `seed + 1`;
+4. `plan`: the perpendicular-parking reference (80 s, `kbjax.planning`);
+5. `tracking`: the tracking study (Table III, Fig. 3-4; `kbjax.tracking_study`): K-BMPC, NMPC,
+   LMPC and the oracle NMPC against the plant with mu = 0.98, kappa = 0.94.
+
+With `quick`, stages 1-2 become `load` (the shipped checkpoint), the open-loop set is 200
+trajectories and the tracking covers the first `QUICK_TRACK_STEPS` steps of the reference.
+
+Files in `out_dir`: `summary.md` (Tables II and III, ours beside the paper's, then the solve and
+stage times), `reproduce.json` (every figure behind them), `model/` (without `quick`),
+`openloop/` (`table.md`, `openloop.json`, `error_propagation.png`), `parking.npz` and
+`parking.png` (the reference), `tracking/` (`table.md`, `tracking.json`, `path.png`,
+`errors.png`, `inputs.png`, `cost_time.png`).
+
+Determinism: every stage is deterministic for a seed, so `result["tables"]` (the part of
+`summary.md` above its timing section) is identical between runs with the same seed and sizes;
+solve and stage times live only in the timing section and the JSON.
+"""
+
+import contextlib
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from .errors import InvalidInputError
+from .io import write_text
+from .openloop import ERRORS, MODEL_ORDER, PAPER_TABLE_II
+from .validation import check_positive
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "checkpoints" / "tractor_trailer_rho2"
+FULL_SIZES = {"n_train": 50_000, "train_steps": 40, "n_test": 1000, "test_steps": 20, "track_steps": None}
+QUICK_TRACK_STEPS = 400
+QUICK_SIZES = {"n_test": 200, "test_steps": 20, "track_steps": QUICK_TRACK_STEPS}
+RHO, DT, SCENARIO = 2, 0.05, "parking"
+TRACKING_COLUMNS = (("e_x0y0", "e_x0y0 (m)"), ("e_x1y1", "e_x1y1 (m)"), ("e_th0", "e_theta0 (rad)"),
+                    ("e_th1", "e_theta1 (rad)"))
+COST_COLUMNS = (("mean_cost", "MPC cost (plans)"), ("plan_true_cost", "plans' cost on the plant"),
+                ("realized_cost", "realized cost"))
+
+
+class _Stages:
+    """Times named stages and, with `progress`, prints `[i/n] name: what` and the time to stderr."""
+
+    def __init__(self, names, progress):
+        self.names, self.progress, self.seconds = list(names), progress, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name, what):
+        i = self.names.index(name) + 1
+        if self.progress:
+            print(f"kbjax reproduce [{i}/{len(self.names)}] {name}: {what} ...", file=sys.stderr, flush=True)
+        start = time.perf_counter()
+        yield
+        self.seconds[name] = time.perf_counter() - start
+        if self.progress:
+            print(f"kbjax reproduce [{i}/{len(self.names)}] {name}: done in {self.seconds[name]:.1f} s",
+                  file=sys.stderr, flush=True)
+
+
+def first_steps(reference, steps):
+    """The first `steps` steps of `reference` (a `Reference`): `steps + 1` samples of `t, x, y`
+    and `steps` of `u`; the plan's nodes are kept."""
+    steps = check_positive("steps", steps, integer=True)
+    if steps > len(reference.t) - 1:
+        raise InvalidInputError(f"steps must be at most {len(reference.t) - 1}, the reference's, got {steps}")
+    T = steps + 1
+    return dataclasses.replace(reference, t=reference.t[:T], x=reference.x[:T], y=reference.y[:T],
+                               u=reference.u[: T - 1])
+
+
+def _sizes(quick, overrides):
+    sizes = dict(FULL_SIZES) | (QUICK_SIZES if quick else {})
+    unknown = set(overrides) - set(FULL_SIZES)
+    if unknown:
+        raise InvalidInputError(f"unknown sizes {sorted(unknown)}; choose from {sorted(FULL_SIZES)}")
+    for name, value in overrides.items():
+        if value is not None:
+            sizes[name] = check_positive(name, value, integer=True)
+    return sizes
+
+
+def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, reference=None, **sizes):
+    """Run the study (module docstring) and write its files to `out_dir`.
+
+    **Arguments:**
+    - `seed`: the training data's seed (without `quick`); the open-loop test set uses `seed + 1`
+      (`seed + 2` if that is the model's training seed).
+    - `quick`: use the checkpoint `model` (default `DEFAULT_MODEL`, the shipped one) instead of
+      generating data and identifying, and the smaller `QUICK_SIZES`.
+    - `progress`: print the stages to stderr (and the inner progress bars if stderr is a tty).
+    - `reference`: a `kbjax.planning.Reference` to track instead of planning the parking one.
+    - `sizes`: override `n_train`, `train_steps`, `n_test`, `test_steps` (trajectories and their
+      steps) or `track_steps` (track at most the reference's first `track_steps` steps; None: all).
+
+    **Returns:** a dict: `tables` (Markdown, deterministic), `timing` (Markdown), `stage_s`
+    (`{stage: s}`), `openloop` (`{model: {error: mean, 1e-4 m or rad}}`), `tracking`
+    (`{controller: metrics}`), `files` (the paths written), `sizes`, `config`.
+    """
+    from .systems import TractorTrailer
+
+    if model is not None and not quick:
+        raise InvalidInputError("model applies to quick=True only (the full run identifies its own)")
+    seed = int(seed)
+    if seed < 0:
+        raise InvalidInputError(f"seed must be a non-negative integer, got {seed}")
+    sizes = _sizes(quick, sizes)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"out_dir {str(out)!r} exists and is not a directory")
+    bars = progress and sys.stderr.isatty()
+    names = (["load"] if quick else ["generate", "identify"]) + ["openloop", "plan", "tracking"]
+    stage = _Stages(names, progress)
+    system = TractorTrailer()
+    files = []
+
+    if quick:
+        from .checkpoint import load_model
+
+        model_path = Path(DEFAULT_MODEL if model is None else model)
+        with stage("load", f"the checkpoint {model_path}"):
+            kbm, meta = load_model(model_path, system)
+        info = meta.get("info", {})
+        ranges = info.get("data_param_ranges") or system.training_param_ranges()
+        train_seed, model_name = info.get("data_seed"), model_path.name
+        out.mkdir(parents=True, exist_ok=True)
+    else:
+        from .checkpoint import save_model
+        from .dataset import generate_dataset
+        from .identify import identify
+
+        out.mkdir(parents=True, exist_ok=True)
+        with stage("generate", f"{sizes['n_train']} trajectories x {sizes['train_steps']} steps, seed {seed}"):
+            data = generate_dataset(system, sizes["n_train"], sizes["train_steps"], DT, seed, progress=bars)
+        with stage("identify", f"KBM of order rho = {RHO}"):
+            kbm, report = identify(data, RHO, progress=bars)
+            info = {"data_seed": seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
+                    "data_param_ranges": data.param_ranges, "report": report}
+            files.append(save_model(out / "model", kbm, info))
+        ranges, train_seed, model_name = data.param_ranges, seed, "model"
+        del data
+    ranges = {k: tuple(v) for k, v in ranges.items()}
+    test_seed = seed + 1 if seed + 1 != train_seed else seed + 2
+
+    with stage("openloop", f"{sizes['n_test']} trajectories x {sizes['test_steps']} steps, seed {test_seed}"):
+        openloop, config = _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out / "openloop")
+        files += [out / "openloop" / f for f in ("table.md", "openloop.json", "error_propagation.png")]
+
+    with stage("plan", f"the {SCENARIO} reference" if reference is None else "skipped: reference given"):
+        if reference is None:
+            reference = _plan(out)
+            files += [out / f"{SCENARIO}.npz", out / f"{SCENARIO}.png"]
+    full_steps = len(reference.t) - 1
+    limit = sizes["track_steps"]
+    tracked = reference if limit is None or limit >= full_steps else first_steps(reference, limit)
+
+    from .tracking_study import PAPER_TABLE_III, run_tracking_study, write_study
+
+    steps = len(tracked.t) - 1
+    with stage("tracking", f"4 controllers x {steps} steps of {reference.scenario}"):
+        results = run_tracking_study(tracked, kbm, system, progress=bars)
+        write_study(results, out / "tracking", walls=reference.walls, footprint=reference.footprint)
+        files += [out / "tracking" / f for f in ("table.md", "tracking.json", "path.png", "errors.png",
+                                                 "inputs.png", "cost_time.png")]
+
+    scope = (f"all {steps} steps ({tracked.t[-1]:.0f} s)" if steps == full_steps else
+             f"the first {steps} of its {full_steps} steps ({tracked.t[-1]:.0f} of {reference.t[-1]:.0f} s)")
+    config |= {"mode": "quick" if quick else "full", "tracking": {
+        "scenario": reference.scenario, "steps": steps, "reference_steps": full_steps,
+        "plant": next(iter(results.values())).params, "plan_report": reference.report}}
+    tracking = {row: r.metrics for row, r in results.items()}
+    tables = _tables(openloop, tracking, config, scope)
+    timing = _timing(tracking, stage.seconds)
+    write_text(out / "summary.md", tables + "\n" + timing)
+    payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
+               "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II},
+               "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}}
+    write_text(out / "reproduce.json", json.dumps(payload, indent=1, default=float) + "\n")
+    files += [out / "summary.md", out / "reproduce.json"]
+    return {"tables": tables, "timing": timing, "stage_s": stage.seconds, "openloop": openloop,
+            "tracking": tracking, "files": [str(f) for f in files], "sizes": sizes, "config": config}
+
+
+def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
+    """The open-loop stage: its files in `out`; returns the means and the study's config."""
+    from .openloop import calibrated_params, openloop_json, openloop_table, run_openloop
+    from .plots import plot_error_propagation
+
+    system = kbm.lifting.system
+    out.mkdir(parents=True, exist_ok=True)
+    result = run_openloop(kbm, sizes["n_test"], sizes["test_steps"], test_seed, ranges)
+    cal = calibrated_params(system, ranges)
+    config = {"model": model_name, "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
+              "n": sizes["n_test"], "steps": sizes["test_steps"], "seed": test_seed, "train_seed": train_seed,
+              "param_ranges": ranges, "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
+    write_text(out / "table.md", openloop_table(result, config))
+    write_text(out / "openloop.json", json.dumps(openloop_json(result, config), indent=1))
+    plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
+    return result.mean, config
+
+
+def _plan(out):
+    """Plan the parking reference; write it and its drawing to `out`."""
+    from .errors import KbjaxError
+    from .planning import plan, save_reference
+    from .planning.plot import plot_reference
+    from .plots import save_figure
+
+    reference = plan(SCENARIO)
+    r = reference.report
+    if not r["converged"]:
+        raise KbjaxError(f"planning {SCENARIO} did not converge: constraint violation "
+                         f"{max(r['node_defect'], r['violation'], r['goal_error']):.2g}")
+    save_reference(out / f"{SCENARIO}.npz", reference)
+    save_figure(plot_reference(reference), out / f"{SCENARIO}.png")
+    return reference
+
+
+def _cell(ours, paper, digits):
+    return f"{ours:.{digits}f}" + (f" ({paper:.{digits}f})" if paper is not None else " (-)")
+
+
+def _tables(openloop, tracking, config, scope):
+    """Markdown of Tables II and III (ours, the paper's in parentheses): no timings."""
+    from .tracking_study import PAPER_TABLE_III
+
+    keys = [k for k, *_ in ERRORS]
+    lines = [f"# kbjax reproduce ({config['mode']})", "",
+             f"Model `{config['model']}`: KBM of order rho = {config['rho']}, N = {config['N']} lifted states, "
+             f"Ts = {config['dt']} s, trained on seed {config['train_seed']}.", "",
+             "## Table II: open-loop prediction errors", "",
+             f"{config['n']} test trajectories x {config['steps']} steps (seed {config['seed']}); mean over "
+             "trajectories and steps, in 1e-4 m / 1e-4 rad; ours (paper).", "",
+             "| model | " + " | ".join(f"{key} (1e-4 {unit})" for key, _, _, unit in ERRORS) + " |",
+             "|---" * (len(keys) + 1) + "|"]
+    for name in MODEL_ORDER:
+        paper = PAPER_TABLE_II.get(name, {})
+        lines.append(f"| {name} | " + " | ".join(_cell(openloop[name][k], paper.get(k), 2) for k in keys) + " |")
+    cal = ", ".join(f"{k} = {v:g}" for k, v in config["calibrated_params"].items())
+    lines += ["", f"Calibrated nominal: RK4 with {cal}, the floor of a model that cannot know each "
+              "trajectory's mu (not in the paper).", ""]
+
+    track = config["tracking"]
+    plant = ", ".join(f"{k} = {v:g}" for k, v in track["plant"].items())
+    costs = [(k, label) for k, label in COST_COLUMNS if all(k in m for m in tracking.values())]
+    columns = [label for _, label in TRACKING_COLUMNS] + [label for _, label in costs] + ["QP failures"]
+    lines += ["## Table III: closed-loop tracking", "",
+              f"The {track['scenario']} reference, {scope}, against the RK4 plant with {plant}; mean errors "
+              "over the samples in m / rad; ours (paper). Costs: eq. 14's stage cost, of each controller's "
+              "own plans under its own model, and realized on the plant.", "",
+              "| controller | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for row, m in tracking.items():
+        paper = PAPER_TABLE_III.get(row, {})
+        cells = [_cell(m[k], paper.get(k), 4) for k, _ in TRACKING_COLUMNS]
+        cells += [f"{m[k]:.4f}" for k, _ in costs] + [str(m["qp_failures"])]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _timing(tracking, stage_s):
+    """Markdown of the solve times and the stage times (these vary from run to run)."""
+    lines = ["## Timing (varies from run to run)", "",
+             "| controller | solve ms median | p95 | max |", "|---|---|---|---|"]
+    for row, m in tracking.items():
+        lines.append(f"| {row} | {m['solve_ms_median']:.2f} | {m['solve_ms_p95']:.2f} | {m['solve_ms_max']:.2f} |")
+    lines += ["", "| stage | s |", "|---|---|"]
+    lines += [f"| {name} | {s:.1f} |" for name, s in stage_s.items()]
+    lines.append(f"| total | {sum(stage_s.values()):.1f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,143 @@
+"""`reproduce` on tiny sizes: a full run and two quick runs on its model give the same tables, the
+tables against the JSON they summarize, the argument checks, and `kbjax reproduce`."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+from test_closed_loop import X0, planner_like_reference
+
+from kbjax.cli import main
+from kbjax.errors import InvalidInputError
+from kbjax.openloop import PAPER_TABLE_II
+from kbjax.reproduce import DEFAULT_MODEL, first_steps, reproduce
+from kbjax.tracking_study import PAPER_TABLE_III, ROWS
+
+TINY = {"n_train": 256, "train_steps": 40, "n_test": 16, "test_steps": 10, "track_steps": 12}
+FILES = ["summary.md", "reproduce.json", "model/kbjax.json", "openloop/table.md", "openloop/openloop.json",
+         "openloop/error_propagation.png", "tracking/table.md", "tracking/tracking.json", "tracking/path.png",
+         "tracking/errors.png", "tracking/inputs.png", "tracking/cost_time.png"]
+
+
+@pytest.fixture(scope="module")
+def reference(tractor):
+    return planner_like_reference(tractor, X0, 2)  # 1 s: 20 closed-loop steps per controller
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, reference):
+    """A full run with seed 3 (data, identification, both studies), then two quick runs on its
+    model with the same test set and tracking steps, each in its own directory."""
+    dirs = [tmp_path_factory.mktemp(name) for name in ("full", "quick1", "quick2")]
+    full = reproduce(dirs[0], seed=3, progress=False, reference=reference, **TINY)
+    quick = [reproduce(d, seed=2, quick=True, progress=False, reference=reference, model=dirs[0] / "model",
+                       **{k: v for k, v in TINY.items() if k not in ("n_train", "train_steps")})
+             for d in dirs[1:]]
+    return dirs, [full, *quick]
+
+
+def rows(markdown, heading):
+    """`{first cell: [other cells]}` of the table under `## heading` in `markdown`."""
+    section = markdown.split(f"## {heading}")[1].split("\n## ")[0]
+    table = [line for line in section.splitlines() if line.startswith("| ")][1:]
+    return {cells[0]: cells[1:] for cells in ([c.strip() for c in line.strip("|").split("|")] for line in table)}
+
+
+@pytest.mark.slow
+def test_same_seed_same_tables(runs):
+    dirs, (full, quick, again) = runs
+    assert quick["tables"] == again["tables"] and quick["timing"] != again["timing"]
+    # The quick runs used the full run's model, test set (seed 2 + 1 is the training seed, so
+    # 2 + 2 = 4 = 3 + 1) and tracking steps: the same Tables II and III.
+    assert quick["config"]["seed"] == full["config"]["seed"] == 4
+    assert quick["openloop"] == full["openloop"]
+    for heading in ("Table II", "Table III"):
+        assert rows(quick["tables"], heading) == rows(full["tables"], heading)
+    for d, r in zip(dirs, (full, quick, again)):
+        assert (d / "summary.md").read_text() == r["tables"] + "\n" + r["timing"]
+        for name in FILES if d == dirs[0] else [f for f in FILES if not f.startswith("model/")]:
+            assert (d / name).stat().st_size > 0, name
+        assert not list(d.rglob(".*tmp"))
+    assert not (dirs[1] / "model").exists()
+    assert "solve ms" not in full["tables"] and "solve ms" in full["timing"]
+    assert list(full["stage_s"]) == ["generate", "identify", "openloop", "plan", "tracking"]
+    assert list(quick["stage_s"]) == ["load", "openloop", "plan", "tracking"]
+    assert quick["config"]["model"] == "model" and quick["config"]["train_seed"] == 3
+    assert full["config"]["tracking"]["steps"] == 12 and "the first 12 of its 20 steps" in full["tables"]
+    assert all(m["steps"] == 12 for m in full["tracking"].values())
+    assert (DEFAULT_MODEL / "kbjax.json").is_file()  # quick's default: the shipped checkpoint
+
+
+@pytest.mark.slow
+def test_tables_match_the_json_and_the_paper(runs):
+    dirs, (a, *_) = runs
+    payload = json.loads((dirs[0] / "reproduce.json").read_text())
+    openloop = json.loads((dirs[0] / "openloop" / "openloop.json").read_text())["mean"]
+    tracking = json.loads((dirs[0] / "tracking" / "tracking.json").read_text())
+    table_ii = rows(a["tables"], "Table II")
+    assert list(table_ii) == ["KBM", "LKBM", "NM", "LLNM", "calibrated nominal"]
+    for model, cells in table_ii.items():
+        for key, cell in zip(("e_x0y0", "e_x1y1", "e_theta0", "e_theta1"), cells):
+            ours, paper = re.fullmatch(r"([\d.]+) \((.+)\)", cell).groups()
+            assert float(ours) == pytest.approx(openloop[model][key], abs=0.005)
+            assert paper == (f"{PAPER_TABLE_II[model][key]:.2f}" if model in PAPER_TABLE_II else "-")
+    table_iii = rows(a["tables"], "Table III")
+    assert list(table_iii) == list(ROWS)
+    for row, cells in table_iii.items():
+        m = tracking[row]["metrics"]
+        assert payload["tracking"]["metrics"][row]["e_x0y0"] == m["e_x0y0"]
+        for key, cell in zip(("e_x0y0", "e_x1y1", "e_th0", "e_th1"), cells):
+            ours, paper = re.fullmatch(r"([\d.]+) \((.+)\)", cell).groups()
+            assert float(ours) == pytest.approx(m[key], abs=5e-5)
+            assert paper == (f"{PAPER_TABLE_III[row][key]:.4f}" if row in PAPER_TABLE_III else "-")
+        assert cells[-1] == str(m["qp_failures"])
+    timing = rows(a["timing"], "Timing")
+    assert float(timing["total"][0]) == pytest.approx(sum(a["stage_s"].values()), abs=0.06)
+    # The identified model is the one saved and reported.
+    model = json.loads((dirs[0] / "model" / "kbjax.json").read_text())
+    assert model["info"]["data_seed"] == 3 and model["N"] == a["config"]["N"]
+    assert a["config"]["seed"] == 4 and a["sizes"]["n_test"] == TINY["n_test"]
+
+
+def test_first_steps(reference):
+    short = first_steps(reference, 4)
+    np.testing.assert_array_equal(short.y, reference.y[:5])
+    np.testing.assert_array_equal(short.u, reference.u[:4])
+    np.testing.assert_array_equal(short.x0, reference.x0)
+    assert short.walls is reference.walls
+    with pytest.raises(InvalidInputError, match="at most 20"):
+        first_steps(reference, 21)
+
+
+def test_rejects_bad_arguments(tmp_path):
+    with pytest.raises(InvalidInputError, match="unknown sizes"):
+        reproduce(tmp_path, n_trajectories=3)
+    with pytest.raises(InvalidInputError, match="n_test"):
+        reproduce(tmp_path, n_test=0)
+    with pytest.raises(InvalidInputError, match="quick"):
+        reproduce(tmp_path, model="checkpoints/tractor_trailer_rho2")
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InvalidInputError, match="not a directory"):
+        reproduce(tmp_path / "file")
+
+
+def test_cli(tmp_path, capsys, monkeypatch):
+    assert main(["reproduce", "--model", "x", "--out", str(tmp_path)]) == 2
+    assert "--model applies to --quick" in capsys.readouterr().err
+    assert main(["reproduce", "--quick", "--model", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1].startswith("kbjax: error:") and "checkpoint" in err[-1] and len(err) == 2  # the stage, the error
+    assert not (tmp_path / "o").exists()
+
+    calls = []
+
+    def fake(out_dir, **kwargs):
+        calls.append((out_dir, kwargs))
+        return {"tables": "TABLES", "timing": "TIMING", "files": ["f"]}
+
+    monkeypatch.setattr("kbjax.reproduce.reproduce", fake)
+    assert main(["reproduce", "--quick", "--seed", "2", "--out", str(tmp_path / "q")]) == 0
+    assert calls == [(str(tmp_path / "q"), {"seed": 2, "quick": True, "progress": True, "model": None})]
+    out = capsys.readouterr().out
+    assert "TABLES" in out and "TIMING" in out
