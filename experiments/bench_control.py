@@ -4,7 +4,8 @@
 
 Each controller tracks the reference (the planned parking manoeuvre if none is given) against
 the RK4 plant with mu = 0.98, kappa = 0.94, as `kbjax track` does; the step time is the wall
-time of the whole controller step (`closed_loop.run_closed_loop`), compilation excluded. For
+time of the whole controller step (`closed_loop.run_closed_loop`), compilation excluded, and
+its process CPU time (`step_cpu_ms`, less sensitive to other jobs on a shared machine). For
 K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each step into
 
 - `qp_build`: the jitted linearization and condensing (`controllers._qp`), lifting included;
@@ -14,7 +15,7 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
 
 The instrumented calls wait for their results, so the split's total is a little above the
-plain run's. Prints one JSON object; `kbmpc_speedup_vs_ipopt` is the ratio of the medians.
+plain run's. Prints one JSON object; `kbmpc_speedup_vs_*` are ratios of the medians.
 """
 
 import argparse
@@ -53,6 +54,20 @@ class Timed:
         out = jax.block_until_ready(self.fn(*args))
         self.totals[self.key] += time.perf_counter() - start
         return out
+
+
+def record_cpu_time(controller):
+    """Make `controller.step` append the process CPU time of each call (ms) to the returned list."""
+    step, cpu_ms = controller.step, []
+
+    def timed_step(state, x, y_ref):
+        start = time.process_time()
+        out = step(state, x, y_ref)
+        cpu_ms.append(1e3 * (time.process_time() - start))
+        return out
+
+    controller.step = timed_step
+    return cpu_ms
 
 
 def split(controller, system, ref, params, steps):
@@ -117,14 +132,18 @@ def main():
     out = {"reference": args.reference or "planned parking", "plan_s": round(plan_s, 2),
            "steps": args.steps or len(ref.y) - 1, "load_avg_1min_start": os.getloadavg()[0]}
     for name, build in make.items():
-        result = run_closed_loop(build(), system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
+        controller = build()
+        cpu_ms = record_cpu_time(controller)
+        result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
         m = result.metrics
-        out[name] = {"step_ms": distribution(result.solve_ms), "mean_iterations": m["mean_iterations"],
-                     "qp_failures": m["qp_failures"], "e_x0y0": m["e_x0y0"], "e_x1y1": m["e_x1y1"]}
+        out[name] = {"step_ms": distribution(result.solve_ms), "step_cpu_ms": distribution(cpu_ms[2:]),
+                     "mean_iterations": m["mean_iterations"], "qp_failures": m["qp_failures"],
+                     "e_x0y0": m["e_x0y0"], "e_x1y1": m["e_x1y1"]}
     for name in ("kbmpc", "lmpc"):
         out[name]["split_median_ms"] = split(make[name](), system, ref, params, min(args.split_steps, out["steps"]))
-    out["kbmpc_speedup_vs_ipopt"] = out["ipopt_nmpc"]["step_ms"]["median"] / out["kbmpc"]["step_ms"]["median"]
-    out["kbmpc_speedup_vs_nmpc"] = out["nmpc"]["step_ms"]["median"] / out["kbmpc"]["step_ms"]["median"]
+    for clock in ("step_ms", "step_cpu_ms"):
+        for other in ("ipopt_nmpc", "nmpc"):
+            out[f"kbmpc_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out["kbmpc"][clock]["median"]
     out["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=1))
 
