@@ -14,6 +14,9 @@ Rows: KBM, LKBM, NM, LLNM (see `kbjax.models`), and the *calibrated nominal* mod
 the midpoint of the training distribution's parameter ranges (mu = 0.98, kappa = 0.94). It
 knows everything but each trajectory's own mu, which the initial state does not reveal, so its
 error approximates the floor of any model that predicts from the state and inputs alone.
+With `fitted` (`{name: value}`) the study adds the *fitted nominal* row: RK4 with one global
+value of each parameter fitted to the training trajectories through the simulator
+(`kbjax.fit_params`), the calibrated nominal model without knowledge of the parameter ranges.
 
 Model error vs derivative order (`order_sweep`): KBMs of order rho identified from one training
 set, against the Taylor truncation bound of section III-C. A lifting of order rho holds the time
@@ -37,6 +40,7 @@ import numpy as np
 
 from .dataset import generate_dataset
 from .errors import InvalidInputError
+from .fit_params import fitted_nominal
 from .identify import identify
 from .models import LKBM, LLNM, NM
 from .systems import get_system
@@ -51,6 +55,7 @@ ERRORS = (
 SCALE = 1e4
 POSITION_ERRORS = ("e_x0y0", "e_x1y1")
 MODEL_ORDER = ("KBM", "LKBM", "NM", "LLNM", "calibrated nominal")
+FITTED = "fitted nominal"
 PAPER_TABLE_II = {
     "KBM": {"e_x0y0": 6.12, "e_x1y1": 6.94, "e_theta0": 7.18, "e_theta1": 1.24},
     "LKBM": {"e_x0y0": 9.48, "e_x1y1": 12.18, "e_theta0": 16.35, "e_theta1": 2.78},
@@ -128,23 +133,29 @@ def calibrated_params(system, param_ranges=None):
     return system.make_params(**{k: 0.5 * (float(lo) + float(hi)) for k, (lo, hi) in ranges.items()})
 
 
-def default_models(kbm, param_ranges=None):
-    """The study's rows `{name: model}`: KBM, LKBM, NM, LLNM and the calibrated nominal model."""
+def default_models(kbm, param_ranges=None, fitted=None):
+    """The study's rows `{name: model}`: KBM, LKBM, NM, LLNM, the calibrated nominal model and,
+    given `fitted` (`{name: value}` of every parameter, e.g. `fit_params(...).global_params()`),
+    the fitted nominal model."""
     system, dt = kbm.lifting.system, kbm.dt
     nm = NM(system, dt)
-    return {"KBM": kbm, "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm),
-            "calibrated nominal": NM(system, dt, calibrated_params(system, param_ranges))}
+    models = {"KBM": kbm, "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm),
+              "calibrated nominal": NM(system, dt, calibrated_params(system, param_ranges))}
+    if fitted is not None:
+        models[FITTED] = fitted_nominal(system, dt, fitted)
+    return models
 
 
-def run_openloop(kbm, n=1000, steps=20, seed=1, param_ranges=None):
+def run_openloop(kbm, n=1000, steps=20, seed=1, param_ranges=None, fitted=None):
     """Table II / Fig. 2 for the identified model `kbm` on `n` fresh trajectories of `steps` steps.
 
     `param_ranges` is the training distribution of the plant parameters (the system's default
-    if None); it draws the test plants and sets the calibrated nominal model.
+    if None); it draws the test plants and sets the calibrated nominal model. `fitted` adds the
+    fitted nominal row (`default_models`).
     """
     system = kbm.lifting.system
     data = generate_dataset(system, n, steps, kbm.dt, seed, param_ranges=param_ranges)
-    return compare(system, default_models(kbm, param_ranges), data)
+    return compare(system, default_models(kbm, param_ranges, fitted), data)
 
 
 def target_checks(mean):
@@ -247,7 +258,7 @@ def openloop_table(result, config):
         _header("model"),
     ]
     table = ""
-    for name in MODEL_ORDER:
+    for name in mean:
         cells = []
         for key, *_ in ERRORS:
             paper = PAPER_TABLE_II.get(name, {}).get(key)
@@ -258,6 +269,10 @@ def openloop_table(result, config):
     lines.append(f"\nCalibrated nominal: RK4 with {', '.join(f'{k} = {v:g}' for k, v in cal.items())} "
                  "(training distribution's midpoint): the floor of a model that does not know each "
                  "trajectory's mu.\n")
+    if FITTED in mean:
+        fit = config["fitted_params"]
+        lines.append(f"Fitted nominal: RK4 with {', '.join(f'{k} = {v:.5g}' for k, v in fit.items())}, fitted "
+                     f"globally through the simulator ({config['fitted_source']}).\n")
     lines.append("\n## Targets\n\n")
     order = checks["ordering_KBM<LKBM<NM<LLNM"]
     lines.append("- ordering KBM < LKBM < NM < LLNM: "

@@ -9,7 +9,7 @@ from kbjax.checkpoint import save_model
 from kbjax.cli import main
 from kbjax.dataset import generate_dataset
 from kbjax.identify import identify
-from kbjax.openloop import MODEL_ORDER, predict_batch
+from kbjax.openloop import FITTED, MODEL_ORDER, predict_batch
 
 
 def run_cli(capsys, *argv):
@@ -119,17 +119,20 @@ def test_predict_rejects_unreadable_files_and_options(capsys, tmp_path, checkpoi
 def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
     out = tmp_path / "results" / "openloop"
     status, stdout, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--n", 6, "--steps", 4,
-                                  "--seed", 1, "--orders", 0, "--train-n", 16, "--out", out)
+                                  "--seed", 1, "--orders", 0, "--train-n", 16, "--fit-n", 16, "--out", out)
     assert status == 0, err
     files = {"table.md", "openloop.json", "error_propagation.png", "order_sweep.md", "order_sweep.png"}
     assert {p.name for p in out.iterdir()} == files  # no temporary files left
     report = json.loads((out / "openloop.json").read_text())
-    assert list(report["mean"]) == list(MODEL_ORDER)
+    assert list(report["mean"]) == [*MODEL_ORDER, FITTED]
     assert len(report["per_step"]["KBM"]["e_x0y0"]) == 4
+    # Fitted to the first 16 training trajectories (mu ~ U[0.97, 0.99], kappa = 0.94).
+    assert report["config"]["fitted_params"] == {"mu": pytest.approx(0.98, abs=0.01),
+                                                 "kappa": pytest.approx(0.94, abs=0.01)}
     assert report["config"]["calibrated_params"] == {"mu": pytest.approx(0.98), "kappa": pytest.approx(0.94)}
     assert report["order_sweep"]["train_trajectories"] == 16 and list(report["order_sweep"]["orders"]) == ["0"]
     table = (out / "table.md").read_text()
-    for name in MODEL_ORDER:
+    for name in [*MODEL_ORDER, FITTED]:
         assert f"| {name} |" in table
     assert table in stdout
     for png in ("error_propagation.png", "order_sweep.png"):
@@ -149,3 +152,22 @@ def test_evaluate_rejects_the_training_seed_and_bad_orders(capsys, tmp_path, che
     assert_one_error_line(err, "--orders")
     assert not out.exists()
 
+
+
+def test_evaluate_takes_the_fitted_parameters_from_a_fit_params_report(capsys, tmp_path, checkpoint):
+    fitted = tmp_path / "fit.json"
+    fitted.write_text(json.dumps({"global": {"params": {"mu": {"estimate": 0.9},
+                                                        "kappa": {"estimate": 0.8}}}}))
+    out = tmp_path / "r"
+    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--n", 6, "--steps", 4,
+                             "--fitted", fitted, "--out", out)
+    assert status == 0, err
+    report = json.loads((out / "openloop.json").read_text())
+    assert report["config"]["fitted_params"] == {"mu": 0.9, "kappa": 0.8}
+    assert str(fitted) in report["config"]["fitted_source"]
+    # mu = 0.9 is far from every test plant's (0.97..0.99): worse than the calibrated model.
+    assert report["mean"][FITTED]["e_x0y0"] > 2 * report["mean"]["calibrated nominal"]["e_x0y0"]
+    fitted.write_text(json.dumps({"global": {"params": {"mu": {"estimate": 0.9}}}}))
+    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--fitted", fitted, "--out", out)
+    assert status == 2
+    assert_one_error_line(err, "--fitted", "kappa")

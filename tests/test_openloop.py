@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from kbjax.dataset import generate_dataset
+from kbjax.fit_params import fit_params
 from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.openloop import (
+    FITTED,
     MODEL_ORDER,
     compare,
     default_models,
@@ -208,3 +210,27 @@ def test_order_sweep(small_dataset, test_set, kbm, result):
         assert r0["bound_mean"]["taylor"][key] == pytest.approx(np.mean(bound0["taylor"][key]))
     text = sweep_table(sweep, result.mean["calibrated nominal"])
     assert "| 0 (" in text and "calibrated nominal" in text
+
+
+def test_fitted_nominal_row(tractor, kbm, small_dataset, test_set, result, numpy_reference):
+    """The fitted nominal row is the RK4 plant at the parameters fitted to the training set: it
+    recovers the training distribution's mean slip without being told the ranges."""
+    fitted = fit_params(small_dataset).global_params()
+    assert fitted["mu"] == pytest.approx(np.mean(small_dataset.params["mu"]), abs=5e-4)
+    assert fitted["kappa"] == pytest.approx(0.94, abs=2e-3)  # a single mu is a misfit; kappa absorbs some
+    models = default_models(kbm, fitted=fitted)
+    assert list(models) == [*MODEL_ORDER, FITTED]
+    with_fit = compare(tractor, {FITTED: models[FITTED]}, test_set)
+    rhs, rk4 = numpy_reference
+    xs = rk4(lambda x, u: rhs(x, u, **fitted), test_set.x[:, 0], test_set.u, DT)
+    np.testing.assert_allclose(with_fit.y_pred[FITTED], outputs_np(xs), rtol=0, atol=1e-11)
+    # As close to the floor as the calibrated nominal model (both miss only each trajectory's mu).
+    for key in ("e_x0y0", "e_x1y1"):
+        cal = result.mean["calibrated nominal"][key]
+        assert with_fit.mean[FITTED][key] == pytest.approx(cal, rel=0.1)
+    config = {"model": "m", "rho": 1, "N": 27, "n": 24, "steps": 8, "seed": 1,
+              "calibrated_params": {"mu": 0.98, "kappa": 0.94}, "fitted_params": fitted, "fitted_source": "test"}
+    merged = compare(tractor, models, test_set)
+    table = openloop_table(merged, config)
+    assert f"| {FITTED} | {merged.mean[FITTED]['e_x0y0']:.2f} (-)" in table
+    assert f"mu = {fitted['mu']:.5g}" in table and "(test)" in table

@@ -25,7 +25,10 @@ def add_parser(sub):
         "evaluate",
         help="open-loop prediction study of a model (paper Table II and Fig. 2)",
         description="Predict N fresh random trajectories of STEPS steps (the training distribution, "
-        "another seed) with KBM, LKBM, NM, LLNM and the calibrated nominal model, and write table.md, "
+        "another seed) with KBM, LKBM, NM, LLNM, the calibrated nominal model and the fitted nominal "
+        "model (RK4 with the global mu, kappa fitted through the simulator to the first --fit-n "
+        "trajectories of the checkpoint's training set, regenerated from its recorded seed, or read "
+        "from a `kbjax fit-params` report with --fitted), and write table.md, "
         "openloop.json and error_propagation.png to DIR. With --orders, also identify KBMs of those "
         "derivative orders from --train-n trajectories drawn like the checkpoint's training set (its "
         "recorded seed and steps) and write order_sweep.md and order_sweep.png.",
@@ -37,8 +40,31 @@ def add_parser(sub):
     p.add_argument("--orders", type=_orders, default=None, help="derivative orders to sweep, e.g. 0,1,2,3")
     p.add_argument("--train-n", type=positive_int, default=10_000,
                    help="training trajectories for the order sweep (default 10000)")
+    p.add_argument("--fit-n", type=positive_int, default=1000,
+                   help="training trajectories the fitted nominal model is fitted to (default 1000)")
+    p.add_argument("--fitted", help="JSON report of `kbjax fit-params`: take the fitted nominal model's "
+                   "parameters from its global fit instead of fitting them")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.set_defaults(run=run)
+
+
+def _fitted_params(args, system, train):
+    """`({name: value}, source)` of the fitted nominal model: from `--fitted`, else fitted to the
+    first `--fit-n` trajectories of `train(n)` (the regenerated training set)."""
+    if args.fitted is None:
+        from ..fit_params import fit_params
+
+        data = train(args.fit_n)
+        fit = fit_params(data, progress=sys.stderr.isatty())
+        return fit.global_params(), f"{args.fit_n} training trajectories, seed {data.seed}"
+    try:
+        params = json.loads(Path(args.fitted).read_text())["global"]["params"]
+        values = {name: float(params[name]["estimate"]) for name in system.param_names}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InvalidInputError(f"--fitted {args.fitted!r} is not a readable `kbjax fit-params` report "
+                                f"with global estimates of {list(system.param_names)} ({type(err).__name__}: {err})"
+                                ) from None
+    return values, f"`kbjax fit-params` report {args.fitted}"
 
 
 def run(args):
@@ -62,20 +88,24 @@ def run(args):
         raise InvalidInputError(f"--out {str(out)!r} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
 
+    def train(n):
+        return generate_dataset(system, n, info.get("data_steps", 40), kbm.dt,
+                                train_seed if train_seed is not None else 0, param_ranges=ranges)
+
     cal = calibrated_params(system, ranges)
-    result = run_openloop(kbm, args.n, args.steps, args.seed, ranges)
+    fitted, fitted_source = _fitted_params(args, system, train)
+    result = run_openloop(kbm, args.n, args.steps, args.seed, ranges, fitted)
     config = {"model": str(args.model), "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
               "n": args.n, "steps": args.steps, "seed": args.seed, "train_seed": train_seed,
               "train_trajectories": info.get("data_trajectories"), "param_ranges": ranges,
-              "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
+              "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names},
+              "fitted_params": fitted, "fitted_source": fitted_source}
     report = openloop_json(result, config)
     table = openloop_table(result, config)
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     written = ["table.md", "openloop.json", "error_propagation.png"]
     if args.orders is not None:
-        train = generate_dataset(system, args.train_n, info.get("data_steps", 40), kbm.dt,
-                                 train_seed if train_seed is not None else 0, param_ranges=ranges)
-        sweep = order_sweep(train, result.data, args.orders, progress=sys.stderr.isatty())
+        sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=sys.stderr.isatty())
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
         write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
