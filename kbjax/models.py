@@ -116,7 +116,8 @@ class LKBM(PredictionModel):
     def predict(self, x0, us):
         z0 = self.kbm.lift(x0)
         u0 = jnp.zeros_like(us[0]) if self.u0 == "zero" else us[0]
-        return self.kbm.linearize_at(z0, u0).predict(x0, us)
+        model = self.kbm.linearize_at(z0, u0)
+        return jax.vmap(model.output)(model.rollout(z0, us))  # `model.predict` would lift x0 again
 
 
 class NM(PredictionModel):
