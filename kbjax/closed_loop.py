@@ -15,7 +15,8 @@ realized stage cost `e_{t+1}' Q e_{t+1} + u_t' R u_t` on the plant (the controll
 `solve_ms_median`, `solve_ms_p95`, `solve_ms_max`; `qp_failures`
 (steps on the fallback input) and `qp_inaccurate`; `mean_iterations` (QPs per step);
 `max_constraint_violation` of the system's output constraints on the plant's outputs and
-`max_input_violation` of its input bounds; `steps`.
+`max_input_violation` of its input bounds; `out_of_domain_steps` (steps whose state was outside
+the controller's model's training domain, `StepInfo.out_of_domain`); `steps`.
 """
 
 import dataclasses
@@ -88,10 +89,11 @@ def _wrap(angle):
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations, Q, R):
+def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations, Q, R,
+                     out_of_domain=None):
     """The metrics of the module docstring from a run's arrays (`y, y_ref: (T, n_y)`,
-    `u: (T-1, m)`, per-step `cost, solve_ms, failures, inaccurate, iterations: (T-1,)`) and the
-    weights `Q: (n_y, n_y)`, `R: (m, m)` of the stage cost."""
+    `u: (T-1, m)`, per-step `cost, solve_ms, failures, inaccurate, iterations` and, if known,
+    `out_of_domain: (T-1,)`) and the weights `Q: (n_y, n_y)`, `R: (m, m)` of the stage cost."""
     names = list(system.output_names)
     err = y - y_ref
     metrics = {}
@@ -115,6 +117,7 @@ def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, 
         mean_iterations=float(np.mean(iterations)),
         max_constraint_violation=float(system.output_constraints.violation(y)),
         max_input_violation=float(max(np.max(u - u_max, initial=0.0), np.max(u_min - u, initial=0.0))),
+        out_of_domain_steps=int(np.sum(out_of_domain)) if out_of_domain is not None else 0,
         steps=int(len(u)),
     )
     return metrics
@@ -135,6 +138,9 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
         raise InvalidInputError(f"y_ref must hold at least 2 samples, got {len(y_ref)}")
     x0 = check_array("x0", x0, (system.n_x,))
     dt = check_positive("dt", dt)
+    model_dt = getattr(controller, "dt", None)
+    if model_dt is not None and abs(model_dt - dt) > 1e-9 * dt:
+        raise InvalidInputError(f"the controller's model is sampled every {model_dt} s, the loop (dt) every {dt} s")
     params = system.nominal_params() if params is None else params
     system.check_params(params)
     horizon, total = controller.horizon, len(y_ref) - 1
@@ -146,7 +152,7 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
 
     x = np.empty((steps + 1, system.n_x))
     u = np.empty((steps, system.n_u))
-    per_step = np.zeros((5, steps))  # cost, solve_ms, iterations, failures, inaccurate
+    per_step = np.zeros((6, steps))  # cost, solve_ms, iterations, failures, inaccurate, out_of_domain
     x[0] = x0
     dt_j = jnp.float64(dt)
     for t in tqdm(range(steps), desc=controller.name, unit="step", disable=not progress):
@@ -154,13 +160,13 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
         start = time.perf_counter()
         u[t], state, info = controller.step(state, x[t], window)
         per_step[:, t] = (info.cost, 1e3 * (time.perf_counter() - start), info.iterations,
-                          info.qp_failures, info.qp_inaccurate)
+                          info.qp_failures, info.qp_inaccurate, info.out_of_domain)
         x[t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[t]), jnp.asarray(u[t]), params, dt_j))
     y = np.asarray(_output(system, jnp.asarray(x)))
-    cost, solve_ms, iterations, failures, inaccurate = per_step
+    cost, solve_ms, iterations, failures, inaccurate, out_of_domain = per_step
     y_ref = y_ref[: steps + 1]
     metrics = tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations,
-                               controller.config.Q, controller.config.R)
+                               controller.config.Q, controller.config.R, out_of_domain)
     values = {name: float(np.asarray(getattr(params, name))) for name in system.param_names}
     return ClosedLoopResult(np.arange(steps + 1) * dt, x, y, u, y_ref, cost, solve_ms,
                             iterations.astype(int), failures.astype(int), values, controller.name,

@@ -3,13 +3,15 @@
 Notation as in `kbjax`: `N_p` horizon, `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` the estimate the
 problem is linearized along, `du: (N_p m,)` the stacked input increment of the QP. The data
 flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` (dense QP) ->
-`osqp_backend` (solve) -> `controllers` (Algorithm 1, LMPC, NMPC).
+`osqp_backend` (solve) -> `controllers` (Algorithm 1, LMPC, NMPC); `domain` the training domain
+a KBM controller checks its states against.
 """
 
 from .condense import QP as QP
 from .condense import Sensitivities as Sensitivities
 from .condense import condense as condense
 from .condense import constraint_pattern as constraint_pattern
+from .condense import soften as soften
 from .condense import state_sensitivities as state_sensitivities
 from .controllers import CONTROLLERS as CONTROLLERS
 from .controllers import IterativeMPC as IterativeMPC
@@ -19,6 +21,8 @@ from .controllers import kbmpc as kbmpc
 from .controllers import lmpc as lmpc
 from .controllers import nmpc as nmpc
 from .controllers import nmpc_config as nmpc_config
+from .domain import OutOfDomainWarning as OutOfDomainWarning
+from .domain import training_domain as training_domain
 from .linearize import Linearization as Linearization
 from .linearize import linearize as linearize
 from .linearize import step_jacobians as step_jacobians

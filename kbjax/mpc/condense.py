@@ -14,6 +14,13 @@ of `problem` gives
 Constraint rows, in this order: the input rows of `Constraints` at stages `0 .. N_p-1` (stage-
 major), then its output rows at stages `1 .. N_p`. `constraint_pattern` gives the structurally
 nonzero entries of `A`, so a sparse solver can be set up once with a fixed pattern.
+
+Soft output rows (`soften`): the free slack `e` of each output row at each stage (`n_s =
+n_output_rows N_p` of them, in the output rows' order) is split as `e = s_plus - s_minus`,
+`s_plus, s_minus >= 0`, so that the exact penalty `rho |e|` is linear. The variables become
+`[du, s_plus, s_minus]` (`N_p m + 2 n_s`), the output rows `l <= A_out du + s_plus - s_minus
+<= u`, and the rows `s_plus >= 0`, `s_minus >= 0` (stage-major, `n_s` each) follow the hard
+rows, whose layout is unchanged. The first `N_p m` entries of a solution are the increment.
 """
 
 import equinox as eqx
@@ -115,12 +122,49 @@ def condense(lin, sens, u_hat, y_ref, Q, R, Q_N, constraints):
     return QP(0.5 * (P + P.T), q, A, lower - offset, upper - offset), J0
 
 
-def constraint_pattern(constraints, horizon):
-    """Boolean `(n_c, N_p m)`: the entries of `condense`'s `A` that can be nonzero.
+def n_slacks(constraints, horizon):
+    """`n_s`, the number of free slacks of `soften` (one per output row and stage)."""
+    return constraints.n_output_rows * horizon
+
+
+def soften(qp, constraints, horizon, weight, quadratic):
+    """`condense`'s `qp` with soft output rows (module docstring): the cost gains
+    `weight (s_plus + s_minus) + quadratic (s_plus^2 + s_minus^2)` summed over the slacks, i.e.
+    `rho |e| + sigma e^2` per row and stage (`s_plus s_minus = 0` at a solution)."""
+    n, n_s = qp.P.shape[0], n_slacks(constraints, horizon)
+    hard_rows = qp.A.shape[0]
+    first_out = hard_rows - n_s
+    eye = jnp.eye(n_s)
+    slack_cols = jnp.zeros((hard_rows, 2 * n_s)).at[first_out:].set(jnp.concatenate([eye, -eye], axis=1))
+    A = jnp.concatenate([jnp.concatenate([qp.A, slack_cols], axis=1),
+                         jnp.concatenate([jnp.zeros((2 * n_s, n)), jnp.eye(2 * n_s)], axis=1)])
+    P = jnp.zeros((n + 2 * n_s, n + 2 * n_s)).at[:n, :n].set(qp.P)
+    P = P.at[n:, n:].set(2.0 * quadratic * jnp.eye(2 * n_s))
+    q = jnp.concatenate([qp.q, jnp.full(2 * n_s, weight, qp.q.dtype)])
+    l = jnp.concatenate([qp.l, jnp.zeros(2 * n_s)])
+    u = jnp.concatenate([qp.u, jnp.full(2 * n_s, jnp.inf)])
+    return QP(P, q, A, l, u)
+
+
+def hessian_pattern(constraints, horizon, m, soft=False):
+    """Boolean `(n, n)`: the entries of the QP's `P` that can be nonzero (the increment's block
+    is dense; a slack only has its diagonal entry)."""
+    n = horizon * m
+    if not soft:
+        return np.ones((n, n), bool)
+    n_all = n + 2 * n_slacks(constraints, horizon)
+    pattern = np.eye(n_all, dtype=bool)
+    pattern[:n, :n] = True
+    return pattern
+
+
+def constraint_pattern(constraints, horizon, soft=False):
+    """Boolean `(n_c, n)`: the entries of `condense`'s `A` (`soften`'s, if `soft`) that can
+    be nonzero.
 
     An input row at stage `k` depends on `du_j`, `j < k`, through `E` (if its `E` row is nonzero)
     and on `du_k` through the nonzero entries of its `F` row; an output row at stage `k` on
-    `du_j`, `j < k`.
+    `du_j`, `j < k` (and on its two slacks, if soft).
     """
     E, F = np.asarray(constraints.E), np.asarray(constraints.F)
     n_in, m = constraints.n_input_rows, F.shape[1]
@@ -131,4 +175,11 @@ def constraint_pattern(constraints, horizon):
         blocks.append(past | ((stage == k)[None] & np.tile(F[:n_in] != 0, horizon)))
     for k in range(1, horizon + 1):
         blocks.append(np.broadcast_to((stage < k)[None], (E.shape[0] - n_in, stage.size)))
-    return np.concatenate(blocks)
+    pattern = np.concatenate(blocks)
+    if not soft:
+        return pattern
+    n_s = n_slacks(constraints, horizon)
+    eye = np.eye(n_s, dtype=bool)
+    slack_cols = np.zeros((pattern.shape[0], 2 * n_s), bool)
+    slack_cols[pattern.shape[0] - n_s:] = np.concatenate([eye, eye], axis=1)
+    return np.block([[pattern, slack_cols], [np.zeros((2 * n_s, stage.size), bool), np.eye(2 * n_s, dtype=bool)]])

@@ -24,12 +24,22 @@ The controller state `MPCState` (estimate and the QP's dual warm start) is an ex
 the one stateful part. A QP that OSQP does not solve (infeasible, iteration limit, non-finite
 data) ends the step's iterations: the controller keeps the estimate it had (at the first
 iteration, the shifted previous plan), applies its first input clipped to the bounds, and
-counts the failure in `info`. The pure pieces of a step (`build_qp`, `apply_increment`,
+counts the failure in `info`.
+
+Safety (`MPCConfig`, `IterativeMPC`): with `soft_output_weight` the output rows are soft
+(`condense.soften`), so a plant pushed outside the constraint set leaves the QP feasible; the
+increment applied is the QP solution's input part and `info.slack` the largest slack. With
+`max_step_time` no QP is started after that many seconds of the step (`info.time_limited`).
+The applied input is always finite and within the physical limits (a non-finite plan gives the
+input 0, clipped). A KBM controller checks each measured state against its model's training
+domain (`domain`): leaving it is warned once per controller (`OutOfDomainWarning`) and counted
+(`info.out_of_domain`), and the controller goes on. The pure pieces of a step (`build_qp`, `apply_increment`,
 `estimate_defect`, `objective`, `shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the
 same iteration inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
 """
 
 import functools
+import time
 from typing import NamedTuple
 
 import equinox as eqx
@@ -39,16 +49,28 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..models import KBM, NM, PredictionModel
+from ..systems.base import LinearConstraints
 from ..validation import check_array
-from .condense import Sensitivities, condense, constraint_pattern, state_sensitivities
+from .condense import (
+    Sensitivities,
+    condense,
+    constraint_pattern,
+    hessian_pattern,
+    n_slacks,
+    soften,
+    state_sensitivities,
+)
+from .domain import outside, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import FAILED, INACCURATE, OSQPBackend, shift_duals
-from .problem import MPCConfig, constraints_from_system
+from .problem import Constraints, MPCConfig, constraints_from_system
 
 
 class MPCProblem(eqx.Module):
     """The data of the jitted part of a controller: the model, the weights `Q, R, Q_N`, the
-    `Constraints`, the physical input limits `u_min, u_max: (m,)`."""
+    `Constraints`, the physical input limits `u_min, u_max: (m,)`; `soft_weight` and
+    `soft_quadratic` (`MPCConfig.soft_output_weight`, `soft_output_quadratic`) if the output
+    rows are soft, else `None`."""
 
     model: PredictionModel
     Q: jax.Array
@@ -57,6 +79,8 @@ class MPCProblem(eqx.Module):
     constraints: object
     u_min: jax.Array
     u_max: jax.Array
+    soft_weight: jax.Array | None = None
+    soft_quadratic: jax.Array | None = None
 
 
 class MPCState(eqx.Module):
@@ -73,7 +97,10 @@ class StepInfo(NamedTuple):
     `qp_inaccurate` (QPs OSQP solved only to its inaccurate tolerance, accepted), `converged`
     (`MPCConfig`'s `tol` or `defect_tol` test passed), `step_norm` (the last `max |du|`),
     `defect` (`estimate_defect` of the final estimate), `cost` (eq. 14 at the final estimate),
-    `qp_iterations` (ADMM iterations, summed), `status` (the last OSQP status)."""
+    `qp_iterations` (ADMM iterations, summed), `status` (the last OSQP status);
+    `time_limited` (`MPCConfig.max_step_time` stopped the iterations), `out_of_domain` (the
+    measured state is outside the model's training domain), `slack` (the largest output slack
+    of the last solved QP: its predicted constraint violation; 0 with hard constraints)."""
 
     iterations: int
     qp_failures: int
@@ -84,14 +111,20 @@ class StepInfo(NamedTuple):
     cost: float
     qp_iterations: int
     status: str
+    time_limited: bool = False
+    out_of_domain: bool = False
+    slack: float = 0.0
 
 
 def build_qp(problem, x, y_ref, z_hat, u_hat, z0=None):
-    """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`);
-    `z0` is the lifted `x` if already computed."""
+    """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`;
+    with soft output rows, `soften`'s QP, whose variables are `[du, s_plus, s_minus]`); `z0` is
+    the lifted `x` if already computed."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
     sens = state_sensitivities(lin)
     qp, J0 = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
+    if problem.soft_weight is not None:
+        qp = soften(qp, problem.constraints, u_hat.shape[0], problem.soft_weight, problem.soft_quadratic)
     return qp, J0, sens
 
 
@@ -103,7 +136,9 @@ def objective(problem, z_hat, u_hat, y_ref):
 
 
 def apply_increment(sens, z_hat, u_hat, du):
-    """Eq. (18): `(z_hat + dz, u_hat + du)` with `dz` from the condensed linear model."""
+    """Eq. (18): `(z_hat + dz, u_hat + du)` with `dz` from the condensed linear model; `du` the
+    QP's solution, of which the first `N_p m` entries are the increment (the rest, slacks)."""
+    du = du[: u_hat.size]
     return z_hat + sens.dz(du), u_hat + du.reshape(u_hat.shape)
 
 
@@ -142,12 +177,13 @@ def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
 @functools.partial(jax.jit, static_argnums=0)
 def _update(treedef, leaves, z0, y_ref, z_hat, u_hat, sens, du):
     """Apply the increment (eq. 18); the new estimate's defect, cost (eq. 14) and first input
-    (clipped to the physical limits), and the estimate shifted for the next step (eq. 19)."""
+    (clipped to the physical limits; 0, clipped, where it is not finite), and the estimate
+    shifted for the next step (eq. 19)."""
     problem = jax.tree.unflatten(treedef, leaves)
     z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
     defect = estimate_defect(problem, z0, z_hat, u_hat)
     cost = objective(problem, z_hat, u_hat, y_ref)
-    u = jnp.clip(u_hat[0], problem.u_min, problem.u_max)
+    u = jnp.clip(jnp.where(jnp.isfinite(u_hat[0]), u_hat[0], 0.0), problem.u_min, problem.u_max)
     return (z_hat, u_hat), shift_estimate(z_hat, u_hat), u, cost, defect
 
 
@@ -158,7 +194,8 @@ def _init(treedef, leaves, x0, u0, horizon):
 
 
 class IterativeMPC:
-    """Iterative-QP MPC with a `PredictionModel` (module docstring).
+    """Iterative-QP MPC with a `PredictionModel` (module docstring); `dt` is the model's
+    sampling time (s), if it has one.
 
     **Arguments:**
     - `model`: the prediction model (`KBM`, `NM`, ...) working on one sample.
@@ -167,22 +204,40 @@ class IterativeMPC:
     - `constraints`: `Constraints` (from `system` if omitted).
     - `osqp_settings`: OSQP settings overriding `osqp_backend.DEFAULT_SETTINGS`.
     - `name`: a label.
+    - `domain`: the states the model is trusted on, `LinearConstraints` on the state; `"model"`
+      (default) the model's training domain (`domain.training_domain`: a KBM's; none for the
+      nominal model), `None` no check.
     """
 
-    def __init__(self, model, system, config=None, constraints=None, osqp_settings=None, name="mpc"):
+    def __init__(self, model, system, config=None, constraints=None, osqp_settings=None, name="mpc",
+                 domain="model"):
         config = MPCConfig() if config is None else config
         constraints = constraints_from_system(system) if constraints is None else constraints
+        if not isinstance(config, MPCConfig):
+            raise InvalidInputError(f"config must be an MPCConfig, got {type(config).__name__}")
+        if not isinstance(constraints, Constraints):
+            raise InvalidInputError(f"constraints must be a Constraints, got {type(constraints).__name__}")
         config.check_sizes(system.n_y, system.n_u)
         constraints.check_sizes(system.n_y, system.n_u)
         self.system, self.config, self.name = system, config, name
-        self.horizon, self.m = config.horizon, system.n_u
+        self.horizon, self.m, self.dt = config.horizon, system.n_u, getattr(model, "dt", None)
         u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+        soft = config.soft_output_weight is not None
         self.problem = jax.tree.map(jnp.asarray, MPCProblem(
-            model, config.Q, config.R, config.Q_N, constraints, u_min, u_max))
-        self.backend = OSQPBackend(self.horizon * self.m, constraint_pattern(constraints, self.horizon),
+            model, config.Q, config.R, config.Q_N, constraints, u_min, u_max,
+            *((config.soft_output_weight, config.soft_output_quadratic) if soft else ())))
+        pattern = constraint_pattern(constraints, self.horizon, soft=soft)
+        self.backend = OSQPBackend(pattern.shape[1], pattern,
+                                   hessian_pattern(constraints, self.horizon, self.m, soft=soft),
                                    **(osqp_settings or {}))
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
         self._rows = (constraints.n_input_rows, constraints.n_output_rows)
+        self._n_s = n_slacks(constraints, self.horizon) if soft else 0
+        self.domain = training_domain(model) if isinstance(domain, str) and domain == "model" else domain
+        if self.domain is not None and (not isinstance(self.domain, LinearConstraints)
+                                        or np.shape(self.domain.G)[1:] != (system.n_x,)):
+            raise InvalidInputError(f"domain must be 'model', None or LinearConstraints with G (n_d, {system.n_x})")
+        self._warned = False
         N, n = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0], self.horizon * self.m
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
@@ -208,17 +263,24 @@ class IterativeMPC:
         return plan, info
 
     def _run(self, state, x, y_ref, shift):
+        start = time.perf_counter()
         # numpy arrays go to the jitted calls as they are: `jnp.asarray` would cost a
-        # `device_put` (about 0.1 ms) each.
-        x, y_ref = np.asarray(x, np.float64), np.asarray(y_ref, np.float64)
-        if y_ref.shape != (self.horizon, self.system.n_y):
-            raise InvalidInputError(f"y_ref must be ({self.horizon}, {self.system.n_y}), got {y_ref.shape}")
-        cfg, tree, leaves = self.config, self._treedef, self._leaves
+        # `device_put` (about 0.1 ms) each. A non-finite measured state is a failed QP
+        # (the fallback input), not an error: it comes from the plant, not from the caller.
+        x = check_array("x", x, (self.system.n_x,), finite=False)
+        y_ref = check_array("y_ref", y_ref, (self.horizon, self.system.n_y))
+        self._check_state(state)
+        cfg, tree, leaves, n = self.config, self._treedef, self._leaves, self.horizon * self.m
+        out_of_domain = outside(self.domain, x)
+        if out_of_domain and not self._warned:
+            warn_outside(self.name, self.domain, x)
+            self._warned = True
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
         qp, sens, z0 = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
         iterations = failures = inaccurate = qp_iters = 0
         step_norm = defect = np.inf
-        converged, updated = False, None
+        converged = time_limited = False
+        updated, slack = None, 0.0
         while True:
             sol = self.backend.solve(qp, y)
             qp_iters += sol.iterations
@@ -228,11 +290,16 @@ class IterativeMPC:
             iterations += 1
             inaccurate += sol.status == INACCURATE
             y = sol.y
-            step_norm = float(np.max(np.abs(sol.x)))
+            step_norm = float(np.max(np.abs(sol.x[:n])))
+            if self._n_s:
+                slack = float(np.max(sol.x[n : n + self._n_s] + sol.x[n + self._n_s :], initial=0.0))
             updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
             (z_hat, u_hat), defect = updated[0], float(updated[4])
             converged = step_norm < cfg.tol or (cfg.defect_tol is not None and defect < cfg.defect_tol)
             if converged or iterations == cfg.iter_max:
+                break
+            if cfg.max_step_time is not None and time.perf_counter() - start > cfg.max_step_time:
+                time_limited = True
                 break
             qp, sens, _ = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
         if updated is None:  # the first QP failed: the shifted previous plan, unchanged
@@ -240,16 +307,48 @@ class IterativeMPC:
             defect = float(updated[4])
         estimate, shifted, u, cost, _ = updated
         z_hat, u_hat = shifted if shift else estimate
+        if failures:
+            z_hat, u_hat, y = self._restart_if_broken(x, z_hat, u_hat, y)
         if shift:
-            y = shift_duals(y, *self._rows, self.horizon)
+            y = self._shift_duals(y)
         info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
-                        qp_iters, sol.detail)
+                        qp_iters, sol.detail, time_limited, out_of_domain, slack)
         return np.asarray(u), MPCState(z_hat, u_hat, y), info
 
+    def _check_state(self, state):
+        shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)
+        if not (isinstance(state, MPCState)
+                and (np.shape(state.z_hat), np.shape(state.u_hat), np.shape(state.y_dual)) == shapes):
+            got = (tuple(np.shape(getattr(state, k, None)) for k in ("z_hat", "u_hat", "y_dual"))
+                   if isinstance(state, MPCState) else type(state).__name__)
+            raise InvalidInputError(f"state must be an MPCState of this controller (from its init or step) with "
+                                    f"z_hat, u_hat, y_dual of shapes {shapes}, got {got}")
 
-def kbmpc(model, config=None, constraints=None, osqp_settings=None):
-    """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default."""
-    return IterativeMPC(model, model.lifting.system, config, constraints, osqp_settings, name="kbmpc")
+    def _restart_if_broken(self, x, z_hat, u_hat, y):
+        """A non-finite estimate or warm start (e.g. a state given from outside) would fail
+        every later QP: replace it by `init(x)`'s (while `x` is finite) and zero duals."""
+        broken = not (np.all(np.isfinite(np.asarray(z_hat))) and np.all(np.isfinite(np.asarray(u_hat))))
+        if broken and np.all(np.isfinite(x)):
+            z_hat, u_hat = _init(self._treedef, self._leaves, x, np.zeros(self.m), self.horizon)
+        return z_hat, u_hat, (y if np.all(np.isfinite(y)) else np.zeros_like(y))
+
+    def _shift_duals(self, y):
+        """`shift_duals` for the backend's rows: the hard rows, then each slack block."""
+        if not self._n_s:
+            return shift_duals(y, *self._rows, self.horizon)
+        hard = len(y) - 2 * self._n_s
+        blocks = [y[hard : hard + self._n_s], y[hard + self._n_s :]]
+        return np.concatenate([shift_duals(y[:hard], *self._rows, self.horizon)]
+                              + [shift_duals(b, 0, self._rows[1], self.horizon) for b in blocks])
+
+
+def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model"):
+    """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default;
+    `domain` as in `IterativeMPC` (the model's training domain)."""
+    if not isinstance(model, KBM):
+        raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
+    return IterativeMPC(model, model.lifting.system, config, constraints, osqp_settings, name="kbmpc",
+                        domain=domain)
 
 
 def lmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):
@@ -267,9 +366,12 @@ NMPC_ITERATIONS = {"iter_max": 50, "tol": 1e-6, "defect_tol": None}
 
 
 def nmpc_config(config=None):
-    """`config`'s horizon and weights (the paper's if omitted) with `NMPC_ITERATIONS`."""
+    """`config`'s horizon, weights and safety settings (the paper's if omitted) with
+    `NMPC_ITERATIONS`."""
     config = MPCConfig() if config is None else config
-    return MPCConfig(config.horizon, config.Q, config.R, config.Q_N, **NMPC_ITERATIONS)
+    return MPCConfig(config.horizon, config.Q, config.R, config.Q_N, **NMPC_ITERATIONS,
+                     soft_output_weight=config.soft_output_weight,
+                     soft_output_quadratic=config.soft_output_quadratic, max_step_time=config.max_step_time)
 
 
 def nmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):

@@ -49,18 +49,22 @@ class OSQPBackend:
     """OSQP 1.x for QPs of `n` variables whose constraint matrix has the pattern `A_pattern`.
 
     **Arguments:** `n`; `A_pattern: (n_c, n)` bool, the entries of `A` that may be nonzero;
+    `P_pattern: (n, n)` bool, those of `P` (its upper triangle is used; dense if omitted);
     `settings`: OSQP settings overriding `DEFAULT_SETTINGS`.
 
     `solve(qp, y_warm)` returns a `QPSolution` and never raises on a failed or infeasible QP.
     """
 
-    def __init__(self, n, A_pattern, **settings):
+    def __init__(self, n, A_pattern, P_pattern=None, **settings):
         A_pattern = np.asarray(A_pattern, bool)
         if A_pattern.ndim != 2 or A_pattern.shape[1] != n:
             raise InvalidInputError(f"A_pattern must be (n_c, {n}), got {A_pattern.shape}")
+        P_pattern = np.ones((n, n), bool) if P_pattern is None else np.asarray(P_pattern, bool)
+        if P_pattern.shape != (n, n) or not np.all(np.diag(P_pattern)):
+            raise InvalidInputError(f"P_pattern must be ({n}, {n}) with its diagonal set, got {P_pattern.shape}")
         self.n, self.n_c = n, A_pattern.shape[0]
         self.settings = {**DEFAULT_SETTINGS, **settings}
-        P_rows, P_cols, P = _csc_order(np.triu(np.ones((n, n), bool)))
+        P_rows, P_cols, P = _csc_order(np.triu(P_pattern))
         A_rows, A_cols, A = _csc_order(A_pattern)
         self._P_index, self._A_index = (P_rows, P_cols), (A_rows, A_cols)
         # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are

@@ -11,8 +11,16 @@ Constraints `lower <= E y_k + F u_k <= upper` (the two-sided form of `E_k y_k + 
 A row that involves the input (`F` row nonzero) applies at `k = 0 .. N_p-1`; a row on the output
 alone applies at `k = 1 .. N_p` (at `k = 0` it would constrain the measured output, which no
 input can change, and would make the QP infeasible whenever the plant is slightly outside).
-Soft output constraints (an exact-penalty slack per output row) would extend `condense`'s QP
-with slack variables; the backends take any `QP`, so nothing else changes.
+
+Soft output constraints (`MPCConfig.soft_output_weight`): each output row at each stage gets a
+free slack `e` (`lower <= E y_k + e <= upper`) whose cost `rho |e| + sigma e^2` is added to J.
+It is an exact penalty: when the hard problem is feasible and `rho` exceeds the magnitude of
+every output row's dual, the soft problem has the hard solution (`e = 0`); when it is not, the
+soft problem still has one (for a large `rho`, with the least violation the model allows), so a
+plant pushed outside the constraint set never makes the QP infeasible. Rows that involve the
+input stay hard (the inputs' limits are physical). One slack per row and stage, not one per row
+over the horizon: a shared slack would let an unavoidable violation at the first stage license
+the same violation at every later one for free.
 """
 
 import equinox as eqx
@@ -59,6 +67,15 @@ class MPCConfig(eqx.Module):
       differ by less than `defect_tol` at every stage (m, rad, ...; the output's own units).
       Without it a step needs a second QP only to confirm that the first one's increment
       was already the answer.
+
+    Safety settings (module docstring; `None` disables each):
+
+    - `soft_output_weight` rho: the output rows become soft with the exact L1 penalty
+      `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0) adds
+      `sigma e^2`, which makes the slack unique;
+    - `max_step_time` (s): no further QP is started once a step has taken this long (the
+      estimate of the last solved QP is kept); a QP's own run time is bounded by the backend's
+      iteration limit (OSQP's `max_iter`).
     """
 
     horizon: int = eqx.field(static=True)
@@ -68,8 +85,12 @@ class MPCConfig(eqx.Module):
     iter_max: int = eqx.field(static=True)
     tol: float = eqx.field(static=True)
     defect_tol: float | None = eqx.field(static=True)
+    soft_output_weight: float | None = eqx.field(static=True)
+    soft_output_quadratic: float = eqx.field(static=True)
+    max_step_time: float | None = eqx.field(static=True)
 
-    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3):
+    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3,
+                 soft_output_weight=None, soft_output_quadratic=1.0, max_step_time=None):
         self.horizon = check_positive("horizon", horizon, integer=True)
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
@@ -79,6 +100,10 @@ class MPCConfig(eqx.Module):
         self.iter_max = check_positive("iter_max", iter_max, integer=True)
         self.tol = check_positive("tol", tol)
         self.defect_tol = None if defect_tol is None else check_positive("defect_tol", defect_tol)
+        self.soft_output_weight = (None if soft_output_weight is None
+                                   else check_positive("soft_output_weight", soft_output_weight))
+        self.soft_output_quadratic = check_positive("soft_output_quadratic", soft_output_quadratic)
+        self.max_step_time = None if max_step_time is None else check_positive("max_step_time", max_step_time)
 
     def check_sizes(self, n_y, m):
         """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
