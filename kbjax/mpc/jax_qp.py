@@ -52,9 +52,12 @@ about 40, `m` about 100), the reduced KKT matrix is formed and Cholesky-factored
    else `MAX_ITER_REACHED`.
 
 The ADMM runs in a `lax.while_loop` over blocks of `check_every` iterations that stops at
-termination or at `max_iter`: under `jax.vmap` a batch runs until its slowest member stops,
-never beyond `max_iter`. Solution polishing is not implemented. Unlike OSQP, which returns NaN
-when the problem is infeasible, `x` and `y` are then the last iterates.
+termination or at `max_iter`. `solve_qp_batch` solves a batch in one loop that runs while any
+of its problems is unsolved (the others frozen) and refactors only when some problem adapts
+`rho`, so a batch costs what its slowest member does, never more than `max_iter`; `solve_qp`
+is its batch of one (under `jax.vmap` it behaves the same, but refactors at every check).
+Solution polishing is not implemented. Unlike OSQP, which returns NaN when the problem is
+infeasible, `x` and `y` are then the last iterates.
 """
 
 from typing import NamedTuple
@@ -286,10 +289,11 @@ def _status(d, it, s, approximate):
     return status, prim_res, dual_res, jnp.sqrt(prim_rel / dual_rel)
 
 
-@jax.jit
-def _solve(P, q, A, l, u, x0, y0, rho0, settings):
+def _setup(P, q, A, l, u, settings):
+    """The scaled problem and the two parts `K0, K1` of its reduced KKT matrix `K0 + rho K1`
+    (one problem)."""
     s = settings
-    n, m = q.shape[0], l.shape[0]
+    n = q.shape[0]
     P = jnp.triu(P) + jnp.triu(P, 1).T
     l, u = jnp.maximum(l, -OSQP_INFTY), jnp.minimum(u, OSQP_INFTY)
     Ps, qs, As, D, E, c = _ruiz(P, q, A, s.scaling)
@@ -297,53 +301,79 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
     loose = (ls < -_INFINITE_BOUND) & (us > _INFINITE_BOUND)
     weight = jnp.where(loose, 0.0, jnp.where(us - ls < _RHO_TOL, _RHO_EQ_OVER_RHO_INEQ, 1.0))
     d = _Scaled(Ps, qs, As, ls, us, D, E, c, loose, weight)
-
-    # The reduced KKT matrix is K0 + rho K1 (the loose rows' fixed 1e-6 in K0): a new rho costs
-    # one addition and one Cholesky factorization.
+    # A new rho costs one addition and one Cholesky factorization (the loose rows' fixed 1e-6
+    # is in K0).
     K0 = Ps + s.sigma * jnp.eye(n) + _RHO_MIN * (As.T * loose) @ As
     K1 = (As.T * weight) @ As
+    return d, K0, K1
 
-    def factor(rho):
-        return jnp.linalg.cholesky(K0 + rho * K1)
+
+def _admm_block(d, chol, rho, it, settings):
+    """`settings.check_every` ADMM iterations (module docstring, step 4) of one problem."""
+    s = settings
+    rho_vec = d.rho_vec(rho)
+
+    def admm_step(_, it):
+        rhs = s.sigma * it.x - d.q + d.A.T @ (rho_vec * it.z - it.y)
+        x_tilde = cho_solve((chol, True), rhs)
+        z_relaxed = s.alpha * (d.A @ x_tilde) + (1.0 - s.alpha) * it.z
+        x = s.alpha * x_tilde + (1.0 - s.alpha) * it.x
+        z = jnp.clip(z_relaxed + it.y / rho_vec, d.l, d.u)
+        y = it.y + rho_vec * (z_relaxed - z)
+        return _Iterate(x, z, y, x - it.x, y - it.y)
+
+    return jax.lax.fori_loop(0, s.check_every, admm_step, it)
+
+
+def _where(mask, new, old):
+    """`new` where the per-problem `mask: (B,)` holds, else `old` (pytrees of `(B, ...)`)."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b),
+                        new, old)
+
+
+@jax.jit
+def _solve(P, q, A, l, u, x0, y0, rho0, settings):
+    """A batch of problems: every array has a leading axis `(B,)`. The ADMM blocks run while any
+    problem of the batch is unsolved (the others frozen), and the KKT matrices are refactored
+    only when some problem adapts its `rho`, so a batch costs what its slowest member does."""
+    s = settings
+    in_axes = (0, 0, 0, 0, 0, None)
+    d, K0, K1 = jax.vmap(_setup, in_axes)(P, q, A, l, u, s)
+    factor = jax.vmap(lambda K0, K1, rho: jnp.linalg.cholesky(K0 + rho * K1))
+    block = jax.vmap(_admm_block, (0, 0, 0, 0, None))
+    status_of = jax.vmap(_status, (0, 0, None, None))
 
     def body(loop):
-        chol, rho = loop.chol, loop.rho
-        rho_vec = d.rho_vec(rho)
-
-        def admm_step(_, it):
-            rhs = s.sigma * it.x - qs + As.T @ (rho_vec * it.z - it.y)
-            x_tilde = cho_solve((chol, True), rhs)
-            z_relaxed = s.alpha * (As @ x_tilde) + (1.0 - s.alpha) * it.z
-            x = s.alpha * x_tilde + (1.0 - s.alpha) * it.x
-            z = jnp.clip(z_relaxed + it.y / rho_vec, ls, us)
-            y = it.y + rho_vec * (z_relaxed - z)
-            return _Iterate(x, z, y, x - it.x, y - it.y)
-
-        it = jax.lax.fori_loop(0, s.check_every, admm_step, loop.it)
+        active = loop.status == UNSOLVED
+        it = _where(active, block(d, loop.chol, loop.rho, loop.it, s), loop.it)
         k = loop.k + s.check_every
-        status, _, _, ratio = _status(d, it, s, approximate=False)
-        rho_new = jnp.clip(rho * ratio, _RHO_MIN, _RHO_MAX)
-        adapt = (s.adaptive_rho & (k % s.adaptive_rho_interval == 0) & (status == UNSOLVED)
-                 & ((rho_new > rho * _ADAPTIVE_RHO_TOLERANCE)
-                    | (rho_new < rho / _ADAPTIVE_RHO_TOLERANCE)))
-        rho = jnp.where(adapt, rho_new, rho)
-        chol = jax.lax.cond(adapt, factor, lambda _: chol, rho)
-        status = jnp.where(jnp.all(jnp.isfinite(chol)), status, NON_CVX)
-        return _Loop(it, k, rho, chol, status)
+        status, _, _, ratio = status_of(d, it, s, False)
+        status = jnp.where(active, status, loop.status)
+        rho_new = jnp.clip(loop.rho * ratio, _RHO_MIN, _RHO_MAX)
+        adapt = (active & s.adaptive_rho & (k % s.adaptive_rho_interval == 0) & (status == UNSOLVED)
+                 & ((rho_new > loop.rho * _ADAPTIVE_RHO_TOLERANCE)
+                    | (rho_new < loop.rho / _ADAPTIVE_RHO_TOLERANCE)))
+        rho = jnp.where(adapt, rho_new, loop.rho)
+        chol = jax.lax.cond(jnp.any(adapt), lambda: _where(adapt, factor(K0, K1, rho), loop.chol),
+                            lambda: loop.chol)
+        status = jnp.where(jnp.all(jnp.isfinite(chol), axis=(1, 2)), status, NON_CVX)
+        return _Loop(it, jnp.where(active, k, loop.k), rho, chol, status)
 
-    x, y = x0 / D, c * y0 / E
+    x, y = x0 / d.D, d.c[:, None] * y0 / d.E
     rho = jnp.clip(rho0, _RHO_MIN, _RHO_MAX)
-    chol = factor(rho)
-    status = jnp.where(jnp.all(jnp.isfinite(chol)), UNSOLVED, NON_CVX)
-    start = _Loop(_Iterate(x, As @ x, y, jnp.zeros(n), jnp.zeros(m)), jnp.asarray(0), rho, chol,
-                  status)
-    loop = jax.lax.while_loop(lambda lp: (lp.status == UNSOLVED) & (lp.k < s.max_iter), body, start)
+    chol = factor(K0, K1, rho)
+    status = jnp.where(jnp.all(jnp.isfinite(chol), axis=(1, 2)), UNSOLVED, NON_CVX)
+    Ax = jnp.einsum("bmn,bn->bm", d.A, x)
+    start = _Loop(_Iterate(x, Ax, y, jnp.zeros_like(x), jnp.zeros_like(y)), jnp.zeros(q.shape[0], int),
+                  rho, chol, status)
+    loop = jax.lax.while_loop(lambda lp: jnp.any(lp.status == UNSOLVED) & (jnp.max(lp.k) < s.max_iter),
+                              body, start)
 
     it = loop.it
-    relaxed, prim_res, dual_res, _ = _status(d, it, s, approximate=True)
+    relaxed, prim_res, dual_res, _ = status_of(d, it, s, True)
     budget_status = jnp.where(relaxed == UNSOLVED, MAX_ITER_REACHED, relaxed)
     status = jnp.where(loop.status == UNSOLVED, budget_status, loop.status)
-    return QPSolution(D * it.x, E * it.y / c, status, loop.k, prim_res, dual_res, loop.rho)
+    return QPSolution(d.D * it.x, d.E * it.y / d.c[:, None], status, loop.k, prim_res, dual_res, loop.rho)
 
 
 def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTINGS):
@@ -361,22 +391,44 @@ def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTIN
     `status`, never raised; a QP is solved when `status` is `SOLVED` (or `SOLVED_INACCURATE`,
     which OSQP also accepts).
     """
+    args = _checked(P, q, A, l, u, x0, y0, rho0, settings, batch=())
+    return jax.tree.map(lambda a: a[0], _solve(*(a[None] for a in args), settings))
+
+
+def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTINGS):
+    """`solve_qp` for a batch of `B` problems in one call: `P: (B, n, n)`, `q: (B, n)`,
+    `A: (B, m, n)`, `l, u: (B, m)`, `x0: (B, n)`, `y0: (B, m)`, `rho0: (B,)`; returns a
+    `QPSolution` of `(B, ...)` arrays, each problem's as `solve_qp` would give it.
+
+    Unlike `jax.vmap(solve_qp)`, the KKT matrices are refactored only when some problem of the
+    batch adapts its step size (under `vmap` a refactorization is computed at every check), and
+    the iterations stop as soon as every problem has stopped. It runs under `jit` and `scan`.
+    """
+    batch = jnp.shape(q)[:1]
+    if len(batch) != 1:
+        raise InvalidInputError(f"q must be (B, n), got shape {jnp.shape(q)}")
+    return _solve(*_checked(P, q, A, l, u, x0, y0, rho0, settings, batch), settings)
+
+
+def _checked(P, q, A, l, u, x0, y0, rho0, settings, batch):
+    """The arguments as float64 arrays of the shapes `batch + (...)`; `InvalidInputError`
+    naming the first that is not."""
     if not isinstance(settings, JaxQPSettings):
         raise InvalidInputError(f"settings must be a JaxQPSettings, got {type(settings).__name__}")
     P, q, A, l, u = (jnp.asarray(a, jnp.float64) for a in (P, q, A, l, u))
-    if q.ndim != 1 or A.ndim != 2:
-        raise InvalidInputError(f"q must be (n,) and A (m, n), got q {q.shape} and A {A.shape}")
-    (n,), (m, _) = q.shape, A.shape
+    b = len(batch)
+    if q.ndim != b + 1 or A.ndim != b + 2:
+        raise InvalidInputError(f"q must be {batch + ('n',)} and A {batch + ('m', 'n')}, got q {q.shape} "
+                                f"and A {A.shape}")
+    n, m = q.shape[-1], A.shape[-2]
     # Zeros for a missing warm start, so that cold and warm solves share one compilation.
-    x0 = jnp.zeros(n) if x0 is None else jnp.asarray(x0, jnp.float64)
-    y0 = jnp.zeros(m) if y0 is None else jnp.asarray(y0, jnp.float64)
+    x0 = jnp.zeros(batch + (n,)) if x0 is None else jnp.asarray(x0, jnp.float64)
+    y0 = jnp.zeros(batch + (m,)) if y0 is None else jnp.asarray(y0, jnp.float64)
+    rho0 = jnp.full(batch, settings.rho) if rho0 is None else jnp.asarray(rho0, jnp.float64)
     expected = {"P": (P, (n, n)), "A": (A, (m, n)), "l": (l, (m,)), "u": (u, (m,)),
-                "x0": (x0, (n,)), "y0": (y0, (m,))}
+                "x0": (x0, (n,)), "y0": (y0, (m,)), "rho0": (rho0, ())}
     for name, (value, shape) in expected.items():
-        if value.shape != shape:
-            raise InvalidInputError(f"{name} must have shape {shape} (n = len(q) = {n}, "
-                                    f"m = len(A) = {m}), got {value.shape}")
-    rho0 = jnp.asarray(settings.rho if rho0 is None else rho0, jnp.float64)
-    if rho0.shape != ():
-        raise InvalidInputError(f"rho0 must be a scalar, got shape {rho0.shape}")
-    return _solve(P, q, A, l, u, x0, y0, rho0, settings)
+        if value.shape != batch + shape:
+            raise InvalidInputError(f"{name} must have shape {batch + shape} (n = {n} variables, m = {m} "
+                                    f"rows), got {value.shape}")
+    return P, q, A, l, u, x0, y0, rho0
