@@ -8,7 +8,8 @@ from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
 from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
-CONTROLLER_NAMES = ("kbmpc", "lmpc", "nmpc")
+CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
+KBM_CONTROLLERS = ("kbmpc", "kbmpc-adaptive")
 
 
 def add_parser(sub):
@@ -22,7 +23,9 @@ def add_parser(sub):
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES,
-                   help="kbmpc: the identified KBM (needs --model); lmpc, nmpc: the nominal model")
+                   help="kbmpc: the identified KBM (needs --model); kbmpc-adaptive: K-BMPC with a parametric "
+                   "KBM family over the model's lifting at an online estimate of mu, kappa (needs --model); "
+                   "lmpc, nmpc: the nominal model")
     p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
     p.add_argument("--mu", type=positive_float, help="plant's longitudinal slip (default: drawn from U[0.97, 0.99])")
     p.add_argument("--kappa", type=positive_float, default=0.94, help="plant's side slip (default 0.94)")
@@ -32,6 +35,8 @@ def add_parser(sub):
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
     p.add_argument("--horizon", type=positive_int, default=20,
                    help="prediction horizon N_p in steps (default 20, the paper's)")
+    p.add_argument("--family-n", type=positive_int, default=5000,
+                   help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
     p.add_argument("--out", required=True, help="output .json file")
     p.add_argument("--plot", help="also draw paths, errors, inputs, cost and solve time to this image file")
     p.set_defaults(run=run)
@@ -39,11 +44,12 @@ def add_parser(sub):
 
 def _check_args(args):
     check_writable(args.out)
-    if args.controller == "kbmpc" and args.model is None:
-        raise InvalidInputError("--controller kbmpc needs --model CKPT_DIR (e.g. checkpoints/tractor_trailer_rho2)")
-    if args.controller != "kbmpc" and args.model is not None:
-        raise InvalidInputError(f"--model applies to --controller kbmpc only, not {args.controller}")
-    if args.oracle and args.controller == "kbmpc":
+    if args.controller in KBM_CONTROLLERS and args.model is None:
+        raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
+                                "(e.g. checkpoints/tractor_trailer_rho2)")
+    if args.controller not in KBM_CONTROLLERS and args.model is not None:
+        raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
+    if args.oracle and args.controller in KBM_CONTROLLERS:
         raise InvalidInputError("--oracle applies to lmpc and nmpc only")
     if args.plot is not None:
         check_plot_path(args.plot)
@@ -57,7 +63,7 @@ def run(args):
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
-    if args.controller == "kbmpc":
+    if args.controller in KBM_CONTROLLERS:
         from ..checkpoint import load_model
 
         model, _ = load_model(args.model, TractorTrailer())
@@ -70,6 +76,11 @@ def run(args):
     config = MPCConfig(horizon=args.horizon)
     if args.controller == "kbmpc":
         controller = kbmpc(model, config)
+    elif args.controller == "kbmpc-adaptive":
+        from ..mpc.adaptive import kbmpc_adaptive
+        from ..parametric import build_family
+
+        controller = kbmpc_adaptive(build_family(model.lifting, ref.dt, n=args.family_n)[0], config)
     elif args.controller == "lmpc":
         controller = lmpc(system, ref.dt, config, params=params if args.oracle else None)
     else:
@@ -80,6 +91,10 @@ def run(args):
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
                "horizon": controller.horizon, "dt": ref.dt}
+    if args.controller == "kbmpc-adaptive":
+        states = controller.estimator.run(result.x, result.u)
+        summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))
+        summary["family_n"] = args.family_n
     write_text(args.out, json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.out}: {args.controller} on {ref.scenario} ({m['steps']} steps), plant mu={values['mu']:.4f} "
           f"kappa={values['kappa']:.4f}: e_x0y0 {m['e_x0y0']:.4f} m, e_x1y1 {m['e_x1y1']:.4f} m, "
