@@ -12,9 +12,9 @@ import os
 import sys
 
 from ..errors import KbjaxError
-from . import compare, evaluate, fit_params, generate, identify, plan, predict, reproduce, track
+from . import adapt_study, compare, evaluate, fit_params, generate, identify, plan, predict, reproduce, track
 
-COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce]
+COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, adapt_study]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,65 @@
+"""`kbjax adapt-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
+
+import argparse
+import sys
+import time
+
+from ._types import nonnegative_int, positive_int
+
+
+def _range(text):
+    try:
+        low, high = (float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH such as 0.95,1.0, got {text!r}") from None
+    if not 0 < low <= high:
+        raise argparse.ArgumentTypeError(f"expected 0 < LOW <= HIGH, got {text!r}")
+    return low, high
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "adapt-study",
+        help="adaptive K-BMPC against K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants",
+        description="Identify the parametric KBM family of the adaptive K-BMPC over the model's lifting "
+        "(--family-n trajectories with mu, kappa spread over the family's box), then run every "
+        "controller on the reference against EPISODES plants with mu ~ U[--mu-range] and kappa ~ "
+        "U[--kappa-range], and write adapt_study.md and adapt_study.json to DIR.",
+    )
+    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--model", required=True, help="checkpoint directory of the offline KBM (`kbjax identify`)")
+    p.add_argument("--episodes", type=positive_int, default=5, help="seeded plants (default 5)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the plants (default 0)")
+    p.add_argument("--mu-range", type=_range, default=(0.95, 1.0), help="LOW,HIGH of mu (default 0.95,1.0)")
+    p.add_argument("--kappa-range", type=_range, default=(0.9, 0.98), help="LOW,HIGH of kappa (default 0.9,0.98)")
+    p.add_argument("--horizon", type=positive_int, default=20, help="prediction horizon N_p (default 20)")
+    p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
+    p.add_argument("--family-n", type=positive_int, default=5000,
+                   help="trajectories the parametric family is identified on (default 5000)")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    from ..adapt_study import run_adapt_study, write_adapt_study
+    from ..checkpoint import load_model
+    from ..errors import InvalidInputError
+    from ..mpc import MPCConfig
+    from ..parametric import build_family
+    from ..planning import load_reference
+    from ..systems import TractorTrailer
+
+    start = time.perf_counter()
+    ref = load_reference(args.reference)
+    kbm, _ = load_model(args.model, TractorTrailer())
+    if abs(kbm.dt - ref.dt) > 1e-12:
+        raise InvalidInputError(f"the model's dt {kbm.dt} s differs from the reference's {ref.dt} s")
+    if args.steps is not None and args.steps > len(ref.y) - 1:
+        raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
+    family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=sys.stderr.isatty())
+    study = run_adapt_study(ref, kbm, family, args.episodes, args.seed, args.mu_range, args.kappa_range,
+                            MPCConfig(horizon=args.horizon), steps=args.steps, progress=sys.stderr.isatty())
+    study["config"].update(reference=str(args.reference), model=str(args.model), family_n=args.family_n,
+                           family_report=report, time_s=time.perf_counter() - start)
+    print(write_adapt_study(study, args.out))
+    print(f"wrote {args.out}/adapt_study.md, adapt_study.json ({time.perf_counter() - start:.0f} s)")
