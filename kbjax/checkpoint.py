@@ -9,8 +9,9 @@ A checkpoint is a directory:
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
 
-The directory is assembled beside its destination and renamed into place, so a checkpoint is
-either complete or absent.
+The directory is assembled beside its destination and renamed into place (an old checkpoint
+there is moved aside first and restored if that fails), so a checkpoint is either complete or
+absent, and a failed save leaves the previous one.
 """
 
 import hashlib
@@ -50,15 +51,33 @@ def _system_constants(system):
     return {k: float(v) for k, v in vars(system).items() if isinstance(v, int | float)}
 
 
+def check_checkpoint_path(path):
+    """Raise `CheckpointError` unless a checkpoint can be written to `path`: its parent is a
+    writable directory, and `path` is absent, an empty directory, or a kbjax checkpoint (which
+    `save_model` replaces; any other directory is kept). Returns the absolute path."""
+    path = Path(path).absolute()
+    if not path.parent.is_dir():
+        raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} is not writable")
+    if path.exists() and not path.is_dir():
+        raise CheckpointError(f"checkpoint path {str(path)!r} exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()) and not (path / "kbjax.json").is_file():
+        raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint; "
+                              "it is not replaced")
+    return path
+
+
 def save_model(path, model, info=None):
-    """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it exists).
+    """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it is one; see
+    `check_checkpoint_path`).
 
     `info` is a dict stored alongside (e.g. the data set's `seed` and `n_trajectories`, and
     the identification report).
     """
-    path = Path(path).absolute()
-    if not path.parent.is_dir():
-        raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} does not exist")
+    if not isinstance(model, KBM):
+        raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
+    path = check_checkpoint_path(path)
     arrays = {"A": np.asarray(model.A), "B": np.asarray(model.B), "H": np.asarray(model.H)}
     lifting = model.lifting
     meta = {
@@ -84,12 +103,22 @@ def save_model(path, model, info=None):
             ckpt.save(tmp / "arrays", arrays)
             ckpt.wait_until_finished()
         (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        # The old checkpoint is moved aside, not deleted, until the new one is in place: a
+        # failed rename puts it back.
+        old = tmp.with_name(tmp.name + ".old") if path.exists() else None
+        if old is not None:
+            os.replace(path, old)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            if old is not None:
+                os.replace(old, path)
+            raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
     return path
 
 

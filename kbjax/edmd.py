@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InvalidInputError
+from .validation import check_array, check_positive
 
 
 def regressors(z, u):
@@ -91,9 +92,10 @@ def chunk_sums(z, u, z_next, mask):
 def fit_bilinear(z, u, z_next, ridge=0.0, chunk=100_000):
     """Fit `z+ = A z + B u + sum_j u_j H_j z` to samples `z, z_next: (M, N)`, `u: (M, m)`,
     streaming `chunk` samples at a time. Returns a `BilinearFit`."""
-    z, u, z_next = (np.asarray(a, np.float64) for a in (z, u, z_next))
+    z, u, z_next = (check_array(name, a, (None,) * np.ndim(a)) for name, a in (("z", z), ("u", u), ("z_next", z_next)))
     if z.ndim != 2 or z_next.shape != z.shape or u.ndim != 2 or u.shape[0] != z.shape[0]:
         raise InvalidInputError(f"z, z_next must be (M, N) and u (M, m); got {z.shape}, {z_next.shape}, {u.shape}")
+    chunk = check_positive("chunk", chunk, integer=True)
     eqs = NormalEquations(z.shape[1], u.shape[1])
     chunk = max(1, min(chunk, z.shape[0]))
     for s in range(0, z.shape[0], chunk):

@@ -13,11 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from .dataset import Dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
 from .systems import get_system
+from .validation import check_positive
 
 
 @eqx.filter_jit
@@ -38,9 +40,16 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds.
     """
+    if not isinstance(data, Dataset):
+        raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")
     system = get_system(data.system)
     if data.n_trajectories == 0:
         raise InvalidInputError("the data set holds no trajectories")
+    chunk = check_positive("chunk", chunk, integer=True)
+    n_prune_samples = check_positive("n_prune_samples", n_prune_samples, integer=True)
+    if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
+        # checked here, not only by the solve: that comes after the whole data set is lifted
+        raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
     flat = data.x.reshape(-1, system.n_x)

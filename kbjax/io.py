@@ -23,6 +23,22 @@ def check_writable(path):
     return path
 
 
+def check_output_dir(path):
+    """Raise `InvalidInputError` unless `path` is a writable directory or can be created as one
+    (not a file; its nearest existing ancestor a writable directory). Returns `path`."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InvalidInputError(f"output directory {str(path)!r} exists and is not a directory")
+    existing = path.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InvalidInputError(f"output directory {str(path)!r} cannot be created: {str(existing)!r} is a file")
+    if not os.access(existing, os.W_OK):
+        raise InvalidInputError(f"output directory {str(existing)!r} is not writable")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path):
     """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
 from .simulate import rk4_step
+from .validation import check_positive
 
 
 class PredictionModel(eqx.Module):
@@ -130,7 +131,7 @@ class NM(PredictionModel):
     def __init__(self, system, dt, params=None):
         self.system = system
         self.params = system.nominal_params() if params is None else params
-        self.dt = dt
+        self.dt = check_positive("dt", dt)
 
     def lift(self, x):
         return x

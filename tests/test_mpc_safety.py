@@ -53,7 +53,7 @@ def model():
     return stable_kbm()
 
 
-def double_integrator(horizon=8, **config):
+def double_integrator(horizon=8, osqp_settings=TIGHT, **config):
     """K-BMPC of `double_integrator_model` with the output row `|v| <= 1`."""
     model = double_integrator_model()
     system = model.lifting.system
@@ -61,7 +61,7 @@ def double_integrator(horizon=8, **config):
     cons = constraints_from_system(system, output_constraints=speed)
     cfg = MPCConfig(**{"horizon": horizon, "Q": [1.0, 0.1], "R": [1e-3], "Q_N": [1.0, 0.1], "iter_max": 1,
                        "defect_tol": None, **config})
-    return kbmpc(model, cfg, cons, osqp_settings=TIGHT)
+    return kbmpc(model, cfg, cons, osqp_settings=osqp_settings)
 
 
 def test_soft_constraints_solve_a_state_beyond_the_speed_limit_with_the_least_violation():
@@ -93,7 +93,7 @@ def test_soft_constraints_solve_a_state_beyond_the_speed_limit_with_the_least_vi
 
 
 def test_soft_constraints_applied_in_closed_loop_bring_the_speed_back():
-    soft = double_integrator(soft_output_weight=1e3)
+    soft = double_integrator(soft_output_weight=1e3, osqp_settings=None)  # the controller's tolerances
     state, x = soft.init(np.array([0.0, 1.5])), np.array([0.0, 1.5])
     A, B = np.asarray(soft.problem.model.A), np.asarray(soft.problem.model.B)
     for _ in range(8):
@@ -207,6 +207,7 @@ def test_config_safety_settings_are_checked_and_kept_by_nmpc_config():
     c = nmpc_config(MPCConfig(soft_output_weight=5.0, soft_output_quadratic=0.5, max_step_time=0.02))
     assert (c.soft_output_weight, c.soft_output_quadratic, c.max_step_time) == (5.0, 0.5, 0.02)
     assert c.iter_max == 50 and MPCConfig().soft_output_weight is None and MPCConfig().max_step_time is None
+    assert MPCConfig(soft_output_weight=7.0).soft_output_quadratic == 7.0
     for bad in ({"soft_output_weight": 0.0}, {"soft_output_weight": np.inf}, {"soft_output_quadratic": -1.0},
                 {"max_step_time": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):

@@ -26,11 +26,13 @@ def run(args):
     import sys
 
     from ..checkpoint import load_model
+    from ..io import check_output_dir
     from ..mpc import MPCConfig
     from ..planning import load_reference
     from ..systems import TractorTrailer
     from ..tracking_study import run_tracking_study, write_study
 
+    check_output_dir(args.out)
     start = time.perf_counter()
     system = TractorTrailer()
     system.check_params(system.make_params(mu=args.mu, kappa=args.kappa))

@@ -70,10 +70,11 @@ def _fitted_params(args, system, train):
 def run(args):
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
-    from ..io import write_text
+    from ..io import check_output_dir, write_text
     from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
     from ..plots import plot_error_propagation, plot_order_sweep
 
+    check_output_dir(args.out)
     start = time.perf_counter()
     kbm, meta = load_model(args.model)
     system, info = kbm.lifting.system, meta.get("info", {})
@@ -84,8 +85,6 @@ def run(args):
     ranges = info.get("data_param_ranges") or system.training_param_ranges()
     ranges = {k: tuple(v) for k, v in ranges.items()}
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InvalidInputError(f"--out {str(out)!r} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
 
     def train(n):

@@ -24,10 +24,11 @@ def add_parser(sub):
 
 
 def run(args):
-    from ..checkpoint import save_model
+    from ..checkpoint import check_checkpoint_path, save_model
     from ..dataset import load_dataset
     from ..identify import identify
 
+    check_checkpoint_path(args.out)
     start = time.perf_counter()
     data = load_dataset(args.data)
     model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=sys.stderr.isatty())

@@ -353,7 +353,15 @@ def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="mode
 
 def lmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):
     """LMPC: the nominal RK4 model (or `params`) iteratively linearized like K-BMPC."""
-    return IterativeMPC(NM(system, dt, params), system, config, constraints, osqp_settings, name="lmpc")
+    return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, osqp_settings,
+                        name="lmpc")
+
+
+def _nominal_model(system, dt, params):
+    """`NM(system, dt, params)` with `params` checked against the system's bounds."""
+    if params is not None:
+        system.check_params(params)
+    return NM(system, dt, params)
 
 
 # NMPC iterates to convergence; the QPs must then be solved to high accuracy, or the ADMM
@@ -380,7 +388,7 @@ def nmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_setti
     convergence); a given `config` is used as it is."""
     config = nmpc_config() if config is None else config
     settings = {**NMPC_OSQP_SETTINGS, **(osqp_settings or {})}
-    return IterativeMPC(NM(system, dt, params), system, config, constraints, settings, name="nmpc")
+    return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, settings, name="nmpc")
 
 
 CONTROLLERS = {"kbmpc": kbmpc, "lmpc": lmpc, "nmpc": nmpc}

@@ -71,8 +71,10 @@ class MPCConfig(eqx.Module):
     Safety settings (module docstring; `None` disables each):
 
     - `soft_output_weight` rho: the output rows become soft with the exact L1 penalty
-      `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0) adds
-      `sigma e^2`, which makes the slack unique;
+      `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0; rho if
+      omitted) adds `sigma e^2`, which makes the slack unique and, as large as rho, keeps the
+      ADMM iterations of the QP few (with sigma << rho the slacks are an LP and OSQP can need
+      thousands; the penalty stays exact either way: `e^2` has no slope at 0);
     - `max_step_time` (s): no further QP is started once a step has taken this long (the
       estimate of the last solved QP is kept); a QP's own run time is bounded by the backend's
       iteration limit (OSQP's `max_iter`).
@@ -86,11 +88,11 @@ class MPCConfig(eqx.Module):
     tol: float = eqx.field(static=True)
     defect_tol: float | None = eqx.field(static=True)
     soft_output_weight: float | None = eqx.field(static=True)
-    soft_output_quadratic: float = eqx.field(static=True)
+    soft_output_quadratic: float | None = eqx.field(static=True)
     max_step_time: float | None = eqx.field(static=True)
 
     def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3,
-                 soft_output_weight=None, soft_output_quadratic=1.0, max_step_time=None):
+                 soft_output_weight=None, soft_output_quadratic=None, max_step_time=None):
         self.horizon = check_positive("horizon", horizon, integer=True)
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
@@ -102,7 +104,8 @@ class MPCConfig(eqx.Module):
         self.defect_tol = None if defect_tol is None else check_positive("defect_tol", defect_tol)
         self.soft_output_weight = (None if soft_output_weight is None
                                    else check_positive("soft_output_weight", soft_output_weight))
-        self.soft_output_quadratic = check_positive("soft_output_quadratic", soft_output_quadratic)
+        self.soft_output_quadratic = (self.soft_output_weight if soft_output_quadratic is None
+                                      else check_positive("soft_output_quadratic", soft_output_quadratic))
         self.max_step_time = None if max_step_time is None else check_positive("max_step_time", max_step_time)
 
     def check_sizes(self, n_y, m):
@@ -183,7 +186,9 @@ def constraints_from_system(system, input_bounds=None, output_constraints=None):
     if u_min.shape != (m,) or u_max.shape != (m,):
         raise InvalidInputError(f"input_bounds must be two ({m},) arrays, got {u_min.shape}, {u_max.shape}")
     out = system.output_constraints if output_constraints is None else output_constraints
-    G = np.asarray(out.G, np.float64).reshape(-1, n_y)
+    G = np.asarray(out.G, np.float64)
+    if G.ndim != 2 or G.shape[1] != n_y:
+        raise InvalidInputError(f"output_constraints.G must be (n_c, {n_y}), got {G.shape}")
     n_c = G.shape[0]
     E = np.concatenate([np.zeros((m, n_y)), G])
     F = np.concatenate([np.eye(m), np.zeros((n_c, m))])
