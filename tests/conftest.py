@@ -4,6 +4,11 @@ The numpy reference is written from the paper's equations with `np.sin`/`np.tan`
 of `kbjax.systems` and `kbjax.fastmath`, so tests that compare against it check both.
 """
 
+import atexit
+import os
+import shutil
+import tempfile
+
 import jax
 import numpy as np
 import pytest
@@ -11,6 +16,21 @@ import pytest
 import kbjax  # noqa: F401  (turns on float64)
 from kbjax.dataset import generate_dataset
 from kbjax.systems import Pendulum, TractorTrailer
+
+
+def pytest_configure(config):
+    """One XLA compilation cache for the session, shared with the CLI and the notebook kernels
+    the tests start: most of the suite's time is compiling, and many tests compile the same
+    programs (the lifting, the controllers) in separate jit wrappers or processes. It starts
+    empty, so a test never depends on an earlier run."""
+    path = tempfile.mkdtemp(prefix="kbjax-test-xla-")
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    os.environ["KBJAX_CACHE_DIR"] = path  # the CLI, in-process and in subprocesses
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # other subprocesses (notebook kernels)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
 
 # Shapes of the session data set; tests that regenerate it reuse them so nothing recompiles.
 SMALL_N, SMALL_STEPS, SMALL_DT, SMALL_CHUNK = 256, 40, 0.05, 128
