@@ -207,7 +207,7 @@ def test_config_safety_settings_are_checked_and_kept_by_nmpc_config():
     c = nmpc_config(MPCConfig(soft_output_weight=5.0, soft_output_quadratic=0.5, max_step_time=0.02))
     assert (c.soft_output_weight, c.soft_output_quadratic, c.max_step_time) == (5.0, 0.5, 0.02)
     assert c.iter_max == 50 and MPCConfig().soft_output_weight is None and MPCConfig().max_step_time is None
-    assert MPCConfig(soft_output_weight=7.0).soft_output_quadratic == 7.0
+    assert MPCConfig(soft_output_weight=7.0).soft_output_quadratic == 700.0
     for bad in ({"soft_output_weight": 0.0}, {"soft_output_weight": np.inf}, {"soft_output_quadratic": -1.0},
                 {"max_step_time": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):

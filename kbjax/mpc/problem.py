@@ -71,10 +71,12 @@ class MPCConfig(eqx.Module):
     Safety settings (module docstring; `None` disables each):
 
     - `soft_output_weight` rho: the output rows become soft with the exact L1 penalty
-      `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0; rho if
-      omitted) adds `sigma e^2`, which makes the slack unique and, as large as rho, keeps the
-      ADMM iterations of the QP few (with sigma << rho the slacks are an LP and OSQP can need
-      thousands; the penalty stays exact either way: `e^2` has no slope at 0);
+      `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0;
+      `100 rho` if omitted) adds `sigma e^2`, which makes the slack unique and keeps OSQP's
+      iterations few: with sigma <= rho the slacks of active rows are close to an LP, and
+      K-BMPC's QPs took up to thousands of ADMM iterations (tractor-trailer, rho = 1e3) where
+      `sigma = 100 rho` took tens. The penalty is exact either way (`e^2` has no slope at 0);
+      above a violation of `rho / sigma` the quadratic term dominates;
     - `max_step_time` (s): no further QP is started once a step has taken this long (the
       estimate of the last solved QP is kept); a QP's own run time is bounded by the backend's
       iteration limit (OSQP's `max_iter`).
@@ -104,8 +106,10 @@ class MPCConfig(eqx.Module):
         self.defect_tol = None if defect_tol is None else check_positive("defect_tol", defect_tol)
         self.soft_output_weight = (None if soft_output_weight is None
                                    else check_positive("soft_output_weight", soft_output_weight))
-        self.soft_output_quadratic = (self.soft_output_weight if soft_output_quadratic is None
-                                      else check_positive("soft_output_quadratic", soft_output_quadratic))
+        if soft_output_quadratic is not None:
+            self.soft_output_quadratic = check_positive("soft_output_quadratic", soft_output_quadratic)
+        else:
+            self.soft_output_quadratic = None if soft_output_weight is None else 100.0 * self.soft_output_weight
         self.max_step_time = None if max_step_time is None else check_positive("max_step_time", max_step_time)
 
     def check_sizes(self, n_y, m):
