@@ -20,9 +20,9 @@ from kbjax.closed_loop import run_closed_loop
 from kbjax.lifting import Lifting, build_lifting
 from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, MPCState, constraints_from_system, controllers, kbmpc, nmpc_config
-from kbjax.mpc.condense import constraint_pattern, hessian_pattern, n_slacks, soften
+from kbjax.mpc.condense import constraint_pattern, dual_shift_order, hessian_pattern, n_slacks, soften
 from kbjax.mpc.domain import MARGIN, OutOfDomainWarning, outside, training_domain
-from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend
+from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend, shift_duals
 from kbjax.systems import LinearSystem, Pendulum, TractorTrailer
 from kbjax.systems.base import LinearConstraints
 
@@ -168,6 +168,9 @@ def test_soft_controller_shifts_every_dual_block_one_stage():
         stages = block.reshape(4, r)
         expected.append(np.concatenate([stages[1:], stages[-1:]]).ravel())
     np.testing.assert_array_equal(ctrl._shift_duals(rows), np.concatenate(expected))
+    cons, hard_rows = ctrl.problem.constraints, rows[: 4 * (n_in + n_out)]
+    np.testing.assert_array_equal(dual_shift_order(cons, 4, soft=True), np.concatenate(expected))
+    np.testing.assert_array_equal(dual_shift_order(cons, 4), shift_duals(hard_rows, n_in, n_out, 4))
 
 
 def test_wall_time_bound_stops_after_the_first_qp():

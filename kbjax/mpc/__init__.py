@@ -11,6 +11,7 @@ from .condense import QP as QP
 from .condense import Sensitivities as Sensitivities
 from .condense import condense as condense
 from .condense import constraint_pattern as constraint_pattern
+from .condense import dual_shift_order as dual_shift_order
 from .condense import soften as soften
 from .condense import state_sensitivities as state_sensitivities
 from .controllers import CONTROLLERS as CONTROLLERS

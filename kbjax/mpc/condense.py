@@ -158,6 +158,20 @@ def hessian_pattern(constraints, horizon, m, soft=False):
     return pattern
 
 
+def dual_shift_order(constraints, horizon, soft=False):
+    """`(n_c,)` indices that move the duals of `condense`'s rows (`soften`'s, if `soft`) one
+    stage earlier, the last stage repeated: `y[order]` is the warm start matching the shifted
+    estimate of eq. (19) (`osqp_backend.shift_duals`, block by block)."""
+    n_in, n_out = constraints.n_input_rows, constraints.n_output_rows
+    blocks = [(n_in, n_in * horizon), (n_out, n_out * horizon)] + [(n_out, n_out * horizon)] * (2 * soft)
+    order, start = [], 0
+    for rows, size in blocks:
+        index = np.arange(start, start + size)
+        order.append(np.concatenate([index[rows:], index[size - rows :]]) if rows else index)
+        start += size
+    return np.concatenate(order)
+
+
 def constraint_pattern(constraints, horizon, soft=False):
     """Boolean `(n_c, n)`: the entries of `condense`'s `A` (`soften`'s, if `soft`) that can
     be nonzero.

@@ -55,6 +55,7 @@ from .condense import (
     Sensitivities,
     condense,
     constraint_pattern,
+    dual_shift_order,
     hessian_pattern,
     n_slacks,
     soften,
@@ -233,6 +234,7 @@ class IterativeMPC:
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
         self._rows = (constraints.n_input_rows, constraints.n_output_rows)
         self._n_s = n_slacks(constraints, self.horizon) if soft else 0
+        self._dual_order = dual_shift_order(constraints, self.horizon, soft)
         self.domain = training_domain(model) if isinstance(domain, str) and domain == "model" else domain
         if self.domain is not None and (not isinstance(self.domain, LinearConstraints)
                                         or np.shape(self.domain.G)[1:] != (system.n_x,)):
@@ -333,13 +335,8 @@ class IterativeMPC:
         return z_hat, u_hat, (y if np.all(np.isfinite(y)) else np.zeros_like(y))
 
     def _shift_duals(self, y):
-        """`shift_duals` for the backend's rows: the hard rows, then each slack block."""
-        if not self._n_s:
-            return shift_duals(y, *self._rows, self.horizon)
-        hard = len(y) - 2 * self._n_s
-        blocks = [y[hard : hard + self._n_s], y[hard + self._n_s :]]
-        return np.concatenate([shift_duals(y[:hard], *self._rows, self.horizon)]
-                              + [shift_duals(b, 0, self._rows[1], self.horizon) for b in blocks])
+        """The duals one stage earlier (`shift_duals`; with slacks, `dual_shift_order`)."""
+        return y[self._dual_order] if self._n_s else shift_duals(y, *self._rows, self.horizon)
 
 
 def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model"):
