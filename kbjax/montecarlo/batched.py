@@ -1,0 +1,289 @@
+"""The closed loop of a batch of episodes as one jitted `lax.scan`, with the JAX QP backend.
+
+One scan step is one sample of every episode of the batch: each episode's controller runs
+Algorithm 1 (`kbjax.mpc.controllers`) from its (noisy) measured state and the common reference
+window, and its plant (RK4 with the episode's own `mu`, `kappa`) moves on. The controller's
+iterations are those of `IterativeMPC._run`, vectorized:
+
+1. build the QP of the increment at the estimate (`linearize`, the sensitivities, `condense`),
+   for every episode (`jax.vmap`), from the measured state lifted once per step;
+2. solve the batch's QPs with `jax_qp.solve_qp_batch`, warm-started from the zero increment and
+   the episode's duals and step size `rho` (what the OSQP backend's workspace keeps);
+3. an episode whose QP is solved applies the increment (eq. 18) and goes on unless it has
+   converged (`MPCConfig`: `max |du| < tol`, or `estimate_defect < defect_tol`) or has solved
+   `iter_max` QPs; one whose QP fails keeps its estimate and stops (the failure is counted);
+4. repeat from 1 while any episode goes on (`lax.while_loop`: the batch takes as many
+   iterations as its slowest episode; the others are frozen);
+5. apply `u_hat_0` clipped to the input limits (0 where it is not finite), shift the estimate
+   (eq. 19) and the duals; after a failed QP, a non-finite estimate restarts from the measured
+   state and non-finite duals from zero (as `IterativeMPC` does).
+
+Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
+them) and the wall-time bound `max_step_time`.
+
+The increments of the KBM's linearization are condensed by one shared product per stage:
+`A_k M = A M + sum_j u_hat_kj H_j M` with `[A; H_1; ..; H_m]` the same for every episode, so
+under `vmap` the recursion of `condense.state_sensitivities` becomes one matrix product over
+the whole batch per stage, and only the output rows of the sensitivities (all that `condense`
+reads for a model with `C = [I, 0]`) are kept; the new estimate comes from a rollout of the
+linear model (eq. 17) instead of the full `(N_p+1, N, N_p m)` sensitivities. The QP and the
+estimate are those of `build_qp` and `apply_increment` (to rounding; `tests/test_montecarlo.py`).
+
+Arrays are batch-first here: `x: (B, n_x)`, `z_hat: (B, N_p+1, N)`, ...
+"""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import InvalidInputError
+from ..models import KBM
+from ..mpc.condense import Sensitivities, condense
+from ..mpc.controllers import estimate_defect, objective, shift_estimate
+from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
+from ..mpc.linearize import linearize
+from ..mpc.osqp_backend import shift_duals
+from ..simulate import rk4_step
+
+# ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5) and check
+# interval (5); a budget of 500 iterations (warm-started QPs of the closed loop take 5 to 30,
+# so the budget only stops a QP that would not converge, and a batch is never held up longer).
+DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
+                                    adaptive_rho_interval=25)
+
+
+class BatchedMPC(eqx.Module):
+    """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
+    `qp_settings` (`JaxQPSettings`), and, static, `horizon`, `iter_max`, `tol`, `defect_tol`
+    (`MPCConfig`'s), `name`;
+    `dual_order: (n_c,)` the gather that shifts the duals one stage (`shift_duals`)."""
+
+    problem: object
+    qp_settings: JaxQPSettings
+    dual_order: jax.Array
+    horizon: int = eqx.field(static=True)
+    iter_max: int = eqx.field(static=True)
+    tol: float = eqx.field(static=True)
+    defect_tol: float | None = eqx.field(static=True)
+    name: str = eqx.field(static=True)
+
+    @classmethod
+    def from_controller(cls, controller, qp_settings=DEFAULT_QP_SETTINGS):
+        """The batched form of `controller` (an `IterativeMPC`: `kbmpc(model)`, `lmpc(...)`)
+        with hard output constraints (soft ones, `MPCConfig.soft_output_weight`, are not
+        batched)."""
+        if getattr(controller.problem, "soft_weight", None) is not None:
+            raise InvalidInputError("the batched controller has hard output constraints only; "
+                                    "soft_output_weight must be None")
+        c = controller.problem.constraints
+        order = shift_duals(np.arange(controller.backend.n_c), c.n_input_rows, c.n_output_rows,
+                            controller.horizon)
+        cfg = controller.config
+        return cls(controller.problem, qp_settings, jnp.asarray(order), controller.horizon,
+                   cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name)
+
+
+class ControllerState(NamedTuple):
+    """Per episode: the estimate `z_hat: (B, N_p+1, N)`, `u_hat: (B, N_p, m)`, the duals
+    `y_dual: (B, n_c)` and the ADMM step size `rho: (B,)` (the warm start)."""
+
+    z_hat: jax.Array
+    u_hat: jax.Array
+    y_dual: jax.Array
+    rho: jax.Array
+
+
+class StepRecord(NamedTuple):
+    """One step of every episode, as `IterativeMPC.step`'s `StepInfo`: the applied input
+    `u: (B, m)`, `cost` (eq. 14 at the final estimate), `iterations` (QPs solved),
+    `failures` (0 or 1), `inaccurate` (QPs solved to the relaxed tolerance), `qp_iterations`
+    (ADMM iterations, summed over the step's QPs)."""
+
+    u: jax.Array
+    cost: jax.Array
+    iterations: jax.Array
+    failures: jax.Array
+    inaccurate: jax.Array
+    qp_iterations: jax.Array
+
+
+def _stage_product(model, lin, u_hat):
+    """`f(k, M) = A_k M` for the linearization's stage `k` and `M: (N, w)`. For a KBM without
+    forming `A_k`: `A M + sum_j u_hat[k, j] H_j M`, one product with the stacked
+    `[A; H_1; ..; H_m]` (under `vmap`, one product for the whole batch) and `m` scalings
+    (not an `einsum` over `j`: its batched contraction of length `m` is slow)."""
+    if not isinstance(model, KBM):
+        return lambda k, M: lin.A[k] @ M
+    G = jnp.concatenate([model.A[None], model.H])
+    m = model.H.shape[0]
+
+    def product(k, M):
+        GM = jnp.einsum("jnk,kw->jnw", G, M)
+        return GM[0] + sum(u_hat[k, j] * GM[1 + j] for j in range(m))
+
+    return product
+
+
+def output_sensitivities(model, lin, u_hat):
+    """`condense.state_sensitivities(lin)` with the products of `_times_A`; for a model with
+    `C = [I, 0]` only the `n_y` output rows of `Z` and `w` (all that `condense` reads)."""
+    horizon, m = u_hat.shape
+    n, N = horizon * m, lin.dz0.shape[0]
+    rows = lin.C.shape[0] if lin.leading_output else N
+    times_A = _stage_product(model, lin, u_hat)
+    Zw = lin.dz0[:, None]  # the nonzero columns du_0 .. du_{k-1}, then w_k
+    Z, w = [jnp.zeros((rows, n))], [lin.dz0[:rows]]
+    for k in range(horizon):
+        p = times_A(k, Zw)
+        Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
+        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - (k + 1) * m))))
+        w.append(Zw[:rows, -1])
+    return Sensitivities(jnp.stack(Z), jnp.stack(w))
+
+
+def increment(model, lin, u_hat, du):
+    """The lifted increments `dz: (N_p+1, N)` of the linear model (eq. 17) under the stacked
+    input increment `du: (N_p m,)`: what `Sensitivities.dz(du)` gives, by a rollout."""
+    horizon, m = u_hat.shape
+    du = du.reshape(horizon, m)
+    times_A = _stage_product(model, lin, u_hat)
+    dz = [lin.dz0]
+    for k in range(horizon):
+        dz.append(times_A(k, dz[-1][:, None])[:, 0] + lin.B[k] @ du[k] + lin.c[k])
+    return jnp.stack(dz)
+
+
+def _qp_at(problem, x, z0, y_ref, z_hat, u_hat):
+    """`build_qp`'s QP at the estimate (one episode; `z0` the lifted `x`) and the linearization
+    it came from."""
+    lin = linearize(problem.model, x, z_hat, u_hat, z0)
+    sens = output_sensitivities(problem.model, lin, u_hat)
+    qp, _ = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
+    return qp, lin
+
+
+def _apply(problem, lin, z_hat, u_hat, du):
+    """Eq. (18) for one episode: `(z_hat + dz, u_hat + du)`."""
+    return z_hat + increment(problem.model, lin, u_hat, du), u_hat + du.reshape(u_hat.shape)
+
+
+def _bcast(mask, a):
+    return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+
+
+class _Iteration(NamedTuple):
+    z_hat: jax.Array
+    u_hat: jax.Array
+    y_dual: jax.Array
+    rho: jax.Array
+    active: jax.Array
+    iterations: jax.Array
+    failures: jax.Array
+    inaccurate: jax.Array
+    qp_iterations: jax.Array
+
+
+def controller_step(mpc, state, x, y_ref):
+    """One step of every episode's controller (module docstring) from the measured states
+    `x: (B, n_x)` and the reference window `y_ref: (N_p, n_y)`. Returns `(u: (B, m), next
+    ControllerState, StepRecord)`."""
+    problem, s = mpc.problem, mpc.qp_settings
+    batch = x.shape[0]
+    qp_at = jax.vmap(_qp_at, (None, 0, 0, None, 0, 0))
+    apply = jax.vmap(_apply, (None, 0, 0, 0, 0))
+    defect_of = jax.vmap(estimate_defect, (None, 0, 0, 0))
+    z0 = jax.vmap(problem.model.lift)(x)
+
+    def body(c):
+        qp, lin = qp_at(problem, x, z0, y_ref, c.z_hat, c.u_hat)
+        sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, jnp.zeros_like(qp.q), c.y_dual, c.rho, s)
+        finite = jnp.all(jnp.isfinite(sol.x), axis=1) & jnp.all(jnp.isfinite(sol.y), axis=1)
+        ok = c.active & ((sol.status == SOLVED) | (sol.status == SOLVED_INACCURATE)) & finite
+        du = jnp.where(ok[:, None], sol.x, 0.0)
+        z_new, u_new = apply(problem, lin, c.z_hat, c.u_hat, du)
+        iterations = c.iterations + ok
+        converged = jnp.max(jnp.abs(du), axis=1) < mpc.tol
+        if mpc.defect_tol is not None:
+            converged |= defect_of(problem, z0, z_new, u_new) < mpc.defect_tol
+        return _Iteration(
+            jnp.where(_bcast(ok, z_new), z_new, c.z_hat), jnp.where(_bcast(ok, u_new), u_new, c.u_hat),
+            jnp.where(ok[:, None], sol.y, c.y_dual), jnp.where(c.active, sol.rho, c.rho),
+            ok & ~converged & (iterations < mpc.iter_max), iterations, c.failures + (c.active & ~ok),
+            c.inaccurate + (ok & (sol.status == SOLVED_INACCURATE)),
+            c.qp_iterations + jnp.where(c.active, sol.iterations, 0))
+
+    zeros = jnp.zeros(batch, int)
+    start = _Iteration(state.z_hat, state.u_hat, state.y_dual, state.rho, jnp.ones(batch, bool),
+                       zeros, zeros, zeros, zeros)
+    c = jax.lax.while_loop(lambda c: jnp.any(c.active), body, start)
+    cost = jax.vmap(objective, (None, 0, 0, None))(problem, c.z_hat, c.u_hat, y_ref)
+    u0 = c.u_hat[:, 0]
+    u = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), problem.u_min, problem.u_max)
+    z_hat, u_hat = jax.vmap(shift_estimate)(c.z_hat, c.u_hat)
+    # As `IterativeMPC._restart_if_broken`: after a failure, a non-finite estimate restarts
+    # from the measured state (if finite), non-finite duals from zero.
+    finite = lambda a: jnp.all(jnp.isfinite(a.reshape(batch, -1)), axis=1)  # noqa: E731
+    restart = (c.failures > 0) & ~(finite(z_hat) & finite(u_hat)) & finite(x)
+    z_hat = jnp.where(_bcast(restart, z_hat), z0[:, None], z_hat)
+    u_hat = jnp.where(_bcast(restart, u_hat), 0.0, u_hat)
+    y_dual = jnp.where(finite(c.y_dual)[:, None], c.y_dual, 0.0)
+    state = ControllerState(z_hat, u_hat, y_dual[:, mpc.dual_order], c.rho)
+    return u, state, StepRecord(u, cost, c.iterations, c.failures, c.inaccurate, c.qp_iterations)
+
+
+def init_controller(mpc, x0):
+    """Algorithm 1's initial estimate for every episode (as `IterativeMPC.init` with `u0 = 0`):
+    `z_hat = lift(x0)` at every stage, zero inputs and duals, `rho` OSQP's initial one."""
+    batch, model, settings = x0.shape[0], mpc.problem.model, mpc.qp_settings
+    z0 = jax.vmap(model.lift)(x0)
+    m = mpc.problem.u_min.shape[0]
+    n_c = mpc.dual_order.shape[0]
+    return ControllerState(jnp.broadcast_to(z0[:, None], (batch, mpc.horizon + 1, z0.shape[1])),
+                           jnp.zeros((batch, mpc.horizon, m)), jnp.zeros((batch, n_c)),
+                           jnp.full(batch, settings.rho))
+
+
+class Episodes(NamedTuple):
+    """What differs between the episodes of a batch: the plant's `params` (leaves `(B,)`), the
+    initial plant states `x0: (B, n_x)`, the measurement-noise `keys: (B,)` (`jax.random`
+    keys) and the noise's standard deviations `noise_std: (n_x,)` (common)."""
+
+    params: object
+    x0: jax.Array
+    keys: jax.Array
+    noise_std: jax.Array
+
+
+def measurement_noise(key, t, noise_std):
+    """The noise added to the plant state at sample `t` (`(n_x,)`): a function of the
+    episode's key and `t` only, so every backend, batch size and device sees the same."""
+    return noise_std * jax.random.normal(jax.random.fold_in(key, t), noise_std.shape)
+
+
+def _segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
+    """`length` samples `t0, t0+1, ..` of the closed loop of the batch (one `lax.scan`);
+    samples from `steps` on leave the state as it is. `y_pad: (T + N_p, n_y)` is the reference
+    padded with its last sample. Returns the new carry `(x, ControllerState)` and per sample
+    `(x_next: (length, B, n_x), StepRecord of (length, B, ...))`."""
+    horizon, n_y = mpc.horizon, y_pad.shape[1]
+    noise = jax.vmap(measurement_noise, (0, None, None))
+
+    def live(carry, t):
+        x, ctrl = carry
+        y_ref = jax.lax.dynamic_slice(y_pad, (t + 1, 0), (horizon, n_y))
+        u, ctrl, record = controller_step(mpc, ctrl, x + noise(episodes.keys, t, episodes.noise_std), y_ref)
+        x_next = rk4_step(system, x.T, u.T, episodes.params, dt).T
+        return (x_next, ctrl), (x_next, record)
+
+    def idle(carry, t):
+        out = jax.eval_shape(live, carry, t)[1]
+        return carry, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), out)
+
+    def step(carry, i):
+        t = t0 + i
+        return jax.lax.cond(t < steps, live, idle, carry, t)
+
+    return jax.lax.scan(step, carry, jnp.arange(length))

@@ -1,0 +1,150 @@
+"""The batched closed loop over every device of one machine or of several (`jax.sharding`).
+
+The episodes run in chunks of `chunk` episodes per device. A chunk's episode axis is sharded
+over the 1-D mesh `Mesh(jax.devices(), ("episodes",))` (`NamedSharding(mesh,
+P("episodes"))`), and `jax.shard_map` runs each device's part on its own: the controller's
+and the QP solver's `while` loops stop when that device's episodes are done, and nothing is
+communicated during a chunk. The loop over time runs as segments of `segment` samples (one
+compiled `lax.scan` each), so a progress bar can follow it. Episodes past the end pad the
+last chunk (copies of the last episode) and are dropped.
+
+Several hosts: each process calls `jax.distributed.initialize(coordinator_address,
+num_processes, process_id)` first (`init_distributed`), then the same `run_batched` with the
+same episode table. `jax.devices()` is then every process's devices, each process feeds the
+rows of the devices it owns (`jax.make_array_from_process_local_data`) and the results are
+gathered to every process (`multihost_utils.process_allgather`). The results do not depend on
+the number of devices or processes: each episode's arithmetic is its own.
+"""
+
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from .batched import Episodes, _segment, init_controller
+
+AXIS = "episodes"
+
+
+def init_distributed(coordinator_address, num_processes, process_id):
+    """Join a multi-process run (`jax.distributed.initialize`), with gloo collectives for the
+    CPU devices' final gather (the setting only concerns the CPU backend). Call it before any
+    other JAX call of the process: the backends are set up from it."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                               process_id=process_id)
+
+
+def episode_mesh(devices=None):
+    """The 1-D mesh `("episodes",)` over `devices` (all of `jax.devices()` if omitted)."""
+    return Mesh(np.asarray(jax.devices() if devices is None else devices), (AXIS,))
+
+
+class BatchResult(NamedTuple):
+    """Per episode `(K, ...)`: plant states `x: (K, T+1, n_x)`, inputs `u: (K, T, m)`, and
+    per step `(K, T)`: `cost`, `iterations`, `failures`, `inaccurate`, `qp_iterations`;
+    `wall_s` (the whole run), `compile_s` (compiling the scan, included in `wall_s`)."""
+
+    x: np.ndarray
+    u: np.ndarray
+    cost: np.ndarray
+    iterations: np.ndarray
+    failures: np.ndarray
+    inaccurate: np.ndarray
+    qp_iterations: np.ndarray
+    wall_s: float
+    compile_s: float
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(system, length, mesh):
+    """The jitted, sharded `init(mpc, x0)` and `segment(mpc, dt, y_pad, episodes, carry, t0,
+    steps)` for one system, segment length and mesh (built once)."""
+    row, rep = P(AXIS), P()
+    ep_specs = Episodes(row, row, row, rep)
+
+    def init(mpc, x0):
+        return x0, init_controller(mpc, x0)
+
+    def segment(mpc, dt, y_pad, episodes, carry, t0, steps):
+        episodes = episodes._replace(keys=jax.random.wrap_key_data(episodes.keys))
+        return _segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length)
+
+    init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(rep, row), out_specs=row, check_vma=False))
+    segment = jax.jit(jax.shard_map(segment, mesh=mesh, in_specs=(rep, rep, rep, ep_specs, row, rep, rep),
+                                    out_specs=(row, P(None, AXIS)), check_vma=False))
+    return init, segment
+
+
+def _global(mesh, tree, rows):
+    """Process-local `(rows, ...)` numpy leaves as global arrays sharded along the episodes."""
+    sharding = NamedSharding(mesh, P(AXIS))
+    n_global = rows * mesh.size // len(_local_positions(mesh))
+    return jax.tree.map(lambda a: jax.make_array_from_process_local_data(
+        sharding, np.asarray(a), (n_global,) + np.shape(a)[1:]), tree)
+
+
+def _local_positions(mesh):
+    me = jax.process_index()
+    return [i for i, d in enumerate(mesh.devices.flat) if d.process_index == me]
+
+
+def _gather(tree):
+    if jax.process_count() == 1:
+        return jax.tree.map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)), tree)
+
+
+def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100, mesh=None, progress=None):
+    """Run the episodes of `table` (`EpisodeTable`) with the batched controller `mpc`
+    (`BatchedMPC`) against `system`'s RK4 plant along `y_ref: (T, n_y)` every `dt` s, for
+    `steps` samples (all `T - 1` if omitted). `chunk`: episodes per device per compiled call;
+    `segment`: samples per compiled scan; `mesh`: `episode_mesh()` if omitted; `progress`:
+    called with the number of episode-steps after each segment. Returns a `BatchResult`
+    (every process gets all of it)."""
+    start = time.perf_counter()
+    mesh = episode_mesh() if mesh is None else mesh
+    y_ref = np.asarray(y_ref, np.float64)
+    steps = len(y_ref) - 1 if steps is None else int(steps)
+    length = min(int(segment), steps)
+    init, run_segment = _programs(system, length, mesh)
+    y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
+    keys = np.asarray(jax.random.key_data(table.noise_keys()))
+    per_call, positions = chunk * mesh.size, _local_positions(mesh)
+    local_rows = np.concatenate([np.arange(p * chunk, (p + 1) * chunk) for p in positions])
+    dt = jnp.float64(dt)
+    parts, compile_s, compiled = [], 0.0, None
+    for first in range(0, len(table), per_call):
+        rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
+        ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
+        params = system.make_params(mu=ep[0], kappa=ep[1])
+        episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std))
+        carry = init(mpc, ep[2])
+        xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
+        for t0 in range(0, steps, length):
+            args = (mpc, dt, y_pad, episodes, carry, t0, steps)
+            if compiled is None:
+                tic = time.perf_counter()
+                compiled = run_segment.lower(*args).compile()
+                compile_s = time.perf_counter() - tic
+            carry, (x_next, record) = compiled(*args)
+            x_next, record = _gather((x_next, record))
+            xs.append(np.swapaxes(x_next, 0, 1))
+            records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), record))
+            if progress is not None:
+                progress(min(len(table) - first, per_call) * min(length, steps - t0))
+        n = min(len(table) - first, per_call)
+        x = np.concatenate([xs[0][:, None]] + xs[1:], axis=1)[:n, : steps + 1]
+        rec = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
+        parts.append((x, rec))
+    x = np.concatenate([p[0] for p in parts])
+    rec = jax.tree.map(lambda *a: np.concatenate(a), *[p[1] for p in parts])
+    return BatchResult(x, rec.u, rec.cost, rec.iterations, rec.failures, rec.inaccurate, rec.qp_iterations,
+                       time.perf_counter() - start, compile_s)

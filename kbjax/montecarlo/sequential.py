@@ -1,0 +1,58 @@
+"""The reference backend: the episodes one after another with the OSQP controller.
+
+Each episode is `closed_loop.run_closed_loop`'s loop with the Monte Carlo's randomization: the
+controller (`IterativeMPC`, one OSQP workspace for all episodes) sees the plant state plus the
+episode's measurement noise (`batched.measurement_noise`, the same numbers as the batched
+backend), the plant is the same RK4 step with the episode's `mu`, `kappa`.
+"""
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..closed_loop import reference_window
+from ..simulate import rk4_step
+from .batched import measurement_noise
+from .distributed import BatchResult
+
+_plant_step = eqx.filter_jit(rk4_step)
+_noise = jax.jit(jax.vmap(measurement_noise, (None, 0, None)))
+
+
+def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=None):
+    """Run the episodes of `table` (`EpisodeTable`) with `controller` (an `IterativeMPC`)
+    against `system` along `y_ref: (T, n_y)` for `steps` samples (all `T - 1` if omitted);
+    `progress` is called with 1 after each episode-step. Returns a `BatchResult`
+    (`compile_s`: the first, compiling, controller step)."""
+    start = time.perf_counter()
+    y_ref = np.asarray(y_ref, np.float64)
+    steps = len(y_ref) - 1 if steps is None else int(steps)
+    horizon, m = controller.horizon, system.n_u
+    windows = [reference_window(y_ref, t, horizon) for t in range(steps)]
+    tic = time.perf_counter()
+    controller.step(controller.init(table.x0[0]), table.x0[0], windows[0])  # compile outside the loop
+    compile_s = time.perf_counter() - tic
+    K = len(table)
+    x = np.empty((K, steps + 1, system.n_x))
+    u = np.empty((K, steps, m))
+    per_step = np.zeros((5, K, steps))  # cost, iterations, failures, inaccurate, qp_iterations
+    dt_j = jnp.float64(dt)
+    keys = table.noise_keys()
+    for k in range(K):
+        params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
+        noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
+        state = controller.init(table.x0[k])
+        x[k, 0] = table.x0[k]
+        for t in range(steps):
+            u[k, t], state, info = controller.step(state, x[k, t] + noise[t], windows[t])
+            per_step[:, k, t] = (info.cost, info.iterations, info.qp_failures, info.qp_inaccurate,
+                                 info.qp_iterations)
+            x[k, t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[k, t]), jnp.asarray(u[k, t]), params, dt_j))
+            if progress is not None:
+                progress(1)
+    cost, iterations, failures, inaccurate, qp_iterations = per_step
+    return BatchResult(x, u, cost, iterations.astype(int), failures.astype(int), inaccurate.astype(int),
+                       qp_iterations.astype(int), time.perf_counter() - start, compile_s)
