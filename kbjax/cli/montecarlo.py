@@ -1,0 +1,125 @@
+"""`kbjax montecarlo`: randomized closed-loop episodes of K-BMPC or LMPC, batched (`kbjax.montecarlo`)."""
+
+import sys
+from pathlib import Path
+
+from ..errors import InvalidInputError
+from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "montecarlo",
+        help="run many randomized closed-loop episodes of K-BMPC or LMPC and summarize them",
+        description="Track a reference written by `kbjax plan` in many episodes, each with its own plant "
+        "slip (mu, kappa), initial pose offset and measurement noise (seeded per episode), and write "
+        "summary.json, summary.md (mean, p5, p50, p95 of each error, success rate, QP failures), "
+        "episodes.npz (per-episode results), histograms.png and trajectories.png into --out. The jax "
+        "backend runs the episodes batched in one compiled scan over every local device (and every "
+        "process of a jax.distributed run); the osqp backend runs them one after another with the "
+        "OSQP controller of `kbjax track`.",
+    )
+    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--controller", required=True, choices=("kbmpc", "lmpc"),
+                   help="kbmpc: the identified KBM (needs --model); lmpc: the nominal model")
+    p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
+    p.add_argument("--episodes", type=positive_int, default=1000, help="number of episodes (default 1000)")
+    p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
+    p.add_argument("--mu-range", type=positive_float, nargs=2, default=(0.97, 0.99), metavar=("LOW", "HIGH"),
+                   help="plant's mu ~ U[LOW, HIGH] (default 0.97 0.99)")
+    p.add_argument("--kappa-range", type=positive_float, nargs=2, default=(0.92, 0.96), metavar=("LOW", "HIGH"),
+                   help="plant's kappa ~ U[LOW, HIGH] (default 0.92 0.96)")
+    p.add_argument("--position-offset", type=nonnegative_float, default=0.1,
+                   help="initial x0, y0 offsets ~ U[-a, a] m (default 0.1)")
+    p.add_argument("--heading-offset", type=nonnegative_float, default=0.02,
+                   help="initial theta0, theta1 offsets ~ U[-a, a] rad (default 0.02)")
+    p.add_argument("--noise-std", type=nonnegative_float, nargs=6, metavar="STD",
+                   help="measurement noise std of x0 y0 theta0 theta1 tan_phi v (default: none)")
+    p.add_argument("--position-tol", type=positive_float, default=0.3,
+                   help="success: final tractor and trailer positions within this (m, default 0.3)")
+    p.add_argument("--heading-tol", type=positive_float, default=0.1,
+                   help="success: final headings within this (rad, default 0.1)")
+    p.add_argument("--chunk", type=positive_int, default=64, help="jax: episodes per device per compiled call")
+    p.add_argument("--segment", type=positive_int, default=100, help="jax: samples per compiled scan")
+    p.add_argument("--no-plots", action="store_true", help="write no figures")
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="jax: join a multi-process run (jax.distributed) with this coordinator")
+    p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
+    p.add_argument("--process-id", type=nonnegative_int, help="with --coordinator: this process's index")
+    p.set_defaults(run=run)
+
+
+def _check_args(args):
+    from ..io import check_writable
+
+    if args.controller == "kbmpc" and args.model is None:
+        raise InvalidInputError("--controller kbmpc needs --model CKPT_DIR (e.g. checkpoints/tractor_trailer_rho2)")
+    if args.controller != "kbmpc" and args.model is not None:
+        raise InvalidInputError(f"--model applies to --controller kbmpc only, not {args.controller}")
+    distributed = (args.coordinator, args.num_processes, args.process_id)
+    if any(a is not None for a in distributed) and not all(a is not None for a in distributed):
+        raise InvalidInputError("--coordinator, --num-processes and --process-id go together")
+    if args.coordinator is not None and args.backend != "jax":
+        raise InvalidInputError("--coordinator needs --backend jax")
+    if args.process_id is not None and args.process_id >= args.num_processes:
+        raise InvalidInputError(f"--process-id must be below --num-processes {args.num_processes}")
+    for name in ("mu_range", "kappa_range"):
+        low, high = getattr(args, name)
+        if low > high:
+            raise InvalidInputError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
+    # The directory is created at the end; its parent must take it.
+    check_writable(out / "summary.json" if out.is_dir() else out)
+
+
+def run(args):
+    _check_args(args)
+    if args.coordinator is not None:
+        from ..montecarlo import init_distributed
+
+        init_distributed(args.coordinator, args.num_processes, args.process_id)
+    import jax
+    from tqdm.auto import tqdm
+
+    from ..montecarlo import Randomization, run_montecarlo, write_study
+    from ..mpc import kbmpc, lmpc
+    from ..planning import load_reference
+    from ..systems import TractorTrailer
+
+    ref = load_reference(args.reference)
+    if args.controller == "kbmpc":
+        from ..checkpoint import load_model
+
+        model, _ = load_model(args.model, TractorTrailer())
+        if abs(model.dt - ref.dt) > 1e-12:
+            raise InvalidInputError(f"the model's dt {model.dt} s differs from the reference's {ref.dt} s")
+        controller = kbmpc(model)
+    else:
+        controller = lmpc(TractorTrailer(), ref.dt)
+    randomization = Randomization(tuple(args.mu_range), tuple(args.kappa_range), args.position_offset,
+                                  args.heading_offset, None if args.noise_std is None else tuple(args.noise_std))
+    steps = len(ref.y) - 1 if args.steps is None else args.steps
+    if steps > len(ref.y) - 1:
+        raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {steps}")
+    main = jax.process_index() == 0
+    bar = tqdm(total=args.episodes * steps, desc=f"{args.controller} ({args.backend})", unit="step",
+               unit_scale=True, disable=not (main and sys.stderr.isatty()))
+    mc = run_montecarlo(controller, ref.y, ref.x0, ref.dt, args.episodes, args.seed, randomization, args.backend,
+                        steps, args.chunk, args.segment, position_tol=args.position_tol,
+                        heading_tol=args.heading_tol, progress=bar.update)
+    bar.close()
+    if not main:
+        return
+    mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model)
+    s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    m = s["metrics"]
+    print(f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
+          f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
+          f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
+          f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
+          f"episode-steps/s")
