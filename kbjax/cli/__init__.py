@@ -12,9 +12,22 @@ import os
 import sys
 
 from ..errors import KbjaxError
-from . import adapt_study, compare, evaluate, fit_params, generate, identify, plan, predict, reproduce, track
+from . import (
+    adapt_study,
+    compare,
+    evaluate,
+    fit_params,
+    generate,
+    identify,
+    montecarlo,
+    plan,
+    predict,
+    reproduce,
+    track,
+)
 
-COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, adapt_study]
+COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
+            adapt_study]
 
 
 class _Parser(argparse.ArgumentParser):
