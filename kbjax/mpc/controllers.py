@@ -31,11 +31,13 @@ Safety (`MPCConfig`, `IterativeMPC`): with `soft_output_weight` the output rows 
 increment applied is the QP solution's input part and `info.slack` the largest slack. With
 `max_step_time` no QP is started after that many seconds of the step (`info.time_limited`).
 The applied input is always finite and within the physical limits (a non-finite plan gives the
-input 0, clipped). A KBM controller checks each measured state against its model's training
-domain (`domain`): leaving it is warned once per controller (`OutOfDomainWarning`) and counted
-(`info.out_of_domain`), and the controller goes on. The pure pieces of a step (`build_qp`, `apply_increment`,
-`estimate_defect`, `objective`, `shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the
-same iteration inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
+input 0, clipped, and the next step starts afresh from `init(x)`). A KBM controller checks each
+measured state against its model's training domain (`domain`): leaving it is warned once per
+controller (`OutOfDomainWarning`) and counted (`info.out_of_domain`), and the controller goes on.
+
+The pure pieces of a step (`build_qp`, `apply_increment`, `estimate_defect`, `objective`,
+`shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the same iteration
+inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
 """
 
 import functools
