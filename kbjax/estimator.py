@@ -71,8 +71,8 @@ class ParamEstimator(eqx.Module):
     low: jax.Array
     high: jax.Array
     max_step: jax.Array
-    forgetting: float = eqx.field(static=True)
-    min_information: float = eqx.field(static=True)
+    forgetting: jax.Array
+    min_information: jax.Array
 
     def __init__(self, system, dt, names=None, prior=None, fixed=None, prior_std=0.05, noise_std=1e-4,
                  forgetting=0.995, low=None, high=None, max_step=0.02, min_information=None):
@@ -106,11 +106,11 @@ class ParamEstimator(eqx.Module):
         self.prior, self.prior_information = jnp.asarray(prior), jnp.diag(jnp.asarray(prior_std**-2.0))
         self.weights = jnp.asarray(noise_std**-2.0)
         self.low, self.high, self.max_step = jnp.asarray(low), jnp.asarray(high), jnp.asarray(max_step)
-        self.forgetting = float(forgetting)
+        self.forgetting = jnp.asarray(float(forgetting))
         # By default the data must carry at least the prior's information (a posterior std at
         # most 1/sqrt(2) of the prior's) before the estimate replaces the prior.
-        self.min_information = float(np.max(prior_std**-2.0)) if min_information is None else check_positive(
-            "min_information", min_information)
+        self.min_information = jnp.asarray(float(np.max(prior_std**-2.0)) if min_information is None
+                                           else check_positive("min_information", min_information))
 
     def init(self):
         """The state before any data: the prior and its information."""

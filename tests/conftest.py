@@ -121,3 +121,13 @@ def kbm_rollout():
         return jax.vmap(lambda x, u: model.rollout(model.lift(x), u))(x0, us)
 
     return f
+
+
+@pytest.fixture(scope="session")
+def tractor_family(tractor, small_dataset):
+    """A parametric KBM family over a rho = 1 lifting: `build_family(lifting, 0.05, n=300)`, as
+    `kbjax track --family-n 300` builds it (the same shapes, so the CLI tests reuse its compilation)."""
+    from kbjax.lifting import build_lifting
+    from kbjax.parametric import build_family
+
+    return build_family(build_lifting(tractor, 1, samples=small_dataset.x[:, 0]), SMALL_DT, n=300)[0]

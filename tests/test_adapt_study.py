@@ -11,19 +11,15 @@ from test_closed_loop import X0, planner_like_reference
 from kbjax.adapt_study import ROWS, episode_params, target_checks
 from kbjax.checkpoint import save_model
 from kbjax.cli import main
-from kbjax.lifting import build_lifting
-from kbjax.parametric import family_dataset, identify_parametric
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory, tractor, small_dataset):
+def files(tmp_path_factory, tractor, tractor_family):
     """A reference of 2 s and a rho = 1 KBM checkpoint (a family member: no identification run)."""
     from kbjax.planning import save_reference
 
     root = tmp_path_factory.mktemp("adapt")
-    lifting = build_lifting(tractor, 1, samples=small_dataset.x[:, 0])
-    family = identify_parametric(family_dataset(tractor, 60, 40, 0.05, seed=5), lifting)[0]
-    save_model(root / "kbm", family.at(jnp.array([0.98, 0.94])))
+    save_model(root / "kbm", tractor_family.at(jnp.array([0.98, 0.94])))
     save_reference(root / "ref.npz", planner_like_reference(tractor, X0, 4))
     return root
 
@@ -31,11 +27,11 @@ def files(tmp_path_factory, tractor, small_dataset):
 def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
     out = files / "track.json"
     rc = main(["track", "--reference", str(files / "ref.npz"), "--controller", "kbmpc-adaptive", "--model",
-               str(files / "kbm"), "--mu", "0.95", "--kappa", "0.9", "--family-n", "60", "--steps", "20",
+               str(files / "kbm"), "--mu", "0.95", "--kappa", "0.9", "--family-n", "300", "--steps", "20",
                "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     result = json.loads(out.read_text())
-    assert result["controller"] == "kbmpc-adaptive" and result["steps"] == 20 and result["family_n"] == 60
+    assert result["controller"] == "kbmpc-adaptive" and result["steps"] == 20 and result["family_n"] == 300
     assert result["plant"] == {"mu": 0.95, "kappa": 0.9} and result["qp_failures"] == 0
     assert set(result["estimate"]) == {"mu", "kappa"} and abs(result["estimate"]["mu"] - 0.95) < 0.01
     assert main(["track", "--reference", str(files / "ref.npz"), "--controller", "kbmpc-adaptive",
@@ -47,7 +43,7 @@ def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
 def test_cli_adapt_study_writes_table_and_json(files, capsys):
     out = files / "study"
     rc = main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
-               "--episodes", "2", "--seed", "3", "--steps", "15", "--family-n", "60", "--out", str(out)])
+               "--episodes", "2", "--seed", "3", "--steps", "15", "--family-n", "300", "--out", str(out)])
     stdout, err = capsys.readouterr()
     assert rc == 0, err
     study = json.loads((out / "adapt_study.json").read_text())

@@ -9,19 +9,16 @@ from test_closed_loop import X0, planner_like_reference
 from kbjax.closed_loop import run_closed_loop
 from kbjax.errors import InvalidInputError
 from kbjax.estimator import ParamEstimator
-from kbjax.lifting import build_lifting
 from kbjax.mpc import MPCState, kbmpc
 from kbjax.mpc.adaptive import AdaptiveKBMPC, kbmpc_adaptive
-from kbjax.parametric import family_dataset, identify_parametric
 
 DT = 0.05
 PLANT = {"mu": 0.95, "kappa": 0.9}
 
 
 @pytest.fixture(scope="module")
-def family(tractor, small_dataset):
-    lifting = build_lifting(tractor, 1, samples=small_dataset.x[:, 0])
-    return identify_parametric(family_dataset(tractor, 300, 20, DT, seed=5), lifting)[0]
+def family(tractor_family):
+    return tractor_family
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ import pytest
 
 from kbjax.edmd import fit_bilinear
 from kbjax.errors import InvalidInputError
-from kbjax.lifting import build_lifting
 from kbjax.openloop import compare
 from kbjax.parametric import DEFAULT_BOX, family_dataset, identify_parametric
 
@@ -17,19 +16,19 @@ TRUE = {"mu": (0.95, 0.95), "kappa": (0.9, 0.9)}
 
 
 @pytest.fixture(scope="module")
-def lifting(tractor, small_dataset):
-    return build_lifting(tractor, 1, samples=small_dataset.x[:, 0])
+def lifting(tractor_family):
+    return tractor_family.lifting
 
 
 @pytest.fixture(scope="module")
-def family(tractor, lifting):
-    return identify_parametric(family_dataset(tractor, 300, 20, DT, seed=5), lifting)
+def family(tractor_family):
+    return tractor_family
 
 
 @pytest.fixture(scope="module")
 def fixed_data(tractor):
     """Data of the one plant (0.95, 0.9), drawn like the family's (the same shapes: one compilation)."""
-    return family_dataset(tractor, 300, 20, DT, box=TRUE, seed=5)
+    return family_dataset(tractor, 300, 40, DT, box=TRUE, seed=5)
 
 
 def test_a_fixed_parameter_family_is_the_bilinear_edmd_fit(lifting, fixed_data):
@@ -37,7 +36,7 @@ def test_a_fixed_parameter_family_is_the_bilinear_edmd_fit(lifting, fixed_data):
     data = fixed_data
     model, report = identify_parametric(data, lifting, ridge=0.0)
     assert model.names == () and dict(model.fixed) == {"mu": 0.95, "kappa": 0.9} and report["P"] == 1
-    z = np.asarray(jax.jit(lifting.lift)(data.x.reshape(-1, 6).T)).T.reshape(300, 21, -1)
+    z = np.asarray(jax.jit(lifting.lift)(data.x.reshape(-1, 6).T)).T.reshape(300, 41, -1)
     fit = fit_bilinear(z[:, :-1].reshape(-1, lifting.N), data.u.reshape(-1, 2), z[:, 1:].reshape(-1, lifting.N))
     kbm = model.at(jnp.zeros(0))
     for ours, want in ((kbm.A, fit.A), (kbm.B, fit.B), (kbm.H, fit.H)):
@@ -45,8 +44,8 @@ def test_a_fixed_parameter_family_is_the_bilinear_edmd_fit(lifting, fixed_data):
 
 
 def test_members_are_multilinear_combinations(family):
-    model, report = family
-    assert model.names == ("mu", "kappa") and model.box == tuple(DEFAULT_BOX.values()) and report["P"] == 4
+    model = family
+    assert model.names == ("mu", "kappa") and model.box == tuple(DEFAULT_BOX.values()) and model.A.shape[0] == 4
     mu, kappa = 0.93, 1.01
     s = [(mu - 0.975) / 0.075, (kappa - 0.95) / 0.1]
     c = np.array([1.0, s[0], s[1], s[0] * s[1]])
@@ -60,7 +59,7 @@ def test_members_are_multilinear_combinations(family):
 def test_member_predicts_like_a_kbm_identified_at_the_parameters(tractor, lifting, family, fixed_data):
     """At (0.95, 0.9) the family's member predicts as well as a KBM fitted to data of exactly that
     plant, and far better than the member of another plant."""
-    model, _ = family
+    model = family
     fixed, _ = identify_parametric(fixed_data, lifting)
     test = family_dataset(tractor, 50, 20, DT, box=TRUE, seed=9)
     models = {"member": model.at(jnp.array([0.95, 0.9])), "fixed": fixed.at(jnp.zeros(0)),
