@@ -101,12 +101,14 @@ def test_batched_qp_building_equals_build_qp(name, model, tractor, reference):
     z_hat = state.z_hat + 0.01 * rng.standard_normal(state.z_hat.shape)
     u_hat = state.u_hat + 0.1 * rng.standard_normal(state.u_hat.shape)
     y_ref = jnp.asarray(reference_window(reference.y, 3, HORIZON))
-    qp, _, sens = jax.jit(build_qp)(problem, x, y_ref, z_hat, u_hat)
-    ours, lin = jax.jit(batched._qp_at)(problem, x, problem.model.lift(x), y_ref, z_hat, u_hat)
+    z0 = jax.jit(lambda m, x: m.lift(x))(problem.model, x)
+    qp, _, sens = jax.jit(build_qp)(problem, x, y_ref, z_hat, u_hat, z0)
+    ours, lin = jax.jit(batched._qp_at)(problem, x, z0, y_ref, z_hat, u_hat)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(qp)):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * float(jnp.max(jnp.abs(b))))
     du = jnp.asarray(0.05 * rng.standard_normal(HORIZON * 2))
-    for a, b in zip(jax.jit(batched._apply)(problem, lin, z_hat, u_hat, du), apply_increment(sens, z_hat, u_hat, du)):
+    for a, b in zip(jax.jit(batched._apply)(problem, lin, z_hat, u_hat, du),
+                    jax.jit(apply_increment)(sens, z_hat, u_hat, du)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
