@@ -37,15 +37,13 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..errors import InvalidInputError
 from ..models import KBM
-from ..mpc.condense import Sensitivities, condense
+from ..mpc.condense import Sensitivities, condense, dual_shift_order
 from ..mpc.controllers import estimate_defect, objective, shift_estimate
 from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
-from ..mpc.osqp_backend import shift_duals
 from ..simulate import rk4_step
 
 # ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5) and check
@@ -59,7 +57,7 @@ class BatchedMPC(eqx.Module):
     """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
     `qp_settings` (`JaxQPSettings`), and, static, `horizon`, `iter_max`, `tol`, `defect_tol`
     (`MPCConfig`'s), `name`;
-    `dual_order: (n_c,)` the gather that shifts the duals one stage (`shift_duals`)."""
+    `dual_order: (n_c,)` the gather that shifts the duals one stage (`dual_shift_order`)."""
 
     problem: object
     qp_settings: JaxQPSettings
@@ -78,9 +76,7 @@ class BatchedMPC(eqx.Module):
         if getattr(controller.problem, "soft_weight", None) is not None:
             raise InvalidInputError("the batched controller has hard output constraints only; "
                                     "soft_output_weight must be None")
-        c = controller.problem.constraints
-        order = shift_duals(np.arange(controller.backend.n_c), c.n_input_rows, c.n_output_rows,
-                            controller.horizon)
+        order = dual_shift_order(controller.problem.constraints, controller.horizon)
         cfg = controller.config
         return cls(controller.problem, qp_settings, jnp.asarray(order), controller.horizon,
                    cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name)
