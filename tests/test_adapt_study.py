@@ -88,3 +88,7 @@ def test_cli_adapt_study_rejects_bad_ranges(files, capsys):
               "--mu-range", "1.0,0.9", "--out", str(files / "x")])
     assert exit_.value.code == 2
     assert "--mu-range" in capsys.readouterr().err and not (files / "x").exists()
+    (files / "taken").write_text("")
+    assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+                 "--out", str(files / "taken")]) == 2
+    assert "not a directory" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 import argparse
 import sys
 import time
+from pathlib import Path
 
 from ._types import nonnegative_int, positive_int
 
@@ -50,6 +51,8 @@ def run(args):
     from ..systems import TractorTrailer
 
     start = time.perf_counter()
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
     ref = load_reference(args.reference)
     kbm, _ = load_model(args.model, TractorTrailer())
     if abs(kbm.dt - ref.dt) > 1e-12:
