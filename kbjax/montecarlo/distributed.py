@@ -48,7 +48,7 @@ def episode_mesh(devices=None):
 class BatchResult(NamedTuple):
     """Per episode `(K, ...)`: plant states `x: (K, T+1, n_x)`, inputs `u: (K, T, m)`, and
     per step `(K, T)`: `cost`, `iterations`, `failures`, `inaccurate`, `qp_iterations`;
-    `wall_s` (the whole run), `compile_s` (compiling the scan, included in `wall_s`)."""
+    `wall_s` (the whole run), `compile_s` (compiling the initialization and the scan, included in `wall_s`)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -120,21 +120,23 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
     per_call, positions = chunk * mesh.size, _local_positions(mesh)
     local_rows = np.concatenate([np.arange(p * chunk, (p + 1) * chunk) for p in positions])
     dt = jnp.float64(dt)
-    parts, compile_s, compiled = [], 0.0, None
+    parts, compile_s, programs = [], 0.0, None
     for first in range(0, len(table), per_call):
         rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
         ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
         params = system.make_params(mu=ep[0], kappa=ep[1])
         episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std))
-        carry = init(mpc, ep[2])
+        if programs is None:  # compiled ahead of the first call, to time the compilation
+            tic = time.perf_counter()
+            init_c = init.lower(mpc, ep[2]).compile()
+            carry = init_c(mpc, ep[2])
+            programs = (init_c, run_segment.lower(mpc, dt, y_pad, episodes, carry, 0, steps).compile())
+            compile_s = time.perf_counter() - tic
+        else:
+            carry = programs[0](mpc, ep[2])
         xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
         for t0 in range(0, steps, length):
-            args = (mpc, dt, y_pad, episodes, carry, t0, steps)
-            if compiled is None:
-                tic = time.perf_counter()
-                compiled = run_segment.lower(*args).compile()
-                compile_s = time.perf_counter() - tic
-            carry, (x_next, record) = compiled(*args)
+            carry, (x_next, record) = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)
             x_next, record = _gather((x_next, record))
             xs.append(np.swapaxes(x_next, 0, 1))
             records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), record))
