@@ -52,11 +52,11 @@ def episode_params(episodes, seed=0, mu_range=(0.95, 1.0), kappa_range=(0.9, 0.9
     return out
 
 
-def _controller(row, kbm, family, system, dt, config, true):
+def _controller(row, kbm, family, offline, system, dt, config, true):
     if row == "K-BMPC":
         return kbmpc(kbm, config)
     if row == "K-BMPC (family at prior)":
-        return kbmpc(kbmpc_adaptive(family, config).offline, config)
+        return kbmpc(offline, config)
     if row == "adaptive K-BMPC":
         return kbmpc_adaptive(family, config)
     if row == "LMPC":
@@ -89,12 +89,13 @@ def run_adapt_study(reference, kbm, family, episodes=5, seed=0, mu_range=(0.95, 
     config = MPCConfig() if config is None else config
     system = kbm.lifting.system
     plants = episode_params(episodes, seed, mu_range, kappa_range)
+    offline = kbmpc_adaptive(family, config).offline
     records = []
     for values in plants:
         true = system.make_params(**values)
         record = {"params": values, "rows": {}}
         for row in rows:
-            controller = _controller(row, kbm, family, system, reference.dt, config, true)
+            controller = _controller(row, kbm, family, offline, system, reference.dt, config, true)
             result = run_closed_loop(controller, system, reference.y, reference.x0, true, reference.dt,
                                      steps=steps, progress=progress)
             record["rows"][row] = {k: result.metrics[k] for k in METRICS}
