@@ -14,6 +14,17 @@ same episode table. `jax.devices()` is then every process's devices, each proces
 rows of the devices it owns (`jax.make_array_from_process_local_data`) and the results are
 gathered to every process (`multihost_utils.process_allgather`). The results do not depend on
 the number of devices or processes: each episode's arithmetic is its own.
+
+Launching on a cluster: start one process per host (or per GPU), all with the same arguments
+except the process index, e.g. with two hosts
+
+    host0$ kbjax montecarlo ... --coordinator host0:12345 --num-processes 2 --process-id 0
+    host1$ kbjax montecarlo ... --coordinator host0:12345 --num-processes 2 --process-id 1
+
+(under SLURM, `--process-id $SLURM_PROCID --num-processes $SLURM_NTASKS`, the coordinator the
+first node of the allocation). Every process needs the reference and the checkpoint; process 0
+writes the outputs. On one machine, every local GPU is used by a single process without any of
+these options.
 """
 
 import functools
