@@ -85,7 +85,8 @@ def draw_params(system, seed=0, **given):
     return params, values
 
 
-def _wrap(angle):
+def wrap_angle(angle):
+    """Angles (any shape, rad) wrapped to [-pi, pi)."""
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -102,7 +103,7 @@ def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, 
             metrics[key] = float(np.mean(np.hypot(err[:, names.index(a)], err[:, names.index(b)])))
     for key, a in _ANGLE_ERRORS.items():
         if a in names:
-            metrics[key] = float(np.mean(np.abs(_wrap(err[:, names.index(a)]))))
+            metrics[key] = float(np.mean(np.abs(wrap_angle(err[:, names.index(a)]))))
     u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
     metrics.update(
         e_max=float(np.max(np.abs(err))),
@@ -196,8 +197,8 @@ def plot_closed_loop(result, walls=None):
     ax = axes[0, 1]
     ax.plot(r.t, np.hypot(err[:, 0], err[:, 1]), label="tractor position (m)")
     ax.plot(r.t, np.hypot(err[:, 6], err[:, 7]), label="trailer position (m)")
-    ax.plot(r.t, np.abs(_wrap(err[:, 2])), label="theta0 (rad)")
-    ax.plot(r.t, np.abs(_wrap(err[:, 3])), label="theta1 (rad)")
+    ax.plot(r.t, np.abs(wrap_angle(err[:, 2])), label="theta0 (rad)")
+    ax.plot(r.t, np.abs(wrap_angle(err[:, 3])), label="theta1 (rad)")
     ax.set(xlabel="t (s)", title="tracking errors")
     ax.legend(fontsize=8)
     ax = axes[1, 0]

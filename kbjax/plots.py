@@ -9,6 +9,7 @@ import io
 
 import numpy as np
 
+from .closed_loop import wrap_angle
 from .io import atomic_path
 from .openloop import ERRORS
 
@@ -75,10 +76,6 @@ def plot_order_sweep(sweep, dt, path, floor=None):
     axes[0].legend(fontsize="small", ncol=2)
     fig.suptitle("KBM error vs derivative order, and the truncation bound of section III-C")
     return save_figure(fig, path)
-
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def draw_vehicle(ax, footprint, y, color, alpha=1.0, label=None):
@@ -151,8 +148,8 @@ def plot_tracking(results, out_dir, walls=None, footprint=None, poses=7):
     for name in names:
         r = results[name]
         e = r.y - r.y_ref
-        series = [np.hypot(e[:, 0], e[:, 1]), np.hypot(e[:, 6], e[:, 7]), np.abs(_wrap(e[:, 2])),
-                  np.abs(_wrap(e[:, 3]))]
+        series = [np.hypot(e[:, 0], e[:, 1]), np.hypot(e[:, 6], e[:, 7]), np.abs(wrap_angle(e[:, 2])),
+                  np.abs(wrap_angle(e[:, 3]))]
         for ax, s in zip(axes, series):
             ax.plot(r.t, s, lw=0.9, label=name)
     for ax, label in zip(axes, labels):

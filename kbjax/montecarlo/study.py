@@ -20,7 +20,7 @@ import json
 import jax
 import numpy as np
 
-from ..closed_loop import _wrap, tracking_metrics
+from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
 from ..io import save_npz, write_text
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
@@ -63,7 +63,7 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
                              result.inaccurate[k], result.iterations[k], Q, R)
         e = y[k, -1] - y_ref[-1]
         m.update(final_e_x0y0=float(np.hypot(e[0], e[1])), final_e_x1y1=float(np.hypot(e[6], e[7])),
-                 final_e_th0=float(abs(_wrap(e[2]))), final_e_th1=float(abs(_wrap(e[3]))),
+                 final_e_th0=float(abs(wrap_angle(e[2]))), final_e_th1=float(abs(wrap_angle(e[3]))),
                  qp_iterations=float(np.mean(result.qp_iterations[k])))
         rows.append(m)
     metrics = {key: np.array([r[key] for r in rows]) for key in rows[0]} if rows else {}
