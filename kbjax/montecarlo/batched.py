@@ -2,7 +2,8 @@
 
 One scan step is one sample of every episode of the batch: each episode's controller runs
 Algorithm 1 (`kbjax.mpc.controllers`) from its (noisy) measured state and the common reference
-window, and its plant (RK4 with the episode's own `mu`, `kappa`) moves on. The controller's
+window, and its plant (RK4 with the episode's own `mu`, `kappa`, under the input delay and
+dead zone of `disturbances`) moves on. The controller's
 iterations are those of `IterativeMPC._run`, vectorized:
 
 1. build the QP of the increment at the estimate (`linearize`, the sensitivities, `condense`),
@@ -45,6 +46,7 @@ from ..mpc.controllers import estimate_defect, objective, shift_estimate
 from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
 from ..simulate import rk4_step
+from .disturbances import plant_input
 
 # ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5) and check
 # interval (5); a budget of 500 iterations (warm-started QPs of the closed loop take 5 to 30,
@@ -245,12 +247,14 @@ def init_controller(mpc, x0):
 class Episodes(NamedTuple):
     """What differs between the episodes of a batch: the plant's `params` (leaves `(B,)`), the
     initial plant states `x0: (B, n_x)`, the measurement-noise `keys: (B,)` (`jax.random`
-    keys) and the noise's standard deviations `noise_std: (n_x,)` (common)."""
+    keys), and, common, the noise's standard deviations `noise_std: (n_x,)` and the
+    actuators' `dead_zone: (m,)` widths (`disturbances`)."""
 
     params: object
     x0: jax.Array
     keys: jax.Array
     noise_std: jax.Array
+    dead_zone: jax.Array
 
 
 def measurement_noise(key, t, noise_std):
@@ -262,17 +266,20 @@ def measurement_noise(key, t, noise_std):
 def _segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
     """`length` samples `t0, t0+1, ..` of the closed loop of the batch (one `lax.scan`);
     samples from `steps` on leave the state as it is. `y_pad: (T + N_p, n_y)` is the reference
-    padded with its last sample. Returns the new carry `(x, ControllerState)` and per sample
-    `(x_next: (length, B, n_x), StepRecord of (length, B, ...))`."""
+    padded with its last sample. The carry is `(x, ControllerState, delay buffer: (B, d, m))`
+    (`disturbances`: the plant applies the delayed, dead-zoned input). Returns the new carry
+    and per sample `(x_next: (length, B, n_x), StepRecord of (length, B, ...), plant inputs
+    (length, B, m))`."""
     horizon, n_y = mpc.horizon, y_pad.shape[1]
     noise = jax.vmap(measurement_noise, (0, None, None))
 
     def live(carry, t):
-        x, ctrl = carry
+        x, ctrl, buffer = carry
         y_ref = jax.lax.dynamic_slice(y_pad, (t + 1, 0), (horizon, n_y))
         u, ctrl, record = controller_step(mpc, ctrl, x + noise(episodes.keys, t, episodes.noise_std), y_ref)
-        x_next = rk4_step(system, x.T, u.T, episodes.params, dt).T
-        return (x_next, ctrl), (x_next, record)
+        u_plant, buffer = plant_input(buffer, u, episodes.dead_zone)
+        x_next = rk4_step(system, x.T, u_plant.T, episodes.params, dt).T
+        return (x_next, ctrl, buffer), (x_next, record, u_plant)
 
     def idle(carry, t):
         out = jax.eval_shape(live, carry, t)[1]

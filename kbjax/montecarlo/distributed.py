@@ -38,6 +38,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .batched import Episodes, _segment, init_controller
+from .disturbances import delay_buffer
 
 AXIS = "episodes"
 
@@ -57,12 +58,15 @@ def episode_mesh(devices=None):
 
 
 class BatchResult(NamedTuple):
-    """Per episode `(K, ...)`: plant states `x: (K, T+1, n_x)`, inputs `u: (K, T, m)`, and
-    per step `(K, T)`: `cost`, `iterations`, `failures`, `inaccurate`, `qp_iterations`;
-    `wall_s` (the whole run), `compile_s` (compiling the initialization and the scan, included in `wall_s`)."""
+    """Per episode `(K, ...)`: plant states `x: (K, T+1, n_x)`, the controller's inputs
+    `u: (K, T, m)`, the inputs the plant applied `u_plant: (K, T, m)` (`u` delayed and
+    dead-zoned, `disturbances`; `u` itself without them), and per step `(K, T)`: `cost`,
+    `iterations`, `failures`, `inaccurate`, `qp_iterations`; `wall_s` (the whole run),
+    `compile_s` (compiling the initialization and the scan, included in `wall_s`)."""
 
     x: np.ndarray
     u: np.ndarray
+    u_plant: np.ndarray
     cost: np.ndarray
     iterations: np.ndarray
     failures: np.ndarray
@@ -73,14 +77,14 @@ class BatchResult(NamedTuple):
 
 
 @functools.lru_cache(maxsize=8)
-def _programs(system, length, mesh):
+def _programs(system, length, mesh, delay):
     """The jitted, sharded `init(mpc, x0)` and `segment(mpc, dt, y_pad, episodes, carry, t0,
-    steps)` for one system, segment length and mesh (built once)."""
+    steps)` for one system, segment length, mesh and input delay (built once)."""
     row, rep = P(AXIS), P()
-    ep_specs = Episodes(row, row, row, rep)
+    ep_specs = Episodes(row, row, row, rep, rep)
 
     def init(mpc, x0):
-        return x0, init_controller(mpc, x0)
+        return x0, init_controller(mpc, x0), delay_buffer(x0.shape[:1], delay, system.n_u)
 
     def segment(mpc, dt, y_pad, episodes, carry, t0, steps):
         episodes = episodes._replace(keys=jax.random.wrap_key_data(episodes.keys))
@@ -125,7 +129,7 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
     length = min(int(segment), steps)
-    init, run_segment = _programs(system, length, mesh)
+    init, run_segment = _programs(system, length, mesh, int(table.input_delay))
     y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
     keys = np.asarray(jax.random.key_data(table.noise_keys()))
     per_call, positions = chunk * mesh.size, _local_positions(mesh)
@@ -136,7 +140,7 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
         rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
         ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
         params = system.make_params(mu=ep[0], kappa=ep[1])
-        episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std))
+        episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std), jnp.asarray(table.dead_zone))
         if programs is None:  # compiled ahead of the first call, to time the compilation
             tic = time.perf_counter()
             init_c = init.lower(mpc, ep[2]).compile()
@@ -147,10 +151,10 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
             carry = programs[0](mpc, ep[2])
         xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
         for t0 in range(0, steps, length):
-            carry, (x_next, record) = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)
-            x_next, record = _gather((x_next, record))
+            carry, out = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)
+            x_next, record, u_plant = _gather(out)
             xs.append(np.swapaxes(x_next, 0, 1))
-            records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), record))
+            records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), (record, u_plant)))
             if progress is not None:
                 progress(min(len(table) - first, per_call) * min(length, steps - t0))
         n = min(len(table) - first, per_call)
@@ -158,6 +162,6 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
         rec = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
         parts.append((x, rec))
     x = np.concatenate([p[0] for p in parts])
-    rec = jax.tree.map(lambda *a: np.concatenate(a), *[p[1] for p in parts])
-    return BatchResult(x, rec.u, rec.cost, rec.iterations, rec.failures, rec.inaccurate, rec.qp_iterations,
+    rec, u_plant = jax.tree.map(lambda *a: np.concatenate(a), *[p[1] for p in parts])
+    return BatchResult(x, rec.u, u_plant, rec.cost, rec.iterations, rec.failures, rec.inaccurate, rec.qp_iterations,
                        time.perf_counter() - start, compile_s)

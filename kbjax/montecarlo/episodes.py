@@ -14,6 +14,11 @@ and its measurement noise, added to the plant state the controller sees at each 
 `noise_std * N(0, I)` from the `jax.random` key `fold_in(key(s), i)` (`batched.
 measurement_noise`; off by default). The controller starts from the (noiseless) initial state,
 as `closed_loop.run_closed_loop` does.
+
+Two plant-side input disturbances, common to all episodes (`disturbances`; off by default):
+an `input_delay` of `d` samples (the plant applies the input the controller computed `d`
+samples earlier, zero during the first `d` samples) and an actuator `dead_zone` of width
+`w_j` per input (`|u_j| <= w_j` gives 0, larger inputs are shifted towards 0 by `w_j`).
 """
 
 import dataclasses
@@ -27,13 +32,16 @@ from ..validation import check_array
 
 @dataclasses.dataclass(frozen=True)
 class Randomization:
-    """The distributions of the module docstring; `noise_std: (n_x,)` or `None` (no noise)."""
+    """The distributions of the module docstring; `noise_std: (n_x,)` or `None` (no noise);
+    `input_delay` (samples, >= 0); `dead_zone: (m,)` widths or `None` (none)."""
 
     mu_range: tuple[float, float] = (0.97, 0.99)
     kappa_range: tuple[float, float] = (0.92, 0.96)
     position_offset: float = 0.1
     heading_offset: float = 0.02
     noise_std: tuple[float, ...] | None = None
+    input_delay: int = 0
+    dead_zone: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for name in ("mu_range", "kappa_range"):
@@ -45,6 +53,12 @@ class Randomization:
                 raise InvalidInputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.noise_std is not None and not np.all(np.asarray(self.noise_std, np.float64) >= 0.0):
             raise InvalidInputError(f"noise_std must be >= 0, got {self.noise_std!r}")
+        delay = self.input_delay
+        if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
+            raise InvalidInputError(f"input_delay must be an integer >= 0 (samples), got {delay!r}")
+        width = None if self.dead_zone is None else np.asarray(self.dead_zone, np.float64)
+        if width is not None and not (width.ndim == 1 and np.all(np.isfinite(width) & (width >= 0.0))):
+            raise InvalidInputError(f"dead_zone must be one finite width >= 0 per input, got {self.dead_zone!r}")
 
     def as_dict(self):
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
@@ -53,7 +67,8 @@ class Randomization:
 @dataclasses.dataclass(frozen=True)
 class EpisodeTable:
     """The drawn episodes: `index: (K,)`, `mu, kappa: (K,)`, `x0: (K, n_x)` (initial plant
-    states), `offset: (K, n_x)` (`x0` minus the reference's), `noise_std: (n_x,)`, `seed`."""
+    states), `offset: (K, n_x)` (`x0` minus the reference's), `noise_std: (n_x,)`, `seed`,
+    and the common plant disturbances `input_delay` (samples) and `dead_zone: (m,)`."""
 
     index: np.ndarray
     mu: np.ndarray
@@ -62,6 +77,8 @@ class EpisodeTable:
     offset: np.ndarray
     noise_std: np.ndarray
     seed: int
+    input_delay: int
+    dead_zone: np.ndarray
 
     def __len__(self):
         return len(self.index)
@@ -98,4 +115,7 @@ def draw_episodes(system, x0_reference, episodes, seed=0, randomization=None, fi
     mu, kappa, offset = (np.array(a, np.float64).reshape(len(index), -1) for a in zip(*rows)) if rows else (
         np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((0, system.n_x)))
     noise = np.zeros(system.n_x) if r.noise_std is None else check_array("noise_std", r.noise_std, (system.n_x,))
-    return EpisodeTable(index, mu[:, 0], kappa[:, 0], x_ref + offset, offset, noise, int(seed))
+    dead_zone = np.zeros(system.n_u) if r.dead_zone is None else check_array("dead_zone", r.dead_zone,
+                                                                              (system.n_u,))
+    return EpisodeTable(index, mu[:, 0], kappa[:, 0], x_ref + offset, offset, noise, int(seed),
+                        int(r.input_delay), dead_zone)

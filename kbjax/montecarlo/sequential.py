@@ -3,7 +3,8 @@
 Each episode is `closed_loop.run_closed_loop`'s loop with the Monte Carlo's randomization: the
 controller (`IterativeMPC`, one OSQP workspace for all episodes) sees the plant state plus the
 episode's measurement noise (`batched.measurement_noise`, the same numbers as the batched
-backend), the plant is the same RK4 step with the episode's `mu`, `kappa`.
+backend), the plant is the same RK4 step with the episode's `mu`, `kappa`, under the same
+input delay and dead zone (`disturbances`).
 """
 
 import time
@@ -17,9 +18,11 @@ from ..closed_loop import reference_window
 from ..simulate import rk4_step
 from .batched import measurement_noise
 from .distributed import BatchResult
+from .disturbances import delay_buffer, plant_input
 
 _plant_step = eqx.filter_jit(rk4_step)
 _noise = jax.jit(jax.vmap(measurement_noise, (None, 0, None)))
+_plant_input = jax.jit(plant_input)
 
 
 def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=None):
@@ -43,6 +46,8 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     keys = table.noise_keys()
     for k in range(K):
         params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
+    u_plant = np.empty((K, steps, m))
+    dead_zone = jnp.asarray(table.dead_zone)
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
         state = controller.init(table.x0[k])
         x[k, 0] = table.x0[k]
@@ -50,9 +55,12 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
             u[k, t], state, info = controller.step(state, x[k, t] + noise[t], windows[t])
             per_step[:, k, t] = (info.cost, info.iterations, info.qp_failures, info.qp_inaccurate,
                                  info.qp_iterations)
-            x[k, t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[k, t]), jnp.asarray(u[k, t]), params, dt_j))
+        buffer = delay_buffer((), table.input_delay, m)
+            applied, buffer = _plant_input(buffer, jnp.asarray(u[k, t]), dead_zone)
+            u_plant[k, t] = applied
+            x[k, t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[k, t]), applied, params, dt_j))
             if progress is not None:
                 progress(1)
     cost, iterations, failures, inaccurate, qp_iterations = per_step
-    return BatchResult(x, u, cost, iterations.astype(int), failures.astype(int), inaccurate.astype(int),
+    return BatchResult(x, u, u_plant, cost, iterations.astype(int), failures.astype(int), inaccurate.astype(int),
                        qp_iterations.astype(int), time.perf_counter() - start, compile_s)

@@ -152,7 +152,8 @@ def summary_markdown(summary):
 
 def write_study(mc, out_dir, walls=None, plot=True):
     """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
-    `kappa`, `x0`, `offset`, `success` and every metric; the tractor and trailer paths
+    `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
+    `dead_zone`; the tractor and trailer paths
     `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png` and `trajectories.png`
     into `out_dir`. Returns the summary dict."""
     from pathlib import Path
@@ -164,7 +165,8 @@ def write_study(mc, out_dir, walls=None, plot=True):
     write_text(out / "summary.md", summary_markdown(summary))
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
-             noise_std=t.noise_std, success=mc.success, paths=mc.y[:, :, [0, 1, 6, 7]].astype(np.float32),
+             noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
+             paths=mc.y[:, :, [0, 1, 6, 7]].astype(np.float32),
              **{f"metric_{k}": v for k, v in mc.metrics.items()})
     if plot:
         from ..plots import save_figure
