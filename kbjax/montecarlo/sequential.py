@@ -41,21 +41,21 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     K = len(table)
     x = np.empty((K, steps + 1, system.n_x))
     u = np.empty((K, steps, m))
+    u_plant = np.empty((K, steps, m))
+    dead_zone = jnp.asarray(table.dead_zone)
     per_step = np.zeros((5, K, steps))  # cost, iterations, failures, inaccurate, qp_iterations
     dt_j = jnp.float64(dt)
     keys = table.noise_keys()
     for k in range(K):
         params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
-    u_plant = np.empty((K, steps, m))
-    dead_zone = jnp.asarray(table.dead_zone)
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
         state = controller.init(table.x0[k])
+        buffer = delay_buffer((), table.input_delay, m)
         x[k, 0] = table.x0[k]
         for t in range(steps):
             u[k, t], state, info = controller.step(state, x[k, t] + noise[t], windows[t])
             per_step[:, k, t] = (info.cost, info.iterations, info.qp_failures, info.qp_inaccurate,
                                  info.qp_iterations)
-        buffer = delay_buffer((), table.input_delay, m)
             applied, buffer = _plant_input(buffer, jnp.asarray(u[k, t]), dead_zone)
             u_plant[k, t] = applied
             x[k, t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[k, t]), applied, params, dt_j))
