@@ -23,11 +23,12 @@ from . import (
     plan,
     predict,
     reproduce,
+    robustness,
     track,
 )
 
 COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
-            adapt_study]
+            adapt_study, robustness]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,85 @@
+"""`kbjax robustness`: K-BMPC, LMPC and NMPC under pose noise, input delay, dead zone, initial-pose
+error and slip outside the training range (`kbjax.robustness`)."""
+
+import sys
+from pathlib import Path
+
+from ..errors import InvalidInputError
+from ._types import nonnegative_int, positive_int
+
+
+def add_parser(sub):
+    from ..robustness import CONDITIONS, CONTROLLERS
+
+    p = sub.add_parser(
+        "robustness",
+        help="seeded closed-loop episodes of K-BMPC, LMPC and NMPC under measurement noise, input delay, "
+        "dead zone, initial-pose error and slip",
+        description="Track a reference written by `kbjax plan` in seeded Monte Carlo episodes (as `kbjax "
+        "montecarlo`) under each robustness condition and write robustness.md (one table row per condition "
+        "and controller: success rate, mean and p95 errors, QP failures, non-finite inputs, input-bound "
+        "violations) and robustness.json into --out. K-BMPC and LMPC run --episodes episodes on --backend; "
+        "NMPC, on the OSQP backend only and slow, runs the first --nmpc-episodes of them. Conditions: "
+        + "; ".join(f"{c.name} ({c.description})" for c in CONDITIONS.values()) + ".",
+    )
+    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--model", default="checkpoints/tractor_trailer_rho2",
+                   help="checkpoint directory of K-BMPC's KBM (default checkpoints/tractor_trailer_rho2)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--episodes", type=positive_int, default=20,
+                   help="episodes per condition of K-BMPC and LMPC (default 20)")
+    p.add_argument("--nmpc-episodes", type=positive_int, default=2,
+                   help="episodes per condition of NMPC (default 2; about 5 ms per step, sequential)")
+    p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), metavar="NAME",
+                   help="conditions to run (default all): " + ", ".join(CONDITIONS))
+    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS), metavar="NAME",
+                   help="controllers to run (default kbmpc lmpc nmpc)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--backend", choices=("jax", "osqp"), default="jax",
+                   help="K-BMPC's and LMPC's backend: jax (batched, default) or osqp (sequential)")
+    p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
+    p.add_argument("--horizon", type=positive_int, default=20, help="prediction horizon N_p (default 20, the paper's)")
+    p.set_defaults(run=run)
+
+
+def run(args):
+    from ..io import check_output_dir
+
+    out = check_output_dir(args.out)
+    from tqdm.auto import tqdm
+
+    from ..mpc import MPCConfig
+    from ..planning import load_reference
+    from ..robustness import CONDITIONS, run_robustness, write_robustness
+    from ..systems import TractorTrailer
+
+    ref = load_reference(args.reference)
+    steps = len(ref.y) - 1 if args.steps is None else args.steps
+    if steps > len(ref.y) - 1:
+        raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {steps}")
+    model = None
+    if "kbmpc" in args.controllers:
+        from ..checkpoint import load_model
+
+        model, _ = load_model(args.model, TractorTrailer())
+    controllers = list(dict.fromkeys(args.controllers))
+    conditions = list(CONDITIONS) if args.conditions is None else list(dict.fromkeys(args.conditions))
+    per_condition = sum(args.nmpc_episodes if c == "nmpc" else args.episodes for c in controllers)
+    bar = tqdm(total=len(conditions) * per_condition * steps, unit="step", unit_scale=True,
+               disable=not sys.stderr.isatty())
+    study = run_robustness(ref, model, conditions, controllers, args.episodes, args.nmpc_episodes, args.seed,
+                           args.backend, steps, MPCConfig(horizon=args.horizon), progress=bar.update,
+                           on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"))
+    bar.close()
+    study["info"].update(reference=str(args.reference), model=args.model if model is not None else None)
+    write_robustness(study, Path(out))
+    print(f"wrote {args.out}: {len(conditions)} conditions x {len(controllers)} controllers on {ref.scenario} "
+          f"({steps} steps), {study['info']['wall_s']:.0f} s")
+    sys.stdout.write(_table(study))
+
+
+def _table(study):
+    from ..robustness import robustness_markdown
+
+    text = robustness_markdown(study)
+    return text[text.index("| condition"):]

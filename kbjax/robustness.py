@@ -1,0 +1,225 @@
+"""The robustness study: K-BMPC, LMPC and NMPC under the causes the paper gives for its
+real-vehicle degradation.
+
+Each condition is a `montecarlo.Randomization` (the Monte Carlo episodes: per-episode slip,
+initial-pose offset and measurement noise, seeded per episode, plus the plant-side input delay
+and dead zone of `montecarlo.disturbances`) that changes one thing from `nominal` (the Monte
+Carlo defaults: mu ~ U[0.97, 0.99], kappa ~ U[0.92, 0.96], initial offsets up to 0.1 m and
+0.02 rad, no noise, delay or dead zone), except `noise_2cm_1deg_delay_1`, which combines two.
+Pose noise is on `x0, y0` (m) and `theta0, theta1` (rad), none on `tan_phi, v` (the paper's
+vehicle measures its pose; steering and speed come from the vehicle's own sensors). The dead
+zone's width (0.01 per input, half a percent of the bounds) is about a quarter of the median
+command along the parking reference (|omega| 0.036 1/s, |a| 0.039 m/s^2): the small
+corrections of the feedback are lost.
+
+Every controller of a condition runs the same episodes (same seed: the same draws, scaled to
+the condition's ranges); NMPC runs the first `nmpc_episodes` of them. Success is the Monte
+Carlo's (`montecarlo.study`: the final tractor and trailer poses within 0.3 m and 0.1 rad of
+the reference's end). Besides the errors, each row counts the non-finite inputs and the largest
+violation of `system.input_bounds` over both the controller's inputs and the inputs the plant
+applied, computed from the arrays (not trusting the controller's clipping).
+"""
+
+import dataclasses
+import json
+import math
+import time
+
+import jax
+import numpy as np
+
+from .errors import InvalidInputError
+from .io import write_text
+from .montecarlo.episodes import Randomization
+from .montecarlo.study import BACKENDS, run_montecarlo
+
+_DEG = math.pi / 180.0
+
+
+def _pose_noise(position, heading_deg):
+    return (position, position, heading_deg * _DEG, heading_deg * _DEG, 0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """A named `randomization` of the study with a one-line `description`."""
+
+    name: str
+    description: str
+    randomization: Randomization
+
+
+def _conditions():
+    c = [
+        ("nominal", "Monte Carlo defaults", {}),
+        ("noise_1cm_0.5deg", "pose noise 1 cm / 0.5 deg", {"noise_std": _pose_noise(0.01, 0.5)}),
+        ("noise_2cm_1deg", "pose noise 2 cm / 1 deg", {"noise_std": _pose_noise(0.02, 1.0)}),
+        ("noise_5cm_1deg", "pose noise 5 cm / 1 deg", {"noise_std": _pose_noise(0.05, 1.0)}),
+        ("delay_1", "input delay 1 step (0.05 s)", {"input_delay": 1}),
+        ("delay_2", "input delay 2 steps (0.1 s)", {"input_delay": 2}),
+        ("dead_zone", "actuator dead zone 0.01 on omega and a", {"dead_zone": (0.01, 0.01)}),
+        ("pose_error", "initial pose error up to 0.3 m / 0.05 rad",
+         {"position_offset": 0.3, "heading_offset": 0.05}),
+        ("slip_mu", "mu ~ U[0.90, 0.97] (identification data: [0.97, 0.99])", {"mu_range": (0.90, 0.97)}),
+        ("slip_kappa", "kappa ~ U[0.85, 1.0] (identification data: 0.94)", {"kappa_range": (0.85, 1.0)}),
+        ("noise_2cm_1deg_delay_1", "pose noise 2 cm / 1 deg and input delay 1 step",
+         {"noise_std": _pose_noise(0.02, 1.0), "input_delay": 1}),
+    ]
+    return {name: Condition(name, text, Randomization(**kw)) for name, text, kw in c}
+
+
+CONDITIONS = _conditions()
+# The condition of the study's headline figure: K-BMPC completes the reference in >= 95 %.
+COMBINED = "noise_2cm_1deg_delay_1"
+SUCCESS_TARGET = 0.95
+CONTROLLERS = ("kbmpc", "lmpc", "nmpc")
+ERRORS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1")
+
+
+def input_checks(system, *inputs):
+    """`(non-finite entries, largest violation of system.input_bounds over the finite ones)`
+    of the input arrays `inputs` (`(..., m)` each)."""
+    u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+    nonfinite, violation = 0, 0.0
+    for u in inputs:
+        u = np.asarray(u, np.float64)
+        finite = np.isfinite(u)
+        nonfinite += int(np.sum(~finite))
+        excess = np.where(finite, np.maximum(u - u_max, u_min - u), 0.0)
+        violation = max(violation, float(np.max(excess, initial=0.0)))
+    return nonfinite, violation
+
+
+def condition_row(condition, controller, mc, system):
+    """One row of the study (JSON-ready) from a `MonteCarloResult`."""
+    r, m = mc.result, mc.metrics
+    nonfinite, violation = input_checks(system, r.u, r.u_plant)
+    row = {"condition": condition, "controller": controller, "backend": mc.info["backend"],
+           "episodes": int(len(mc.success)), "successes": int(np.sum(mc.success)),
+           "success_rate": float(np.mean(mc.success))}
+    for key in ERRORS + ("final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1"):
+        row[key] = {"mean": float(np.mean(m[key])), "p95": float(np.percentile(m[key], 95)),
+                    "max": float(np.max(m[key]))}
+    row.update(qp_failures=int(np.sum(r.failures)), nonfinite_inputs=nonfinite, max_input_violation=violation,
+               max_constraint_violation=float(np.max(m["max_constraint_violation"])),
+               wall_s=float(r.wall_s), compile_s=float(r.compile_s))
+    return row
+
+
+def _controllers(names, model, system, dt, config):
+    from .mpc import kbmpc, lmpc, nmpc, nmpc_config
+
+    make = {"kbmpc": lambda: kbmpc(model, config), "lmpc": lambda: lmpc(system, dt, config),
+            "nmpc": lambda: nmpc(system, dt, nmpc_config(config))}
+    return {name: make[name]() for name in names}
+
+
+def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, episodes=20, nmpc_episodes=2,
+                   seed=0, backend="jax", steps=None, config=None, chunk=64, segment=100, progress=None,
+                   on_run=None):
+    """Run the `conditions` (names of `CONDITIONS`, all if omitted) with each of `controllers`
+    (of `CONTROLLERS`) on `reference` (a `planning.Reference`): K-BMPC with the `KBM` `model`
+    and LMPC on the `backend` (`"jax"`: batched, `chunk`, `segment`; `"osqp"`: sequential) for
+    `episodes` episodes, NMPC on the sequential OSQP backend for `nmpc_episodes`, the first
+    `steps` samples (all if omitted), episodes seeded by `seed`; `config` (`MPCConfig`, the
+    paper's if omitted; NMPC iterates it to convergence, `nmpc_config`); `chunk` is capped at
+    the episodes per device (a chunk is padded to its size). `progress(n)` is called with
+    the episode-steps done, `on_run(condition, controller)` before each run. Returns the study
+    as a JSON-ready dict: `rows` (`condition_row`s), `conditions`, `checks` (the figures the
+    study must reach), `info`."""
+    names = list(CONDITIONS) if conditions is None else list(conditions)
+    for name in names:
+        if name not in CONDITIONS:
+            raise InvalidInputError(f"conditions: unknown condition {name!r}; choose from {list(CONDITIONS)}")
+    for name in controllers:
+        if name not in CONTROLLERS:
+            raise InvalidInputError(f"controllers: unknown controller {name!r}; choose from {list(CONTROLLERS)}")
+    if backend not in BACKENDS:
+        raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    for name, k in (("episodes", episodes), ("nmpc_episodes", nmpc_episodes)):
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise InvalidInputError(f"{name} must be a positive integer, got {k!r}")
+    if "kbmpc" in controllers and model is None:
+        raise InvalidInputError("model: K-BMPC needs the identified KBM")
+    if model is not None and abs(model.dt - reference.dt) > 1e-12:
+        raise InvalidInputError(f"model: its dt {model.dt} s differs from the reference's {reference.dt} s")
+    system = model.lifting.system if model is not None else _tractor()
+    made = _controllers(controllers, model, system, reference.dt, config)
+    chunk = max(1, min(int(chunk), -(-int(episodes) // len(jax.devices()))))
+    start = time.perf_counter()
+    rows = []
+    for cond in names:
+        for name, controller in made.items():
+            if on_run is not None:
+                on_run(cond, name)
+            nmpc = name == "nmpc"
+            mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt,
+                                nmpc_episodes if nmpc else episodes, seed, CONDITIONS[cond].randomization,
+                                "osqp" if nmpc else backend, steps, chunk, segment, progress=progress)
+            rows.append(condition_row(cond, name, mc, system))
+    return {"rows": rows, "checks": checks(rows),
+            "conditions": {n: {"description": CONDITIONS[n].description,
+                               "randomization": CONDITIONS[n].randomization.as_dict()} for n in names},
+            "info": {"scenario": reference.scenario, "steps": int(len(reference.y) - 1 if steps is None else steps),
+                     "dt": float(reference.dt), "seed": int(seed), "backend": backend, "episodes": int(episodes),
+                     "nmpc_episodes": int(nmpc_episodes), "wall_s": time.perf_counter() - start}}
+
+
+def _tractor():
+    from .systems import TractorTrailer
+
+    return TractorTrailer()
+
+
+def checks(rows):
+    """The study's figures: no non-finite input and no input-bound violation in any episode;
+    K-BMPC's success rate in `COMBINED` (if it ran) against `SUCCESS_TARGET`."""
+    out = {"nonfinite_inputs": int(sum(r["nonfinite_inputs"] for r in rows)),
+           "max_input_violation": float(max((r["max_input_violation"] for r in rows), default=0.0))}
+    out["inputs_ok"] = out["nonfinite_inputs"] == 0 and out["max_input_violation"] == 0.0
+    combined = [r for r in rows if r["condition"] == COMBINED and r["controller"] == "kbmpc"]
+    if combined:
+        r = combined[0]
+        out.update(combined_kbmpc_successes=r["successes"], combined_kbmpc_episodes=r["episodes"],
+                   combined_kbmpc_success_rate=r["success_rate"],
+                   combined_kbmpc_ok=r["success_rate"] >= SUCCESS_TARGET)
+    return out
+
+
+def robustness_markdown(study):
+    """The study as Markdown: one table row per condition and controller (mean errors with
+    their p95 over the episodes in parentheses), then the checks."""
+    info, c = study["info"], study["checks"]
+    lines = [f"# Robustness: {info['scenario']}, {info['steps']} steps, seed {info['seed']}",
+             "",
+             f"K-BMPC and LMPC on the {info['backend']} backend, NMPC on the OSQP backend; success: final "
+             "tractor and trailer poses within 0.3 m and 0.1 rad. Errors: mean over the episodes of the "
+             "per-episode mean error (p95 over the episodes).",
+             "",
+             "| condition | controller | success | e_x0y0 (m) | e_x1y1 (m) | e_th0 (rad) | e_th1 (rad) "
+             "| QP failures | non-finite u | max u violation | wall (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in study["rows"]:
+        errors = " | ".join(f"{r[k]['mean']:.4f} ({r[k]['p95']:.4f})" for k in ERRORS)
+        lines.append(f"| {r['condition']} | {r['controller']} | {r['successes']}/{r['episodes']} | {errors} "
+                     f"| {r['qp_failures']} | {r['nonfinite_inputs']} | {r['max_input_violation']:.3g} "
+                     f"| {r['wall_s']:.0f} |")
+    lines += ["", f"Non-finite inputs over every episode: {c['nonfinite_inputs']}; largest input-bound "
+              f"violation: {c['max_input_violation']:.3g}."]
+    if "combined_kbmpc_episodes" in c:
+        lines.append(f"K-BMPC in {COMBINED}: {c['combined_kbmpc_successes']}/{c['combined_kbmpc_episodes']} "
+                     f"episodes completed ({100 * c['combined_kbmpc_success_rate']:.0f} %; target "
+                     f"{100 * SUCCESS_TARGET:.0f} %: {'met' if c['combined_kbmpc_ok'] else 'NOT met'}).")
+    lines += ["", "Conditions:", ""]
+    lines += [f"- `{n}`: {d['description']}" for n, d in study["conditions"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_robustness(study, out_dir):
+    """Write `robustness.json` and `robustness.md` into `out_dir` (created), atomically."""
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "robustness.json", json.dumps(study, indent=2) + "\n")
+    write_text(out / "robustness.md", robustness_markdown(study))
