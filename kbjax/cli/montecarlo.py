@@ -1,4 +1,4 @@
-"""`kbjax montecarlo`: randomized closed-loop episodes of K-BMPC or LMPC, batched (`kbjax.montecarlo`)."""
+"""`kbjax montecarlo`: randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC (`kbjax.montecarlo`)."""
 
 import sys
 from pathlib import Path
@@ -6,23 +6,30 @@ from pathlib import Path
 from ..errors import InvalidInputError
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
+KBM_CONTROLLERS = ("kbmpc", "kbmpc-adaptive")
+
 
 def add_parser(sub):
     p = sub.add_parser(
         "montecarlo",
-        help="run many randomized closed-loop episodes of K-BMPC or LMPC and summarize them",
+        help="run many randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC and summarize them",
         description="Track a reference written by `kbjax plan` in many episodes, each with its own plant "
         "slip (mu, kappa), initial pose offset and measurement noise (seeded per episode), and write "
         "summary.json, summary.md (mean, p5, p50, p95 of each error, success rate, QP failures), "
         "episodes.npz (per-episode results), histograms.png and trajectories.png into --out. The jax "
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
-        "OSQP controller of `kbjax track`.",
+        "OSQP controller of `kbjax track` (the only backend for kbmpc-adaptive, whose model changes at "
+        "every step).",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
-    p.add_argument("--controller", required=True, choices=("kbmpc", "lmpc"),
-                   help="kbmpc: the identified KBM (needs --model); lmpc: the nominal model")
+    p.add_argument("--controller", required=True, choices=("kbmpc", "kbmpc-adaptive", "lmpc"),
+                   help="kbmpc: the identified KBM (needs --model); kbmpc-adaptive: K-BMPC with a parametric "
+                   "KBM family over the model's lifting at an online estimate of mu, kappa, as in `kbjax track` "
+                   "(needs --model and --backend osqp); lmpc: the nominal model")
     p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
+    p.add_argument("--family-n", type=positive_int, default=5000,
+                   help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
     p.add_argument("--episodes", type=positive_int, default=1000, help="number of episodes (default 1000)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
@@ -55,10 +62,14 @@ def add_parser(sub):
 def _check_args(args):
     from ..io import check_writable
 
-    if args.controller == "kbmpc" and args.model is None:
-        raise InvalidInputError("--controller kbmpc needs --model CKPT_DIR (e.g. checkpoints/tractor_trailer_rho2)")
-    if args.controller != "kbmpc" and args.model is not None:
-        raise InvalidInputError(f"--model applies to --controller kbmpc only, not {args.controller}")
+    if args.controller in KBM_CONTROLLERS and args.model is None:
+        raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
+                                "(e.g. checkpoints/tractor_trailer_rho2)")
+    if args.controller not in KBM_CONTROLLERS and args.model is not None:
+        raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
+    if args.controller == "kbmpc-adaptive" and args.backend != "osqp":
+        raise InvalidInputError("--controller kbmpc-adaptive runs with --backend osqp only "
+                                "(the batched jax loop takes a fixed model)")
     distributed = (args.coordinator, args.num_processes, args.process_id)
     if any(a is not None for a in distributed) and not all(a is not None for a in distributed):
         raise InvalidInputError("--coordinator, --num-processes and --process-id go together")
@@ -92,13 +103,20 @@ def run(args):
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
-    if args.controller == "kbmpc":
+    if args.controller in KBM_CONTROLLERS:
         from ..checkpoint import load_model
 
         model, _ = load_model(args.model, TractorTrailer())
         if abs(model.dt - ref.dt) > 1e-12:
             raise InvalidInputError(f"the model's dt {model.dt} s differs from the reference's {ref.dt} s")
+    if args.controller == "kbmpc":
         controller = kbmpc(model)
+    elif args.controller == "kbmpc-adaptive":
+        from ..mpc.adaptive import kbmpc_adaptive
+        from ..parametric import build_family
+
+        family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=sys.stderr.isatty())
+        controller = kbmpc_adaptive(family)
     else:
         controller = lmpc(TractorTrailer(), ref.dt)
     randomization = Randomization(tuple(args.mu_range), tuple(args.kappa_range), args.position_offset,
@@ -116,6 +134,8 @@ def run(args):
     if not main:
         return
     mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model)
+    if args.controller == "kbmpc-adaptive":
+        mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
     m = s["metrics"]
     print(f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "

@@ -26,17 +26,22 @@ _plant_input = jax.jit(plant_input)
 
 
 def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=None):
-    """Run the episodes of `table` (`EpisodeTable`) with `controller` (an `IterativeMPC`)
-    against `system` along `y_ref: (T, n_y)` for `steps` samples (all `T - 1` if omitted);
-    `progress` is called with 1 after each episode-step. Returns a `BatchResult`
-    (`compile_s`: the first, compiling, controller step)."""
+    """Run the episodes of `table` (`EpisodeTable`) with `controller` (an `IterativeMPC`, or
+    anything with its `init`, `step` and `horizon`: `mpc.adaptive.AdaptiveKBMPC`) against
+    `system` along `y_ref: (T, n_y)` for `steps` samples (all `T - 1` if omitted); `progress`
+    is called with 1 after each episode-step. Returns a `BatchResult` (`compile_s`: the first
+    two, compiling, controller steps)."""
     start = time.perf_counter()
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
     horizon, m = controller.horizon, system.n_u
     windows = [reference_window(y_ref, t, horizon) for t in range(steps)]
     tic = time.perf_counter()
-    controller.step(controller.init(table.x0[0]), table.x0[0], windows[0])  # compile outside the loop
+    # Compile outside the loop. Two steps: the second is the first after a transition, which a
+    # stateful controller may compile apart (adaptive K-BMPC's estimator update).
+    state = controller.init(table.x0[0])
+    for _ in range(2):
+        _, state, _ = controller.step(state, table.x0[0], windows[0])
     compile_s = time.perf_counter() - tic
     K = len(table)
     x = np.empty((K, steps + 1, system.n_x))

@@ -77,19 +77,25 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
                    position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None, progress=None):
     """Run `episodes` randomized episodes (`episodes.draw_episodes(seed, randomization)`;
     `Randomization()` if omitted) of `controller` (an `IterativeMPC`: `kbmpc(model)`,
-    `lmpc(system)`) along `y_ref: (T, n_y)` from around `x0_reference: (n_x,)`, every `dt` s,
-    for `steps` samples (all if omitted).
+    `lmpc(system)`, `mpc.adaptive.kbmpc_adaptive(family)`) along `y_ref: (T, n_y)` from around
+    `x0_reference: (n_x,)`, every `dt` s, for `steps` samples (all if omitted).
 
     `backend`: `"jax"` (the batched loop, `distributed.run_batched` with `chunk` episodes per
     device, `segment` samples per scan, `qp_settings`, over `mesh`) or `"osqp"` (the episodes
-    one after another with the controller itself, `sequential.run_sequential`). `progress` is
-    called with the number of episode-steps done. Returns a `MonteCarloResult`.
+    one after another with the controller itself, `sequential.run_sequential`; the only one
+    for adaptive K-BMPC, `mpc.adaptive.AdaptiveKBMPC`, whose model changes from step to step).
+    `progress` is called with the number of episode-steps done. Returns a `MonteCarloResult`.
     """
+    from ..mpc.adaptive import AdaptiveKBMPC
     from .distributed import run_batched
     from .sequential import run_sequential
 
     if backend not in BACKENDS:
         raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "jax" and isinstance(controller, AdaptiveKBMPC):
+        # `BatchedMPC.from_controller` would take its offline model and never adapt it.
+        raise InvalidInputError(f"controller {controller.name!r} (adaptive K-BMPC) runs with backend 'osqp' only: "
+                                "the batched jax loop takes a fixed model")
     system = controller.system
     randomization = Randomization() if randomization is None else randomization
     table = draw_episodes(system, x0_reference, episodes, seed, randomization)
