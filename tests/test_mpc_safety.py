@@ -8,6 +8,7 @@ domain rows written out by hand from Table I."""
 import functools
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,10 +32,10 @@ DT, V_MAX, A_MAX = 0.05, 1.0, 2.0
 
 
 def first_qp(ctrl, x, y_ref):
-    """`build_qp`'s QP and sensitivities at `ctrl.init(x)` (through the controller's compiled
-    call), the initial state, and OSQP's solution of it."""
+    """`build_qp`'s QP and sensitivities at `ctrl.init(x)`, the initial state, and OSQP's
+    solution of it."""
     state = ctrl.init(x)
-    qp, sens, _ = controllers._qp(ctrl._treedef, ctrl._leaves, x, y_ref, state.z_hat, state.u_hat)
+    qp, _, sens = eqx.filter_jit(controllers.build_qp)(ctrl.problem, x, y_ref, state.z_hat, state.u_hat)
     return qp, sens, state, ctrl.backend.solve(qp, state.y_dual)
 
 
