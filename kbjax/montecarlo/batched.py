@@ -48,11 +48,12 @@ from ..mpc.linearize import linearize
 from ..simulate import rk4_step
 from .disturbances import plant_input
 
-# ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5) and check
-# interval (5); a budget of 500 iterations (warm-started QPs of the closed loop take 5 to 30,
-# so the budget only stops a QP that would not converge, and a batch is never held up longer).
+# ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5), check
+# interval (5) and Ruiz rounds (2; ten rounds took a third of a batch's QP time); a budget of
+# 500 iterations (warm-started QPs of the closed loop take 5 to 30, so the budget only stops a
+# QP that would not converge, and a batch is never held up longer).
 DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
-                                    adaptive_rho_interval=25)
+                                    adaptive_rho_interval=25, scaling=2)
 
 
 class BatchedMPC(eqx.Module):
