@@ -77,7 +77,10 @@ def _level_functions(system, nodes_per_level, params):
 
     `nodes_per_level[n]` lists the observables (words of length n+1) wanted at level n; each
     one's parent must be in the level before. Level n+1 is computed from level n by one
-    `jax.jvp` per vector field, so shared prefixes are differentiated once.
+    `jax.jvp`, `vmap`ped over the vector fields it needs as tangents, so shared prefixes are
+    differentiated once and the primal is traced once per level: one `jvp` per field would
+    nest `(m+1)^rho` copies of the dynamics into the program (the tractor-trailer's lifting at
+    rho = 2 took tens of seconds to trace and compile).
     Returns functions `x: (n_x, *batch) -> (len(nodes_per_level[n]), *batch)`.
     """
     fields = _vector_fields(system, params)
@@ -89,10 +92,13 @@ def _level_functions(system, nodes_per_level, params):
         rows = [(fields_idx, prev_index[(o.base, o.word[:-1])]) for o in nodes for fields_idx in [o.word[-1]]]
 
         def level(x, prev_fn=prev_fn, rows=rows):
-            derivs = {}
-            for j in sorted({j for j, _ in rows}):
-                derivs[j] = jax.jvp(prev_fn, (x,), (fields[j](x),))[1]
-            return jnp.stack([derivs[j][r] for j, r in rows]) if rows else jnp.zeros((0,) + x.shape[1:])
+            if not rows:
+                return jnp.zeros((0,) + x.shape[1:])
+            used = sorted({j for j, _ in rows})
+            tangents = jnp.stack([fields[j](x) for j in used])
+            derivs = jax.vmap(lambda t, prev_fn=prev_fn: jax.jvp(prev_fn, (x,), (t,))[1])(tangents)
+            slot = {j: i for i, j in enumerate(used)}
+            return derivs[np.array([slot[j] for j, _ in rows]), np.array([r for _, r in rows])]
 
         fns.append(level)
         prev_fn, prev_index = level, {(o.base, o.word): i for i, o in enumerate(nodes)}
