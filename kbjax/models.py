@@ -130,7 +130,10 @@ class NM(PredictionModel):
 
     def __init__(self, system, dt, params=None):
         self.system = system
-        self.params = system.nominal_params() if params is None else params
+        # Arrays, not Python floats: `eqx.filter_jit` would make float leaves static, and every
+        # parameter value would compile its own program.
+        params = system.nominal_params() if params is None else params
+        self.params = jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), params)
         self.dt = check_positive("dt", dt)
 
     def lift(self, x):
