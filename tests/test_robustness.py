@@ -131,6 +131,7 @@ def test_disturbances_are_validated(tractor):
             Randomization(**kwargs)
     with pytest.raises(InvalidInputError, match="dead_zone"):
         draw_episodes(tractor, X0, 2, randomization=Randomization(dead_zone=(0.1, 0.1, 0.1)))
+    assert json.dumps(Randomization(input_delay=np.int64(2)).as_dict())  # stored as an int
 
 
 def test_input_checks_by_hand(tractor):

@@ -56,6 +56,7 @@ class Randomization:
         delay = self.input_delay
         if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
             raise InvalidInputError(f"input_delay must be an integer >= 0 (samples), got {delay!r}")
+        object.__setattr__(self, "input_delay", int(delay))  # a numpy integer would not serialize
         width = None if self.dead_zone is None else np.asarray(self.dead_zone, np.float64)
         if width is not None and not (width.ndim == 1 and np.all(np.isfinite(width) & (width >= 0.0))):
             raise InvalidInputError(f"dead_zone must be one finite width >= 0 per input, got {self.dead_zone!r}")
