@@ -1,6 +1,6 @@
 """Benchmark: per-step time of K-BMPC, LMPC, NMPC and a CasADi + IPOPT NMPC in closed loop.
 
-    python experiments/bench_control.py [--reference REF.npz] [--steps S] [--split-steps 400]
+    python experiments/bench_control.py [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive]
 
 Each controller tracks the reference (the planned parking manoeuvre if none is given) against
 the RK4 plant with mu = 0.98, kappa = 0.94, as `kbjax track` does; the step time is the wall
@@ -15,7 +15,9 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
 
 The instrumented calls wait for their results, so the split's total is a little above the
-plain run's. Prints one JSON object; `kbmpc_speedup_vs_*` are ratios of the medians.
+plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its parametric
+family built from 5000 trajectories first, as `kbjax track` does) is timed as well.
+Prints one JSON object; `kbmpc_speedup_vs_*` are ratios of the medians.
 """
 
 import argparse
@@ -30,6 +32,7 @@ import numpy as np
 from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
 from kbjax.mpc import controllers, kbmpc, lmpc, nmpc
+from kbjax.mpc.adaptive import kbmpc_adaptive
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import SCENARIOS, load_reference, plan
 from kbjax.systems import TractorTrailer
@@ -116,6 +119,7 @@ def main():
     parser.add_argument("--reference", help="reference .npz from `kbjax plan` (default: plan parking)")
     parser.add_argument("--steps", type=int, help="steps of the closed loop (default: the whole reference)")
     parser.add_argument("--split-steps", type=int, default=400, help="steps of the instrumented runs")
+    parser.add_argument("--adaptive", action="store_true", help="also time the adaptive K-BMPC")
     args = parser.parse_args()
     system = TractorTrailer()
     start = time.perf_counter()
@@ -129,6 +133,11 @@ def main():
         "nmpc": lambda: nmpc(system, ref.dt),
         "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt),
     }
+    if args.adaptive:
+        from kbjax.parametric import build_family
+
+        family = build_family(kbm.lifting, ref.dt)[0]
+        make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family)
     out = {"reference": args.reference or "planned parking", "plan_s": round(plan_s, 2),
            "steps": args.steps or len(ref.y) - 1, "load_avg_1min_start": os.getloadavg()[0]}
     for name, build in make.items():
