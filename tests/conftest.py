@@ -22,9 +22,13 @@ def pytest_configure(config):
     """One XLA compilation cache for the session, shared with the CLI and the notebook kernels
     the tests start: most of the suite's time is compiling, and many tests compile the same
     programs (the lifting, the controllers) in separate jit wrappers or processes. It starts
-    empty, so a test never depends on an earlier run."""
-    path = tempfile.mkdtemp(prefix="kbjax-test-xla-")
-    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    empty, so a test never depends on an earlier run. The pytest-xdist workers (`-n 2` in
+    pyproject.toml) inherit the controller's environment, so they share its cache."""
+    path = os.environ.get("KBJAX_TEST_SESSION_CACHE")
+    if path is None:  # the controller, or a run without workers
+        path = tempfile.mkdtemp(prefix="kbjax-test-xla-")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        os.environ["KBJAX_TEST_SESSION_CACHE"] = path
     os.environ["KBJAX_CACHE_DIR"] = path  # the CLI, in-process and in subprocesses
     os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # other subprocesses (notebook kernels)
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
