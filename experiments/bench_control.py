@@ -52,9 +52,9 @@ class Timed:
     def __init__(self, fn, totals, key):
         self.fn, self.totals, self.key = fn, totals, key
 
-    def __call__(self, *args):
+    def __call__(self, *args, **kwargs):
         start = time.perf_counter()
-        out = jax.block_until_ready(self.fn(*args))
+        out = jax.block_until_ready(self.fn(*args, **kwargs))
         self.totals[self.key] += time.perf_counter() - start
         return out
 
@@ -77,10 +77,10 @@ def split(controller, system, ref, params, steps):
     """Median per-step milliseconds of each part (module docstring) over `steps` steps."""
     per_step = {key: [] for key in (*PARTS, "total")}
     totals = dict.fromkeys(PARTS, 0.0)
-    originals = controllers._qp, controllers._update, controller.backend.solve_values
+    originals = controllers._qp, controllers._update, controller.backend.solve
     controllers._qp = Timed(originals[0], totals, "qp_build")
     controllers._update = Timed(originals[1], totals, "update")
-    controller.backend.solve_values = Timed(originals[2], totals, "osqp")
+    controller.backend.solve = Timed(originals[2], totals, "osqp")
     step = controller.step
 
     def timed_step(state, x, y_ref):
@@ -97,7 +97,7 @@ def split(controller, system, ref, params, steps):
     try:
         result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=steps)
     finally:
-        controllers._qp, controllers._update, controller.backend.solve_values = originals
+        controllers._qp, controllers._update, controller.backend.solve = originals
         del controller.step
     ms = {key: 1e3 * np.asarray(v[1:]) for key, v in per_step.items()}  # [0]: the compiling call
     ms["python"] = ms["total"] - sum(ms[key] for key in PARTS)

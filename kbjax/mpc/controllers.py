@@ -169,17 +169,13 @@ def shift_estimate(z_hat, u_hat):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _qp(treedef, leaves, csc_index, x, y_ref, z_hat, u_hat):
-    """The QP at the estimate as the OSQP backend takes it (`Px, Ax` at `csc_index`, `q, l, u`
-    and whether they are finite), its sensitivities, and the lifted measured state."""
+def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
+    """The QP at the estimate, and the lifted measured state. (Gathering the QP into OSQP's CSC
+    order here instead of in numpy made the call slower than the copy and gather it saved.)"""
     problem = jax.tree.unflatten(treedef, leaves)
     z0 = problem.model.lift(x)
     qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
-    P_rows, P_cols, A_rows, A_cols = csc_index
-    Px, Ax = qp.P[P_rows, P_cols], qp.A[A_rows, A_cols]
-    finite = (jnp.all(jnp.isfinite(Px)) & jnp.all(jnp.isfinite(Ax)) & jnp.all(jnp.isfinite(qp.q))
-              & ~jnp.any(jnp.isnan(qp.l)) & ~jnp.any(jnp.isnan(qp.u)))
-    return (Px, Ax, qp.q, qp.l, qp.u, finite), sens, z0
+    return qp, sens, z0
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -239,7 +235,6 @@ class IterativeMPC:
                                    hessian_pattern(constraints, self.horizon, self.m, soft=soft),
                                    **(osqp_settings or {}))
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
-        self._csc_index = tuple(jnp.asarray(i) for i in self.backend.csc_index)
         self._rows = (constraints.n_input_rows, constraints.n_output_rows)
         self._n_s = n_slacks(constraints, self.horizon) if soft else 0
         self._dual_order = dual_shift_order(constraints, self.horizon, soft)
@@ -286,13 +281,13 @@ class IterativeMPC:
             warn_outside(self.name, self.domain, x)
             self._warned = True
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
-        qp, sens, z0 = _qp(tree, leaves, self._csc_index, x, y_ref, z_hat, u_hat)
+        qp, sens, z0 = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
         iterations = failures = inaccurate = qp_iters = 0
         step_norm = defect = np.inf
         converged = time_limited = False
         updated, slack = None, 0.0
         while True:
-            sol = self.backend.solve_values(*qp[:5], y, finite=bool(qp[5]))
+            sol = self.backend.solve(qp, y)
             qp_iters += sol.iterations
             if sol.status == FAILED:  # keep the estimate as it is (see the module docstring)
                 failures = 1
@@ -311,7 +306,7 @@ class IterativeMPC:
             if cfg.max_step_time is not None and time.perf_counter() - start > cfg.max_step_time:
                 time_limited = True
                 break
-            qp, sens, _ = _qp(tree, leaves, self._csc_index, x, y_ref, z_hat, u_hat)
+            qp, sens, _ = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
         if updated is None:  # the first QP failed: the shifted previous plan, unchanged
             updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
             defect = float(updated[4])

@@ -4,8 +4,7 @@ OSQP keeps the factorization's symbolic analysis from `setup`, so every later QP
 same sparsity pattern: the pattern here holds every entry that can ever be nonzero (the full
 upper triangle of `P`, `condense.constraint_pattern` for `A`), explicit zeros included, and
 each solve gathers the dense QP's values in that CSC order (on the host: numpy's gather of a
-few thousand entries is faster than XLA's); `csc_index` gives that order, so that a jitted
-caller can return the values in it (`solve_values`). This object is the one stateful part of a
+few thousand entries is faster than XLA's). This object is the one stateful part of a
 controller: it owns the OSQP workspace. The warm start is passed in with every solve, so a solve depends only on its
 arguments (OSQP's adapted step size `rho` is the exception; it changes iteration counts within
 the tolerances, not solutions).
@@ -56,9 +55,7 @@ class OSQPBackend:
     `P_pattern: (n, n)` bool, those of `P` (its upper triangle is used; dense if omitted);
     `settings`: OSQP settings overriding `DEFAULT_SETTINGS`.
 
-    `solve(qp, y_warm)` returns a `QPSolution` and never raises on a failed or infeasible QP;
-    `solve_values` is the same with `P` and `A` given as their values in the order of
-    `csc_index`.
+    `solve(qp, y_warm)` returns a `QPSolution` and never raises on a failed or infeasible QP.
     """
 
     def __init__(self, n, A_pattern, P_pattern=None, **settings):
@@ -73,7 +70,6 @@ class OSQPBackend:
         P_rows, P_cols, P = _csc_order(np.triu(P_pattern))
         A_rows, A_cols, A = _csc_order(A_pattern)
         self._P_index, self._A_index = (P_rows, P_cols), (A_rows, A_cols)
-        self.csc_index = (P_rows, P_cols, A_rows, A_cols)
         # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are
         # replaced by every solve; only the pattern matters here.
         P.data = (P_rows == P_cols).astype(np.float64)
@@ -94,18 +90,9 @@ class OSQPBackend:
     def solve(self, qp, y_warm):
         """Solve the dense `QP` (leaves numpy arrays or arrays numpy can read), warm-started from
         the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
-        P, A = np.asarray(qp.P), np.asarray(qp.A)
-        return self.solve_values(P[self._P_index], A[self._A_index], qp.q, qp.l, qp.u, y_warm)
-
-    def solve_values(self, Px, Ax, q, l, u, y_warm, finite=None):
-        """`solve` of the QP whose `P` (upper triangle) and `A` have the values `Px: (nnz_P,)`,
-        `Ax: (nnz_A,)` at the entries `csc_index` names, in that order; `finite`, if given,
-        whether the data is finite (`P`, `A`, `q` finite and `l`, `u` not NaN), saving the check."""
-        Px, Ax, q, l, u = (np.asarray(a) for a in (Px, Ax, q, l, u))
-        if finite is None:
-            finite = all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) and not (np.any(np.isnan(l))
-                                                                              or np.any(np.isnan(u)))
-        if not finite:
+        P, A, q, l, u = (np.asarray(a) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
+        Px, Ax = P[self._P_index], A[self._A_index]
+        if not all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) or np.any(np.isnan(l)) or np.any(np.isnan(u)):
             return QPSolution(self._x0, y_warm, FAILED, "non-finite QP data", 0)
         ext, inf = self._ext, self._infinity
         # A nonzero return code is a rejected update (e.g. P no longer convex): the workspace
