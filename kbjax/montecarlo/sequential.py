@@ -30,7 +30,7 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     anything with its `init`, `step` and `horizon`: `mpc.adaptive.AdaptiveKBMPC`) against
     `system` along `y_ref: (T, n_y)` for `steps` samples (all `T - 1` if omitted); `progress`
     is called with 1 after each episode-step. Returns a `BatchResult` (`compile_s`: the first
-    two, compiling, controller steps)."""
+    two, compiling, controller steps and the plant's first, compiling, step)."""
     start = time.perf_counter()
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
@@ -42,15 +42,20 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     state = controller.init(table.x0[0])
     for _ in range(2):
         _, state, _ = controller.step(state, table.x0[0], windows[0])
-    compile_s = time.perf_counter() - tic
     K = len(table)
+    dead_zone = jnp.asarray(table.dead_zone)
+    dt_j = jnp.float64(dt)
+    keys = table.noise_keys()
+    if K:  # the plant's programs too, or the first episode's steps would time their compilation
+        applied, _ = _plant_input(delay_buffer((), table.input_delay, m), jnp.zeros(m), dead_zone)
+        params = system.make_params(mu=float(table.mu[0]), kappa=float(table.kappa[0]))
+        jax.block_until_ready(_plant_step(system, jnp.asarray(table.x0[0]), applied, params, dt_j))
+        jax.block_until_ready(_noise(keys[0], jnp.arange(steps), jnp.asarray(table.noise_std)))
+    compile_s = time.perf_counter() - tic
     x = np.empty((K, steps + 1, system.n_x))
     u = np.empty((K, steps, m))
     u_plant = np.empty((K, steps, m))
-    dead_zone = jnp.asarray(table.dead_zone)
     per_step = np.zeros((5, K, steps))  # cost, iterations, failures, inaccurate, qp_iterations
-    dt_j = jnp.float64(dt)
-    keys = table.noise_keys()
     for k in range(K):
         params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
