@@ -31,11 +31,14 @@ TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 50000}
 DT, V_MAX, A_MAX = 0.05, 1.0, 2.0
 
 
+_build_qp = eqx.filter_jit(controllers.build_qp)
+
+
 def first_qp(ctrl, x, y_ref):
     """`build_qp`'s QP and sensitivities at `ctrl.init(x)`, the initial state, and OSQP's
     solution of it."""
     state = ctrl.init(x)
-    qp, _, sens = eqx.filter_jit(controllers.build_qp)(ctrl.problem, x, y_ref, state.z_hat, state.u_hat)
+    qp, _, sens = _build_qp(ctrl.problem, x, y_ref, state.z_hat, state.u_hat)
     return qp, sens, state, ctrl.backend.solve(qp, state.y_dual)
 
 

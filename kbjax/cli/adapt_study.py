@@ -5,6 +5,7 @@ import sys
 import time
 from pathlib import Path
 
+from ._models import load_tractor_kbm
 from ._types import nonnegative_int, positive_int
 
 
@@ -43,20 +44,16 @@ def add_parser(sub):
 
 def run(args):
     from ..adapt_study import run_adapt_study, write_adapt_study
-    from ..checkpoint import load_model
     from ..errors import InvalidInputError
     from ..mpc import MPCConfig
     from ..parametric import build_family
     from ..planning import load_reference
-    from ..systems import TractorTrailer
 
     start = time.perf_counter()
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
     ref = load_reference(args.reference)
-    kbm, _ = load_model(args.model, TractorTrailer())
-    if abs(kbm.dt - ref.dt) > 1e-12:
-        raise InvalidInputError(f"the model's dt {kbm.dt} s differs from the reference's {ref.dt} s")
+    kbm = load_tractor_kbm(args.model, ref.dt)
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
     family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=sys.stderr.isatty())

@@ -4,9 +4,8 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
-
-KBM_CONTROLLERS = ("kbmpc", "kbmpc-adaptive")
 
 
 def add_parser(sub):
@@ -104,11 +103,7 @@ def run(args):
 
     ref = load_reference(args.reference)
     if args.controller in KBM_CONTROLLERS:
-        from ..checkpoint import load_model
-
-        model, _ = load_model(args.model, TractorTrailer())
-        if abs(model.dt - ref.dt) > 1e-12:
-            raise InvalidInputError(f"the model's dt {model.dt} s differs from the reference's {ref.dt} s")
+        model = load_tractor_kbm(args.model, ref.dt)
     if args.controller == "kbmpc":
         controller = kbmpc(model)
     elif args.controller == "kbmpc-adaptive":

@@ -6,10 +6,10 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
+from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
-KBM_CONTROLLERS = ("kbmpc", "kbmpc-adaptive")
 
 
 def add_parser(sub):
@@ -64,11 +64,7 @@ def run(args):
 
     ref = load_reference(args.reference)
     if args.controller in KBM_CONTROLLERS:
-        from ..checkpoint import load_model
-
-        model, _ = load_model(args.model, TractorTrailer())
-        if abs(model.dt - ref.dt) > 1e-12:
-            raise InvalidInputError(f"the model's dt {model.dt} s differs from the reference's {ref.dt} s")
+        model = load_tractor_kbm(args.model, ref.dt)
         system = model.lifting.system
     else:
         system = TractorTrailer()
