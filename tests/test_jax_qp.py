@@ -182,12 +182,13 @@ def test_budget(problems):
 @pytest.mark.slow
 def test_jit_equals_eager(problems):
     """The un-jitted run (every `lax` loop in Python) is the same computation. Slow: each
-    primitive is compiled on its own the first time."""
+    primitive is compiled on its own the first time. To rounding: XLA fuses the products of
+    the KKT inverse differently, and 50 iterations carry the difference (seen: 4e-10 relative)."""
     qp = problems[3]
     with jax.disable_jit():
         eager = solve_qp(*qp, settings=SHORT)
     for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(solve_qp(*qp, settings=SHORT))):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
 
 
 def test_one_compilation_for_values_and_tolerances(problems):

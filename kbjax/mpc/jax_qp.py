@@ -8,7 +8,7 @@ the same problem as OSQP and with the same algorithm as OSQP 1.x (Stellato, Banj
 Bemporad, Boyd, "OSQP: an operator splitting solver for quadratic programs", Math. Prog.
 Comp. 2020; notation as there: the splitting `z = Ax`, duals `y`, step sizes `sigma`, `rho`,
 relaxation `alpha`). Because `P` and `A` are dense and small (the condensed MPC QP: `n = N_p m`
-about 40, `m` about 100), the reduced KKT matrix is formed and Cholesky-factored densely.
+about 40, `m` about 100), the reduced KKT matrix is formed, Cholesky-factored and inverted densely.
 
 1. **Data.** Infinite bounds are clipped to `+-OSQP_INFTY = 1e30`; `P` is read from its upper
    triangle (as OSQP does).
@@ -27,9 +27,11 @@ about 40, `m` about 100), the reduced KKT matrix is formed and Cholesky-factored
        z^{k+1} = Pi_[l~, u~](alpha z_tilde + (1 - alpha) z^k + y^k / rho)
        y^{k+1} = y^k + rho (alpha z_tilde + (1 - alpha) z^k - z^{k+1})
 
-   the first line is the reduced form of the paper's KKT system, solved with the Cholesky
-   factor of its (positive definite) matrix; a factorization that fails means the problem is
-   not convex (`NON_CVX`, as OSQP's factorization reports it).
+   the first line is the reduced form of the paper's KKT system, solved by a product with the
+   inverse of its (positive definite) matrix, formed from its Cholesky factor whenever `rho`
+   changes (one matrix-vector product per iteration instead of two triangular solves: for
+   these sizes, half the time of an iteration); a factorization that fails means the problem
+   is not convex (`NON_CVX`, as OSQP's factorization reports it).
 5. **Termination**, every `check_every` iterations, on the unscaled residuals (OSQP 1.x's
    default `scaled_termination = False`, `check_dualgap = True`):
    `||Ax - z||_inf <= eps_abs + eps_rel max(||Ax||, ||z||)`,
@@ -155,8 +157,9 @@ DEFAULT_SETTINGS = JaxQPSettings()
 class QPSolution(NamedTuple):
     """`x: (n,)` primal, `y: (m,)` dual (OSQP's sign convention: `Px + q + A'y = 0`), `status`
     (int, one of the module's codes), `iterations` (ADMM iterations), `primal_residual`
-    `||Ax - z||_inf`, `dual_residual` `||Px + q + A'y||_inf` (unscaled), `rho` (the step size
-    at the end, for the next solve's `rho0`)."""
+    `||Ax - z||_inf`, `dual_residual` `||Px + q + A'y||_inf` (unscaled, at the returned
+    iterate; NaN for a problem whose first factorization failed), `rho` (the step size at the
+    end, for the next solve's `rho0`)."""
 
     x: jax.Array
     y: jax.Array
@@ -200,8 +203,10 @@ class _Loop(NamedTuple):
     it: _Iterate
     k: jax.Array  # iterations done
     rho: jax.Array
-    chol: jax.Array  # lower Cholesky factor of the reduced KKT matrix at `rho`
+    kkt_inv: jax.Array  # inverse of the reduced KKT matrix at `rho`
     status: jax.Array
+    prim_res: jax.Array  # unscaled residuals at the last termination check
+    dual_res: jax.Array
 
 
 def _norm(v):
@@ -290,32 +295,33 @@ def _status(d, it, s, approximate):
 
 
 def _setup(P, q, A, l, u, settings):
-    """The scaled problem and the two parts `K0, K1` of its reduced KKT matrix `K0 + rho K1`
-    (one problem)."""
+    """The scaled problem (one problem)."""
     s = settings
-    n = q.shape[0]
     P = jnp.triu(P) + jnp.triu(P, 1).T
     l, u = jnp.maximum(l, -OSQP_INFTY), jnp.minimum(u, OSQP_INFTY)
     Ps, qs, As, D, E, c = _ruiz(P, q, A, s.scaling)
     ls, us = E * l, E * u
     loose = (ls < -_INFINITE_BOUND) & (us > _INFINITE_BOUND)
     weight = jnp.where(loose, 0.0, jnp.where(us - ls < _RHO_TOL, _RHO_EQ_OVER_RHO_INEQ, 1.0))
-    d = _Scaled(Ps, qs, As, ls, us, D, E, c, loose, weight)
-    # A new rho costs one addition and one Cholesky factorization (the loose rows' fixed 1e-6
-    # is in K0).
-    K0 = Ps + s.sigma * jnp.eye(n) + _RHO_MIN * (As.T * loose) @ As
-    K1 = (As.T * weight) @ As
-    return d, K0, K1
+    return _Scaled(Ps, qs, As, ls, us, D, E, c, loose, weight)
 
 
-def _admm_block(d, chol, rho, it, settings):
+def _kkt_inverse(d, rho, sigma):
+    """The inverse of the reduced KKT matrix `P~ + sigma I + A~' diag(rho_vec) A~` of one
+    problem from its Cholesky factor (NaN where the factorization fails)."""
+    n = d.q.shape[0]
+    K = d.P + sigma * jnp.eye(n, dtype=d.P.dtype) + (d.A.T * d.rho_vec(rho)) @ d.A
+    return cho_solve((jnp.linalg.cholesky(K), True), jnp.eye(n, dtype=K.dtype))
+
+
+def _admm_block(d, kkt_inv, rho, it, settings):
     """`settings.check_every` ADMM iterations (module docstring, step 4) of one problem."""
     s = settings
     rho_vec = d.rho_vec(rho)
 
     def admm_step(_, it):
         rhs = s.sigma * it.x - d.q + d.A.T @ (rho_vec * it.z - it.y)
-        x_tilde = cho_solve((chol, True), rhs)
+        x_tilde = kkt_inv @ rhs
         z_relaxed = s.alpha * (d.A @ x_tilde) + (1.0 - s.alpha) * it.z
         x = s.alpha * x_tilde + (1.0 - s.alpha) * it.x
         z = jnp.clip(z_relaxed + it.y / rho_vec, d.l, d.u)
@@ -338,41 +344,49 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
     only when some problem adapts its `rho`, so a batch costs what its slowest member does."""
     s = settings
     in_axes = (0, 0, 0, 0, 0, None)
-    d, K0, K1 = jax.vmap(_setup, in_axes)(P, q, A, l, u, s)
-    factor = jax.vmap(lambda K0, K1, rho: jnp.linalg.cholesky(K0 + rho * K1))
+    d = jax.vmap(_setup, in_axes)(P, q, A, l, u, s)
+    factor = jax.vmap(_kkt_inverse, (0, 0, None))
     block = jax.vmap(_admm_block, (0, 0, 0, 0, None))
     status_of = jax.vmap(_status, (0, 0, None, None))
 
     def body(loop):
         active = loop.status == UNSOLVED
-        it = _where(active, block(d, loop.chol, loop.rho, loop.it, s), loop.it)
+        it = _where(active, block(d, loop.kkt_inv, loop.rho, loop.it, s), loop.it)
         k = loop.k + s.check_every
-        status, _, _, ratio = status_of(d, it, s, False)
+        status, prim_res, dual_res, ratio = status_of(d, it, s, False)
         status = jnp.where(active, status, loop.status)
         rho_new = jnp.clip(loop.rho * ratio, _RHO_MIN, _RHO_MAX)
         adapt = (active & s.adaptive_rho & (k % s.adaptive_rho_interval == 0) & (status == UNSOLVED)
                  & ((rho_new > loop.rho * _ADAPTIVE_RHO_TOLERANCE)
                     | (rho_new < loop.rho / _ADAPTIVE_RHO_TOLERANCE)))
         rho = jnp.where(adapt, rho_new, loop.rho)
-        chol = jax.lax.cond(jnp.any(adapt), lambda: _where(adapt, factor(K0, K1, rho), loop.chol),
-                            lambda: loop.chol)
-        status = jnp.where(jnp.all(jnp.isfinite(chol), axis=(1, 2)), status, NON_CVX)
-        return _Loop(it, jnp.where(active, k, loop.k), rho, chol, status)
+        kkt_inv = jax.lax.cond(jnp.any(adapt), lambda: _where(adapt, factor(d, rho, s.sigma), loop.kkt_inv),
+                               lambda: loop.kkt_inv)
+        status = jnp.where(jnp.all(jnp.isfinite(kkt_inv), axis=(1, 2)), status, NON_CVX)
+        return _Loop(it, jnp.where(active, k, loop.k), rho, kkt_inv, status,
+                     jnp.where(active, prim_res, loop.prim_res), jnp.where(active, dual_res, loop.dual_res))
 
     x, y = x0 / d.D, d.c[:, None] * y0 / d.E
     rho = jnp.clip(rho0, _RHO_MIN, _RHO_MAX)
-    chol = factor(K0, K1, rho)
-    status = jnp.where(jnp.all(jnp.isfinite(chol), axis=(1, 2)), UNSOLVED, NON_CVX)
+    kkt_inv = factor(d, rho, s.sigma)
+    status = jnp.where(jnp.all(jnp.isfinite(kkt_inv), axis=(1, 2)), UNSOLVED, NON_CVX)
     Ax = jnp.einsum("bmn,bn->bm", d.A, x)
+    never = jnp.full(q.shape[0], jnp.nan)  # residuals of a problem never checked (NON_CVX at once)
     start = _Loop(_Iterate(x, Ax, y, jnp.zeros_like(x), jnp.zeros_like(y)), jnp.zeros(q.shape[0], int),
-                  rho, chol, status)
+                  rho, kkt_inv, status, never, never)
     loop = jax.lax.while_loop(lambda lp: jnp.any(lp.status == UNSOLVED) & (jnp.max(lp.k) < s.max_iter),
                               body, start)
 
+    def budget(loop):  # the relaxed tolerances, for the problems the budget stopped
+        relaxed, prim_res, dual_res, _ = status_of(d, loop.it, s, True)
+        out = loop.status == UNSOLVED
+        status = jnp.where(relaxed == UNSOLVED, MAX_ITER_REACHED, relaxed)
+        return (jnp.where(out, status, loop.status), jnp.where(out, prim_res, loop.prim_res),
+                jnp.where(out, dual_res, loop.dual_res))
+
+    status, prim_res, dual_res = jax.lax.cond(jnp.any(loop.status == UNSOLVED), budget,
+                                              lambda lp: (lp.status, lp.prim_res, lp.dual_res), loop)
     it = loop.it
-    relaxed, prim_res, dual_res, _ = status_of(d, it, s, True)
-    budget_status = jnp.where(relaxed == UNSOLVED, MAX_ITER_REACHED, relaxed)
-    status = jnp.where(loop.status == UNSOLVED, budget_status, loop.status)
     return QPSolution(d.D * it.x, d.E * it.y / d.c[:, None], status, loop.k, prim_res, dual_res, loop.rho)
 
 
