@@ -216,48 +216,68 @@ def test_infeasible_qps_are_failures_in_both_backends(controller, tractor, refer
 _TWO_PROCESS_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
+    from kbjax.cli._workers import local_workers
     from kbjax.montecarlo import init_distributed
-    init_distributed("localhost:" + sys.argv[1], 2, int(sys.argv[2]))
-    import jax
-    from kbjax.checkpoint import load_model
-    from kbjax.montecarlo import BatchedMPC, Randomization, draw_episodes, run_batched
-    from kbjax.mpc import MPCConfig, kbmpc
-    from kbjax.planning import load_reference
-    model, _ = load_model(sys.argv[3])
-    ref = load_reference(sys.argv[4])
-    random = Randomization(position_offset=0.05, heading_offset=0.01, noise_std={noise})
-    table = draw_episodes(model.lifting.system, ref.x0, 4, seed=3, randomization=random)
-    mpc = BatchedMPC.from_controller(kbmpc(model, MPCConfig(horizon={horizon})))
-    r = run_batched(mpc, model.lifting.system, ref.y, ref.dt, table, {steps}, chunk=2, segment={segment})
-    assert len(jax.devices()) == 2 and jax.process_count() == 2
-    if jax.process_index() == 0:
-        np.savez(sys.argv[5], x=r.x, u=r.u, iterations=r.iterations)
-    jax.distributed.shutdown()
+
+    def run(coordinator, me, checkpoint, reference, out):
+        init_distributed(coordinator, 2, me)
+        import jax
+        from kbjax.checkpoint import load_model
+        from kbjax.montecarlo import BatchedMPC, Randomization, draw_episodes, run_batched
+        from kbjax.mpc import MPCConfig, kbmpc
+        from kbjax.planning import load_reference
+        model, _ = load_model(checkpoint)
+        ref = load_reference(reference)
+        random = Randomization(position_offset=0.05, heading_offset=0.01, noise_std={noise})
+        table = draw_episodes(model.lifting.system, ref.x0, 4, seed=3, randomization=random)
+        mpc = BatchedMPC.from_controller(kbmpc(model, MPCConfig(horizon={horizon})))
+        r = run_batched(mpc, model.lifting.system, ref.y, ref.dt, table, {steps}, chunk=2, segment={segment})
+        assert len(jax.devices()) == 2 and jax.process_count() == 2
+        if me == 0:
+            np.savez(out, x=r.x, u=r.u, iterations=r.iterations)
+
+    if "--coordinator" in sys.argv:  # process 1, started by process 0's local_workers
+        run(sys.argv[-5], int(sys.argv[-1]), *sys.argv[1:4])
+    else:
+        with local_workers([sys.executable] + sys.argv, 2) as coordinator:
+            run(coordinator, 0, *sys.argv[1:4])
 """).format(noise=RANDOM.noise_std, horizon=HORIZON, steps=STEPS, segment=SEGMENT)
 
 
 @pytest.mark.slow
 def test_two_processes_equal_one(tmp_path, reference, batch_run):
-    """`jax.distributed` with two CPU processes on localhost, one device each, two episodes
-    each: the results gathered in process 0 are the single-process batch's."""
-    import socket
-
+    """`jax.distributed` with two CPU processes on localhost (`kbjax montecarlo
+    --local-processes`' launcher: process 0 starts process 1, each pinned to its own cores),
+    one device and two episodes each: the results gathered in process 0 are the
+    single-process batch's."""
     save_reference(tmp_path / "ref.npz", reference)
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        port = s.getsockname()[1]
     script = tmp_path / "worker.py"
     script.write_text(_TWO_PROCESS_SCRIPT)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
-    args = [str(port), "", str(CHECKPOINT), str(tmp_path / "ref.npz"), str(tmp_path / "out.npz")]
-    procs = [subprocess.Popen([sys.executable, str(script), *args[:1], str(i), *args[2:]], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
-    logs = [p.communicate(timeout=600)[0] for p in procs]
-    assert all(p.returncode == 0 for p in procs), "\n".join(logs)
+    args = [str(CHECKPOINT), str(tmp_path / "ref.npz"), str(tmp_path / "out.npz")]
+    done = subprocess.run([sys.executable, str(script), *args], env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout
     out = np.load(tmp_path / "out.npz")
     np.testing.assert_allclose(out["x"], batch_run.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["u"], batch_run.u, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(out["iterations"], batch_run.iterations)
+
+
+def test_local_workers_report_a_failed_worker(tmp_path):
+    """A worker that exits non-zero is a `WorkerError` naming its status and its last words,
+    and the launcher gives this process its cores back."""
+    from kbjax.cli._workers import WorkerError, core_groups, local_workers, without_option
+
+    assert without_option(["a", "--n", "2", "b", "--n=3"], "--n") == ["a", "b"]
+    groups = core_groups(2)
+    assert len(groups) == 2 and set().union(*groups) == os.sched_getaffinity(0)
+    cores = os.sched_getaffinity(0)
+    cmd = [sys.executable, "-c", "import sys; print('broken worker', file=sys.stderr); sys.exit(3)"]
+    with pytest.raises(WorkerError, match="status 3: broken worker"):
+        with local_workers(cmd, 2):
+            pass
+    assert os.sched_getaffinity(0) == cores
 
 
 def test_run_montecarlo_summary_and_files(tmp_path, controller, reference):
@@ -297,5 +317,7 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert "--model" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--coordinator", "localhost:1"]) == 2
     assert "go together" in capsys.readouterr().err
+    assert main([*args, "--controller", "lmpc", "--backend", "osqp", "--local-processes", "2"]) == 2
+    assert "--local-processes needs" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 2
     assert "LOW" in capsys.readouterr().err

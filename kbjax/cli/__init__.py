@@ -64,6 +64,7 @@ def _enable_compilation_cache():
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for commands that start workers
     _enable_compilation_cache()
     try:
         args.run(args)

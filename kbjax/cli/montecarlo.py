@@ -55,6 +55,10 @@ def add_parser(sub):
                    help="jax: join a multi-process run (jax.distributed) with this coordinator")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
     p.add_argument("--process-id", type=nonnegative_int, help="with --coordinator: this process's index")
+    p.add_argument("--local-processes", type=positive_int, default=1, metavar="N",
+                   help="jax: run as N processes on this machine (a jax.distributed run on localhost, "
+                   "this one the first; one per CPU core uses every core: one XLA CPU process keeps "
+                   "about one core busy with this loop; default 1)")
     p.set_defaults(run=run)
 
 
@@ -74,6 +78,8 @@ def _check_args(args):
         raise InvalidInputError("--coordinator, --num-processes and --process-id go together")
     if args.coordinator is not None and args.backend != "jax":
         raise InvalidInputError("--coordinator needs --backend jax")
+    if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
+        raise InvalidInputError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:
         raise InvalidInputError(f"--process-id must be below --num-processes {args.num_processes}")
     for name in ("mu_range", "kappa_range"):
@@ -89,6 +95,18 @@ def _check_args(args):
 
 def run(args):
     _check_args(args)
+    if args.local_processes > 1:
+        from ._workers import local_workers, without_option
+
+        cmd = [sys.executable, "-m", "kbjax"] + without_option(args.argv, "--local-processes")
+        with local_workers(cmd, args.local_processes) as coordinator:
+            args.coordinator, args.num_processes, args.process_id = coordinator, args.local_processes, 0
+            _run(args)
+    else:
+        _run(args)
+
+
+def _run(args):
     if args.coordinator is not None:
         from ..montecarlo import init_distributed
 

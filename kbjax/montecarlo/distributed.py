@@ -24,7 +24,10 @@ except the process index, e.g. with two hosts
 (under SLURM, `--process-id $SLURM_PROCID --num-processes $SLURM_NTASKS`, the coordinator the
 first node of the allocation). Every process needs the reference and the checkpoint; process 0
 writes the outputs. On one machine, every local GPU is used by a single process without any of
-these options.
+these options. CPU cores: one process keeps about one core busy with this loop, and several
+CPU devices in one process (`jax_num_cpu_devices`) can deadlock in XLA's CPU runtime (jax 0.10:
+both devices' launcher threads wait on work queued behind them), so `run_batched` refuses them;
+run one process per core on localhost instead (`kbjax montecarlo --local-processes 2`).
 """
 
 import functools
@@ -37,6 +40,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ..errors import InvalidInputError
 from .batched import Episodes, _segment, init_controller
 from .disturbances import delay_buffer
 
@@ -126,6 +130,12 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
     (every process gets all of it)."""
     start = time.perf_counter()
     mesh = episode_mesh() if mesh is None else mesh
+    own = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+    if len(own) > 1 and own[0].platform == "cpu":
+        raise InvalidInputError(
+            f"{len(own)} CPU devices in one process: XLA's CPU runtime can deadlock running this loop on "
+            "several of them at once (jax 0.10); use one process per core instead (`kbjax montecarlo "
+            "--local-processes N`, or jax.distributed)")
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
     length = min(int(segment), steps)

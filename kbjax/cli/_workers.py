@@ -1,0 +1,83 @@
+"""Worker processes for a `jax.distributed` run on this machine (`kbjax montecarlo --local-processes`)."""
+
+import contextlib
+import os
+import socket
+import subprocess
+import tempfile
+
+from ..errors import KbjaxError
+
+
+class WorkerError(KbjaxError):
+    """A worker process of a local multi-process run failed."""
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def without_option(argv, option):
+    """`argv` without `option VALUE` / `option=VALUE`."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == option:
+            skip = True
+        elif not a.startswith(option + "="):
+            out.append(a)
+    return out
+
+
+def core_groups(n):
+    """This process's CPU cores split into `n` groups of consecutive ones (`n` sets; cores are
+    shared round-robin if there are fewer than `n`)."""
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < n:
+        return [{cores[i % len(cores)]} for i in range(n)]
+    return [set(part) for part in (cores[len(cores) * i // n: len(cores) * (i + 1) // n] for i in range(n))]
+
+
+@contextlib.contextmanager
+def local_workers(cmd, n):
+    """Start processes `1 .. n-1` of an `n`-process `jax.distributed` run of CPU processes on
+    localhost, each `cmd + ["--coordinator", ADDRESS, "--num-processes", n, "--process-id", i]`;
+    yields `ADDRESS` for this process, process 0. Call it before JAX starts its backend: every
+    process runs on the CPU (`JAX_PLATFORMS=cpu`), pinned to its own group of cores
+    (`core_groups`), because XLA's CPU thread pools of processes that share cores spin against
+    each other (two unpinned processes on 2 cores ran 5x slower than two pinned ones). On
+    leaving, shuts `jax.distributed` down here, waits for the workers and restores this
+    process's cores; a worker that fails raises `WorkerError` with the end of its stderr, and an
+    exception here terminates them."""
+    import jax
+
+    coordinator = f"127.0.0.1:{_free_port()}"
+    groups, own = core_groups(n), os.sched_getaffinity(0)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    workers = []
+    try:
+        for i in range(1, n):
+            log = tempfile.TemporaryFile()
+            args = ["--coordinator", coordinator, "--num-processes", str(n), "--process-id", str(i)]
+            os.sched_setaffinity(0, groups[i])  # inherited by the child (no preexec_fn: no fork here)
+            workers.append((subprocess.Popen(cmd + args, stdout=subprocess.DEVNULL, stderr=log, env=env), log))
+        jax.config.update("jax_platforms", "cpu")
+        os.sched_setaffinity(0, groups[0])
+        yield coordinator
+        jax.distributed.shutdown()  # the workers wait for this process at the shutdown barrier
+        for i, (proc, log) in enumerate(workers, start=1):
+            if proc.wait() != 0:
+                log.seek(0)
+                tail = log.read().decode(errors="replace").strip().splitlines()[-3:]
+                raise WorkerError(f"worker process {i} of {n} exited with status {proc.returncode}: "
+                                  + " | ".join(tail))
+    finally:
+        for proc, log in workers:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+            log.close()
+        os.sched_setaffinity(0, own)
