@@ -295,23 +295,29 @@ def _status(d, it, s, approximate):
 
 
 def _setup(P, q, A, l, u, settings):
-    """The scaled problem (one problem)."""
+    """The scaled problem and the two parts `K0, K1` of its reduced KKT matrix `K0 + rho K1`
+    (one problem)."""
     s = settings
+    n = q.shape[0]
     P = jnp.triu(P) + jnp.triu(P, 1).T
     l, u = jnp.maximum(l, -OSQP_INFTY), jnp.minimum(u, OSQP_INFTY)
     Ps, qs, As, D, E, c = _ruiz(P, q, A, s.scaling)
     ls, us = E * l, E * u
     loose = (ls < -_INFINITE_BOUND) & (us > _INFINITE_BOUND)
     weight = jnp.where(loose, 0.0, jnp.where(us - ls < _RHO_TOL, _RHO_EQ_OVER_RHO_INEQ, 1.0))
-    return _Scaled(Ps, qs, As, ls, us, D, E, c, loose, weight)
+    d = _Scaled(Ps, qs, As, ls, us, D, E, c, loose, weight)
+    # A new rho costs one addition, a Cholesky factorization and its inverse, no product with
+    # `A~` (QPs that adapt rho often refactor at most checks; the loose rows' fixed 1e-6 is in K0).
+    K0 = Ps + s.sigma * jnp.eye(n) + _RHO_MIN * (As.T * loose) @ As
+    K1 = (As.T * weight) @ As
+    return d, K0, K1
 
 
-def _kkt_inverse(d, rho, sigma):
-    """The inverse of the reduced KKT matrix `P~ + sigma I + A~' diag(rho_vec) A~` of one
-    problem from its Cholesky factor (NaN where the factorization fails)."""
-    n = d.q.shape[0]
-    K = d.P + sigma * jnp.eye(n, dtype=d.P.dtype) + (d.A.T * d.rho_vec(rho)) @ d.A
-    return cho_solve((jnp.linalg.cholesky(K), True), jnp.eye(n, dtype=K.dtype))
+def _kkt_inverse(K0, K1, rho):
+    """`(K0 + rho K1)^-1`, the inverse of one problem's reduced KKT matrix, from its Cholesky
+    factor (NaN where the factorization fails)."""
+    chol = jnp.linalg.cholesky(K0 + rho * K1)
+    return cho_solve((chol, True), jnp.eye(K0.shape[0], dtype=K0.dtype))
 
 
 def _admm_block(d, kkt_inv, rho, it, settings):
@@ -344,8 +350,8 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
     only when some problem adapts its `rho`, so a batch costs what its slowest member does."""
     s = settings
     in_axes = (0, 0, 0, 0, 0, None)
-    d = jax.vmap(_setup, in_axes)(P, q, A, l, u, s)
-    factor = jax.vmap(_kkt_inverse, (0, 0, None))
+    d, K0, K1 = jax.vmap(_setup, in_axes)(P, q, A, l, u, s)
+    factor = jax.vmap(_kkt_inverse)
     block = jax.vmap(_admm_block, (0, 0, 0, 0, None))
     status_of = jax.vmap(_status, (0, 0, None, None))
 
@@ -360,7 +366,7 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
                  & ((rho_new > loop.rho * _ADAPTIVE_RHO_TOLERANCE)
                     | (rho_new < loop.rho / _ADAPTIVE_RHO_TOLERANCE)))
         rho = jnp.where(adapt, rho_new, loop.rho)
-        kkt_inv = jax.lax.cond(jnp.any(adapt), lambda: _where(adapt, factor(d, rho, s.sigma), loop.kkt_inv),
+        kkt_inv = jax.lax.cond(jnp.any(adapt), lambda: _where(adapt, factor(K0, K1, rho), loop.kkt_inv),
                                lambda: loop.kkt_inv)
         status = jnp.where(jnp.all(jnp.isfinite(kkt_inv), axis=(1, 2)), status, NON_CVX)
         return _Loop(it, jnp.where(active, k, loop.k), rho, kkt_inv, status,
@@ -368,7 +374,7 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
 
     x, y = x0 / d.D, d.c[:, None] * y0 / d.E
     rho = jnp.clip(rho0, _RHO_MIN, _RHO_MAX)
-    kkt_inv = factor(d, rho, s.sigma)
+    kkt_inv = factor(K0, K1, rho)
     status = jnp.where(jnp.all(jnp.isfinite(kkt_inv), axis=(1, 2)), UNSOLVED, NON_CVX)
     Ax = jnp.einsum("bmn,bn->bm", d.A, x)
     never = jnp.full(q.shape[0], jnp.nan)  # residuals of a problem never checked (NON_CVX at once)
