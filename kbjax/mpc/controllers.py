@@ -63,7 +63,7 @@ from .condense import (
     soften,
     state_sensitivities,
 )
-from .domain import outside, training_domain, warn_outside
+from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import FAILED, INACCURATE, OSQPBackend, shift_duals
 from .problem import Constraints, MPCConfig, constraints_from_system
@@ -86,9 +86,10 @@ class MPCProblem(eqx.Module):
     soft_quadratic: jax.Array | None = None
 
 
-class MPCState(eqx.Module):
+class MPCState(NamedTuple):
     """Controller state: estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)`; the QP duals `y_dual:
-    (n_c,)` (warm start)."""
+    (n_c,)` (warm start). (A `NamedTuple`, not an equinox module: building one of those every
+    step cost about 0.1 ms, a twentieth of a step.)"""
 
     z_hat: jax.Array
     u_hat: jax.Array
@@ -180,15 +181,16 @@ def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
 
 @functools.partial(jax.jit, static_argnums=0)
 def _update(treedef, leaves, z0, y_ref, z_hat, u_hat, sens, du):
-    """Apply the increment (eq. 18); the new estimate's defect, cost (eq. 14) and first input
-    (clipped to the physical limits; 0, clipped, where it is not finite), and the estimate
-    shifted for the next step (eq. 19)."""
+    """Apply the increment (eq. 18): the new estimate, the estimate shifted for the next step
+    (eq. 19), and `[u, cost, defect]: (m + 2,)`, its first input (clipped to the physical
+    limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array (each
+    array read on the host costs a transfer, about 20 us)."""
     problem = jax.tree.unflatten(treedef, leaves)
     z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
     defect = estimate_defect(problem, z0, z_hat, u_hat)
     cost = objective(problem, z_hat, u_hat, y_ref)
     u = jnp.clip(jnp.where(jnp.isfinite(u_hat[0]), u_hat[0], 0.0), problem.u_min, problem.u_max)
-    return (z_hat, u_hat), shift_estimate(z_hat, u_hat), u, cost, defect
+    return (z_hat, u_hat), shift_estimate(z_hat, u_hat), jnp.concatenate([u, jnp.stack([cost, defect])])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -242,7 +244,10 @@ class IterativeMPC:
         if self.domain is not None and (not isinstance(self.domain, LinearConstraints)
                                         or np.shape(self.domain.G)[1:] != (system.n_x,)):
             raise InvalidInputError(f"domain must be 'model', None or LinearConstraints with G (n_d, {system.n_x})")
-        self._warned = False
+        self._outside, self._warned = outside_test(self.domain), False
+        # Read once: an equinox module's attribute costs microseconds, and a step reads these.
+        self._sizes = (system.n_x, system.n_y)
+        self._stop = (config.tol, config.defect_tol, config.iter_max, config.max_step_time)
         N, n = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0], self.horizon * self.m
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
@@ -272,11 +277,13 @@ class IterativeMPC:
         # numpy arrays go to the jitted calls as they are: `jnp.asarray` would cost a
         # `device_put` (about 0.1 ms) each. A non-finite measured state is a failed QP
         # (the fallback input), not an error: it comes from the plant, not from the caller.
-        x = check_array("x", x, (self.system.n_x,), finite=False)
-        y_ref = check_array("y_ref", y_ref, (self.horizon, self.system.n_y))
+        n_x, n_y = self._sizes
+        x = check_array("x", x, (n_x,), finite=False)
+        y_ref = check_array("y_ref", y_ref, (self.horizon, n_y))
         self._check_state(state)
-        cfg, tree, leaves, n = self.config, self._treedef, self._leaves, self.horizon * self.m
-        out_of_domain = outside(self.domain, x)
+        (tol, defect_tol, iter_max, max_step_time), n = self._stop, self.horizon * self.m
+        tree, leaves = self._treedef, self._leaves
+        out_of_domain = self._outside(x)
         if out_of_domain and not self._warned:
             warn_outside(self.name, self.domain, x)
             self._warned = True
@@ -299,18 +306,21 @@ class IterativeMPC:
             if self._n_s:
                 slack = float(np.max(sol.x[n : n + self._n_s] + sol.x[n + self._n_s :], initial=0.0))
             updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
-            (z_hat, u_hat), defect = updated[0], float(updated[4])
-            converged = step_norm < cfg.tol or (cfg.defect_tol is not None and defect < cfg.defect_tol)
-            if converged or iterations == cfg.iter_max:
+            (z_hat, u_hat), scalars = updated[0], np.asarray(updated[2])
+            defect = float(scalars[-1])
+            converged = step_norm < tol or (defect_tol is not None and defect < defect_tol)
+            if converged or iterations == iter_max:
                 break
-            if cfg.max_step_time is not None and time.perf_counter() - start > cfg.max_step_time:
+            if max_step_time is not None and time.perf_counter() - start > max_step_time:
                 time_limited = True
                 break
             qp, sens, _ = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
         if updated is None:  # the first QP failed: the shifted previous plan, unchanged
             updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
-            defect = float(updated[4])
-        estimate, shifted, u, cost, _ = updated
+            scalars = np.asarray(updated[2])
+            defect = float(scalars[-1])
+        estimate, shifted, _ = updated
+        u, cost = scalars[: self.m], scalars[self.m]
         z_hat, u_hat = shifted if shift else estimate
         if failures:
             z_hat, u_hat, y = self._restart_if_broken(x, z_hat, u_hat, y)
@@ -318,7 +328,7 @@ class IterativeMPC:
             y = self._shift_duals(y)
         info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
                         qp_iters, sol.detail, time_limited, out_of_domain, slack)
-        return np.asarray(u), MPCState(z_hat, u_hat, y), info
+        return u, MPCState(z_hat, u_hat, y), info
 
     def _check_state(self, state):
         shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)

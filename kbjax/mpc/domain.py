@@ -114,14 +114,26 @@ def _domain(system, n_samples=32, seed=0):
 MARGIN = 0.01
 
 
-def outside(domain, x):
-    """Whether the state `x: (n_x,)` (numpy) is outside `domain` by more than `MARGIN` times a
-    row's width; `False` for `domain = None` or a non-finite `x`."""
+def outside_test(domain):
+    """The function `x: (n_x,) numpy -> bool`: whether `x` is outside `domain` by more than
+    `MARGIN` times a row's width (`False` for `domain = None` or a non-finite `x`). The bounds
+    are widened once here: a controller runs the test every step."""
     if domain is None:
-        return False
-    g = domain.G @ x
-    margin = MARGIN * (domain.upper - domain.lower)
-    return bool(np.any(g < domain.lower - margin) or np.any(g > domain.upper + margin))
+        return lambda x: False
+    G, lower, upper = (np.asarray(a, np.float64) for a in (domain.G, domain.lower, domain.upper))
+    margin = MARGIN * (upper - lower)
+    lower, upper = lower - margin, upper + margin
+
+    def test(x):
+        g = G @ x
+        return bool((g < lower).any() or (g > upper).any())
+
+    return test
+
+
+def outside(domain, x):
+    """`outside_test(domain)(x)`."""
+    return outside_test(domain)(x)
 
 
 def warn_outside(name, domain, x):
