@@ -6,8 +6,10 @@ same data (no fixed pattern, no update)."""
 import jax.numpy as jnp
 import numpy as np
 import osqp
+import pytest
 import scipy.sparse as sp
 
+from kbjax.errors import InvalidInputError
 from kbjax.mpc.condense import QP
 from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend, shift_duals
 
@@ -92,3 +94,13 @@ def test_shift_duals_moves_each_block_one_stage():
     y = np.array([1, 2, 3, 4, 5, 6, 10, 20, 30.0])  # input rows (2 per stage), output rows (1)
     np.testing.assert_array_equal(shift_duals(y, n_in, n_out, horizon), [3, 4, 5, 6, 5, 6, 20, 30, 30])
     np.testing.assert_array_equal(shift_duals(y[:6], n_in, 0, horizon), [3, 4, 5, 6, 5, 6])
+
+
+def test_a_qp_of_other_sizes_is_refused():
+    """The values are gathered by flat index: a QP of other sizes must not be read silently."""
+    backend = OSQPBackend(2, np.ones((3, 2), bool))
+    good = QP(jnp.eye(2), jnp.zeros(2), jnp.ones((3, 2)), -jnp.ones(3), jnp.ones(3))
+    assert backend.solve(good, np.zeros(3)).status == SOLVED
+    for P, A in ((jnp.eye(3), jnp.ones((3, 2))), (jnp.eye(2), jnp.ones((2, 3))), (jnp.eye(2), jnp.ones((6,)))):
+        with pytest.raises(InvalidInputError, match="the QP must have P"):
+            backend.solve(QP(P, jnp.zeros(2), A, -jnp.ones(3), jnp.ones(3)), np.zeros(3))

@@ -69,7 +69,9 @@ class OSQPBackend:
         self.settings = {**DEFAULT_SETTINGS, **settings}
         P_rows, P_cols, P = _csc_order(np.triu(P_pattern))
         A_rows, A_cols, A = _csc_order(A_pattern)
-        self._P_index, self._A_index = (P_rows, P_cols), (A_rows, A_cols)
+        # Flat (row-major) indices: a 1-d gather is a few times faster than a 2-d one.
+        self._P_index = np.ravel_multi_index((P_rows, P_cols), (n, n))
+        self._A_index = np.ravel_multi_index((A_rows, A_cols), A_pattern.shape)
         # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are
         # replaced by every solve; only the pattern matters here.
         P.data = (P_rows == P_cols).astype(np.float64)
@@ -91,7 +93,10 @@ class OSQPBackend:
         """Solve the dense `QP` (leaves numpy arrays or arrays numpy can read), warm-started from
         the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
         P, A, q, l, u = (np.asarray(a) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
-        Px, Ax = P[self._P_index], A[self._A_index]
+        if P.shape != (self.n, self.n) or A.shape != (self.n_c, self.n):
+            raise InvalidInputError(f"the QP must have P ({self.n}, {self.n}) and A ({self.n_c}, {self.n}), "
+                                    f"got {P.shape} and {A.shape}")
+        Px, Ax = P.ravel()[self._P_index], A.ravel()[self._A_index]
         if not all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) or np.any(np.isnan(l)) or np.any(np.isnan(u)):
             return QPSolution(self._x0, y_warm, FAILED, "non-finite QP data", 0)
         ext, inf = self._ext, self._infinity
