@@ -41,6 +41,27 @@ def test_first_step_is_the_offline_kbmpc(family, reference):
     assert isinstance(plan, MPCState) and plan.u_hat.shape == (20, 2)
 
 
+def test_a_step_uses_and_returns_the_updated_estimate(tractor, family, reference):
+    """The second step's state holds the estimator's update by the first transition, and its
+    plan is that of K-BMPC with the family's member at the updated estimate."""
+    tight = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000}  # plans equal to 1e-8, not OSQP's 1e-5
+    adaptive = kbmpc_adaptive(family, osqp_settings=tight, min_information=1e-12)  # any data moves the model
+    window = reference.y[1:21]
+    s0 = adaptive.init(reference.x0)
+    u0, s1, _ = adaptive.step(s0, reference.x0, window)
+    x1 = np.asarray(reference.x0) + np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])  # a transition the prior misses
+    plan, _ = adaptive.solve(s1, x1, reference.y[2:22])
+    _, s2, _ = adaptive.step(s1, x1, reference.y[2:22])
+    expected = adaptive.estimator.update(s1.estimate, reference.x0, u0, x1)
+    np.testing.assert_allclose(s2.estimate.theta, expected.theta, rtol=0, atol=1e-12)
+    assert np.max(np.abs(np.asarray(expected.theta) - np.asarray(s1.estimate.theta))) > 1e-6
+    member = kbmpc(family.at(adaptive.estimator.model_params(expected)), osqp_settings=tight)
+    member_plan, _ = member.solve(s1.mpc, x1, reference.y[2:22])
+    np.testing.assert_allclose(plan.u_hat, member_plan.u_hat, rtol=0, atol=1e-7)
+    offline_plan, _ = kbmpc(adaptive.offline, osqp_settings=tight).solve(s1.mpc, x1, reference.y[2:22])
+    assert np.max(np.abs(offline_plan.u_hat - member_plan.u_hat)) > 1e-5
+
+
 def test_falls_back_to_the_offline_model_while_standing_still(tractor, family):
     """A vehicle at rest asked to stay: the slip is unobservable, so every step is the offline
     K-BMPC's."""

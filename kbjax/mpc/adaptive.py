@@ -11,8 +11,9 @@ At each sample the controller
 3. runs one step of Algorithm 1 (`IterativeMPC`) with that model.
 
 Every member of the family shares the lifting, so the estimate `(z_hat, u_hat)` carries over
-from one model to the next. The adaptation is one extra jitted call per step (the estimator's
-Gauss-Newton update through one RK4 step, and `P` weighted sums of the KBM's matrices).
+from one model to the next. The adaptation (the estimator's Gauss-Newton update through one RK4
+step, and `P` weighted sums of the KBM's matrices) runs in the jitted call that builds the
+step's first QP.
 
 The controller state `AdaptiveState` holds the MPC state, the estimator state and the last
 transition's start; the step's model is a function of that state alone. Only the sequential
@@ -28,7 +29,7 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..estimator import EstimatorState, ParamEstimator
 from ..parametric import ParametricKBM
-from .controllers import IterativeMPC, MPCState
+from .controllers import IterativeMPC, MPCState, build_qp
 
 
 class AdaptiveState(NamedTuple):
@@ -45,13 +46,21 @@ def _check_family(family):
         raise InvalidInputError(f"family must be a kbjax.parametric.ParametricKBM, got {type(family).__name__}")
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _adapt(treedef, leaves, estimate, x_prev, u_prev, x):
-    """The estimate after the transition and the matrices of its KBM."""
-    family, estimator = jax.tree.unflatten(treedef, leaves)
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
+def _adapt_qp(adapt_treedef, adapt_leaves, treedef, matrix_index, leaves, estimate, x_prev, u_prev, x, y_ref,
+              z_hat, u_hat):
+    """The estimate after the transition, the matrices `(A, B, H)` of its KBM, and `_qp`'s
+    outputs with that KBM: one call (two made the step about 0.1 ms slower)."""
+    family, estimator = jax.tree.unflatten(adapt_treedef, adapt_leaves)
     estimate = estimator.update(estimate, x_prev, u_prev, x)
     model = family.at(estimator.model_params(estimate))
-    return estimate, model.A, model.B, model.H
+    leaves = list(leaves)
+    for i, m in zip(matrix_index, (model.A, model.B, model.H), strict=True):
+        leaves[i] = m
+    problem = jax.tree.unflatten(treedef, leaves)
+    z0 = problem.model.lift(x)
+    qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
+    return estimate, (model.A, model.B, model.H), (qp, sens, z0)
 
 
 class AdaptiveKBMPC(IterativeMPC):
@@ -77,39 +86,53 @@ class AdaptiveKBMPC(IterativeMPC):
         # keeps the offline model.
         model = self.problem.model
         self._offline_leaves = list(self._leaves)
-        self._matrix_index = [next(i for i, leaf in enumerate(self._leaves) if leaf is m)
-                              for m in (model.A, model.B, model.H)]
+        self._matrix_index = tuple(next(i for i, leaf in enumerate(self._leaves) if leaf is m)
+                                   for m in (model.A, model.B, model.H))
         self._adapt_leaves, self._adapt_tree = jax.tree.flatten((family, estimator))
+        # `_first_qp` reads the step's transition `(estimate, x_prev, u_prev)` (None before the
+        # first) and leaves the updated estimate.
+        self._transition = self._estimate = None
 
     def init(self, x0, u0=None):
         """`IterativeMPC.init`'s estimate and the estimator's prior."""
         return AdaptiveState(super().init(x0, u0), self.estimator.init(), None)
 
-    def _use_model(self, state, x):
-        """Point the jitted calls at the model of `state` after measuring `x`; the new estimate."""
-        if state.last is None:
-            self._leaves = self._offline_leaves
-            return state.estimate
-        estimate, *matrices = _adapt(self._adapt_tree, self._adapt_leaves, state.estimate, *state.last, x)
+    def _first_qp(self, x, y_ref, z_hat, u_hat):
+        """`IterativeMPC._first_qp` with the model of the estimate updated by the pending
+        transition (`_adapt_qp`), which the step's later calls then use; the offline model
+        before the first transition."""
+        self._leaves = self._offline_leaves
+        if self._transition is None:
+            return super()._first_qp(x, y_ref, z_hat, u_hat)
+        self._estimate, matrices, out = _adapt_qp(
+            self._adapt_tree, self._adapt_leaves, self._treedef, self._matrix_index, self._offline_leaves,
+            *self._transition, x, y_ref, z_hat, u_hat)
         leaves = list(self._offline_leaves)
         for i, m in zip(self._matrix_index, matrices, strict=True):
             leaves[i] = m
         self._leaves = leaves
-        return estimate
+        return out
+
+    def _adaptive_run(self, state, x, y_ref, shift):
+        """`_run` with the estimate of `state` updated by `x`: `(u, MPC state, info, estimate)`."""
+        x = np.asarray(x, np.float64)
+        self._transition = None if state.last is None else (state.estimate, *state.last)
+        self._estimate = state.estimate
+        try:
+            u, mpc, info = self._run(state.mpc, x, y_ref, shift)
+            return u, mpc, info, self._estimate
+        finally:
+            self._transition = self._estimate = None
 
     def step(self, state, x, y_ref):
         """One step from the measured `x: (n_x,)` (see `IterativeMPC.step`); the state carries
         the updated estimate and `(x, u)` for the next step's update."""
-        x = np.asarray(x, np.float64)
-        estimate = self._use_model(state, x)
-        u, mpc, info = self._run(state.mpc, x, y_ref, shift=True)
-        return u, AdaptiveState(mpc, estimate, (x, u)), info
+        u, mpc, info, estimate = self._adaptive_run(state, x, y_ref, shift=True)
+        return u, AdaptiveState(mpc, estimate, (np.asarray(x, np.float64), u)), info
 
     def solve(self, state, x, y_ref):
         """`IterativeMPC.solve` with the model of the estimate updated by `x`: `(MPCState, StepInfo)`."""
-        x = np.asarray(x, np.float64)
-        self._use_model(state, x)
-        _, plan, info = self._run(state.mpc, x, y_ref, shift=False)
+        _, plan, info, _ = self._adaptive_run(state, x, y_ref, shift=False)
         return plan, info
 
     def model_params(self, state):

@@ -282,13 +282,13 @@ class IterativeMPC:
         y_ref = check_array("y_ref", y_ref, (self.horizon, n_y))
         self._check_state(state)
         (tol, defect_tol, iter_max, max_step_time), n = self._stop, self.horizon * self.m
-        tree, leaves = self._treedef, self._leaves
         out_of_domain = self._outside(x)
         if out_of_domain and not self._warned:
             warn_outside(self.name, self.domain, x)
             self._warned = True
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
-        qp, sens, z0 = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
+        qp, sens, z0 = self._first_qp(x, y_ref, z_hat, u_hat)
+        tree, leaves = self._treedef, self._leaves  # after `_first_qp`: it may change the model
         iterations = failures = inaccurate = qp_iters = 0
         step_norm = defect = np.inf
         converged = time_limited = False
@@ -329,6 +329,10 @@ class IterativeMPC:
         info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
                         qp_iters, sol.detail, time_limited, out_of_domain, slack)
         return u, MPCState(z_hat, u_hat, y), info
+
+    def _first_qp(self, x, y_ref, z_hat, u_hat):
+        """The step's first `_qp` call: `(QP, Sensitivities, lifted x)`."""
+        return _qp(self._treedef, self._leaves, x, y_ref, z_hat, u_hat)
 
     def _check_state(self, state):
         shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)
