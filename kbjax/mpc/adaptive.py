@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..estimator import EstimatorState, ParamEstimator
 from ..parametric import ParametricKBM
-from .controllers import IterativeMPC, MPCState, build_qp
+from .controllers import IterativeMPC, MPCState, step_qp
 
 
 class AdaptiveState(NamedTuple):
@@ -49,18 +49,22 @@ def _check_family(family):
 @functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def _adapt_qp(adapt_treedef, adapt_leaves, treedef, matrix_index, leaves, estimate, x_prev, u_prev, x, y_ref,
               z_hat, u_hat):
-    """The estimate after the transition, the matrices `(A, B, H)` of its KBM, and `_qp`'s
-    outputs with that KBM: one call (two made the step about 0.1 ms slower)."""
+    """The estimate after the transition, the matrices `(A, B, H)` of its KBM, and `step_qp`
+    with that KBM: one call (two made the step about 0.1 ms slower)."""
     family, estimator = jax.tree.unflatten(adapt_treedef, adapt_leaves)
     estimate = estimator.update(estimate, x_prev, u_prev, x)
     model = family.at(estimator.model_params(estimate))
+    matrices = (model.A, model.B, model.H)
+    problem = jax.tree.unflatten(treedef, _with_matrices(leaves, matrix_index, matrices))
+    return estimate, matrices, step_qp(problem, x, y_ref, z_hat, u_hat)
+
+
+def _with_matrices(leaves, matrix_index, matrices):
+    """The problem's `leaves` with the KBM's `A, B, H` (at `matrix_index`) replaced by `matrices`."""
     leaves = list(leaves)
-    for i, m in zip(matrix_index, (model.A, model.B, model.H), strict=True):
+    for i, m in zip(matrix_index, matrices, strict=True):
         leaves[i] = m
-    problem = jax.tree.unflatten(treedef, leaves)
-    z0 = problem.model.lift(x)
-    qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
-    return estimate, (model.A, model.B, model.H), (qp, sens, z0)
+    return leaves
 
 
 class AdaptiveKBMPC(IterativeMPC):
@@ -107,10 +111,7 @@ class AdaptiveKBMPC(IterativeMPC):
         self._estimate, matrices, out = _adapt_qp(
             self._adapt_tree, self._adapt_leaves, self._treedef, self._matrix_index, self._offline_leaves,
             *self._transition, x, y_ref, z_hat, u_hat)
-        leaves = list(self._offline_leaves)
-        for i, m in zip(self._matrix_index, matrices, strict=True):
-            leaves[i] = m
-        self._leaves = leaves
+        self._leaves = _with_matrices(self._offline_leaves, self._matrix_index, matrices)
         return out
 
     def _adaptive_run(self, state, x, y_ref, shift):

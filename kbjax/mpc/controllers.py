@@ -169,14 +169,18 @@ def shift_estimate(z_hat, u_hat):
 # algebra of a QP (about 70 us per call).
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
-    """The QP at the estimate, and the lifted measured state. (Gathering the QP into OSQP's CSC
-    order here instead of in numpy made the call slower than the copy and gather it saved.)"""
-    problem = jax.tree.unflatten(treedef, leaves)
+def step_qp(problem, x, y_ref, z_hat, u_hat):
+    """What a step's QP call returns: `(QP, Sensitivities, lifted x)` (`build_qp`)."""
     z0 = problem.model.lift(x)
     qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
     return qp, sens, z0
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
+    """`step_qp` of the problem with these leaves. (Gathering the QP into OSQP's CSC order here
+    instead of in numpy made the call slower than the copy and gather it saved.)"""
+    return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat)
 
 
 @functools.partial(jax.jit, static_argnums=0)
