@@ -12,6 +12,13 @@ randomized as `kbjax montecarlo` does (seed 0), in one run:
 - `osqp`: the episodes one after another with the OSQP controller (`run_sequential`),
   `--osqp-episodes` of them for `--steps` samples (its compilation apart too).
 
+`--precision` (default `float64`; several allowed) sets the batched controller's arithmetic
+(`BatchedMPC.precision`): the rates are then keyed `jax[PRECISION]` by batch size. With
+`--agreement K`, the first K episodes also run with every precision and with OSQP for `--steps`
+samples, and `agreement` reports, per precision, the largest relative difference of each
+per-episode metric from the OSQP run and from the float64 batched run (`episode_metrics`),
+the largest state difference, and the success flags that differ.
+
 Prints one JSON object (also `--out`). Run: `python experiments/bench_montecarlo.py` (about
 10 minutes on 2 CPU cores: each batch size compiles its own scan).
 """
@@ -31,6 +38,8 @@ def main():
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--segment", type=int, default=100)
     parser.add_argument("--osqp-episodes", type=int, default=4)
+    parser.add_argument("--precision", nargs="+", choices=("float64", "float32"), default=["float64"])
+    parser.add_argument("--agreement", type=int, default=0, metavar="K")
     parser.add_argument("--processes", type=int, default=1)
     parser.add_argument("--out")
     parser.add_argument("--coordinator")  # set for the worker processes of --processes
@@ -64,22 +73,27 @@ def bench(args, distributed):
     ref = load_reference(args.reference)
     model, _ = load_model(args.model, TractorTrailer())
     system, controller = model.lifting.system, kbmpc(model)
-    mpc = BatchedMPC.from_controller(controller)
     n_dev = len(jax.devices())
     result = {"device": str(jax.devices()[0]), "devices": n_dev, "processes": jax.process_count(),
               "machine": platform.processor() or platform.machine(),
-              "reference": args.reference, "steps": args.steps, "jax": {}}
-    for batch in args.batches:
-        table = draw_episodes(system, ref.x0, batch, seed=0)
-        tic = time.perf_counter()
-        r = run_batched(mpc, system, ref.y, ref.dt, table, args.steps, chunk=max(batch // n_dev, 1),
-                        segment=args.segment)
-        wall = time.perf_counter() - tic
-        result["jax"][str(batch)] = {
-            "episode_steps_per_second": batch * args.steps / (r.wall_s - r.compile_s), "compile_s": r.compile_s,
-            "wall_s": wall, "mean_qp_iterations": float(r.qp_iterations.mean()),
-            "mean_iterations": float(r.iterations.mean()), "qp_failures": int(r.failures.sum())}
-        print(batch, result["jax"][str(batch)], file=sys.stderr, flush=True)
+              "reference": args.reference, "steps": args.steps}
+    for precision in args.precision:
+        mpc = BatchedMPC.from_controller(controller, precision=precision)
+        key = "jax" if args.precision == ["float64"] else f"jax[{precision}]"
+        result[key] = {}
+        for batch in args.batches:
+            table = draw_episodes(system, ref.x0, batch, seed=0)
+            tic = time.perf_counter()
+            r = run_batched(mpc, system, ref.y, ref.dt, table, args.steps, chunk=max(batch // n_dev, 1),
+                            segment=args.segment)
+            wall = time.perf_counter() - tic
+            result[key][str(batch)] = {
+                "episode_steps_per_second": batch * args.steps / (r.wall_s - r.compile_s),
+                "compile_s": r.compile_s, "wall_s": wall, "mean_qp_iterations": float(r.qp_iterations.mean()),
+                "mean_iterations": float(r.iterations.mean()), "qp_failures": int(r.failures.sum())}
+            print(key, batch, result[key][str(batch)], file=sys.stderr, flush=True)
+    if args.agreement:
+        result["agreement"] = agreement(args, controller, system, ref, n_dev)
     if jax.process_index() != 0:
         return
     table = draw_episodes(system, ref.x0, args.osqp_episodes, seed=0)
@@ -87,13 +101,46 @@ def bench(args, distributed):
     result["osqp"] = {"episode_steps_per_second": args.osqp_episodes * args.steps / (r.wall_s - r.compile_s),
                       "compile_s": r.compile_s, "mean_qp_iterations": float(r.qp_iterations.mean()),
                       "qp_failures": int(r.failures.sum())}
-    best = max(v["episode_steps_per_second"] for v in result["jax"].values())
+    best = max(v["episode_steps_per_second"] for k in result if k.startswith("jax") for v in result[k].values())
     result["jax_best_over_osqp"] = best / result["osqp"]["episode_steps_per_second"]
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
         with open(args.out, "w") as f:
             f.write(text + "\n")
+
+
+def agreement(args, controller, system, ref, n_dev):
+    """The first `args.agreement` episodes with OSQP and with the batched loop in every
+    precision (module docstring)."""
+    import numpy as np
+
+    from kbjax.montecarlo import BatchedMPC, draw_episodes, run_batched, run_sequential
+    from kbjax.montecarlo.study import episode_metrics
+
+    table = draw_episodes(system, ref.x0, args.agreement, seed=0)
+    y_ref, Q, R = ref.y[: args.steps + 1], controller.config.Q, controller.config.R
+    runs = {"osqp": run_sequential(controller, system, ref.y, ref.dt, table, args.steps)}
+    for precision in dict.fromkeys(["float64", *args.precision]):
+        mpc = BatchedMPC.from_controller(controller, precision=precision)
+        runs[precision] = run_batched(mpc, system, ref.y, ref.dt, table, args.steps,
+                                      chunk=-(-args.agreement // n_dev), segment=args.segment)
+    metrics = {k: episode_metrics(system, r, y_ref, Q, R)[1:] for k, r in runs.items()}
+    out = {"episodes": args.agreement, "steps": args.steps}
+    for precision in args.precision:
+        m, ok = metrics[precision]
+        for base in ("osqp", "float64"):
+            if base == precision:
+                continue
+            m_base, ok_base = metrics[base]
+            out[f"{precision}_vs_{base}"] = {
+                "max_relative_metric_difference": {
+                    k: float(np.max(np.abs(m[k] - m_base[k]) / np.abs(m_base[k])))
+                    for k in ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost")},
+                "max_state_difference": float(np.max(np.abs(runs[precision].x - runs[base].x))),
+                "success_flags_differing": int(np.sum(ok != ok_base)),
+                "qp_failures": int(runs[precision].failures.sum())}
+    return out
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from test_jax_qp import TIGHT, osqp_solve, random_qp
 
 from kbjax.cli import main
 from kbjax.closed_loop import reference_window
+from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import (
     BatchedMPC,
     Randomization,
@@ -180,15 +181,42 @@ def test_jax_backend_agrees_with_the_osqp_backend(controller, tractor, reference
     seq = run_sequential(controller, tractor, reference.y, reference.dt, table, STEPS)
     np.testing.assert_allclose(seq.x, batch_run.x, rtol=0, atol=1e-4)
     np.testing.assert_array_equal(seq.failures, batch_run.failures)
+    assert_same_metrics(controller, tractor, reference, batch_run, seq, rtol=0.02)
+
+
+def assert_same_metrics(controller, tractor, reference, result, expected, rtol):
+    """The per-episode errors and costs (`episode_metrics`) of two runs agree to `rtol`, and so
+    do their success flags."""
     from kbjax.montecarlo.study import episode_metrics
 
-    y_ref = reference.y[: STEPS + 1]
-    Q, R = controller.config.Q, controller.config.R
-    _, m_seq, ok_seq = episode_metrics(tractor, seq, y_ref, Q, R)
-    _, m_jax, ok_jax = episode_metrics(tractor, batch_run, y_ref, Q, R)
+    y_ref, Q, R = reference.y[: STEPS + 1], controller.config.Q, controller.config.R
+    _, m, ok = episode_metrics(tractor, result, y_ref, Q, R)
+    _, m_expected, ok_expected = episode_metrics(tractor, expected, y_ref, Q, R)
     for key in ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost"):
-        np.testing.assert_allclose(m_jax[key], m_seq[key], rtol=0.02, err_msg=key)
-    np.testing.assert_array_equal(ok_jax, ok_seq)
+        np.testing.assert_allclose(m[key], m_expected[key], rtol=rtol, err_msg=key)
+    np.testing.assert_array_equal(ok, ok_expected)
+
+
+def test_float32_controller_agrees_with_float64(controller, tractor, reference, table, batch_run):
+    """`precision="float32"`: the controller's state stays float32 from step to step, the plant
+    gets float64 inputs; the closed loop differs from the float64 one (the arithmetic is float32)
+    by far less than the QP tolerance allows the two backends, with the same per-episode metrics
+    to 0.1 %. A nonlinear prediction model is refused."""
+    mpc = BatchedMPC.from_controller(controller, precision="float32")
+    x0 = jnp.asarray(table.x0)
+    state = batched.init_controller(mpc, x0)
+    step = jax.jit(lambda state, x: batched.controller_step(mpc, state, x, jnp.asarray(reference.y[1:HORIZON + 1])))
+    u, state, record = step(state, x0)
+    assert {a.dtype for a in state} == {jnp.dtype(jnp.float32)}
+    assert u.dtype == record.cost.dtype == jnp.float64 and record.iterations.dtype == jnp.int64
+    run = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, chunk=4, segment=SEGMENT)
+    assert 0 < np.max(np.abs(run.x - batch_run.x)) < 1e-5
+    np.testing.assert_array_equal(run.failures, batch_run.failures)
+    assert_same_metrics(controller, tractor, reference, run, batch_run, rtol=1e-3)
+    with pytest.raises(InvalidInputError, match="float32"):
+        BatchedMPC.from_controller(lmpc(tractor, reference.dt, MPCConfig(horizon=HORIZON)), precision="float32")
+    with pytest.raises(InvalidInputError, match="precision"):
+        BatchedMPC.from_controller(controller, precision="float16")
 
 
 def test_infeasible_qps_are_failures_in_both_backends(controller, tractor, reference, table):
@@ -321,3 +349,5 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert "--local-processes needs" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 2
     assert "LOW" in capsys.readouterr().err
+    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
+    assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err

@@ -48,6 +48,10 @@ def add_parser(sub):
                    help="success: final tractor and trailer positions within this (m, default 0.3)")
     p.add_argument("--heading-tol", type=positive_float, default=0.1,
                    help="success: final headings within this (rad, default 0.1)")
+    p.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                   help="jax, kbmpc: the batched controller's arithmetic (the plant and the lifting stay "
+                   "float64); float32 is about twice as fast on CPU, its agreement with float64 and OSQP is "
+                   "measured by experiments/bench_montecarlo.py --agreement (default float64)")
     p.add_argument("--chunk", type=positive_int, default=64, help="jax: episodes per device per compiled call")
     p.add_argument("--segment", type=positive_int, default=100, help="jax: samples per compiled scan")
     p.add_argument("--no-plots", action="store_true", help="write no figures")
@@ -78,6 +82,9 @@ def _check_args(args):
         raise InvalidInputError("--coordinator, --num-processes and --process-id go together")
     if args.coordinator is not None and args.backend != "jax":
         raise InvalidInputError("--coordinator needs --backend jax")
+    if args.precision == "float32" and (args.backend != "jax" or args.controller != "kbmpc"):
+        raise InvalidInputError("--precision float32 applies to --controller kbmpc with --backend jax "
+                                "(the OSQP controllers and LMPC run in float64)")
     if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
         raise InvalidInputError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:
@@ -141,7 +148,7 @@ def _run(args):
     bar = tqdm(total=args.episodes * steps, desc=f"{args.controller} ({args.backend})", unit="step",
                unit_scale=True, disable=not (main and sys.stderr.isatty()))
     mc = run_montecarlo(controller, ref.y, ref.x0, ref.dt, args.episodes, args.seed, randomization, args.backend,
-                        steps, args.chunk, args.segment, position_tol=args.position_tol,
+                        steps, args.chunk, args.segment, precision=args.precision, position_tol=args.position_tol,
                         heading_tol=args.heading_tol, progress=bar.update)
     bar.close()
     if not main:

@@ -22,6 +22,16 @@ iterations are those of `IterativeMPC._run`, vectorized:
 Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
 them) and the wall-time bound `max_step_time`.
 
+Precision (`BatchedMPC.precision`): `"float64"` (default) or, for a KBM, `"float32"`: the
+measured state is lifted in float64 as always, and the rest of the controller step (the QPs'
+building and ADMM, the estimate, its defect) is traced with 64-bit types off
+(`jax.enable_x64(False)`), on float32 copies of the problem and of the controller state, which
+stays float32 from step to step; the plant gets the input back as float64. On a CPU core the
+loop runs about twice as fast; its agreement with the float64 loop and with the OSQP
+controller is measured by `experiments/bench_montecarlo.py --precision float64 float32
+--agreement K`. The predicted outputs then meet their constraints to the ADMM's tolerance in
+float32 (on the plant, up to 7e-6 over 1000 parking episodes; 4e-8 in float64).
+
 The increments of the KBM's linearization are condensed by one shared product per stage:
 `A_k M = A M + sum_j u_hat_kj H_j M` with `[A; H_1; ..; H_m]` the same for every episode, so
 under `vmap` the recursion of `condense.state_sensitivities` becomes one matrix product over
@@ -55,11 +65,13 @@ from .disturbances import plant_input
 DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
                                     adaptive_rho_interval=25, scaling=2)
 
+PRECISIONS = ("float64", "float32")
+
 
 class BatchedMPC(eqx.Module):
     """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
     `qp_settings` (`JaxQPSettings`), and, static, `horizon`, `iter_max`, `tol`, `defect_tol`
-    (`MPCConfig`'s), `name`;
+    (`MPCConfig`'s), `name`, `precision` (module docstring);
     `dual_order: (n_c,)` the gather that shifts the duals one stage (`dual_shift_order`)."""
 
     problem: object
@@ -70,19 +82,25 @@ class BatchedMPC(eqx.Module):
     tol: float = eqx.field(static=True)
     defect_tol: float | None = eqx.field(static=True)
     name: str = eqx.field(static=True)
+    precision: str = eqx.field(static=True, default="float64")
 
     @classmethod
-    def from_controller(cls, controller, qp_settings=DEFAULT_QP_SETTINGS):
+    def from_controller(cls, controller, qp_settings=DEFAULT_QP_SETTINGS, precision="float64"):
         """The batched form of `controller` (an `IterativeMPC`: `kbmpc(model)`, `lmpc(...)`)
         with hard output constraints (soft ones, `MPCConfig.soft_output_weight`, are not
-        batched)."""
+        batched), in `precision` (`"float64"`, or `"float32"` for a KBM: module docstring)."""
         if getattr(controller.problem, "soft_weight", None) is not None:
             raise InvalidInputError("the batched controller has hard output constraints only; "
                                     "soft_output_weight must be None")
+        if precision not in PRECISIONS:
+            raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if precision == "float32" and not isinstance(controller.problem.model, KBM):
+            raise InvalidInputError(f"precision 'float32' is for a KBM controller (K-BMPC); {controller.name!r} "
+                                    "predicts with a nonlinear model and runs in float64")
         order = dual_shift_order(controller.problem.constraints, controller.horizon)
         cfg = controller.config
         return cls(controller.problem, qp_settings, jnp.asarray(order), controller.horizon,
-                   cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name)
+                   cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name, precision)
 
 
 class ControllerState(NamedTuple):
@@ -185,16 +203,49 @@ class _Iteration(NamedTuple):
     qp_iterations: jax.Array
 
 
+def _narrowed(tree):
+    """`tree` with its floating leaves as float32 and its integer leaves as int32."""
+
+    def narrow(a):
+        dtype = getattr(a, "dtype", None)
+        if dtype is None or dtype == jnp.bool_:
+            return a
+        return a.astype(jnp.float32 if jnp.issubdtype(dtype, jnp.floating) else jnp.int32)
+
+    return jax.tree.map(narrow, tree)
+
+
+def _widened(tree):
+    """`tree` with its floating leaves as float64 and its integer leaves as int64."""
+
+    def widen(a):
+        if a.dtype == jnp.bool_:
+            return a
+        return a.astype(jnp.float64 if jnp.issubdtype(a.dtype, jnp.floating) else jnp.int64)
+
+    return jax.tree.map(widen, tree)
+
+
 def controller_step(mpc, state, x, y_ref):
     """One step of every episode's controller (module docstring) from the measured states
     `x: (B, n_x)` and the reference window `y_ref: (N_p, n_y)`. Returns `(u: (B, m), next
-    ControllerState, StepRecord)`."""
+    ControllerState, StepRecord)`: `u` and the record in float64, the state in
+    `mpc.precision`."""
+    z0 = jax.vmap(mpc.problem.model.lift)(x)
+    if mpc.precision == "float64":
+        return _iterate(mpc, state, x, z0, y_ref)
+    with jax.enable_x64(False):
+        u, state, record = _iterate(*_narrowed((mpc, state, x, z0, y_ref)))
+    return u.astype(jnp.float64), state, _widened(record)
+
+
+def _iterate(mpc, state, x, z0, y_ref):
+    """`controller_step` from the lifted `z0: (B, N)` of `x`, in the arrays' precision."""
     problem, s = mpc.problem, mpc.qp_settings
     batch = x.shape[0]
     qp_at = jax.vmap(_qp_at, (None, 0, 0, None, 0, 0))
     apply = jax.vmap(_apply, (None, 0, 0, 0, 0))
     defect_of = jax.vmap(estimate_defect, (None, 0, 0, 0))
-    z0 = jax.vmap(problem.model.lift)(x)
 
     def body(c):
         qp, lin = qp_at(problem, x, z0, y_ref, c.z_hat, c.u_hat)
@@ -240,9 +291,10 @@ def init_controller(mpc, x0):
     z0 = jax.vmap(model.lift)(x0)
     m = mpc.problem.u_min.shape[0]
     n_c = mpc.dual_order.shape[0]
-    return ControllerState(jnp.broadcast_to(z0[:, None], (batch, mpc.horizon + 1, z0.shape[1])),
-                           jnp.zeros((batch, mpc.horizon, m)), jnp.zeros((batch, n_c)),
-                           jnp.full(batch, settings.rho))
+    state = ControllerState(jnp.broadcast_to(z0[:, None], (batch, mpc.horizon + 1, z0.shape[1])),
+                            jnp.zeros((batch, mpc.horizon, m)), jnp.zeros((batch, n_c)),
+                            jnp.full(batch, settings.rho))
+    return state if mpc.precision == "float64" else _narrowed(state)
 
 
 class Episodes(NamedTuple):

@@ -74,14 +74,16 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
 
 def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, randomization=None,
                    backend="jax", steps=None, chunk=64, segment=100, qp_settings=DEFAULT_QP_SETTINGS,
-                   position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None, progress=None):
+                   precision="float64", position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None,
+                   progress=None):
     """Run `episodes` randomized episodes (`episodes.draw_episodes(seed, randomization)`;
     `Randomization()` if omitted) of `controller` (an `IterativeMPC`: `kbmpc(model)`,
     `lmpc(system)`, `mpc.adaptive.kbmpc_adaptive(family)`) along `y_ref: (T, n_y)` from around
     `x0_reference: (n_x,)`, every `dt` s, for `steps` samples (all if omitted).
 
     `backend`: `"jax"` (the batched loop, `distributed.run_batched` with `chunk` episodes per
-    device, `segment` samples per scan, `qp_settings`, over `mesh`) or `"osqp"` (the episodes
+    device, `segment` samples per scan, `qp_settings`, the controller's arithmetic in `precision`
+    (`BatchedMPC.precision`), over `mesh`) or `"osqp"` (the episodes
     one after another with the controller itself, `sequential.run_sequential`; the only one
     for adaptive K-BMPC, `mpc.adaptive.AdaptiveKBMPC`, whose model changes from step to step).
     `progress` is called with the number of episode-steps done. Returns a `MonteCarloResult`.
@@ -101,7 +103,7 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
     table = draw_episodes(system, x0_reference, episodes, seed, randomization)
     y_ref = np.asarray(y_ref, np.float64)
     if backend == "jax":
-        mpc = BatchedMPC.from_controller(controller, qp_settings)
+        mpc = BatchedMPC.from_controller(controller, qp_settings, precision)
         result = run_batched(mpc, system, y_ref, dt, table, steps, chunk, segment, mesh, progress)
         devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices())]
     else:
@@ -114,7 +116,7 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
             "randomization": randomization.as_dict(), "position_tol": position_tol, "heading_tol": heading_tol,
             "devices": devices, "processes": jax.process_count(), "dt": float(dt)}
     if backend == "jax":
-        info.update(chunk=chunk, segment=segment, qp_settings={
+        info.update(chunk=chunk, segment=segment, precision=precision, qp_settings={
             k: getattr(qp_settings, k) for k in ("eps_abs", "eps_rel", "max_iter", "check_every", "scaling")})
     return MonteCarloResult(table, result, y, y_ref[:T1], metrics, success, info)
 

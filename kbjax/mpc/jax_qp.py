@@ -431,20 +431,21 @@ def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_
 
 
 def _checked(P, q, A, l, u, x0, y0, rho0, settings, batch):
-    """The arguments as float64 arrays of the shapes `batch + (...)`; `InvalidInputError`
+    """The arguments as arrays of the default float type (float64, or float32 where 64-bit
+    types are off: `jax.enable_x64(False)`) of the shapes `batch + (...)`; `InvalidInputError`
     naming the first that is not."""
     if not isinstance(settings, JaxQPSettings):
         raise InvalidInputError(f"settings must be a JaxQPSettings, got {type(settings).__name__}")
-    P, q, A, l, u = (jnp.asarray(a, jnp.float64) for a in (P, q, A, l, u))
+    P, q, A, l, u = (jnp.asarray(a, float) for a in (P, q, A, l, u))
     b = len(batch)
     if q.ndim != b + 1 or A.ndim != b + 2:
         raise InvalidInputError(f"q must be {batch + ('n',)} and A {batch + ('m', 'n')}, got q {q.shape} "
                                 f"and A {A.shape}")
     n, m = q.shape[-1], A.shape[-2]
     # Zeros for a missing warm start, so that cold and warm solves share one compilation.
-    x0 = jnp.zeros(batch + (n,)) if x0 is None else jnp.asarray(x0, jnp.float64)
-    y0 = jnp.zeros(batch + (m,)) if y0 is None else jnp.asarray(y0, jnp.float64)
-    rho0 = jnp.full(batch, settings.rho) if rho0 is None else jnp.asarray(rho0, jnp.float64)
+    x0 = jnp.zeros(batch + (n,)) if x0 is None else jnp.asarray(x0, float)
+    y0 = jnp.zeros(batch + (m,)) if y0 is None else jnp.asarray(y0, float)
+    rho0 = jnp.full(batch, settings.rho) if rho0 is None else jnp.asarray(rho0, float)
     expected = {"P": (P, (n, n)), "A": (A, (m, n)), "l": (l, (m,)), "u": (u, (m,)),
                 "x0": (x0, (n,)), "y0": (y0, (m,)), "rho0": (rho0, ())}
     for name, (value, shape) in expected.items():
