@@ -14,6 +14,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -205,10 +206,15 @@ def test_float32_controller_agrees_with_float64(controller, tractor, reference, 
     mpc = BatchedMPC.from_controller(controller, precision="float32")
     x0 = jnp.asarray(table.x0)
     state = batched.init_controller(mpc, x0)
-    step = jax.jit(lambda state, x: batched.controller_step(mpc, state, x, jnp.asarray(reference.y[1:HORIZON + 1])))
-    u, state, record = step(state, x0)
+    y_ref = jnp.asarray(reference.y[1 : HORIZON + 1])
+    step_of = lambda mpc: jax.jit(lambda state, x: batched.controller_step(mpc, state, x, y_ref))  # noqa: E731
+    u, state, record = step_of(mpc)(state, x0)
     assert {a.dtype for a in state} == {jnp.dtype(jnp.float32)}
     assert u.dtype == record.cost.dtype == jnp.float64 and record.iterations.dtype == jnp.int64
+    # An input limit that float32 rounds upwards (float32(1e-3) > 1e-3) still holds on the plant.
+    tight = eqx.tree_at(lambda m: m.problem.u_max, mpc, jnp.full(2, 1e-3))
+    u_tight = np.asarray(step_of(tight)(batched.init_controller(tight, x0), x0)[0])
+    assert float(np.float32(1e-3)) > 1e-3 and np.max(u_tight) == 1e-3
     run = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, chunk=4, segment=SEGMENT)
     assert 0 < np.max(np.abs(run.x - batch_run.x)) < 1e-5
     np.testing.assert_array_equal(run.failures, batch_run.failures)

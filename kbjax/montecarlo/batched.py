@@ -236,7 +236,9 @@ def controller_step(mpc, state, x, y_ref):
         return _iterate(mpc, state, x, z0, y_ref)
     with jax.enable_x64(False):
         u, state, record = _iterate(*_narrowed((mpc, state, x, z0, y_ref)))
-    return u.astype(jnp.float64), state, _widened(record)
+    # Clipped again to the float64 limits: a limit rounded to float32 can lie beyond its own.
+    u = jnp.clip(u.astype(jnp.float64), mpc.problem.u_min, mpc.problem.u_max)
+    return u, state, _widened(record._replace(u=u))
 
 
 def _iterate(mpc, state, x, z0, y_ref):
