@@ -203,27 +203,16 @@ class _Iteration(NamedTuple):
     qp_iterations: jax.Array
 
 
-def _narrowed(tree):
-    """`tree` with its floating leaves as float32 and its integer leaves as int32."""
+def _cast(tree, floating, integer):
+    """`tree` with its floating leaves as `floating` and its integer leaves as `integer`."""
 
-    def narrow(a):
+    def cast(a):
         dtype = getattr(a, "dtype", None)
         if dtype is None or dtype == jnp.bool_:
             return a
-        return a.astype(jnp.float32 if jnp.issubdtype(dtype, jnp.floating) else jnp.int32)
+        return a.astype(floating if jnp.issubdtype(dtype, jnp.floating) else integer)
 
-    return jax.tree.map(narrow, tree)
-
-
-def _widened(tree):
-    """`tree` with its floating leaves as float64 and its integer leaves as int64."""
-
-    def widen(a):
-        if a.dtype == jnp.bool_:
-            return a
-        return a.astype(jnp.float64 if jnp.issubdtype(a.dtype, jnp.floating) else jnp.int64)
-
-    return jax.tree.map(widen, tree)
+    return jax.tree.map(cast, tree)
 
 
 def controller_step(mpc, state, x, y_ref):
@@ -235,10 +224,10 @@ def controller_step(mpc, state, x, y_ref):
     if mpc.precision == "float64":
         return _iterate(mpc, state, x, z0, y_ref)
     with jax.enable_x64(False):
-        u, state, record = _iterate(*_narrowed((mpc, state, x, z0, y_ref)))
+        u, state, record = _iterate(*_cast((mpc, state, x, z0, y_ref), jnp.float32, jnp.int32))
     # Clipped again to the float64 limits: a limit rounded to float32 can lie beyond its own.
     u = jnp.clip(u.astype(jnp.float64), mpc.problem.u_min, mpc.problem.u_max)
-    return u, state, _widened(record._replace(u=u))
+    return u, state, _cast(record._replace(u=u), jnp.float64, jnp.int64)
 
 
 def _iterate(mpc, state, x, z0, y_ref):
@@ -296,7 +285,7 @@ def init_controller(mpc, x0):
     state = ControllerState(jnp.broadcast_to(z0[:, None], (batch, mpc.horizon + 1, z0.shape[1])),
                             jnp.zeros((batch, mpc.horizon, m)), jnp.zeros((batch, n_c)),
                             jnp.full(batch, settings.rho))
-    return state if mpc.precision == "float64" else _narrowed(state)
+    return state if mpc.precision == "float64" else _cast(state, jnp.float32, jnp.int32)
 
 
 class Episodes(NamedTuple):

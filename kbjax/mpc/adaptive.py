@@ -116,7 +116,6 @@ class AdaptiveKBMPC(IterativeMPC):
 
     def _adaptive_run(self, state, x, y_ref, shift):
         """`_run` with the estimate of `state` updated by `x`: `(u, MPC state, info, estimate)`."""
-        x = np.asarray(x, np.float64)
         self._transition = None if state.last is None else (state.estimate, *state.last)
         self._estimate = state.estimate
         try:
