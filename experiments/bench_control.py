@@ -17,7 +17,10 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
 The instrumented calls wait for their results, so the split's total is a little above the
 plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its parametric
 family built from 5000 trajectories first, as `kbjax track` does) is timed as well.
-Prints one JSON object; `kbmpc_speedup_vs_*` are ratios of the medians.
+K-BMPC runs twice, in float64 and with `precision="float32"` (`kbjax.mpc.precision`);
+`kbmpc_float32_vs_float64` gives the relative differences of the two closed loops' metrics and
+the largest differences of their states and inputs. Prints one JSON object;
+`kbmpc*_speedup_vs_*` are ratios of the medians.
 """
 
 import argparse
@@ -39,6 +42,8 @@ from kbjax.systems import TractorTrailer
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
 PARTS = ("qp_build", "osqp", "update")
+ACCURACY = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost", "max_constraint_violation",
+            "mean_iterations", "qp_failures")
 
 
 def distribution(ms):
@@ -77,10 +82,10 @@ def split(controller, system, ref, params, steps):
     """Median per-step milliseconds of each part (module docstring) over `steps` steps."""
     per_step = {key: [] for key in (*PARTS, "total")}
     totals = dict.fromkeys(PARTS, 0.0)
-    originals = controllers._qp, controllers._update, controller.backend.solve
+    originals = controllers._qp, controllers._update, controller.backend.solve_packed
     controllers._qp = Timed(originals[0], totals, "qp_build")
     controllers._update = Timed(originals[1], totals, "update")
-    controller.backend.solve = Timed(originals[2], totals, "osqp")
+    controller.backend.solve_packed = Timed(originals[2], totals, "osqp")
     step = controller.step
 
     def timed_step(state, x, y_ref):
@@ -97,7 +102,7 @@ def split(controller, system, ref, params, steps):
     try:
         result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=steps)
     finally:
-        controllers._qp, controllers._update, controller.backend.solve = originals
+        controllers._qp, controllers._update, controller.backend.solve_packed = originals
         del controller.step
     ms = {key: 1e3 * np.asarray(v[1:]) for key, v in per_step.items()}  # [0]: the compiling call
     ms["python"] = ms["total"] - sum(ms[key] for key in PARTS)
@@ -129,6 +134,7 @@ def main():
     kbm, _ = load_model(CHECKPOINT, system)
     make = {
         "kbmpc": lambda: kbmpc(kbm),
+        "kbmpc_float32": lambda: kbmpc(kbm, precision="float32"),
         "lmpc": lambda: lmpc(system, ref.dt),
         "nmpc": lambda: nmpc(system, ref.dt),
         "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt),
@@ -140,19 +146,29 @@ def main():
         make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family)
     out = {"reference": args.reference or "planned parking", "plan_s": round(plan_s, 2),
            "steps": args.steps or len(ref.y) - 1, "load_avg_1min_start": os.getloadavg()[0]}
+    results = {}
     for name, build in make.items():
         controller = build()
         cpu_ms = record_cpu_time(controller)
         result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
         m = result.metrics
         out[name] = {"step_ms": distribution(result.solve_ms), "step_cpu_ms": distribution(cpu_ms[2:]),
-                     "mean_iterations": m["mean_iterations"], "qp_failures": m["qp_failures"],
-                     "e_x0y0": m["e_x0y0"], "e_x1y1": m["e_x1y1"]}
-    for name in ("kbmpc", "lmpc"):
+                     **{key: m[key] for key in ACCURACY}}
+        results[name] = result
+    # float32 K-BMPC against float64 (`kbjax.mpc.precision`): the metrics' relative differences
+    # and the largest difference of the closed loops' states and inputs.
+    ref64, ref32 = results["kbmpc"], results["kbmpc_float32"]
+    out["kbmpc_float32_vs_float64"] = {
+        **{key: abs(ref32.metrics[key] - ref64.metrics[key]) / abs(ref64.metrics[key]) for key in ACCURACY[:6]},
+        "max_state_difference": float(np.max(np.abs(ref32.x - ref64.x))),
+        "max_input_difference": float(np.max(np.abs(ref32.u - ref64.u))),
+        **{key: (ref64.metrics[key], ref32.metrics[key]) for key in ACCURACY[6:]}}
+    for name in ("kbmpc", "kbmpc_float32", "lmpc"):
         out[name]["split_median_ms"] = split(make[name](), system, ref, params, min(args.split_steps, out["steps"]))
     for clock in ("step_ms", "step_cpu_ms"):
-        for other in ("ipopt_nmpc", "nmpc"):
-            out[f"kbmpc_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out["kbmpc"][clock]["median"]
+        for kb in ("kbmpc", "kbmpc_float32"):
+            for other in ("ipopt_nmpc", "nmpc"):
+                out[f"{kb}_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out[kb][clock]["median"]
     out["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=1))
 

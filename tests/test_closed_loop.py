@@ -105,11 +105,12 @@ def test_lmpc_with_the_true_model_tracks_a_feasible_reference(tractor):
     assert r_nominal.metrics["e_max"] > 10 * r.metrics["e_max"]
 
 
-def test_kbm_of_a_linear_system_tracks_exactly():
-    """The KBM of a linear plant with the RK4 discretization (lifting = identity, H = 0)."""
+def linear_kbm(u_max=1.0):
+    """`(system, model, x0, xs, us)`: the KBM of a linear plant with the RK4 discretization
+    (lifting = identity, H = 0), and a plant trajectory under the inputs `us`."""
     Ac = np.array([[0.0, 1.0], [-1.0, -0.2]])
     Bc = np.array([[0.0], [1.0]])
-    system = LinearSystem(Ac, Bc)
+    system = LinearSystem(Ac, Bc, u_max=u_max)
     dt, Ad = 0.05, Ac * 0.05
     A = np.eye(2) + Ad + Ad @ Ad / 2 + Ad @ Ad @ Ad / 6 + Ad @ Ad @ Ad @ Ad / 24
     B = (np.eye(2) + Ad / 2 + Ad @ Ad / 6 + Ad @ Ad @ Ad / 24) @ Bc * dt
@@ -117,12 +118,31 @@ def test_kbm_of_a_linear_system_tracks_exactly():
 
     model = KBM(jnp.asarray(A), jnp.asarray(B), jnp.zeros((1, 2, 2)), IdentityLifting(system), dt)
     us = 0.5 * np.sin(0.3 * np.arange(75))[:, None]
-    xs = simulate(system, np.array([[0.5, 0.0]]), us[None], dt=dt)[0]
-    config = MPCConfig(horizon=15, Q=[1.0, 1.0], R=[1e-8], Q_N=[1.0, 1.0], tol=1e-9)
-    ctrl = kbmpc(model, config, osqp_settings={"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000})
-    r = run_closed_loop(ctrl, system, np.asarray(xs), np.array([0.5, 0.0]), dt=dt, steps=60)
+    x0 = np.array([0.5, 0.0])
+    xs = simulate(system, x0[None], us[None], dt=dt)[0]
+    return system, model, x0, np.asarray(xs), us
+
+
+LINEAR_CONFIG = MPCConfig(horizon=15, Q=[1.0, 1.0], R=[1e-8], Q_N=[1.0, 1.0], tol=1e-9)
+
+
+def test_kbm_of_a_linear_system_tracks_exactly():
+    system, model, x0, xs, us = linear_kbm()
+    ctrl = kbmpc(model, LINEAR_CONFIG, osqp_settings={"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000})
+    r = run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=60)
     assert r.metrics["e_max"] < 1e-6 and r.metrics["qp_failures"] == 0
     np.testing.assert_allclose(r.u[:, 0], us[:60, 0], atol=1e-3)
+
+
+def test_float32_kbmpc_keeps_the_float64_input_limits():
+    """`precision="float32"`: an input limit that float32 rounds upwards (float32(1e-3) > 1e-3)
+    still holds on the plant (the input is clipped again in float64); the reference needs far
+    more, so the input saturates."""
+    system, model, x0, xs, _ = linear_kbm(u_max=1e-3)
+    ctrl = kbmpc(model, LINEAR_CONFIG, precision="float32")
+    r = run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=10)
+    assert float(np.float32(1e-3)) > 1e-3
+    assert r.u.dtype == np.float64 and np.max(np.abs(r.u)) == 1e-3 and r.metrics["qp_failures"] == 0
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +166,17 @@ def test_kbmpc_tracks_a_planner_like_reference(tractor, identified):
     assert m["max_input_violation"] == 0.0 and m["max_constraint_violation"] <= 1e-6
     assert m["e_x0y0"] < 0.05 and m["e_x1y1"] < 0.05 and m["e_th0"] < 0.02 and m["e_th1"] < 0.02
     assert np.all(np.isfinite(r.u)) and np.all(r.iterations >= 1)
+    # In float32 (`kbjax.mpc.precision`): the estimate stays float32, the closed loop differs
+    # from the float64 one (so the arithmetic is float32) by far less than the errors, with the
+    # same metrics to 0.5 %.
+    ctrl32 = kbmpc(identified, precision="float32")
+    _, state, _ = ctrl32.step(ctrl32.init(ref.x0), ref.x0, ref.y[1:21])
+    assert state.z_hat.dtype == state.u_hat.dtype == jnp.float32
+    r32 = run_closed_loop(ctrl32, tractor, ref.y, ref.x0, params)
+    assert 0 < np.max(np.abs(r32.x - r.x)) < 1e-3 and r32.metrics["qp_failures"] == 0
+    assert r32.metrics["max_input_violation"] == 0.0 and r32.metrics["max_constraint_violation"] <= 1e-6
+    for key in ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost"):
+        np.testing.assert_allclose(r32.metrics[key], m[key], rtol=5e-3, err_msg=key)
 
 
 def test_cli_track_writes_the_metrics(tmp_path, tractor):
@@ -161,6 +192,18 @@ def test_cli_track_writes_the_metrics(tmp_path, tractor):
         assert key in result, key
     assert result["steps"] == 40 and result["max_input_violation"] == 0.0
     assert result["plant"] == {"mu": 0.98, "kappa": 0.94} and result["controller"] == "lmpc"
+    assert result["precision"] == "float64"
+
+
+def test_cli_track_kbmpc_in_float32(tmp_path, tractor, identified):
+    ref = planner_like_reference(tractor, X0, 4)
+    save_reference(tmp_path / "ref.npz", ref)
+    out = tmp_path / "result.json"
+    assert main(["track", "--reference", str(tmp_path / "ref.npz"), "--controller", "kbmpc", "--model",
+                 str(CHECKPOINT), "--precision", "float32", "--mu", "0.98", "--steps", "10", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["precision"] == "float32" and result["steps"] == 10 and result["qp_failures"] == 0
+    assert result["max_input_violation"] == 0.0 and result["e_x0y0"] < 0.05
 
 
 def test_cli_track_errors(tmp_path, tractor, capsys):
@@ -171,6 +214,8 @@ def test_cli_track_errors(tmp_path, tractor, capsys):
     assert "--model" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 2
     assert "--model" in capsys.readouterr().err
+    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
+    assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err
     assert main(["track", "--reference", str(tmp_path / "missing.npz"), "--controller", "lmpc",
                  "--out", str(tmp_path / "r.json")]) == 2
     assert "does not exist" in capsys.readouterr().err

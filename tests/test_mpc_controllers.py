@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from test_mpc_linearize import random_kbm
 
-from kbjax.mpc import Constraints, MPCConfig, constraints_from_system, kbmpc, nmpc
+from kbjax.errors import InvalidInputError
+from kbjax.mpc import Constraints, MPCConfig, constraints_from_system, kbmpc, lmpc, nmpc
 from kbjax.mpc import controllers as controllers_module
 
 N, M, HORIZON = 4, 2, 10
@@ -169,6 +170,29 @@ def test_no_recompilation_across_steps(model, controller):
     for t in range(2, 6):
         _, state, _ = controller.step(state, z_ref[t] + 0.01 * t, window(z_ref, t))
     assert [f._cache_size() for f in jitted] == sizes
+
+
+def test_float32_steps_do_not_recompile_and_nonlinear_models_are_refused(model, tractor):
+    """`precision="float32"` (`kbjax.mpc.precision`): the estimate is float32 from step to step,
+    so the second step reuses the first one's compilation; the input is float64. A nonlinear
+    prediction model (LMPC's) or an unknown precision is refused."""
+    config = MPCConfig(horizon=HORIZON, Q=np.ones(N), R=1e-2 * np.ones(M), Q_N=np.ones(N))
+    ctrl = kbmpc(model, config, precision="float32")
+    z_ref, _ = bilinear_reference(model, 20)
+    state = ctrl.init(z_ref[0])
+    assert state.z_hat.dtype == state.u_hat.dtype == jnp.float32
+    u, state, _ = ctrl.step(state, z_ref[0], window(z_ref, 0))
+    jitted = (controllers_module._qp, controllers_module._update)
+    sizes = [f._cache_size() for f in jitted]
+    for t in range(1, 4):
+        u, state, info = ctrl.step(state, z_ref[t], window(z_ref, t))
+        assert u.dtype == np.float64 and info.qp_failures == 0
+    assert state.z_hat.dtype == jnp.float32 and [f._cache_size() for f in jitted] == sizes
+    nominal = lmpc(tractor).problem.model
+    with pytest.raises(InvalidInputError, match="float32"):
+        controllers_module.IterativeMPC(nominal, tractor, precision="float32")
+    with pytest.raises(InvalidInputError, match="precision"):
+        kbmpc(model, config, precision="float16")
 
 
 # --- NMPC on the tractor-trailer ----------------------------------------------------------

@@ -3,6 +3,8 @@
 References: the KKT conditions of the QP checked directly, and OSQP set up from scratch on the
 same data (no fixed pattern, no update)."""
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import osqp
@@ -104,3 +106,26 @@ def test_a_qp_of_other_sizes_is_refused():
     for P, A in ((jnp.eye(3), jnp.ones((3, 2))), (jnp.eye(2), jnp.ones((2, 3))), (jnp.eye(2), jnp.ones((6,)))):
         with pytest.raises(InvalidInputError, match="the QP must have P"):
             backend.solve(QP(P, jnp.zeros(2), A, -jnp.ones(3), jnp.ones(3)), np.zeros(3))
+
+
+def test_packed_qp_solves_like_the_qp():
+    """`QP.packed` (what a controller's jitted call hands to the host) and `solve_packed`: the
+    same solution as `solve` of the QP, jitted or not; its finiteness flag catches a NaN in any
+    part (a NaN bound too; infinite bounds are allowed), and data of another size is refused."""
+    rng = np.random.default_rng(3)
+    pattern = rng.uniform(size=(8, 6)) < 0.6
+    backend = OSQPBackend(6, pattern, **TIGHT)
+    qp = random_qp(rng, pattern=pattern)
+    packed = np.asarray(jax.jit(QP.packed)(qp))
+    np.testing.assert_array_equal(packed, np.asarray(qp.packed()))
+    assert packed.dtype == np.float64 and packed.shape == (6 * 6 + 8 * 6 + 6 + 2 * 8 + 1,) and packed[-1] == 1.0
+    # two fresh workspaces (OSQP adapts its step size from solve to solve): the same numbers
+    np.testing.assert_array_equal(backend.solve_packed(packed, np.zeros(8)).x,
+                                  OSQPBackend(6, pattern, **TIGHT).solve(qp, np.zeros(8)).x)
+    for field, index in (("P", (0, 1)), ("A", (2, 3)), ("q", (4,)), ("l", (5,)), ("u", (1,))):
+        broken = eqx.tree_at(lambda q, f=field: getattr(q, f), qp, getattr(qp, field).at[index].set(jnp.nan))
+        assert broken.packed()[-1] == 0.0, field
+        sol = backend.solve_packed(np.asarray(broken.packed()), np.zeros(8))
+        assert sol.status == FAILED and sol.detail == "non-finite QP data", field
+    with pytest.raises(InvalidInputError, match="packed QP data"):
+        backend.solve_packed(packed[:-1], np.zeros(8))

@@ -35,6 +35,9 @@ def add_parser(sub):
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
     p.add_argument("--horizon", type=positive_int, default=20,
                    help="prediction horizon N_p in steps (default 20, the paper's)")
+    p.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                   help="kbmpc: the arithmetic of its jitted linearization, condensing and update (default "
+                   "float64; float32 is faster on a CPU, see kbjax.mpc.precision); OSQP solves in float64")
     p.add_argument("--family-n", type=positive_int, default=5000,
                    help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
     p.add_argument("--out", required=True, help="output .json file")
@@ -51,6 +54,8 @@ def _check_args(args):
         raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.oracle and args.controller in KBM_CONTROLLERS:
         raise InvalidInputError("--oracle applies to lmpc and nmpc only")
+    if args.precision == "float32" and args.controller != "kbmpc":
+        raise InvalidInputError(f"--precision float32 applies to --controller kbmpc only, not {args.controller}")
     if args.plot is not None:
         check_plot_path(args.plot)
 
@@ -71,7 +76,7 @@ def run(args):
     params, values = draw_params(system, args.seed, mu=args.mu, kappa=args.kappa)
     config = MPCConfig(horizon=args.horizon)
     if args.controller == "kbmpc":
-        controller = kbmpc(model, config)
+        controller = kbmpc(model, config, precision=args.precision)
     elif args.controller == "kbmpc-adaptive":
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
@@ -86,7 +91,7 @@ def run(args):
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
-               "horizon": controller.horizon, "dt": ref.dt}
+               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision}
     if args.controller == "kbmpc-adaptive":
         states = controller.estimator.run(result.x, result.u)
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))

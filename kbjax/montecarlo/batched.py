@@ -22,15 +22,13 @@ iterations are those of `IterativeMPC._run`, vectorized:
 Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
 them) and the wall-time bound `max_step_time`.
 
-Precision (`BatchedMPC.precision`): `"float64"` (default) or, for a KBM, `"float32"`: the
-measured state is lifted in float64 as always, and the rest of the controller step (the QPs'
-building and ADMM, the estimate, its defect) is traced with 64-bit types off
-(`jax.enable_x64(False)`), on float32 copies of the problem and of the controller state, which
-stays float32 from step to step; the plant gets the input back as float64. On a CPU core the
-loop runs about twice as fast; its agreement with the float64 loop and with the OSQP
-controller is measured by `experiments/bench_montecarlo.py --precision float64 float32
---agreement K`. The predicted outputs then meet their constraints to the ADMM's tolerance in
-float32 (on the plant, up to 7e-6 over 1000 parking episodes; 4e-8 in float64).
+Precision (`BatchedMPC.precision`, `kbjax.mpc.precision`): `"float64"` (default) or, for a
+KBM, `"float32"`: the QPs' building and ADMM, the estimate and its defect in float32, the
+measured state lifted and the plant's input in float64. On a CPU core the loop runs about twice
+as fast; its agreement with the float64 loop and with the OSQP controller is measured by
+`experiments/bench_montecarlo.py --precision float64 float32 --agreement K`. The predicted
+outputs then meet their constraints to the ADMM's tolerance in float32 (on the plant, up to
+7e-6 over 1000 parking episodes; 4e-8 in float64).
 
 The increments of the KBM's linearization are condensed by one shared product per stage:
 `A_k M = A M + sum_j u_hat_kj H_j M` with `[A; H_1; ..; H_m]` the same for every episode, so
@@ -55,6 +53,7 @@ from ..mpc.condense import Sensitivities, condense, dual_shift_order
 from ..mpc.controllers import estimate_defect, objective, shift_estimate
 from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
+from ..mpc.precision import check_precision, to_float32, to_float64
 from ..simulate import rk4_step
 from .disturbances import plant_input
 
@@ -64,9 +63,6 @@ from .disturbances import plant_input
 # QP that would not converge, and a batch is never held up longer).
 DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
                                     adaptive_rho_interval=25, scaling=2)
-
-PRECISIONS = ("float64", "float32")
-
 
 class BatchedMPC(eqx.Module):
     """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
@@ -92,11 +88,7 @@ class BatchedMPC(eqx.Module):
         if getattr(controller.problem, "soft_weight", None) is not None:
             raise InvalidInputError("the batched controller has hard output constraints only; "
                                     "soft_output_weight must be None")
-        if precision not in PRECISIONS:
-            raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if precision == "float32" and not isinstance(controller.problem.model, KBM):
-            raise InvalidInputError(f"precision 'float32' is for a KBM controller (K-BMPC); {controller.name!r} "
-                                    "predicts with a nonlinear model and runs in float64")
+        check_precision(precision, controller.problem.model, controller.name)
         order = dual_shift_order(controller.problem.constraints, controller.horizon)
         cfg = controller.config
         return cls(controller.problem, qp_settings, jnp.asarray(order), controller.horizon,
@@ -203,18 +195,6 @@ class _Iteration(NamedTuple):
     qp_iterations: jax.Array
 
 
-def _cast(tree, floating, integer):
-    """`tree` with its floating leaves as `floating` and its integer leaves as `integer`."""
-
-    def cast(a):
-        dtype = getattr(a, "dtype", None)
-        if dtype is None or dtype == jnp.bool_:
-            return a
-        return a.astype(floating if jnp.issubdtype(dtype, jnp.floating) else integer)
-
-    return jax.tree.map(cast, tree)
-
-
 def controller_step(mpc, state, x, y_ref):
     """One step of every episode's controller (module docstring) from the measured states
     `x: (B, n_x)` and the reference window `y_ref: (N_p, n_y)`. Returns `(u: (B, m), next
@@ -224,10 +204,10 @@ def controller_step(mpc, state, x, y_ref):
     if mpc.precision == "float64":
         return _iterate(mpc, state, x, z0, y_ref)
     with jax.enable_x64(False):
-        u, state, record = _iterate(*_cast((mpc, state, x, z0, y_ref), jnp.float32, jnp.int32))
+        u, state, record = _iterate(*to_float32((mpc, state, x, z0, y_ref)))
     # Clipped again to the float64 limits: a limit rounded to float32 can lie beyond its own.
     u = jnp.clip(u.astype(jnp.float64), mpc.problem.u_min, mpc.problem.u_max)
-    return u, state, _cast(record._replace(u=u), jnp.float64, jnp.int64)
+    return u, state, to_float64(record._replace(u=u))
 
 
 def _iterate(mpc, state, x, z0, y_ref):
@@ -285,7 +265,7 @@ def init_controller(mpc, x0):
     state = ControllerState(jnp.broadcast_to(z0[:, None], (batch, mpc.horizon + 1, z0.shape[1])),
                             jnp.zeros((batch, mpc.horizon, m)), jnp.zeros((batch, n_c)),
                             jnp.full(batch, settings.rho))
-    return state if mpc.precision == "float64" else _cast(state, jnp.float32, jnp.int32)
+    return state if mpc.precision == "float64" else to_float32(state)
 
 
 class Episodes(NamedTuple):

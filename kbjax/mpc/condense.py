@@ -42,6 +42,16 @@ class QP(eqx.Module):
     def objective(self, x):
         return 0.5 * x @ self.P @ x + self.q @ x
 
+    def packed(self):
+        """The QP as one float64 array `[P, A, q, l, u, finite]` (`P`, `A` row-major; `finite`
+        1.0 if `P`, `A`, `q` are finite and `l`, `u` have no NaN, else 0.0): a jitted step
+        hands it to the host as one array (`OSQPBackend.solve_packed`; each array read costs
+        a transfer)."""
+        finite = (jnp.all(jnp.isfinite(self.P)) & jnp.all(jnp.isfinite(self.A)) & jnp.all(jnp.isfinite(self.q))
+                  & ~jnp.any(jnp.isnan(self.l)) & ~jnp.any(jnp.isnan(self.u)))
+        parts = (self.P.ravel(), self.A.ravel(), self.q, self.l, self.u, finite[None])
+        return jnp.concatenate([a.astype(jnp.float64) for a in parts])
+
 
 class Sensitivities(eqx.Module):
     """Condensed linear model `dz_k = Z[k] du + w[k]`: `Z: (N_p+1, N, N_p m)`, `w: (N_p+1, N)`."""

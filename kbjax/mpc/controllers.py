@@ -9,7 +9,9 @@ One step from the measured state `x` and the reference window `y_ref: (N_p, n_y)
    of the model to `defect_tol`) or `iter_max` QPs;
 3. apply `u_hat_0`, clipped to the physical input limits, and shift the estimate (eq. 19).
 
-A step of K-BMPC that converges at its first QP is two jitted calls and one OSQP solve.
+A step of K-BMPC that converges at its first QP is two jitted calls and one OSQP solve. With
+`precision="float32"` (K-BMPC only; `kbjax.mpc.precision`) the two calls compute in float32
+after lifting the measured state in float64; OSQP gets the QP in float64.
 
 The three controllers differ only in the prediction model and the iteration limits:
 
@@ -66,6 +68,7 @@ from .condense import (
 from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import FAILED, INACCURATE, OSQPBackend, shift_duals
+from .precision import check_precision, to_float32
 from .problem import Constraints, MPCConfig, constraints_from_system
 
 
@@ -87,9 +90,9 @@ class MPCProblem(eqx.Module):
 
 
 class MPCState(NamedTuple):
-    """Controller state: estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)`; the QP duals `y_dual:
-    (n_c,)` (warm start). (A `NamedTuple`, not an equinox module: building one of those every
-    step cost about 0.1 ms, a twentieth of a step.)"""
+    """Controller state: estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` (in the controller's
+    `precision`); the QP duals `y_dual: (n_c,)` (warm start). (A `NamedTuple`, not an equinox
+    module: building one of those every step cost about 0.1 ms, a twentieth of a step.)"""
 
     z_hat: jax.Array
     u_hat: jax.Array
@@ -169,38 +172,57 @@ def shift_estimate(z_hat, u_hat):
 # algebra of a QP (about 70 us per call).
 
 
-def step_qp(problem, x, y_ref, z_hat, u_hat):
-    """What a step's QP call returns: `(QP, Sensitivities, lifted x)` (`build_qp`)."""
+def step_qp(problem, x, y_ref, z_hat, u_hat, precision="float64"):
+    """What a step's QP call returns: `(QP.packed data, Sensitivities, lifted x)` (`build_qp`),
+    `x` lifted in float64 and the rest in `precision` (`kbjax.mpc.precision`)."""
     z0 = problem.model.lift(x)
-    qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
-    return qp, sens, z0
+    if precision == "float64":
+        qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
+    else:
+        with jax.enable_x64(False):
+            qp, _, sens = build_qp(*to_float32((problem, x, y_ref, z_hat, u_hat)), to_float32(z0))
+    return qp.packed(), sens, z0
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _qp(treedef, leaves, x, y_ref, z_hat, u_hat):
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _qp(treedef, precision, leaves, x, y_ref, z_hat, u_hat):
     """`step_qp` of the problem with these leaves. (Gathering the QP into OSQP's CSC order here
     instead of in numpy made the call slower than the copy and gather it saved.)"""
-    return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat)
+    return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _update(treedef, leaves, z0, y_ref, z_hat, u_hat, sens, du):
-    """Apply the increment (eq. 18): the new estimate, the estimate shifted for the next step
-    (eq. 19), and `[u, cost, defect]: (m + 2,)`, its first input (clipped to the physical
-    limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array (each
-    array read on the host costs a transfer, about 20 us)."""
-    problem = jax.tree.unflatten(treedef, leaves)
+def _increment_step(problem, z0, y_ref, z_hat, u_hat, sens, du):
+    """`_update`'s arithmetic: the new estimate, it shifted, its first input (0 where not finite)
+    and `[cost, defect]`."""
     z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
-    defect = estimate_defect(problem, z0, z_hat, u_hat)
-    cost = objective(problem, z_hat, u_hat, y_ref)
-    u = jnp.clip(jnp.where(jnp.isfinite(u_hat[0]), u_hat[0], 0.0), problem.u_min, problem.u_max)
-    return (z_hat, u_hat), shift_estimate(z_hat, u_hat), jnp.concatenate([u, jnp.stack([cost, defect])])
+    scalars = jnp.stack([objective(problem, z_hat, u_hat, y_ref), estimate_defect(problem, z0, z_hat, u_hat)])
+    u = jnp.where(jnp.isfinite(u_hat[0]), u_hat[0], 0.0)
+    return (z_hat, u_hat), shift_estimate(z_hat, u_hat), u, scalars
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _init(treedef, leaves, x0, u0, horizon):
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _update(treedef, precision, leaves, z0, y_ref, z_hat, u_hat, sens, du):
+    """Apply the increment (eq. 18): the new estimate, the estimate shifted for the next step
+    (eq. 19), and `[u, cost, defect]: (m + 2,)` float64, its first input (clipped to the
+    physical limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array
+    (each array read on the host costs a transfer, about 20 us); the estimates in `precision`."""
+    problem = jax.tree.unflatten(treedef, leaves)
+    args = (problem, z0, y_ref, z_hat, u_hat, sens, du)
+    if precision == "float64":
+        estimate, shifted, u, scalars = _increment_step(*args)
+    else:
+        with jax.enable_x64(False):
+            estimate, shifted, u, scalars = _increment_step(*to_float32(args))
+    # Clipped in float64: a limit rounded to float32 can lie beyond its own.
+    u = jnp.clip(u.astype(jnp.float64), problem.u_min, problem.u_max)
+    return estimate, shifted, jnp.concatenate([u, scalars.astype(jnp.float64)])
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 5))
+def _init(treedef, precision, leaves, x0, u0, horizon):
     z0 = jax.tree.unflatten(treedef, leaves).model.lift(x0)
-    return jnp.broadcast_to(z0, (horizon + 1, *z0.shape)), jnp.broadcast_to(u0, (horizon, *u0.shape))
+    estimate = jnp.broadcast_to(z0, (horizon + 1, *z0.shape)), jnp.broadcast_to(u0, (horizon, *u0.shape))
+    return estimate if precision == "float64" else to_float32(estimate)
 
 
 class IterativeMPC:
@@ -217,10 +239,12 @@ class IterativeMPC:
     - `domain`: the states the model is trusted on, `LinearConstraints` on the state; `"model"`
       (default) the model's training domain (`domain.training_domain`: a KBM's; none for the
       nominal model), `None` no check.
+    - `precision`: `"float64"` (default) or, for a KBM, `"float32"`: the jitted linearization,
+      condensing and update in float32 (`kbjax.mpc.precision`); OSQP solves in float64.
     """
 
     def __init__(self, model, system, config=None, constraints=None, osqp_settings=None, name="mpc",
-                 domain="model"):
+                 domain="model", precision="float64"):
         config = MPCConfig() if config is None else config
         constraints = constraints_from_system(system) if constraints is None else constraints
         if not isinstance(config, MPCConfig):
@@ -230,6 +254,7 @@ class IterativeMPC:
         config.check_sizes(system.n_y, system.n_u)
         constraints.check_sizes(system.n_y, system.n_u)
         self.system, self.config, self.name = system, config, name
+        self.precision = check_precision(precision, model, name)
         self.horizon, self.m, self.dt = config.horizon, system.n_u, getattr(model, "dt", None)
         u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
         soft = config.soft_output_weight is not None
@@ -261,7 +286,8 @@ class IterativeMPC:
         omitted) at every stage; zero duals."""
         x0 = check_array("x0", x0, (self.system.n_x,))
         u0 = np.zeros(self.m) if u0 is None else check_array("u0", u0, (self.m,))
-        z_hat, u_hat = _init(self._treedef, self._leaves, jnp.asarray(x0), jnp.asarray(u0), self.horizon)
+        z_hat, u_hat = _init(self._treedef, self.precision, self._leaves, jnp.asarray(x0), jnp.asarray(u0),
+                             self.horizon)
         return MPCState(z_hat, u_hat, np.zeros(self.backend.n_c))
 
     def step(self, state, x, y_ref):
@@ -293,12 +319,13 @@ class IterativeMPC:
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
         qp, sens, z0 = self._first_qp(x, y_ref, z_hat, u_hat)
         tree, leaves = self._treedef, self._leaves  # after `_first_qp`: it may change the model
+        precision = self.precision
         iterations = failures = inaccurate = qp_iters = 0
         step_norm = defect = np.inf
         converged = time_limited = False
         updated, slack = None, 0.0
         while True:
-            sol = self.backend.solve(qp, y)
+            sol = self.backend.solve_packed(np.asarray(qp), y)
             qp_iters += sol.iterations
             if sol.status == FAILED:  # keep the estimate as it is (see the module docstring)
                 failures = 1
@@ -309,7 +336,7 @@ class IterativeMPC:
             step_norm = float(np.max(np.abs(sol.x[:n])))
             if self._n_s:
                 slack = float(np.max(sol.x[n : n + self._n_s] + sol.x[n + self._n_s :], initial=0.0))
-            updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
+            updated = _update(tree, precision, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
             (z_hat, u_hat), scalars = updated[0], np.asarray(updated[2])
             defect = float(scalars[-1])
             converged = step_norm < tol or (defect_tol is not None and defect < defect_tol)
@@ -318,9 +345,9 @@ class IterativeMPC:
             if max_step_time is not None and time.perf_counter() - start > max_step_time:
                 time_limited = True
                 break
-            qp, sens, _ = _qp(tree, leaves, x, y_ref, z_hat, u_hat)
+            qp, sens, _ = _qp(tree, precision, leaves, x, y_ref, z_hat, u_hat)
         if updated is None:  # the first QP failed: the shifted previous plan, unchanged
-            updated = _update(tree, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
+            updated = _update(tree, precision, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
             scalars = np.asarray(updated[2])
             defect = float(scalars[-1])
         estimate, shifted, _ = updated
@@ -335,8 +362,8 @@ class IterativeMPC:
         return u, MPCState(z_hat, u_hat, y), info
 
     def _first_qp(self, x, y_ref, z_hat, u_hat):
-        """The step's first `_qp` call: `(QP, Sensitivities, lifted x)`."""
-        return _qp(self._treedef, self._leaves, x, y_ref, z_hat, u_hat)
+        """The step's first `_qp` call: `(packed QP, Sensitivities, lifted x)` (`step_qp`)."""
+        return _qp(self._treedef, self.precision, self._leaves, x, y_ref, z_hat, u_hat)
 
     def _check_state(self, state):
         shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)
@@ -352,7 +379,7 @@ class IterativeMPC:
         every later QP: replace it by `init(x)`'s (while `x` is finite) and zero duals."""
         broken = not (np.all(np.isfinite(np.asarray(z_hat))) and np.all(np.isfinite(np.asarray(u_hat))))
         if broken and np.all(np.isfinite(x)):
-            z_hat, u_hat = _init(self._treedef, self._leaves, x, np.zeros(self.m), self.horizon)
+            z_hat, u_hat = _init(self._treedef, self.precision, self._leaves, x, np.zeros(self.m), self.horizon)
         return z_hat, u_hat, (y if np.all(np.isfinite(y)) else np.zeros_like(y))
 
     def _shift_duals(self, y):
@@ -360,13 +387,13 @@ class IterativeMPC:
         return y[self._dual_order] if self._n_s else shift_duals(y, *self._rows, self.horizon)
 
 
-def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model"):
+def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model", precision="float64"):
     """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default;
-    `domain` as in `IterativeMPC` (the model's training domain)."""
+    `domain` (the model's training domain) and `precision` as in `IterativeMPC`."""
     if not isinstance(model, KBM):
         raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
     return IterativeMPC(model, model.lifting.system, config, constraints, osqp_settings, name="kbmpc",
-                        domain=domain)
+                        domain=domain, precision=precision)
 
 
 def lmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):

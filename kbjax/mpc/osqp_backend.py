@@ -4,10 +4,11 @@ OSQP keeps the factorization's symbolic analysis from `setup`, so every later QP
 same sparsity pattern: the pattern here holds every entry that can ever be nonzero (the full
 upper triangle of `P`, `condense.constraint_pattern` for `A`), explicit zeros included, and
 each solve gathers the dense QP's values in that CSC order (on the host: numpy's gather of a
-few thousand entries is faster than XLA's). This object is the one stateful part of a
-controller: it owns the OSQP workspace. The warm start is passed in with every solve, so a solve depends only on its
-arguments (OSQP's adapted step size `rho` is the exception; it changes iteration counts within
-the tolerances, not solutions).
+few thousand entries is faster than XLA's), from the QP packed into one array
+(`condense.QP.packed`, what a controller's jitted call returns). This object is the one
+stateful part of a controller: it owns the OSQP workspace. The warm start is passed in with
+every solve, so a solve depends only on its arguments (OSQP's adapted step size `rho` is the
+exception; it changes iteration counts within the tolerances, not solutions).
 """
 
 from typing import NamedTuple
@@ -69,9 +70,11 @@ class OSQPBackend:
         self.settings = {**DEFAULT_SETTINGS, **settings}
         P_rows, P_cols, P = _csc_order(np.triu(P_pattern))
         A_rows, A_cols, A = _csc_order(A_pattern)
-        # Flat (row-major) indices: a 1-d gather is a few times faster than a 2-d one.
+        # Indices into the packed data (`solve_packed`), flat: a 1-d gather is a few times faster
+        # than a 2-d one.
         self._P_index = np.ravel_multi_index((P_rows, P_cols), (n, n))
-        self._A_index = np.ravel_multi_index((A_rows, A_cols), A_pattern.shape)
+        self._A_index = n * n + np.ravel_multi_index((A_rows, A_cols), A_pattern.shape)
+        self._size = n * n + self.n_c * n + n + 2 * self.n_c + 1
         # Set up with P = I and A = 0 (explicit zeros kept in the CSC data): the values are
         # replaced by every solve; only the pattern matters here.
         P.data = (P_rows == P_cols).astype(np.float64)
@@ -92,18 +95,27 @@ class OSQPBackend:
     def solve(self, qp, y_warm):
         """Solve the dense `QP` (leaves numpy arrays or arrays numpy can read), warm-started from
         the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
-        P, A, q, l, u = (np.asarray(a) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
+        P, A, q, l, u = (np.asarray(a, np.float64) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
         if P.shape != (self.n, self.n) or A.shape != (self.n_c, self.n):
             raise InvalidInputError(f"the QP must have P ({self.n}, {self.n}) and A ({self.n_c}, {self.n}), "
                                     f"got {P.shape} and {A.shape}")
-        Px, Ax = P.ravel()[self._P_index], A.ravel()[self._A_index]
-        if not all(np.all(np.isfinite(a)) for a in (Px, Ax, q)) or np.any(np.isnan(l)) or np.any(np.isnan(u)):
+        finite = all(np.all(np.isfinite(a)) for a in (P, A, q)) and not (np.any(np.isnan(l)) or np.any(np.isnan(u)))
+        return self.solve_packed(np.concatenate([P.ravel(), A.ravel(), q, l, u, [float(finite)]]), y_warm)
+
+    def solve_packed(self, data, y_warm):
+        """`solve` of the QP packed as `condense.QP.packed` lays it out (`data: (n^2 + n_c n + n +
+        2 n_c + 1,)` float64)."""
+        n, n_c = self.n, self.n_c
+        if np.shape(data) != (self._size,):
+            raise InvalidInputError(f"packed QP data must have shape ({self._size},), got {np.shape(data)}")
+        if not data[-1]:
             return QPSolution(self._x0, y_warm, FAILED, "non-finite QP data", 0)
-        ext, inf = self._ext, self._infinity
+        ext, inf, q_at = self._ext, self._infinity, n * n + n_c * n
+        l, u = data[q_at + n : q_at + n + n_c], data[q_at + n + n_c : -1]
         # A nonzero return code is a rejected update (e.g. P no longer convex): the workspace
         # then still holds the previous QP.
-        if (ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
-                or ext.update_data_vec(q=q, l=np.maximum(l, -inf), u=np.minimum(u, inf))
+        if (ext.update_data_mat(P_x=data[self._P_index], P_i=None, A_x=data[self._A_index], A_i=None)
+                or ext.update_data_vec(q=data[q_at : q_at + n], l=np.maximum(l, -inf), u=np.minimum(u, inf))
                 or ext.warm_start(self._x0, y_warm)):
             return QPSolution(self._x0, y_warm, FAILED, "QP data rejected by OSQP", 0)
         ext.solve()

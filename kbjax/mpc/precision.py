@@ -1,0 +1,54 @@
+"""The float precision of a controller's jitted arithmetic: `"float64"` (default) or `"float32"`.
+
+In float32 (a KBM controller only: K-BMPC) the measured state is still lifted in float64 (the
+derivative observables span orders of magnitude), and the rest of a step (linearization,
+condensing, the estimate's update and its defect; in the batched loop the ADMM as well) is
+traced with 64-bit types off (`jax.enable_x64(False)`) on float32 copies of the problem and of
+the estimate, which stays float32 from step to step. What leaves the step is float64 again:
+the QP for OSQP, the input for the plant (clipped to the float64 limits), the records. On a CPU
+core the small products of a step are partly bound by flops, which float32 halves; its
+agreement with float64 is measured by `experiments/bench_control.py` (sequential) and
+`experiments/bench_montecarlo.py --precision float64 float32` (batched).
+"""
+
+import jax
+import jax.numpy as jnp
+
+from ..errors import InvalidInputError
+from ..models import KBM
+
+PRECISIONS = ("float64", "float32")
+
+
+def check_precision(precision, model, name):
+    """Raise `InvalidInputError` unless `precision` is one of `PRECISIONS`, and float32 only for
+    a `KBM` `model` (controller `name`); return `precision`."""
+    if precision not in PRECISIONS:
+        raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "float32" and not isinstance(model, KBM):
+        raise InvalidInputError(f"precision 'float32' is for a KBM controller (K-BMPC); {name!r} "
+                                "predicts with a nonlinear model and runs in float64")
+    return precision
+
+
+def cast(tree, floating, integer):
+    """`tree` with its floating leaves as `floating` and its integer leaves as `integer` (other
+    leaves, booleans included, as they are)."""
+
+    def cast_leaf(a):
+        dtype = getattr(a, "dtype", None)
+        if dtype is None or dtype == jnp.bool_:
+            return a
+        return a.astype(floating if jnp.issubdtype(dtype, jnp.floating) else integer)
+
+    return jax.tree.map(cast_leaf, tree)
+
+
+def to_float32(tree):
+    """`cast(tree, float32, int32)`: the arguments of a step traced with 64-bit types off."""
+    return cast(tree, jnp.float32, jnp.int32)
+
+
+def to_float64(tree):
+    """`cast(tree, float64, int64)`."""
+    return cast(tree, jnp.float64, jnp.int64)
