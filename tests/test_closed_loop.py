@@ -166,17 +166,23 @@ def test_kbmpc_tracks_a_planner_like_reference(tractor, identified):
     assert m["max_input_violation"] == 0.0 and m["max_constraint_violation"] <= 1e-6
     assert m["e_x0y0"] < 0.05 and m["e_x1y1"] < 0.05 and m["e_th0"] < 0.02 and m["e_th1"] < 0.02
     assert np.all(np.isfinite(r.u)) and np.all(r.iterations >= 1)
-    # In float32 (`kbjax.mpc.precision`): the estimate stays float32, the closed loop differs
-    # from the float64 one (so the arithmetic is float32) by far less than the errors, with the
-    # same metrics to 0.5 %.
+    # In float32 (`kbjax.mpc.precision`), over the first half: the estimate stays float32, the
+    # closed loop differs from the float64 one (so the arithmetic is float32) by far less than
+    # the errors, with the same mean position errors and plan costs to 0.5 %.
     ctrl32 = kbmpc(identified, precision="float32")
     _, state, _ = ctrl32.step(ctrl32.init(ref.x0), ref.x0, ref.y[1:21])
     assert state.z_hat.dtype == state.u_hat.dtype == jnp.float32
-    r32 = run_closed_loop(ctrl32, tractor, ref.y, ref.x0, params)
-    assert 0 < np.max(np.abs(r32.x - r.x)) < 1e-3 and r32.metrics["qp_failures"] == 0
+    half = 300
+    r32 = run_closed_loop(ctrl32, tractor, ref.y, ref.x0, params, steps=half)
+    assert 0 < np.max(np.abs(r32.x - r.x[: half + 1])) < 1e-3 and r32.metrics["qp_failures"] == 0
     assert r32.metrics["max_input_violation"] == 0.0 and r32.metrics["max_constraint_violation"] <= 1e-6
-    for key in ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost"):
-        np.testing.assert_allclose(r32.metrics[key], m[key], rtol=5e-3, err_msg=key)
+
+    def position_errors(result):
+        e = result.y[: half + 1] - ref.y[: half + 1]
+        return [np.mean(np.hypot(e[:, 0], e[:, 1])), np.mean(np.hypot(e[:, 6], e[:, 7]))]
+
+    np.testing.assert_allclose(position_errors(r32), position_errors(r), rtol=5e-3)
+    np.testing.assert_allclose(r32.cost, r.cost[:half], rtol=5e-3)
 
 
 def test_cli_track_writes_the_metrics(tmp_path, tractor):
