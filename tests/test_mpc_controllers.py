@@ -93,6 +93,17 @@ def numpy_rollout(model, x, us):
     return np.array(z)
 
 
+def test_kbm_rollout_matches_numpy():
+    """The defect's rollout (one stacked product a step) against `KBM.step`'s equation in numpy,
+    for three inputs, jitted and not."""
+    kbm = random_kbm(n=5, m=3, seed=2)
+    rng = np.random.default_rng(2)
+    z0, us = rng.normal(size=5), 0.3 * rng.normal(size=(7, 3))
+    expected = numpy_rollout(kbm, z0, us)[1:]
+    for rollout in (controllers_module._kbm_rollout, jax.jit(controllers_module._kbm_rollout)):
+        np.testing.assert_allclose(rollout(kbm, jnp.asarray(z0), jnp.asarray(us)), expected, rtol=1e-12, atol=1e-12)
+
+
 def test_defect_test_stops_at_a_trajectory_of_the_model(model):
     """With `defect_tol`, the iterations stop once the estimate is a trajectory of the model
     to that tolerance: `info.defect` is the distance to an independent rollout of the plan."""

@@ -154,12 +154,26 @@ def estimate_defect(problem, z0, z_hat, u_hat):
     between the outputs of `z_hat: (N_p+1, N)` and of the model's rollout of `u_hat: (N_p, m)`
     from the lifted measured state `z0: (N,)` (`MPCConfig.defect_tol`)."""
     model = problem.model
-    # A KBM step is a few small products, cheaper than a `lax.scan` iteration's overhead on
-    # CPU: unrolled. Other models' steps are large programs: rolled, or compilation takes long.
-    unroll = len(u_hat) if isinstance(model, KBM) else 1
-    _, zs = jax.lax.scan(lambda z, u: (model.step(z, u),) * 2, z0, u_hat, unroll=unroll)
+    if isinstance(model, KBM):
+        zs = _kbm_rollout(model, z0, u_hat)
+    else:  # a large program per step: rolled, or compilation takes long
+        _, zs = jax.lax.scan(lambda z, u: (model.step(z, u),) * 2, z0, u_hat)
     output = jax.vmap(model.output)
     return jnp.max(jnp.abs(output(z_hat) - output(jnp.concatenate([z0[None], zs]))))
+
+
+def _kbm_rollout(model, z0, u):
+    """`KBM.step` from `z0: (N,)` under `u: (N_p, m)`: the states `(N_p, N)` after each step.
+    Unrolled (a step's few small products cost less than a `lax.scan` iteration on CPU), each
+    step one product `[A | H_1 | .. | H_m] [z; u_1 z; ..; u_m z]`, the `B u` terms of all steps
+    in one product beforehand: about half the operations of `KBM.step`'s three products."""
+    G = jnp.concatenate([model.A, *model.H], axis=1)
+    Bu = u @ model.B.T
+    z, zs = z0, []
+    for k in range(u.shape[0]):
+        z = G @ jnp.concatenate([z, *(u[k, j] * z for j in range(u.shape[1]))]) + Bu[k]
+        zs.append(z)
+    return jnp.stack(zs)
 
 
 def shift_estimate(z_hat, u_hat):
