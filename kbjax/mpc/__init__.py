@@ -4,7 +4,8 @@ Notation as in `kbjax`: `N_p` horizon, `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` th
 problem is linearized along, `du: (N_p m,)` the stacked input increment of the QP. The data
 flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` (dense QP) ->
 `osqp_backend` (solve) -> `controllers` (Algorithm 1, LMPC, NMPC); `domain` the training domain
-a KBM controller checks its states against.
+a KBM controller checks its states against; `precision` the float precision of a controller's
+jitted arithmetic (float64, or float32 for K-BMPC).
 """
 
 from .condense import QP as QP
