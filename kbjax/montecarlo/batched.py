@@ -53,7 +53,7 @@ from ..mpc.condense import Sensitivities, condense, dual_shift_order
 from ..mpc.controllers import estimate_defect, objective, shift_estimate
 from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
-from ..mpc.precision import check_precision, to_float32, to_float64
+from ..mpc.precision import check_precision, clipped_float64, in_precision, to_float32, to_float64
 from ..simulate import rk4_step
 from .disturbances import plant_input
 
@@ -63,6 +63,7 @@ from .disturbances import plant_input
 # QP that would not converge, and a batch is never held up longer).
 DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
                                     adaptive_rho_interval=25, scaling=2)
+
 
 class BatchedMPC(eqx.Module):
     """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
@@ -201,12 +202,8 @@ def controller_step(mpc, state, x, y_ref):
     ControllerState, StepRecord)`: `u` and the record in float64, the state in
     `mpc.precision`."""
     z0 = jax.vmap(mpc.problem.model.lift)(x)
-    if mpc.precision == "float64":
-        return _iterate(mpc, state, x, z0, y_ref)
-    with jax.enable_x64(False):
-        u, state, record = _iterate(*to_float32((mpc, state, x, z0, y_ref)))
-    # Clipped again to the float64 limits: a limit rounded to float32 can lie beyond its own.
-    u = jnp.clip(u.astype(jnp.float64), mpc.problem.u_min, mpc.problem.u_max)
+    u, state, record = in_precision(mpc.precision, _iterate, mpc, state, x, z0, y_ref)
+    u = clipped_float64(u, mpc.problem.u_min, mpc.problem.u_max)
     return u, state, to_float64(record._replace(u=u))
 
 

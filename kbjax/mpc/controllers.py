@@ -68,7 +68,7 @@ from .condense import (
 from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import FAILED, INACCURATE, OSQPBackend, shift_duals
-from .precision import check_precision, to_float32
+from .precision import check_precision, clipped_float64, in_precision, to_float32
 from .problem import Constraints, MPCConfig, constraints_from_system
 
 
@@ -190,11 +190,7 @@ def step_qp(problem, x, y_ref, z_hat, u_hat, precision="float64"):
     """What a step's QP call returns: `(QP.packed data, Sensitivities, lifted x)` (`build_qp`),
     `x` lifted in float64 and the rest in `precision` (`kbjax.mpc.precision`)."""
     z0 = problem.model.lift(x)
-    if precision == "float64":
-        qp, _, sens = build_qp(problem, x, y_ref, z_hat, u_hat, z0)
-    else:
-        with jax.enable_x64(False):
-            qp, _, sens = build_qp(*to_float32((problem, x, y_ref, z_hat, u_hat)), to_float32(z0))
+    qp, _, sens = in_precision(precision, build_qp, problem, x, y_ref, z_hat, u_hat, z0)
     return qp.packed(), sens, z0
 
 
@@ -221,14 +217,9 @@ def _update(treedef, precision, leaves, z0, y_ref, z_hat, u_hat, sens, du):
     physical limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array
     (each array read on the host costs a transfer, about 20 us); the estimates in `precision`."""
     problem = jax.tree.unflatten(treedef, leaves)
-    args = (problem, z0, y_ref, z_hat, u_hat, sens, du)
-    if precision == "float64":
-        estimate, shifted, u, scalars = _increment_step(*args)
-    else:
-        with jax.enable_x64(False):
-            estimate, shifted, u, scalars = _increment_step(*to_float32(args))
-    # Clipped in float64: a limit rounded to float32 can lie beyond its own.
-    u = jnp.clip(u.astype(jnp.float64), problem.u_min, problem.u_max)
+    estimate, shifted, u, scalars = in_precision(precision, _increment_step, problem, z0, y_ref, z_hat, u_hat,
+                                                 sens, du)
+    u = clipped_float64(u, problem.u_min, problem.u_max)
     return estimate, shifted, jnp.concatenate([u, scalars.astype(jnp.float64)])
 
 

@@ -52,3 +52,18 @@ def to_float32(tree):
 def to_float64(tree):
     """`cast(tree, float64, int64)`."""
     return cast(tree, jnp.float64, jnp.int64)
+
+
+def in_precision(precision, fn, *args):
+    """`fn(*args)` as it is for `"float64"`; for `"float32"` traced with 64-bit types off
+    (`jax.enable_x64(False)`) on `to_float32(args)`, its results float32."""
+    if precision == "float64":
+        return fn(*args)
+    with jax.enable_x64(False):
+        return fn(*to_float32(args))
+
+
+def clipped_float64(u, lower, upper):
+    """`u` as float64, clipped to the float64 limits `lower, upper`: a limit rounded to float32
+    can lie beyond its own (float32(1e-3) > 1e-3)."""
+    return jnp.clip(u.astype(jnp.float64), lower, upper)
