@@ -12,8 +12,9 @@ import pytest
 import scipy.sparse as sp
 
 from kbjax.errors import InvalidInputError
-from kbjax.mpc.condense import QP
-from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend, shift_duals
+from kbjax.mpc.condense import QP, dual_shift_order
+from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend
+from kbjax.mpc.problem import Constraints
 
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000}
 
@@ -91,11 +92,15 @@ def test_infeasible_and_non_finite_qps_fail_without_raising():
     np.testing.assert_allclose(sol.x, [-1.0, 1.0], atol=1e-4)
 
 
-def test_shift_duals_moves_each_block_one_stage():
-    horizon, n_in, n_out = 3, 2, 1
+def test_dual_shift_order_moves_each_block_one_stage():
+    horizon = 3
+    # two input rows (u_0, u_1 in [-1, 1]) and one output row (y_0 <= 1)
+    inputs = Constraints(np.zeros((2, 1)), np.eye(2), -np.ones(2), np.ones(2))
+    both = Constraints(np.array([[0.0], [0.0], [1.0]]), np.vstack([np.eye(2), np.zeros((1, 2))]),
+                       [-1, -1, -np.inf], [1, 1, 1])
     y = np.array([1, 2, 3, 4, 5, 6, 10, 20, 30.0])  # input rows (2 per stage), output rows (1)
-    np.testing.assert_array_equal(shift_duals(y, n_in, n_out, horizon), [3, 4, 5, 6, 5, 6, 20, 30, 30])
-    np.testing.assert_array_equal(shift_duals(y[:6], n_in, 0, horizon), [3, 4, 5, 6, 5, 6])
+    np.testing.assert_array_equal(y[dual_shift_order(both, horizon)], [3, 4, 5, 6, 5, 6, 20, 30, 30])
+    np.testing.assert_array_equal(y[:6][dual_shift_order(inputs, horizon)], [3, 4, 5, 6, 5, 6])
 
 
 def test_a_qp_of_other_sizes_is_refused():

@@ -23,7 +23,7 @@ from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, MPCState, constraints_from_system, controllers, kbmpc, nmpc_config
 from kbjax.mpc.condense import constraint_pattern, dual_shift_order, hessian_pattern, n_slacks, soften
 from kbjax.mpc.domain import MARGIN, OutOfDomainWarning, outside, training_domain
-from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend, shift_duals
+from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend
 from kbjax.systems import LinearSystem, Pendulum, TractorTrailer
 from kbjax.systems.base import LinearConstraints
 
@@ -164,7 +164,8 @@ def test_soften_adds_the_penalty_and_keeps_the_hard_rows():
 
 def test_soft_controller_shifts_every_dual_block_one_stage():
     ctrl = double_integrator(horizon=4, soft_output_weight=10.0)
-    n_in, n_out = ctrl._rows
+    cons = ctrl.problem.constraints
+    n_in, n_out = cons.n_input_rows, cons.n_output_rows
     rows = np.arange(ctrl.backend.n_c)
     blocks = np.split(rows, np.cumsum([4 * n_in, 4 * n_out, 4 * n_out]))  # input, output, s+, s-
     expected = []
@@ -172,9 +173,8 @@ def test_soft_controller_shifts_every_dual_block_one_stage():
         stages = block.reshape(4, r)
         expected.append(np.concatenate([stages[1:], stages[-1:]]).ravel())
     np.testing.assert_array_equal(ctrl._shift_duals(rows), np.concatenate(expected))
-    cons, hard_rows = ctrl.problem.constraints, rows[: 4 * (n_in + n_out)]
     np.testing.assert_array_equal(dual_shift_order(cons, 4, soft=True), np.concatenate(expected))
-    np.testing.assert_array_equal(dual_shift_order(cons, 4), shift_duals(hard_rows, n_in, n_out, 4))
+    np.testing.assert_array_equal(dual_shift_order(cons, 4), np.concatenate(expected[:2]))
 
 
 def test_wall_time_bound_stops_after_the_first_qp():

@@ -170,8 +170,9 @@ def hessian_pattern(constraints, horizon, m, soft=False):
 
 def dual_shift_order(constraints, horizon, soft=False):
     """`(n_c,)` indices that move the duals of `condense`'s rows (`soften`'s, if `soft`) one
-    stage earlier, the last stage repeated: `y[order]` is the warm start matching the shifted
-    estimate of eq. (19) (`osqp_backend.shift_duals`, block by block)."""
+    stage earlier within each block of rows (input, output and, if `soft`, the two slack
+    blocks), the last stage repeated: `y[order]` is the warm start matching the shifted
+    estimate of eq. (19)."""
     n_in, n_out = constraints.n_input_rows, constraints.n_output_rows
     blocks = [(n_in, n_in * horizon), (n_out, n_out * horizon)] + [(n_out, n_out * horizon)] * (2 * soft)
     order, start = [], 0

@@ -67,7 +67,7 @@ from .condense import (
 )
 from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
-from .osqp_backend import FAILED, INACCURATE, OSQPBackend, shift_duals
+from .osqp_backend import FAILED, INACCURATE, OSQPBackend
 from .precision import check_precision, clipped_float64, in_precision, to_float32
 from .problem import Constraints, MPCConfig, constraints_from_system
 
@@ -271,7 +271,6 @@ class IterativeMPC:
                                    hessian_pattern(constraints, self.horizon, self.m, soft=soft),
                                    **(osqp_settings or {}))
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
-        self._rows = (constraints.n_input_rows, constraints.n_output_rows)
         self._n_s = n_slacks(constraints, self.horizon) if soft else 0
         self._dual_order = dual_shift_order(constraints, self.horizon, soft)
         self.domain = training_domain(model) if isinstance(domain, str) and domain == "model" else domain
@@ -388,8 +387,8 @@ class IterativeMPC:
         return z_hat, u_hat, (y if np.all(np.isfinite(y)) else np.zeros_like(y))
 
     def _shift_duals(self, y):
-        """The duals one stage earlier (`shift_duals`; with slacks, `dual_shift_order`)."""
-        return y[self._dual_order] if self._n_s else shift_duals(y, *self._rows, self.horizon)
+        """The duals one stage earlier, matching the shifted estimate (`dual_shift_order`)."""
+        return y[self._dual_order]
 
 
 def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model", precision="float64"):

@@ -129,14 +129,3 @@ class OSQPBackend:
         if status != FAILED and not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             status = FAILED
         return QPSolution(x, y, status, str(info.status), int(info.iter))
-
-
-def shift_duals(y, n_input_rows, n_output_rows, horizon):
-    """Duals `(n_c,)` of `condense`'s row layout moved one stage earlier (last stage repeated),
-    the warm start matching the shifted estimate of eq. (19)."""
-    split = n_input_rows * horizon
-    parts = []
-    for block, rows in ((y[:split], n_input_rows), (y[split:], n_output_rows)):
-        parts.append(np.concatenate([block[rows:], block[len(block) - rows:]]) if rows else block)
-    return np.concatenate(parts)
-
