@@ -27,11 +27,16 @@ ROWS = ("K-BMPC", "NMPC", "LMPC", "oracle NMPC")
 COLUMNS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1")
 
 
-def realized_cost(result, config):
-    """Mean over steps of `(y - y_ref)' Q (y - y_ref) + u' R u` on the plant's trajectory."""
+def realized_stage_costs(result, config):
+    """`(T-1,)`: `(y - y_ref)' Q (y - y_ref) + u' R u` at each step of the plant's trajectory."""
     err = result.y[1:] - result.y_ref[1:]
     Q, R = np.asarray(config.Q), np.asarray(config.R)
-    return float(np.mean(np.einsum("ti,ij,tj->t", err, Q, err) + np.einsum("ti,ij,tj->t", result.u, R, result.u)))
+    return np.einsum("ti,ij,tj->t", err, Q, err) + np.einsum("ti,ij,tj->t", result.u, R, result.u)
+
+
+def realized_cost(result, config):
+    """The mean of `realized_stage_costs`."""
+    return float(np.mean(realized_stage_costs(result, config)))
 
 
 def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False):
