@@ -18,6 +18,7 @@ import osqp
 import scipy.sparse as sp
 
 from ..errors import InvalidInputError, KbjaxError
+from .condense import QP
 
 SOLVED, INACCURATE, FAILED = "solved", "solved_inaccurate", "failed"
 
@@ -94,13 +95,13 @@ class OSQPBackend:
 
     def solve(self, qp, y_warm):
         """Solve the dense `QP` (leaves numpy arrays or arrays numpy can read), warm-started from
-        the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve."""
+        the primal `0` and the dual `y_warm: (n_c,)`. Non-finite data is a failure, not a solve
+        (the flag of `QP.packed`, which `solve_packed` then reads)."""
         P, A, q, l, u = (np.asarray(a, np.float64) for a in (qp.P, qp.A, qp.q, qp.l, qp.u))
         if P.shape != (self.n, self.n) or A.shape != (self.n_c, self.n):
             raise InvalidInputError(f"the QP must have P ({self.n}, {self.n}) and A ({self.n_c}, {self.n}), "
                                     f"got {P.shape} and {A.shape}")
-        finite = all(np.all(np.isfinite(a)) for a in (P, A, q)) and not (np.any(np.isnan(l)) or np.any(np.isnan(u)))
-        return self.solve_packed(np.concatenate([P.ravel(), A.ravel(), q, l, u, [float(finite)]]), y_warm)
+        return self.solve_packed(np.asarray(QP(P, q, A, l, u).packed()), y_warm)
 
     def solve_packed(self, data, y_warm):
         """`solve` of the QP packed as `condense.QP.packed` lays it out (`data: (n^2 + n_c n + n +
