@@ -21,11 +21,11 @@ about 40, `m` about 100), the reduced KKT matrix is formed, Cholesky-factored an
    (`u~_i - l~_i < 1e-4`), `1e-6` for rows with both bounds infinite.
 4. **ADMM** (the paper's Algorithm 1), from `x^0` (`0` or the warm start), `z^0 = A~ x^0`, `y^0`:
 
-       (P~ + sigma I + A~' diag(rho) A~) x_tilde = sigma x^k - q~ + A~'(rho z^k - y^k)
-       z_tilde = A~ x_tilde
-       x^{k+1} = alpha x_tilde + (1 - alpha) x^k
-       z^{k+1} = Pi_[l~, u~](alpha z_tilde + (1 - alpha) z^k + y^k / rho)
-       y^{k+1} = y^k + rho (alpha z_tilde + (1 - alpha) z^k - z^{k+1})
+        (P~ + sigma I + A~' diag(rho) A~) x_tilde = sigma x^k - q~ + A~'(rho z^k - y^k)
+        z_tilde = A~ x_tilde
+        x^{k+1} = alpha x_tilde + (1 - alpha) x^k
+        z^{k+1} = Pi_[l~, u~](alpha z_tilde + (1 - alpha) z^k + y^k / rho)
+        y^{k+1} = y^k + rho (alpha z_tilde + (1 - alpha) z^k - z^{k+1})
 
    the first line is the reduced form of the paper's KKT system, solved by a product with the
    inverse of its (positive definite) matrix, formed from its Cholesky factor whenever `rho`
