@@ -12,7 +12,10 @@ Stages, each timed:
    LMPC and the oracle NMPC against the plant with mu = 0.98, kappa = 0.94.
 
 With `quick`, stages 1-2 become `load` (the shipped checkpoint), the open-loop set is 200
-trajectories and the tracking covers the first `QUICK_TRACK_STEPS` steps of the reference.
+trajectories and the tracking runs the first `QUICK_TRACK_STEPS` steps (20 s) of the reference:
+the controllers' prediction windows still read the whole reference beyond that step, so the
+run, its metrics (over those steps) and figures are those of the first 20 s of the full
+manoeuvre, with no end-of-reference braking.
 
 Files in `out_dir`: `summary.md` (Tables II and III, ours beside the paper's, then the solve and
 stage times), `reproduce.json` (every figure behind them), `model/` (without `quick`),
@@ -26,7 +29,6 @@ solve and stage times live only in the timing section and the JSON.
 """
 
 import contextlib
-import dataclasses
 import json
 import sys
 import time
@@ -44,6 +46,13 @@ QUICK_SIZES = {"n_test": 200, "test_steps": 20, "track_steps": QUICK_TRACK_STEPS
 RHO, DT, SCENARIO = 2, 0.05, "parking"
 TRACKING_COLUMNS = (("e_x0y0", "e_x0y0 (m)"), ("e_x1y1", "e_x1y1 (m)"), ("e_th0", "e_theta0 (rad)"),
                     ("e_th1", "e_theta1 (rad)"))
+# `kbjax.mpc.controllers`: `lmpc` and `nmpc` share the model `NM(system, dt)` and `nmpc_config` keeps
+# the horizon, weights and constraints; they differ only in the iteration limits and OSQP's tolerances.
+LMPC_IS_NMPC = ("LMPC and NMPC agree to the printed digits (within one unit of the last) because they solve the "
+                "same problem: both predict with the nominal RK4 model (mu = kappa = 1) under the same cost and "
+                "constraints, and LMPC's iterative linearization (at most 3 QPs a step, from the shifted previous "
+                "plan) is the Gauss-Newton iteration that NMPC runs to convergence, so it ends at NMPC's solution "
+                "to within its tolerance.")
 COST_COLUMNS = (("mean_cost", "MPC cost (plans)"), ("plan_true_cost", "plans' cost on the plant"),
                 ("realized_cost", "realized cost"))
 
@@ -65,17 +74,6 @@ class _Stages:
         if self.progress:
             print(f"kbjax reproduce [{i}/{len(self.names)}] {name}: done in {self.seconds[name]:.1f} s",
                   file=sys.stderr, flush=True)
-
-
-def first_steps(reference, steps):
-    """The first `steps` steps of `reference` (a `Reference`): `steps + 1` samples of `t, x, y`
-    and `steps` of `u`; the plan's nodes are kept."""
-    steps = check_positive("steps", steps, integer=True)
-    if steps > len(reference.t) - 1:
-        raise InvalidInputError(f"steps must be at most {len(reference.t) - 1}, the reference's, got {steps}")
-    T = steps + 1
-    return dataclasses.replace(reference, t=reference.t[:T], x=reference.x[:T], y=reference.y[:T],
-                               u=reference.u[: T - 1])
 
 
 def _sizes(quick, overrides):
@@ -100,7 +98,8 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     - `progress`: print the stages to stderr (and the inner progress bars if stderr is a tty).
     - `reference`: a `kbjax.planning.Reference` to track instead of planning the parking one.
     - `sizes`: override `n_train`, `train_steps`, `n_test`, `test_steps` (trajectories and their
-      steps) or `track_steps` (track at most the reference's first `track_steps` steps; None: all).
+      steps) or `track_steps` (track the reference's first `track_steps` steps, the windows seeing the
+      reference beyond; None: all).
 
     **Returns:** a dict: `tables` (Markdown, deterministic), `timing` (Markdown), `stage_s`
     (`{stage: s}`), `openloop` (`{model: {error: mean, 1e-4 m or rad}}`), `tracking`
@@ -160,25 +159,24 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
             reference = _plan(out)
             files += [out / f"{SCENARIO}.npz", out / f"{SCENARIO}.png"]
     full_steps = len(reference.t) - 1
-    limit = sizes["track_steps"]
-    tracked = reference if limit is None or limit >= full_steps else first_steps(reference, limit)
+    steps = min(full_steps, sizes["track_steps"] or full_steps)
 
     from .tracking_study import PAPER_TABLE_III, run_tracking_study, write_study
 
-    steps = len(tracked.t) - 1
     with stage("tracking", f"4 controllers x {steps} steps of {reference.scenario}"):
-        results = run_tracking_study(tracked, kbm, system, progress=bars)
+        results = run_tracking_study(reference, kbm, system, progress=bars, steps=steps)
         write_study(results, out / "tracking", walls=reference.walls, footprint=reference.footprint)
         files += [out / "tracking" / f for f in ("table.md", "tracking.json", "path.png", "errors.png",
                                                  "inputs.png", "cost_time.png")]
 
-    scope = (f"all {steps} steps ({tracked.t[-1]:.0f} s)" if steps == full_steps else
-             f"the first {steps} of its {full_steps} steps ({tracked.t[-1]:.0f} of {reference.t[-1]:.0f} s)")
+    scope = (f"all {steps} steps ({reference.t[-1]:.0f} s)" if steps == full_steps else
+             f"the first {steps} of its {full_steps} steps ({reference.t[steps]:.0f} of {reference.t[-1]:.0f} s; "
+             "the controllers see the reference beyond)")
     config |= {"mode": "quick" if quick else "full", "tracking": {
         "scenario": reference.scenario, "steps": steps, "reference_steps": full_steps,
         "plant": next(iter(results.values())).params, "plan_report": reference.report}}
     tracking = {row: r.metrics for row, r in results.items()}
-    tables = _tables(openloop, tracking, config, scope)
+    tables = summary_tables(openloop, tracking, config, scope)
     timing = _timing(tracking, stage.seconds)
     write_text(out / "summary.md", tables + "\n" + timing)
     payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
@@ -229,7 +227,7 @@ def _cell(ours, paper, digits):
     return f"{ours:.{digits}f}" + (f" ({paper:.{digits}f})" if paper is not None else " (-)")
 
 
-def _tables(openloop, tracking, config, scope):
+def summary_tables(openloop, tracking, config, scope):
     """Markdown of Tables II and III (ours, the paper's in parentheses): no timings."""
     from .tracking_study import PAPER_TABLE_III
 
@@ -263,7 +261,18 @@ def _tables(openloop, tracking, config, scope):
         cells = [_cell(m[k], paper.get(k), 4) for k, _ in TRACKING_COLUMNS]
         cells += [f"{m[k]:.4f}" for k, _ in costs] + [str(m["qp_failures"])]
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    if _agree(tracking, ("LMPC", "NMPC"), [k for k, _ in TRACKING_COLUMNS + tuple(costs)]):
+        lines += ["", LMPC_IS_NMPC]
     return "\n".join(lines) + "\n"
+
+
+def _agree(tracking, rows, keys, digits=4):
+    """Whether the `rows` of `tracking` exist and, in every column `keys`, differ by at most one
+    unit of the last of the `digits` decimals Table III prints."""
+    if not all(row in tracking for row in rows):
+        return False
+    return all(max(tracking[r][k] for r in rows) - min(tracking[r][k] for r in rows) <= 10.0**-digits
+               for k in keys)
 
 
 def _timing(tracking, stage_s):

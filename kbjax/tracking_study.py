@@ -39,10 +39,12 @@ def realized_cost(result, config):
     return float(np.mean(realized_stage_costs(result, config)))
 
 
-def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False):
+def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False, steps=None):
     """Run the four controllers on `reference` (a `kbjax.planning.Reference`) against the plant
     with `mu`, `kappa`; `config` (the paper's if omitted) for K-BMPC and LMPC, its horizon and
-    weights iterated to convergence (`nmpc_config`) for the two NMPCs.
+    weights iterated to convergence (`nmpc_config`) for the two NMPCs. `steps`: run only the
+    first `steps` steps (all if omitted); the controllers' windows still see the reference
+    beyond, so the run ends as it would inside the whole manoeuvre.
     Returns `{row: ClosedLoopResult}` with `realized_cost` added to each
     result's metrics."""
     config = MPCConfig() if config is None else config
@@ -56,7 +58,7 @@ def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None,
     results = {}
     for name, controller in controllers.items():
         result = run_closed_loop(controller, system, reference.y, reference.x0, params=true, dt=reference.dt,
-                                 progress=progress)
+                                 steps=steps, progress=progress)
         result.metrics["realized_cost"] = realized_cost(result, config)
         results[name] = result
     return results

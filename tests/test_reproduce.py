@@ -4,14 +4,15 @@ tables against the JSON they summarize, the argument checks, and `kbjax reproduc
 import json
 import re
 
-import numpy as np
 import pytest
 from test_closed_loop import X0, planner_like_reference
 
 from kbjax.cli import main
+from kbjax.closed_loop import run_closed_loop
 from kbjax.errors import InvalidInputError
-from kbjax.openloop import PAPER_TABLE_II
-from kbjax.reproduce import DEFAULT_MODEL, first_steps, reproduce
+from kbjax.mpc import MPCConfig, lmpc
+from kbjax.openloop import MODEL_ORDER, PAPER_TABLE_II
+from kbjax.reproduce import DEFAULT_MODEL, LMPC_IS_NMPC, reproduce, summary_tables
 from kbjax.tracking_study import PAPER_TABLE_III, ROWS
 
 TINY = {"n_train": 256, "train_steps": 40, "n_test": 16, "test_steps": 10, "track_steps": 12}
@@ -100,14 +101,34 @@ def test_tables_match_the_json_and_the_paper(runs):
     assert a["config"]["seed"] == 4 and a["sizes"]["n_test"] == TINY["n_test"]
 
 
-def test_first_steps(reference):
-    short = first_steps(reference, 4)
-    np.testing.assert_array_equal(short.y, reference.y[:5])
-    np.testing.assert_array_equal(short.u, reference.u[:4])
-    np.testing.assert_array_equal(short.x0, reference.x0)
-    assert short.walls is reference.walls
-    with pytest.raises(InvalidInputError, match="at most 20"):
-        first_steps(reference, 21)
+@pytest.mark.slow
+def test_track_steps_see_the_reference_beyond(runs, reference, tractor):
+    # `track_steps` (as --quick's 400) runs the first steps of the whole reference: the MPC
+    # windows read the true reference past the last step run, not its last sample repeated.
+    _, (full, *_) = runs
+    true = tractor.make_params(mu=0.98, kappa=0.94)
+
+    def lmpc_metrics(y_ref, steps):
+        controller = lmpc(tractor, reference.dt, MPCConfig())
+        return run_closed_loop(controller, tractor, y_ref, reference.x0, true, reference.dt, steps=steps).metrics
+
+    beyond, cut = lmpc_metrics(reference.y, 12), lmpc_metrics(reference.y[:13], None)
+    assert full["tracking"]["LMPC"]["steps"] == beyond["steps"] == cut["steps"] == 12
+    for key in ("e_x0y0", "e_max", "mean_cost"):
+        assert full["tracking"]["LMPC"][key] == pytest.approx(beyond[key], rel=1e-9, abs=1e-12), key
+    assert abs(cut["mean_cost"] - beyond["mean_cost"]) > 1e-6 * beyond["mean_cost"]
+
+
+def test_lmpc_nmpc_sentence_only_when_they_agree():
+    metrics = {"e_x0y0": 0.01, "e_x1y1": 0.02, "e_th0": 0.001, "e_th1": 0.0003, "mean_cost": 0.3,
+               "realized_cost": 0.02, "qp_failures": 0}
+    config = {"mode": "quick", "model": "m", "rho": 2, "N": 48, "dt": 0.05, "train_seed": 0, "n": 1, "steps": 1,
+              "seed": 1, "calibrated_params": {"mu": 0.98}, "tracking": {"scenario": "s", "plant": {"mu": 0.98}}}
+    openloop = {name: dict.fromkeys(("e_x0y0", "e_x1y1", "e_theta0", "e_theta1"), 1.0) for name in MODEL_ORDER}
+    same = {"NMPC": metrics, "LMPC": dict(metrics, e_x0y0=0.01004, e_th1=0.00025)}  # 0.0100 vs 0.0100, 0.0003
+    assert LMPC_IS_NMPC in summary_tables(openloop, same, config, "all")
+    differ = {"NMPC": metrics, "LMPC": dict(metrics, e_th1=0.00045)}
+    assert "LMPC and NMPC agree" not in summary_tables(openloop, differ, config, "all")
 
 
 def test_rejects_bad_arguments(tmp_path):
