@@ -175,14 +175,16 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
 
 
 def plot_closed_loop(result, walls=None):
-    """A matplotlib figure of a tractor-trailer `ClosedLoopResult`: the tractor and trailer
+    """A matplotlib `Figure` of a tractor-trailer `ClosedLoopResult`: the tractor and trailer
     paths against the reference (and `walls: (n, k, 2)` polygons, if given), the position and
-    heading errors, the inputs, and the per-step cost and solve time."""
-    import matplotlib.pyplot as plt
+    heading errors, the inputs, and the per-step cost and solve time. Built without pyplot, so it
+    touches no global figure state."""
+    from matplotlib.figure import Figure
     from matplotlib.patches import Polygon
 
     r, y, ref = result, result.y, result.y_ref
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
+    fig = Figure(figsize=(11, 8), layout="constrained")
+    axes = fig.subplots(2, 2)
     ax = axes[0, 0]
     for wall in [] if walls is None else walls:
         ax.add_patch(Polygon(wall, closed=True, facecolor="0.8", edgecolor="0.5"))

@@ -81,65 +81,103 @@ def plot_order_sweep(sweep, dt, path, floor=None):
 def draw_vehicle(ax, footprint, y, color, alpha=1.0, label=None):
     """Draw the tractor (solid) and trailer (dashed) bodies of `footprint` (`(5,)`,
     `Footprint.extents`) at the output `y: (8,)` to scale on `ax`; `label` names the pair."""
-    from matplotlib.patches import Polygon
+    from .planning.plot import draw_pose
 
-    from .planning import geometry
-
-    tractor, trailer = geometry.rectangles(footprint, y)
-    ax.add_patch(Polygon(tractor, closed=True, fill=False, edgecolor=color, lw=0.9, alpha=alpha,
-                         label=None if label is None else f"{label} tractor body"))
-    ax.add_patch(Polygon(trailer, closed=True, fill=False, edgecolor=color, lw=0.9, ls="--", alpha=alpha,
-                         label=None if label is None else f"{label} trailer body"))
+    labels = (None, None) if label is None else (f"{label} tractor body", f"{label} trailer body")
+    draw_pose(ax, footprint, y, None, color, alpha, labels)
 
 
-def plot_tracking(results, out_dir, walls=None, footprint=None, poses=7):
-    """The tracking study's figures (paper Fig. 3-4), PNG files in `out_dir`.
+# Controller `i`'s line style and width in figures where all share one axes: later ones drawn
+# thinner and dashed on top, so a controller that coincides with another stays visible.
+LINE_STYLES = (("-", 2.4), ("--", 1.7), ("-.", 1.3), (":", 1.3), ("-", 0.8), ("--", 0.8))
 
-    `results`: `{controller: ClosedLoopResult}` on one reference (`t: (T,)`, `y, y_ref: (T, 8)`,
-    `u: (T-1, 2)`); `walls: (n, 4, 2)` polygons (m); `footprint: (5,)` (`Footprint.extents`).
-    Writes `path.png` (walls, the reference and each controller's tractor and trailer axle
-    paths, the first controller's vehicle drawn to scale at `poses` times, axes in m at equal
-    scale), `errors.png` (position and heading errors over time), `inputs.png` (omega, a) and
-    `cost_time.png` (mean MPC cost of the plans, realized cost, median solve time).
-    """
-    from pathlib import Path
 
+def line_style(i):
+    """`{color, ls, lw}` of the `i`-th controller (`LINE_STYLES`, colors C0, C1, ...)."""
+    ls, lw = LINE_STYLES[i % len(LINE_STYLES)]
+    return {"color": f"C{i}", "ls": ls, "lw": lw}
+
+
+def plot_paths(results, walls=None, footprint=None, poses=5):
+    """`path.png`'s `Figure`: one panel per controller of `results` (`{name: ClosedLoopResult}`,
+    `y, y_ref: (T, 8)`), sharing the axes (m, equal scale): the walls (`(n, 4, 2)`), the
+    reference's and the controller's tractor and trailer axle paths, and, with `footprint`
+    (`(5,)`), the controller's vehicle to scale at up to `poses` labelled times at which the
+    reference's bodies do not overlap (`spread_poses`; the same times in every panel). One
+    legend, below the panels."""
     from matplotlib.figure import Figure
-    from matplotlib.patches import Polygon
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Polygon
 
-    out = Path(out_dir)
+    from .planning.plot import draw_pose, spread_poses
+
     names = list(results)
     first = results[names[0]]
-
+    ref = first.y_ref
     points = np.concatenate([np.concatenate([r.y, r.y_ref])[:, cols] for r in results.values()
                              for cols in ([0, 1], [6, 7])])
     low, high = points.min(0) - 6.0, points.max(0) + 6.0  # room for the bodies around the axles
     width, height = high - low
-    fig = Figure(figsize=(9, float(np.clip(8 * height / width + 1.6, 4, 10))), layout="constrained")
-    ax = fig.subplots()
-    for i, wall in enumerate([] if walls is None else walls):
-        ax.add_patch(Polygon(wall, closed=True, facecolor="0.85", edgecolor="0.5",
-                             label="walls" if i == 0 else None))
-    ax.plot(first.y_ref[:, 0], first.y_ref[:, 1], "k--", lw=1.2, label="reference tractor axle")
-    ax.plot(first.y_ref[:, 6], first.y_ref[:, 7], "k:", lw=1.2, label="reference trailer axle")
-    for i, name in enumerate(names):
-        y = results[name].y
-        ax.plot(y[:, 0], y[:, 1], color=f"C{i}", lw=1, label=f"{name} tractor axle")
-        ax.plot(y[:, 6], y[:, 7], color=f"C{i}", lw=1, ls="-.", label=f"{name} trailer axle")
-    if footprint is not None:
-        ks = np.linspace(0, len(first.y) - 1, poses).round().astype(int)
+    ncols = 1 if len(names) == 1 else 2
+    nrows = -(-len(names) // ncols)
+    axes_w = 11.0 / ncols - 0.8  # inches of a panel's axes, less its tick labels
+    fig = Figure(figsize=(11, float(np.clip(nrows * (axes_w * height / width + 0.55) + 1.3, 4, 12))),
+                 layout="constrained")
+    axes = fig.subplots(nrows, ncols, sharex=True, sharey=True, squeeze=False).ravel()
+    ks = spread_poses(footprint, ref, poses) if footprint is not None else []
+    for i, (ax, name) in enumerate(zip(axes, names)):
+        r, color = results[name], f"C{i}"
+        for wall in [] if walls is None else walls:
+            ax.add_patch(Polygon(wall, closed=True, facecolor="0.85", edgecolor="0.5"))
+        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.0)
+        ax.plot(ref[:, 6], ref[:, 7], "k:", lw=1.0)
+        ax.plot(r.y[:, 0], r.y[:, 1], color=color, lw=1.4, label=f"{name} tractor axle")
+        ax.plot(r.y[:, 6], r.y[:, 7], color=color, lw=1.4, ls="-.", label=f"{name} trailer axle")
         for j, k in enumerate(ks):
-            draw_vehicle(ax, footprint, first.y[k], "C0", alpha=0.35 + 0.65 * j / max(poses - 1, 1),
-                         label=names[0] if j == len(ks) - 1 else None)
-            ax.annotate(f"{first.t[k]:.0f} s", first.y[k, :2], fontsize=7, color="C0",
-                        xytext=(3, 3), textcoords="offset points")
-    ax.set_xlim(low[0], high[0])
-    ax.set_ylim(low[1], high[1])
-    ax.set_aspect("equal")
-    ax.set(xlabel="x (m)", ylabel="y (m)")
-    fig.suptitle(f"Closed-loop paths ({names[0]}'s vehicle drawn to scale, at {poses} times)")
-    fig.legend(loc="outside lower center", ncol=4, fontsize=7)
-    save_figure(fig, out / "path.png")
+            draw_pose(ax, footprint, r.y[k], r.t[k], color, alpha=0.4 + 0.6 * j / max(len(ks) - 1, 1))
+        m = r.metrics
+        errors = ", ".join(f"{key} {m[key]:.4f} m" for key in ("e_x0y0", "e_x1y1") if key in m)
+        ax.set_title(f"{name}" + (f": mean {errors}" if errors else ""), fontsize=9, color=color)
+        ax.set_xlim(low[0], high[0])
+        ax.set_ylim(low[1], high[1])
+        ax.set_aspect("equal")
+        ax.grid(True, alpha=0.2)
+    for ax in axes[len(names):]:
+        ax.set_visible(False)
+    for ax in axes[-ncols:]:
+        ax.set_xlabel("x (m)")
+    for ax in axes[::ncols]:
+        ax.set_ylabel("y (m)")
+    handles = [Line2D([], [], color="k", ls="--", lw=1.0, label="reference tractor axle"),
+               Line2D([], [], color="k", ls=":", lw=1.0, label="reference trailer axle"),
+               Line2D([], [], color="0.3", lw=1.4, label="tractor axle (panel color)"),
+               Line2D([], [], color="0.3", lw=1.4, ls="-.", label="trailer axle")]
+    if walls is not None and len(walls):
+        handles.insert(0, Patch(facecolor="0.85", edgecolor="0.5", label="walls"))
+    if len(ks):
+        handles += [Patch(fill=False, edgecolor="0.3", label="tractor body"),
+                    Patch(fill=False, edgecolor="0.3", ls="--", label="trailer body")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8)
+    fig.suptitle("Closed-loop paths" + (", vehicle drawn to scale at the labelled times (s)" if len(ks) else ""))
+    return fig
+
+
+def plot_tracking(results, out_dir, walls=None, footprint=None, poses=5):
+    """The tracking study's figures (paper Fig. 3-4), PNG files in `out_dir`.
+
+    `results`: `{controller: ClosedLoopResult}` on one reference (`t: (T,)`, `y, y_ref: (T, 8)`,
+    `u: (T-1, 2)`); `walls: (n, 4, 2)` polygons (m); `footprint: (5,)` (`Footprint.extents`).
+    Writes `path.png` (`plot_paths`), `errors.png` (position and heading errors over time),
+    `inputs.png` (omega, a), each controller in its own `line_style`, and `cost_time.png` (mean
+    MPC cost of the plans, realized cost, median solve time with error bars from p5 to p95 of the steps).
+    """
+    from pathlib import Path
+
+    from matplotlib.figure import Figure
+
+    out = Path(out_dir)
+    names = list(results)
+    save_figure(plot_paths(results, walls, footprint, poses), out / "path.png")
 
     fig = Figure(figsize=(8, 9), layout="constrained")
     axes = fig.subplots(4, 1, sharex=True)
@@ -151,7 +189,7 @@ def plot_tracking(results, out_dir, walls=None, footprint=None, poses=7):
         series = [np.hypot(e[:, 0], e[:, 1]), np.hypot(e[:, 6], e[:, 7]), np.abs(wrap_angle(e[:, 2])),
                   np.abs(wrap_angle(e[:, 3]))]
         for ax, s in zip(axes, series):
-            ax.plot(r.t, s, lw=0.9, label=name)
+            ax.plot(r.t, s, label=name, **line_style(names.index(name)))
     for ax, label in zip(axes, labels):
         ax.set_ylabel(label, fontsize=9)
         ax.grid(True, alpha=0.3)
@@ -164,8 +202,8 @@ def plot_tracking(results, out_dir, walls=None, footprint=None, poses=7):
     axes = fig.subplots(2, 1, sharex=True)
     for name in names:
         r = results[name]
-        axes[0].step(r.t[:-1], r.u[:, 0], where="post", lw=0.8, label=name)
-        axes[1].step(r.t[:-1], r.u[:, 1], where="post", lw=0.8, label=name)
+        for ax, u in zip(axes, r.u.T):
+            ax.step(r.t[:-1], u, where="post", label=name, **line_style(names.index(name)))
     axes[0].set_ylabel("steering rate omega (rad/s)", fontsize=9)
     axes[1].set_ylabel("acceleration a (m/s^2)", fontsize=9)
     axes[1].set_xlabel("t (s)")
@@ -178,13 +216,28 @@ def plot_tracking(results, out_dir, walls=None, footprint=None, poses=7):
     panels = [("mean_cost", "mean MPC cost of the plans"), ("plan_true_cost", "plans' cost on the plant"),
               ("realized_cost", "realized cost on the plant"), ("solve_ms_median", "median solve time (ms)")]
     panels = [(k, label) for k, label in panels if all(k in results[n].metrics for n in names)]
-    fig = Figure(figsize=(3.7 * len(panels), 3.5), layout="constrained")
+    fig = Figure(figsize=(3.7 * len(panels), 3.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(panels)))
-    x = np.arange(len(names))
     for ax, (key, label) in zip(axes, panels):
-        ax.bar(x, [results[n].metrics[key] for n in names], color=[f"C{i}" for i in range(len(names))])
-        ax.set_xticks(x, names, rotation=20, fontsize=8)
-        ax.set_ylabel(label)
-        ax.grid(True, axis="y", alpha=0.3)
+        spread = None
+        if key == "solve_ms_median":
+            spread = np.array([np.percentile(results[n].solve_ms, [5, 95]) for n in names]).T
+            label += ",\nbars p5-p95 of the steps"
+        bar_chart(ax, names, [results[n].metrics[key] for n in names], spread)
+        ax.set_ylabel(label, fontsize=9)
     fig.suptitle("Cost (eq. 14, dimensionless) and solve time per controller")
     save_figure(fig, out / "cost_time.png")
+
+
+def bar_chart(ax, names, values, spread=None):
+    """Bars of `values` (one per name, colors C0, C1, ...) on `ax`, with error bars from
+    `spread[0]` to `spread[1]` (`(2, len(names))`, e.g. p5 and p95) if given."""
+    x = np.arange(len(names))
+    yerr = None
+    if spread is not None:
+        low, high = np.asarray(spread, np.float64)
+        yerr = np.clip(np.stack([np.asarray(values) - low, high - np.asarray(values)]), 0.0, None)
+    ax.bar(x, values, color=[f"C{i}" for i in range(len(names))], yerr=yerr, capsize=4,
+           error_kw={"elinewidth": 1.0, "ecolor": "0.2"})
+    ax.set_xticks(x, names, rotation=20, fontsize=8)
+    ax.grid(True, axis="y", alpha=0.3)

@@ -162,8 +162,8 @@ def write_study(mc, out_dir, walls=None, plot=True):
     """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
     `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
     `dead_zone`; the tractor and trailer paths
-    `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png` and `trajectories.png`
-    into `out_dir`. Returns the summary dict."""
+    `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png`, `trajectories.png` and
+    `metrics.png` into `out_dir`. Returns the summary dict."""
     from pathlib import Path
 
     out = Path(out_dir)
@@ -181,6 +181,7 @@ def write_study(mc, out_dir, walls=None, plot=True):
 
         save_figure(plot_histograms(mc), out / "histograms.png")
         save_figure(plot_trajectories(mc, walls), out / "trajectories.png")
+        save_figure(plot_metrics(mc), out / "metrics.png")
     return summary
 
 
@@ -195,6 +196,26 @@ def plot_histograms(mc):
         ax.set(xlabel=key + (" (m)" if "x" in key.split("_")[-1] else " (rad)"), ylabel="episodes")
     fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: success "
                  f"{100 * np.mean(mc.success):.1f} %", fontsize=10)
+    return fig
+
+
+def plot_metrics(mc):
+    """A `Figure`: bar charts of the mean and final position (m) and heading (rad) errors over
+    the episodes, each bar the mean with an error bar from p5 to p95 of the episodes."""
+    from matplotlib.figure import Figure
+
+    from ..plots import bar_chart
+
+    groups = (("position error (m)", ("e_x0y0", "e_x1y1", "final_e_x0y0", "final_e_x1y1")),
+              ("heading error (rad)", ("e_th0", "e_th1", "final_e_th0", "final_e_th1")))
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    for ax, (label, keys) in zip(fig.subplots(1, 2), groups):
+        values = [mc.metrics[k] for k in keys]
+        bar_chart(ax, keys, [float(np.mean(v)) for v in values],
+                  np.array([np.percentile(v, [5, 95]) for v in values]).T)
+        ax.set_ylabel(f"{label}: mean, p5-p95")
+    fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: mean tracking and final errors, "
+                 "error bars from p5 to p95 of the episodes", fontsize=10)
     return fig
 
 
