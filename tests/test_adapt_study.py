@@ -43,7 +43,7 @@ def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
 def test_cli_adapt_study_writes_table_and_json(files, capsys):
     out = files / "study"
     rc = main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
-               "--episodes", "2", "--seed", "3", "--steps", "15", "--family-n", "300", "--out", str(out)])
+               "--episodes", "2", "--seed", "3", "--steps", "15", "--family-n", "300", "--out", str(out), "--json"])
     stdout, err = capsys.readouterr()
     assert rc == 0, err
     study = json.loads((out / "adapt_study.json").read_text())
@@ -58,7 +58,10 @@ def test_cli_adapt_study_writes_table_and_json(files, capsys):
     ratio = study["summary"]["adaptive K-BMPC"]["e_x0y0"]["mean"] / study["summary"]["oracle NMPC"]["e_x0y0"]["mean"]
     assert study["targets"]["adaptive/oracle e_x0y0"] == pytest.approx(ratio)
     table = (out / "adapt_study.md").read_text()
-    assert table in stdout and all(f"| {row} |" in table for row in ROWS)
+    assert all(f"| {row} |" in table for row in ROWS)
+    printed = json.loads(stdout)  # --json: one object, the study's summary and targets
+    assert printed["out"] == str(out) and printed["summary"] == study["summary"]
+    assert printed["targets"] == study["targets"]
 
 
 def test_episode_params_are_seeded_and_in_range():
@@ -83,11 +86,14 @@ def test_target_checks_by_hand():
 
 
 def test_cli_adapt_study_rejects_bad_ranges(files, capsys):
+    for bad in (["1.0", "0.9"], ["1.0,0.9"]):  # LOW HIGH, or the deprecated LOW,HIGH
+        assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+                     "--mu-range", *bad, "--out", str(files / "x")]) == 2
+        assert "--mu-range: LOW must not exceed HIGH" in capsys.readouterr().err and not (files / "x").exists()
     with pytest.raises(SystemExit) as exit_:  # an argparse usage error
         main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
-              "--mu-range", "1.0,0.9", "--out", str(files / "x")])
-    assert exit_.value.code == 2
-    assert "--mu-range" in capsys.readouterr().err and not (files / "x").exists()
+              "--mu-range", "0.9", "--out", str(files / "x")])
+    assert exit_.value.code == 2 and "--mu-range" in capsys.readouterr().err
     (files / "taken").write_text("")
     assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
                  "--out", str(files / "taken")]) == 2

@@ -134,7 +134,8 @@ def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
     table = (out / "table.md").read_text()
     for name in [*MODEL_ORDER, FITTED]:
         assert f"| {name} |" in table
-    assert table in stdout
+    assert stdout.count("\n") == 1 and stdout.startswith(f"wrote {out}/ (table.md, openloop.json")
+    assert f"KBM {report['mean']['KBM']['e_x0y0']:.2f}" in stdout
     for png in ("error_propagation.png", "order_sweep.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The calibrated nominal row is NM at the training distribution's midpoint.

@@ -181,7 +181,7 @@ def test_cli_fit_params(tmp_path, small_dataset, capsys):
     save_dataset(path, small_dataset)
     out, out_npz = tmp_path / "fit.json", tmp_path / "fit.npz"
     assert main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory",
-                 "--batch", str(BATCH), "--out-npz", str(out_npz)]) == 0
+                 "--batch", str(BATCH), "--out-npz", str(out_npz), "--json"]) == 0
     report = json.loads(out.read_text())
     assert set(report) >= {"global", "per_trajectory", "time_s"}
     assert report["global"]["modes"] == {"mu": "global", "kappa": "global"}

@@ -155,10 +155,14 @@ def test_cli(tmp_path, capsys, monkeypatch):
 
     def fake(out_dir, **kwargs):
         calls.append((out_dir, kwargs))
-        return {"tables": "TABLES", "timing": "TIMING", "files": ["f"]}
+        return {"tables": "TABLES", "timing": "TIMING", "files": ["f"], "openloop": {}, "stage_s": {"load": 1.0},
+                "sizes": {}, "config": {}, "tracking": {"K-BMPC": {"e_x0y0": 0.00123}, "NMPC": {"e_x0y0": 0.5}}}
 
     monkeypatch.setattr("kbjax.reproduce.reproduce", fake)
     assert main(["reproduce", "--quick", "--seed", "2", "--out", str(tmp_path / "q")]) == 0
     assert calls == [(str(tmp_path / "q"), {"seed": 2, "quick": True, "progress": True, "model": None})]
     out = capsys.readouterr().out
-    assert "TABLES" in out and "TIMING" in out
+    assert out.count("\n") == 1 and "K-BMPC 0.0012, NMPC 0.5000" in out and "summary.md" in out
+    assert main(["reproduce", "--quick", "--out", str(tmp_path / "q"), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["tracking"]["K-BMPC"] == {"e_x0y0": 0.00123} and printed["files"] == ["f"]

@@ -1,7 +1,9 @@
 """The `kbjax` command line: one subcommand module each, registered in `COMMANDS`.
 
 Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
-parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Errors from kbjax
+parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Every
+command prints one human-readable line on stdout, or with `--json` one JSON object
+(`_output.emit`); ranges are `--NAME-range LOW HIGH`. Errors from kbjax
 (bad input, unreadable files) print one line `kbjax: error: ...` and exit with status 2; an
 interrupted command exits with 130. Outputs are written atomically, so neither leaves a
 half-written file.
@@ -26,6 +28,8 @@ from . import (
     robustness,
     track,
 )
+from ._output import add_json_option
+from ._types import split_comma_ranges
 
 COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
             adapt_study, robustness]
@@ -41,11 +45,15 @@ class _Parser(argparse.ArgumentParser):
 def build_parser():
     parser = _Parser(
         prog="kbjax",
-        description="Koopman bilinear identification and K-BMPC for control-affine systems.",
+        description="Koopman bilinear identification and K-BMPC for control-affine systems. Every command "
+        "prints one human-readable line on stdout, or with --json one JSON object; ranges are given as "
+        "--NAME-range LOW HIGH.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         module.add_parser(sub)
+    for command in {id(p): p for p in sub.choices.values()}.values():  # an alias shares its parser
+        add_json_option(command)
     return parser
 
 
@@ -63,8 +71,9 @@ def _enable_compilation_cache():
 
 def main(argv=None):
     parser = build_parser()
+    argv = split_comma_ranges(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)  # for commands that start workers
+    args.argv = list(argv)  # for commands that start workers
     _enable_compilation_cache()
     try:
         args.run(args)

@@ -2,6 +2,8 @@
 
 import argparse
 import math
+import re
+import sys
 
 
 def _number(kind, minimum, strict, what):
@@ -42,3 +44,28 @@ def check_plot_path(path):
     formats = Figure().canvas.get_supported_filetypes()
     if Path(path).suffix.lstrip(".").lower() not in formats:
         raise InvalidInputError(f"--plot {path!r}: the suffix must be one of {sorted(formats)}")
+
+
+_OLD_RANGE = re.compile(r"([^,\s]+),([^,\s]+)")
+
+
+def _is_range(option):
+    return option.startswith("--") and option.endswith("-range")
+
+
+def split_comma_ranges(argv):
+    """`argv` with the old range form `--NAME-range LOW,HIGH` (or `--NAME-range=LOW,HIGH`)
+    rewritten as `--NAME-range LOW HIGH`, each with a deprecation note on stderr."""
+    out = []
+    for arg in argv:
+        option, eq, value = arg.partition("=")
+        pair = [option, value] if eq and _is_range(option) else [arg]
+        for token in pair:
+            match = _OLD_RANGE.fullmatch(token)
+            if out and _is_range(out[-1]) and match:
+                print(f"kbjax: note: `{out[-1]} {token}` is deprecated; write `{out[-1]} {match[1]} {match[2]}`",
+                      file=sys.stderr)
+                out += [match[1], match[2]]
+            else:
+                out.append(token)
+    return out

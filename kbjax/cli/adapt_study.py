@@ -1,22 +1,12 @@
 """`kbjax adapt-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
 from ._models import load_tractor_kbm
-from ._types import nonnegative_int, positive_int
-
-
-def _range(text):
-    try:
-        low, high = (float(t) for t in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LOW,HIGH such as 0.95,1.0, got {text!r}") from None
-    if not 0 < low <= high:
-        raise argparse.ArgumentTypeError(f"expected 0 < LOW <= HIGH, got {text!r}")
-    return low, high
+from ._output import emit
+from ._types import nonnegative_int, positive_float, positive_int
 
 
 def add_parser(sub):
@@ -32,8 +22,10 @@ def add_parser(sub):
     p.add_argument("--model", required=True, help="checkpoint directory of the offline KBM (`kbjax identify`)")
     p.add_argument("--episodes", type=positive_int, default=5, help="seeded plants (default 5)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the plants (default 0)")
-    p.add_argument("--mu-range", type=_range, default=(0.95, 1.0), help="LOW,HIGH of mu (default 0.95,1.0)")
-    p.add_argument("--kappa-range", type=_range, default=(0.9, 0.98), help="LOW,HIGH of kappa (default 0.9,0.98)")
+    p.add_argument("--mu-range", type=positive_float, nargs=2, default=(0.95, 1.0), metavar=("LOW", "HIGH"),
+                   help="plants' mu ~ U[LOW, HIGH] (default 0.95 1.0; the old form LOW,HIGH is still read)")
+    p.add_argument("--kappa-range", type=positive_float, nargs=2, default=(0.9, 0.98), metavar=("LOW", "HIGH"),
+                   help="plants' kappa ~ U[LOW, HIGH] (default 0.9 0.98)")
     p.add_argument("--horizon", type=positive_int, default=20, help="prediction horizon N_p (default 20)")
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
     p.add_argument("--family-n", type=positive_int, default=5000,
@@ -52,14 +44,22 @@ def run(args):
     start = time.perf_counter()
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
+    for name in ("mu_range", "kappa_range"):
+        low, high = getattr(args, name)
+        if low > high:
+            raise InvalidInputError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
     ref = load_reference(args.reference)
     kbm = load_tractor_kbm(args.model, ref.dt)
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
     family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=sys.stderr.isatty())
-    study = run_adapt_study(ref, kbm, family, args.episodes, args.seed, args.mu_range, args.kappa_range,
+    study = run_adapt_study(ref, kbm, family, args.episodes, args.seed, tuple(args.mu_range), tuple(args.kappa_range),
                             MPCConfig(horizon=args.horizon), steps=args.steps, progress=sys.stderr.isatty())
     study["config"].update(reference=str(args.reference), model=str(args.model), family_n=args.family_n,
                            family_report=report, time_s=time.perf_counter() - start)
-    print(write_adapt_study(study, args.out))
-    print(f"wrote {args.out}/adapt_study.md, adapt_study.json ({time.perf_counter() - start:.0f} s)")
+    write_adapt_study(study, args.out)
+    seconds = time.perf_counter() - start
+    errors = ", ".join(f"{row} {m['e_x0y0']['mean']:.4f}" for row, m in study["summary"].items())
+    emit(args, f"wrote {args.out}/ (adapt_study.md, adapt_study.json): {args.episodes} episodes, mean e_x0y0 (m) "
+         f"{errors} ({seconds:.0f} s)",
+         {"out": args.out, "time_s": seconds} | {k: study[k] for k in ("config", "summary", "targets")})

@@ -2,6 +2,7 @@
 
 import time
 
+from ._output import emit
 from ._types import positive_float, positive_int
 
 
@@ -40,6 +41,9 @@ def run(args):
     kbm, _ = load_model(args.model, system=system)
     results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, config=MPCConfig(horizon=args.horizon),
                                  progress=sys.stderr.isatty())
-    print(write_study(results, args.out, walls=reference.walls, footprint=reference.footprint))
-    print(f"wrote {args.out}/table.md, tracking.json, path.png, errors.png, inputs.png, cost_time.png "
-          f"({time.perf_counter() - start:.0f} s)")
+    write_study(results, args.out, walls=reference.walls, footprint=reference.footprint)
+    seconds = time.perf_counter() - start
+    errors = ", ".join(f"{row} {r.metrics['e_x0y0']:.4f}" for row, r in results.items())
+    emit(args, f"wrote {args.out}/ (table.md, tracking.json, path.png, errors.png, inputs.png, cost_time.png): "
+         f"mean e_x0y0 (m) {errors} ({seconds:.0f} s)",
+         {"out": args.out, "metrics": {row: r.metrics for row, r in results.items()}, "time_s": seconds})

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ._output import emit
 from ._types import nonnegative_int, positive_int
 
 
@@ -112,5 +113,8 @@ def run(args):
         written += ["order_sweep.md", "order_sweep.png"]
     write_text(out / "table.md", table)
     write_text(out / "openloop.json", json.dumps(report, indent=1))
-    print(table)
-    print(f"wrote {', '.join(str(out / f) for f in written)} ({time.perf_counter() - start:.1f} s)")
+    seconds = time.perf_counter() - start
+    means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
+    emit(args, f"wrote {out}/ ({', '.join(written)}): {args.n} trajectories x {args.steps} steps, mean e_x0y0 "
+         f"(1e-4 m): {means} ({seconds:.1f} s)",
+         {"out": str(out), "files": written, "mean": result.mean, "config": config, "time_s": seconds})

@@ -7,6 +7,7 @@ import time
 
 from ..errors import InvalidInputError
 from ..io import check_writable, save_npz, write_text
+from ._output import emit
 from ._types import positive_int
 
 
@@ -91,4 +92,9 @@ def run(args):
                                    for n, e in per["params"].items() if e["mode"] == "per-trajectory"}
         brief["n_poorly_conditioned"] = per["n_poorly_conditioned"]
     brief["time_s"] = report["time_s"]
-    print(json.dumps(brief))
+    line = ", ".join(f"{n} {v:.4f}" for n, v in brief["global"].items())
+    if args.per_trajectory:
+        line += "; per trajectory " + ", ".join(f"{n} mean {e['mean']:.4f} std {e['std']:.4f} (MAE vs true "
+                                                  f"{e['mae']:.2g})" for n, e in brief["per_trajectory"].items())
+        line += f", {brief['n_poorly_conditioned']} poorly conditioned"
+    emit(args, f"wrote {args.out}: global {line} ({brief['time_s']:.1f} s)", brief)

@@ -6,6 +6,7 @@ import time
 from ..dataset import generate_dataset, save_dataset
 from ..io import check_writable
 from ..systems import SYSTEMS, get_system
+from ._output import emit
 from ._types import nonnegative_int, positive_float, positive_int
 
 
@@ -33,5 +34,7 @@ def run(args):
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,
                             chunk=args.chunk, progress=sys.stderr.isatty())
     save_dataset(args.out, data)
-    print(f"wrote {args.out}: {args.n} trajectories x {args.steps} steps, dt={args.dt} s, seed={args.seed} "
-          f"({time.perf_counter() - start:.1f} s)")
+    seconds = time.perf_counter() - start
+    emit(args, f"wrote {args.out}: {args.n} trajectories x {args.steps} steps, dt={args.dt} s, seed={args.seed} "
+         f"({seconds:.1f} s)", {"out": args.out, "system": args.system, "n": args.n, "steps": args.steps,
+                                "dt": args.dt, "seed": args.seed, "time_s": seconds})

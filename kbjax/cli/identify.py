@@ -1,9 +1,9 @@
 """`kbjax identify`: derivative lifting + bilinear EDMD on a data set, saved as a checkpoint."""
 
-import json
 import sys
 import time
 
+from ._output import emit
 from ._types import nonnegative_float, nonnegative_int, positive_int
 
 
@@ -36,5 +36,9 @@ def run(args):
             "data_param_ranges": data.param_ranges, "report": report}
     save_model(args.out, model, info)
     report["identify_s"] = time.perf_counter() - start
-    print(json.dumps({"out": str(args.out), **{k: report[k] for k in
-                      ("N", "n_raw", "rho", "n_samples", "condition_number", "identify_s")}}))
+    r = report
+    emit(args, f"wrote {args.out}: KBM of order rho = {r['rho']}, N = {r['N']} lifted states (of {r['n_raw']}), "
+         f"fitted to {r['n_samples']} samples, condition number {r['condition_number']:.3g} "
+         f"({r['identify_s']:.1f} s)",
+         {"out": str(args.out), **{k: r[k] for k in ("N", "n_raw", "rho", "n_samples", "condition_number",
+                                                      "identify_s")}})

@@ -5,6 +5,7 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
+from ._output import emit
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 
@@ -15,7 +16,7 @@ def add_parser(sub):
         description="Track a reference written by `kbjax plan` in many episodes, each with its own plant "
         "slip (mu, kappa), initial pose offset and measurement noise (seeded per episode), and write "
         "summary.json, summary.md (mean, p5, p50, p95 of each error, success rate, QP failures), "
-        "episodes.npz (per-episode results), histograms.png and trajectories.png into --out. The jax "
+        "episodes.npz (per-episode results), histograms.png, trajectories.png, metrics.png into --out. The jax "
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
         "OSQP controller of `kbjax track` (the only backend for kbmpc-adaptive, whose model changes at "
@@ -158,8 +159,8 @@ def _run(args):
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
     m = s["metrics"]
-    print(f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
-          f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
-          f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
-          f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
-          f"episode-steps/s")
+    emit(args, f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
+         f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
+         f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
+         f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
+         f"episode-steps/s", {"out": args.out, **s})

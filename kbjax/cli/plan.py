@@ -5,6 +5,7 @@ from pathlib import Path
 from ..errors import KbjaxError
 from ..io import atomic_path, check_writable
 from ..planning import SCENARIOS, plan, save_reference
+from ._output import emit
 from ._types import check_plot_path
 
 
@@ -34,18 +35,16 @@ def run(args):
         raise KbjaxError(f"planning {args.scenario} did not converge: constraint violation "
                          f"{max(r['node_defect'], r['violation'], r['goal_error']):.2g}")
     save_reference(args.out, ref)
-    print(f"wrote {args.out}: {ref.scenario}, {ref.t[-1]:.1f} s, {len(ref.t)} samples every "
-          f"{ref.dt} s; "
-          f"planned in {r['plan_time']:.1f} s (node defect {r['node_defect']:.1e}, "
-          f"constraint violation {r['violation']:.1e}, wall clearance {r['clearance']:.2f} m)")
-    print(f"dynamic defect at {ref.dt} s: max {r['defect_max']:.2e}, mean {r['defect_mean']:.2e}")
     if args.plot is not None:
-        import matplotlib.pyplot as plt
-
         from ..planning.plot import plot_reference
 
         fig = plot_reference(ref)
         with atomic_path(args.plot) as tmp:
             fig.savefig(tmp, format=Path(args.plot).suffix.lstrip(".").lower(), dpi=150)
-        plt.close(fig)
-        print(f"wrote {args.plot}")
+    emit(args, f"wrote {args.out}" + (f" and {args.plot}" if args.plot is not None else "")
+         + f": {ref.scenario}, {ref.t[-1]:.1f} s, {len(ref.t)} samples every {ref.dt} s; planned in "
+         f"{r['plan_time']:.1f} s (node defect {r['node_defect']:.1e}, constraint violation {r['violation']:.1e}, "
+         f"wall clearance {r['clearance']:.2f} m); dynamic defect at {ref.dt} s: max {r['defect_max']:.2e}, "
+         f"mean {r['defect_mean']:.2e}",
+         {"out": args.out, "plot": args.plot, "scenario": ref.scenario, "duration_s": float(ref.t[-1]),
+          "samples": len(ref.t), "dt": ref.dt, "report": r})

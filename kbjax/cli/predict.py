@@ -4,6 +4,7 @@ import numpy as np
 
 from ..errors import DataFileError
 from ..io import check_writable, save_npz
+from ._output import emit
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
 
@@ -68,4 +69,5 @@ def run(args):
     x0, u = read_inputs(args.inputs, kbm.lifting.system)
     y = predict_batch(build_predictor(args.predictor, kbm), x0, u)
     save_npz(args.out, y=y)
-    print(f"wrote {args.out}: y {y.shape} ({args.predictor})")
+    emit(args, f"wrote {args.out}: y {y.shape} ({args.predictor})",
+         {"out": args.out, "predictor": args.predictor, "y_shape": list(y.shape)})

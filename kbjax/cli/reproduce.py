@@ -2,6 +2,7 @@
 
 import time
 
+from ._output import emit
 from ._types import nonnegative_int
 
 
@@ -31,7 +32,9 @@ def run(args):
         raise InvalidInputError("--model applies to --quick only (the full run identifies its own model)")
     start = time.perf_counter()
     result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=True, model=args.model)
-    print(result["tables"])
-    print(result["timing"])
-    print(f"wrote {len(result['files'])} files to {args.out}/ (summary.md, reproduce.json, openloop/, "
-          f"tracking/, ...) in {time.perf_counter() - start:.0f} s")
+    seconds = time.perf_counter() - start
+    errors = ", ".join(f"{row} {m['e_x0y0']:.4f}" for row, m in result["tracking"].items())
+    emit(args, f"wrote {len(result['files'])} files to {args.out}/ in {seconds:.0f} s; Table III mean e_x0y0 (m): "
+         f"{errors}; the tables are in {args.out}/summary.md",
+         {"out": args.out, "time_s": seconds} | {k: result[k] for k in ("files", "openloop", "tracking", "stage_s",
+                                                                         "sizes", "config")})

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ._output import emit
 from ._types import nonnegative_int, positive_int
 
 
@@ -73,13 +74,7 @@ def run(args):
     bar.close()
     study["info"].update(reference=str(args.reference), model=args.model if model is not None else None)
     write_robustness(study, Path(out))
-    print(f"wrote {args.out}: {len(conditions)} conditions x {len(controllers)} controllers on {ref.scenario} "
-          f"({steps} steps), {study['info']['wall_s']:.0f} s")
-    sys.stdout.write(_table(study))
-
-
-def _table(study):
-    from ..robustness import robustness_markdown
-
-    text = robustness_markdown(study)
-    return text[text.index("| condition"):]
+    rates = ", ".join(f"{r['condition']}/{r['controller']} {r['successes']}/{r['episodes']}" for r in study["rows"])
+    emit(args, f"wrote {args.out}/ (robustness.md, robustness.json): {len(conditions)} conditions x "
+         f"{len(controllers)} controllers on {ref.scenario} ({steps} steps), {study['info']['wall_s']:.0f} s; "
+         f"successes {rates}", {"out": args.out, **{k: study[k] for k in ("rows", "checks", "info")}})

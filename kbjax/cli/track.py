@@ -7,6 +7,7 @@ from pathlib import Path
 from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
+from ._output import emit
 from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
@@ -97,18 +98,15 @@ def run(args):
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))
         summary["family_n"] = args.family_n
     write_text(args.out, json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {args.out}: {args.controller} on {ref.scenario} ({m['steps']} steps), plant mu={values['mu']:.4f} "
-          f"kappa={values['kappa']:.4f}: e_x0y0 {m['e_x0y0']:.4f} m, e_x1y1 {m['e_x1y1']:.4f} m, "
-          f"e_th0 {m['e_th0']:.4f} rad, e_th1 {m['e_th1']:.4f} rad, mean cost {m['mean_cost']:.4g}, "
-          f"solve {m['solve_ms_median']:.2f} ms median ({m['solve_ms_p95']:.2f} p95), "
-          f"{m['qp_failures']} QP failures")
     if args.plot is not None:
-        import matplotlib.pyplot as plt
-
         from ..closed_loop import plot_closed_loop
 
         fig = plot_closed_loop(result, walls=ref.walls)
         with atomic_path(args.plot) as tmp:
             fig.savefig(tmp, format=Path(args.plot).suffix.lstrip(".").lower(), dpi=150)
-        plt.close(fig)
-        print(f"wrote {args.plot}")
+    emit(args, f"wrote {args.out}" + (f" and {args.plot}" if args.plot is not None else "")
+         + f": {args.controller} on {ref.scenario} ({m['steps']} steps), plant mu={values['mu']:.4f} "
+         f"kappa={values['kappa']:.4f}: e_x0y0 {m['e_x0y0']:.4f} m, e_x1y1 {m['e_x1y1']:.4f} m, "
+         f"e_th0 {m['e_th0']:.4f} rad, e_th1 {m['e_th1']:.4f} rad, mean cost {m['mean_cost']:.4g}, "
+         f"solve {m['solve_ms_median']:.2f} ms median ({m['solve_ms_p95']:.2f} p95), "
+         f"{m['qp_failures']} QP failures", summary | {"out": args.out, "plot": args.plot})

@@ -1,0 +1,74 @@
+"""The CLI's conventions: one human-readable line on stdout or, with `--json`, one strict JSON
+object, on every command; ranges as `--NAME-range LOW HIGH` (the old `LOW,HIGH` still read)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from kbjax.cli import build_parser, main
+from kbjax.cli._output import strict_json
+from kbjax.cli._types import split_comma_ranges
+
+
+def test_every_command_takes_json():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert len(sub.choices) >= 12
+    for name, parser in sub.choices.items():
+        assert any(a.option_strings == ["--json"] for a in parser._actions), name
+
+
+def test_strict_json():
+    value = {"a": np.float64(np.nan), "b": [np.int64(3), np.inf, 1.5], "c": np.arange(2), 4: (True, None)}
+    text = json.dumps(strict_json(value), allow_nan=False)
+    assert json.loads(text) == {"a": None, "b": [3, None, 1.5], "c": [0, 1], "4": [True, None]}
+    assert strict_json(-math.inf) is None
+
+
+def test_ranges_low_high_and_the_old_comma_form(capsys):
+    parser = build_parser()
+    base = ["adapt-study", "--reference", "r.npz", "--model", "m", "--out", "o"]
+    new = parser.parse_args(base + ["--mu-range", "0.9", "1.0", "--kappa-range", "0.8", "0.95"])
+    assert capsys.readouterr().err == ""
+    old = parser.parse_args(split_comma_ranges(base + ["--mu-range", "0.9,1.0", "--kappa-range=0.8,0.95"]))
+    assert (old.mu_range, old.kappa_range) == (new.mu_range, new.kappa_range) == ([0.9, 1.0], [0.8, 0.95])
+    notes = capsys.readouterr().err.splitlines()
+    assert notes == ["kbjax: note: `--mu-range 0.9,1.0` is deprecated; write `--mu-range 0.9 1.0`",
+                     "kbjax: note: `--kappa-range 0.8,0.95` is deprecated; write `--kappa-range 0.8 0.95`"]
+    assert split_comma_ranges(["--noise-std", "1,2", "--x-range", "1", "2"]) == ["--noise-std", "1,2", "--x-range",
+                                                                                 "1", "2"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + ["--mu-range", "0.9"])
+    assert main(base + ["--mu-range", "1.0", "0.9"]) == 2
+    assert "--mu-range: LOW must not exceed HIGH" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory):
+    return tmp_path_factory.mktemp("data") / "d.npz"
+
+
+def test_generate_prints_a_line_or_json(data_file, capsys):
+    args = ["generate", "--n", "6", "--steps", "4", "--dt", "0.05", "--seed", "2", "--out", str(data_file)]
+    assert main(args) == 0
+    line = capsys.readouterr().out
+    assert line.startswith(f"wrote {data_file}: 6 trajectories x 4 steps") and line.count("\n") == 1
+    assert main(args + ["--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert {k: printed[k] for k in ("out", "n", "steps", "seed")} == {"out": str(data_file), "n": 6, "steps": 4,
+                                                                      "seed": 2}
+
+
+@pytest.mark.slow
+def test_identify_prints_a_line_or_json(data_file, tmp_path, capsys):
+    data, model = data_file, tmp_path / "m"
+    if not data.exists():
+        assert main(["generate", "--n", "6", "--steps", "4", "--seed", "2", "--out", str(data)]) == 0
+    args = ["identify", "--data", str(data), "--order", "0", "--out", str(model)]
+    assert main(args) == 0
+    line = capsys.readouterr().out
+    assert line.startswith(f"wrote {model}: KBM of order rho = 0, N = ") and line.count("\n") == 1
+    assert main(args + ["--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["out"] == str(model) and printed["rho"] == 0 and f"N = {printed['N']} " in line
