@@ -48,11 +48,11 @@ TRACKING_COLUMNS = (("e_x0y0", "e_x0y0 (m)"), ("e_x1y1", "e_x1y1 (m)"), ("e_th0"
                     ("e_th1", "e_theta1 (rad)"))
 # `kbjax.mpc.controllers`: `lmpc` and `nmpc` share the model `NM(system, dt)` and `nmpc_config` keeps
 # the horizon, weights and constraints; they differ only in the iteration limits and OSQP's tolerances.
-LMPC_IS_NMPC = ("LMPC and NMPC agree to the printed digits (within one unit of the last) because they solve the "
-                "same problem: both predict with the nominal RK4 model (mu = kappa = 1) under the same cost and "
-                "constraints, and LMPC's iterative linearization (at most 3 QPs a step, from the shifted previous "
-                "plan) is the Gauss-Newton iteration that NMPC runs to convergence, so it ends at NMPC's solution "
-                "to within its tolerance.")
+LMPC_IS_NMPC = ("LMPC's and NMPC's tracking errors agree to the printed digits (within one unit of the last) "
+                "because they solve the same problem: both predict with the nominal RK4 model (mu = kappa = 1) "
+                "under the same cost and constraints, and LMPC's iterative linearization (at most 3 QPs a step, "
+                "from the shifted previous plan) is the Gauss-Newton iteration that NMPC runs to convergence, so "
+                "it ends at NMPC's solution up to its looser stopping and QP tolerances.")
 COST_COLUMNS = (("mean_cost", "MPC cost (plans)"), ("plan_true_cost", "plans' cost on the plant"),
                 ("realized_cost", "realized cost"))
 
@@ -261,7 +261,7 @@ def summary_tables(openloop, tracking, config, scope):
         cells = [_cell(m[k], paper.get(k), 4) for k, _ in TRACKING_COLUMNS]
         cells += [f"{m[k]:.4f}" for k, _ in costs] + [str(m["qp_failures"])]
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    if _agree(tracking, ("LMPC", "NMPC"), [k for k, _ in TRACKING_COLUMNS + tuple(costs)]):
+    if _agree(tracking, ("LMPC", "NMPC"), [k for k, _ in TRACKING_COLUMNS]):
         lines += ["", LMPC_IS_NMPC]
     return "\n".join(lines) + "\n"
 

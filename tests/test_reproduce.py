@@ -125,10 +125,11 @@ def test_lmpc_nmpc_sentence_only_when_they_agree():
     config = {"mode": "quick", "model": "m", "rho": 2, "N": 48, "dt": 0.05, "train_seed": 0, "n": 1, "steps": 1,
               "seed": 1, "calibrated_params": {"mu": 0.98}, "tracking": {"scenario": "s", "plant": {"mu": 0.98}}}
     openloop = {name: dict.fromkeys(("e_x0y0", "e_x1y1", "e_theta0", "e_theta1"), 1.0) for name in MODEL_ORDER}
-    same = {"NMPC": metrics, "LMPC": dict(metrics, e_x0y0=0.01004, e_th1=0.00025)}  # 0.0100 vs 0.0100, 0.0003
+    # 0.0100 vs 0.0100 and 0.0003 vs 0.0003: the same errors; the costs may differ (LMPC's looser tolerance)
+    same = {"NMPC": metrics, "LMPC": dict(metrics, e_x0y0=0.01004, e_th1=0.00025, mean_cost=0.31)}
     assert LMPC_IS_NMPC in summary_tables(openloop, same, config, "all")
     differ = {"NMPC": metrics, "LMPC": dict(metrics, e_th1=0.00045)}
-    assert "LMPC and NMPC agree" not in summary_tables(openloop, differ, config, "all")
+    assert "tracking errors agree" not in summary_tables(openloop, differ, config, "all")
 
 
 def test_rejects_bad_arguments(tmp_path):
