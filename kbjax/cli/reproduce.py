@@ -14,8 +14,8 @@ def add_parser(sub):
         "the open-loop study (Table II, Fig. 2), plan the parking reference and track it with K-BMPC, "
         "NMPC, LMPC and the oracle NMPC (Table III, Fig. 3-4). Writes summary.md (the tables beside the "
         "paper's, the solve and stage times), reproduce.json, the figures and the model to DIR. "
-        "--quick uses the shipped checkpoint, 200 open-loop trajectories and the first "
-        "400 steps (20 s) of the reference.",
+        "--quick uses the shipped checkpoint, 200 open-loop trajectories and tracks the first "
+        "400 steps (20 s) of the whole reference (the controllers see the reference beyond).",
     )
     p.add_argument("--out", default="results", help="output directory (default results)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="training data seed (default 0)")
