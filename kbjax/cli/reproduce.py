@@ -2,6 +2,7 @@
 
 import time
 
+from ._output import emit
 from ._types import nonnegative_int
 
 
@@ -13,8 +14,8 @@ def add_parser(sub):
         "the open-loop study (Table II, Fig. 2), plan the parking reference and track it with K-BMPC, "
         "NMPC, LMPC and the oracle NMPC (Table III, Fig. 3-4). Writes summary.md (the tables beside the "
         "paper's, the solve and stage times), reproduce.json, the figures and the model to DIR. "
-        "--quick uses the shipped checkpoint, 200 open-loop trajectories and the first "
-        "400 steps (20 s) of the reference.",
+        "--quick uses the shipped checkpoint, 200 open-loop trajectories and tracks the first "
+        "400 steps (20 s) of the whole reference (the controllers see the reference beyond).",
     )
     p.add_argument("--out", default="results", help="output directory (default results)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="training data seed (default 0)")
@@ -31,7 +32,9 @@ def run(args):
         raise InvalidInputError("--model applies to --quick only (the full run identifies its own model)")
     start = time.perf_counter()
     result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=True, model=args.model)
-    print(result["tables"])
-    print(result["timing"])
-    print(f"wrote {len(result['files'])} files to {args.out}/ (summary.md, reproduce.json, openloop/, "
-          f"tracking/, ...) in {time.perf_counter() - start:.0f} s")
+    seconds = time.perf_counter() - start
+    errors = ", ".join(f"{row} {m['e_x0y0']:.4f}" for row, m in result["tracking"].items())
+    emit(args, f"wrote {len(result['files'])} files to {args.out}/ in {seconds:.0f} s; Table III mean e_x0y0 (m): "
+         f"{errors}; the tables are in {args.out}/summary.md",
+         {"out": args.out, "time_s": seconds} | {k: result[k] for k in ("files", "openloop", "tracking", "stage_s",
+                                                                         "sizes", "config")})
