@@ -25,9 +25,9 @@ import time
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from .errors import InvalidInputError
+from .progress import iterate
 from .simulate import rk4_step
 from .validation import check_array, check_positive
 
@@ -156,7 +156,7 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
     per_step = np.zeros((6, steps))  # cost, solve_ms, iterations, failures, inaccurate, out_of_domain
     x[0] = x0
     dt_j = jnp.float64(dt)
-    for t in tqdm(range(steps), desc=controller.name, unit="step", disable=not progress):
+    for t in iterate(range(steps), desc=controller.name, unit="step", enabled=progress):
         window = reference_window(y_ref, t, horizon)
         start = time.perf_counter()
         u[t], state, info = controller.step(state, x[t], window)

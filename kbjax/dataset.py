@@ -21,11 +21,11 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from . import __version__
 from .errors import DataFileError, InvalidInputError
 from .io import load_npz, save_npz
+from .progress import iterate
 from .simulate import _simulate
 from .systems import get_system
 from .validation import check_positive
@@ -108,7 +108,7 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     params = {name: np.empty(n) for name in param_ranges}
     sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
     starts = range(0, n, chunk)
-    for start in tqdm(starts, desc="generate", unit="chunk", disable=not progress):
+    for start in iterate(starts, desc="generate", unit="chunk", enabled=progress):
         size = min(chunk, n - start)
         x0, us, p = sample(system, _frozen(param_ranges), steps, seed, start, size)
         xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))

@@ -46,11 +46,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from .dataset import Dataset
 from .errors import InvalidInputError
 from .models import NM
+from .progress import iterate
 from .simulate import rollout
 from .systems import get_system
 from .validation import check_array, check_positive
@@ -216,7 +216,7 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
     chunk = min(batch, n)
     scale = np.sqrt(weights / ((s_plus_1 - 1) * n_x))
     history, converged = [], False
-    for _ in tqdm(range(max_iter), desc="fit-params", unit="pass", disable=not progress):
+    for _ in iterate(range(max_iter), desc="fit-params", unit="pass", enabled=progress):
         gram = np.empty((n, len(free) + 1, len(free) + 1))
         for lo in range(0, n, chunk):
             hi = min(lo + chunk, n)

@@ -11,13 +11,13 @@ import time
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from .dataset import Dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
+from .progress import iterate
 from .systems import get_system
 from .validation import check_positive
 
@@ -59,7 +59,7 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     eqs = NormalEquations(lifting.N, system.n_u)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
-    for start in tqdm(range(0, K, chunk), desc="identify", unit="chunk", disable=not progress):
+    for start in iterate(range(0, K, chunk), desc="identify", unit="chunk", enabled=progress):
         n = min(chunk, K - start)
         x, u = data.x[start : start + n], data.u[start : start + n]
         if n < chunk:  # pad so every chunk has the compiled shape

@@ -24,12 +24,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from .dataset import Dataset, generate_dataset
 from .edmd import regressors
 from .errors import InvalidInputError
 from .models import KBM
+from .progress import iterate
 from .systems import TractorTrailer
 
 
@@ -127,7 +127,7 @@ def identify_parametric(data, lifting, box=None, ridge=1e-10, chunk=500, progres
     G, R = np.zeros((D, D)), np.zeros((D, N))
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
-    for lo in tqdm(range(0, K, chunk), desc="identify family", unit="chunk", disable=not progress):
+    for lo in iterate(range(0, K, chunk), desc="identify family", unit="chunk", enabled=progress):
         idx = np.concatenate([np.arange(lo, min(lo + chunk, K)), np.full(max(0, lo + chunk - K), lo)])
         mask = (np.arange(chunk) < K - lo).astype(np.float64)
         g, r = _chunk_sums(lifting, jnp.asarray(data.x[idx]), jnp.asarray(data.u[idx]), jnp.asarray(s[idx]),

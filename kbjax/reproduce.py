@@ -97,7 +97,7 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
       (`seed + 2` if that is the model's training seed).
     - `quick`: use the checkpoint `model` (default `DEFAULT_MODEL`, the shipped one) instead of
       generating data and identifying, and the smaller `QUICK_SIZES`.
-    - `progress`: print the stages to stderr (and the inner progress bars if stderr is a tty).
+    - `progress`: print the stages to stderr (and the inner loops' progress, `kbjax.progress`).
     - `reference`: a `kbjax.planning.Reference` to track instead of planning the parking one.
     - `sizes`: override `n_train`, `train_steps`, `n_test`, `test_steps` (trajectories and their
       steps) or `track_steps` (track at most the reference's first `track_steps` steps; None: all).
@@ -117,7 +117,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"out_dir {str(out)!r} exists and is not a directory")
-    bars = progress and sys.stderr.isatty()
     names = (["load"] if quick else ["generate", "identify"]) + ["openloop", "plan", "tracking"]
     stage = _Stages(names, progress)
     system = TractorTrailer()
@@ -140,9 +139,9 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
 
         out.mkdir(parents=True, exist_ok=True)
         with stage("generate", f"{sizes['n_train']} trajectories x {sizes['train_steps']} steps, seed {seed}"):
-            data = generate_dataset(system, sizes["n_train"], sizes["train_steps"], DT, seed, progress=bars)
+            data = generate_dataset(system, sizes["n_train"], sizes["train_steps"], DT, seed, progress=progress)
         with stage("identify", f"KBM of order rho = {RHO}"):
-            kbm, report = identify(data, RHO, progress=bars)
+            kbm, report = identify(data, RHO, progress=progress)
             info = {"data_seed": seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
                     "data_param_ranges": data.param_ranges, "report": report}
             files.append(save_model(out / "model", kbm, info))
@@ -167,7 +166,7 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
 
     steps = len(tracked.t) - 1
     with stage("tracking", f"4 controllers x {steps} steps of {reference.scenario}"):
-        results = run_tracking_study(tracked, kbm, system, progress=bars)
+        results = run_tracking_study(tracked, kbm, system, progress=progress)
         write_study(results, out / "tracking", walls=reference.walls, footprint=reference.footprint)
         files += [out / "tracking" / f for f in ("table.md", "tracking.json", "path.png", "errors.png",
                                                  "inputs.png", "cost_time.png")]

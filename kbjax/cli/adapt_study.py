@@ -1,10 +1,10 @@
 """`kbjax adapt-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
+from ..progress import add_quiet_option
 from ._models import load_tractor_kbm
 from ._types import nonnegative_int, positive_int
 
@@ -39,6 +39,7 @@ def add_parser(sub):
     p.add_argument("--family-n", type=positive_int, default=5000,
                    help="trajectories the parametric family is identified on (default 5000)")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -56,9 +57,9 @@ def run(args):
     kbm = load_tractor_kbm(args.model, ref.dt)
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
-    family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=sys.stderr.isatty())
+    family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=not args.quiet)
     study = run_adapt_study(ref, kbm, family, args.episodes, args.seed, args.mu_range, args.kappa_range,
-                            MPCConfig(horizon=args.horizon), steps=args.steps, progress=sys.stderr.isatty())
+                            MPCConfig(horizon=args.horizon), steps=args.steps, progress=not args.quiet)
     study["config"].update(reference=str(args.reference), model=str(args.model), family_n=args.family_n,
                            family_report=report, time_s=time.perf_counter() - start)
     print(write_adapt_study(study, args.out))

@@ -2,6 +2,7 @@
 
 import time
 
+from ..progress import add_quiet_option
 from ._types import positive_float, positive_int
 
 
@@ -19,12 +20,11 @@ def add_parser(sub):
     p.add_argument("--horizon", type=positive_int, default=20,
                    help="prediction horizon N_p in steps (default 20, the paper's)")
     p.add_argument("--out", required=True, help="output directory")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
 def run(args):
-    import sys
-
     from ..checkpoint import load_model
     from ..io import check_output_dir
     from ..mpc import MPCConfig
@@ -39,7 +39,7 @@ def run(args):
     reference = load_reference(args.reference)
     kbm, _ = load_model(args.model, system=system)
     results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, config=MPCConfig(horizon=args.horizon),
-                                 progress=sys.stderr.isatty())
+                                 progress=not args.quiet)
     print(write_study(results, args.out, walls=reference.walls, footprint=reference.footprint))
     print(f"wrote {args.out}/table.md, tracking.json, path.png, errors.png, inputs.png, cost_time.png "
           f"({time.perf_counter() - start:.0f} s)")

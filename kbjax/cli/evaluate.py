@@ -2,11 +2,11 @@
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..progress import add_quiet_option
 from ._types import nonnegative_int, positive_int
 
 
@@ -45,6 +45,7 @@ def add_parser(sub):
     p.add_argument("--fitted", help="JSON report of `kbjax fit-params`: take the fitted nominal model's "
                    "parameters from its global fit instead of fitting them")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -55,7 +56,7 @@ def _fitted_params(args, system, train):
         from ..fit_params import fit_params
 
         data = train(args.fit_n)
-        fit = fit_params(data, progress=sys.stderr.isatty())
+        fit = fit_params(data, progress=not args.quiet)
         return fit.global_params(), f"{args.fit_n} training trajectories, seed {data.seed}"
     try:
         params = json.loads(Path(args.fitted).read_text())["global"]["params"]
@@ -104,7 +105,7 @@ def run(args):
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     written = ["table.md", "openloop.json", "error_propagation.png"]
     if args.orders is not None:
-        sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=sys.stderr.isatty())
+        sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=not args.quiet)
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
         write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))

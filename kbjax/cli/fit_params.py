@@ -2,11 +2,11 @@
 
 import argparse
 import json
-import sys
 import time
 
 from ..errors import InvalidInputError
 from ..io import check_writable, save_npz, write_text
+from ..progress import add_quiet_option
 from ._types import positive_int
 
 
@@ -43,6 +43,7 @@ def add_parser(sub):
                    help="trajectories per chunk (bounds memory; default 5000)")
     p.add_argument("--max-iter", type=positive_int, default=20, help="Gauss-Newton passes over the data (default 20)")
     p.add_argument("--out-npz", help="also write per-trajectory arrays (estimates, information, true values, loss)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -69,7 +70,7 @@ def run(args):
         raise InvalidInputError(f"--per-trajectory needs a per-trajectory parameter, but --mode gives {per_modes}")
     global_modes = {name: mode if not isinstance(mode, str) else "global" for name, mode in per_modes.items()}
 
-    progress = sys.stderr.isatty()
+    progress = not args.quiet
     fit = fit_params(data, global_modes, batch=args.batch, max_iter=args.max_iter, progress=progress)
     report = {"data": str(args.data), "data_seed": data.seed, "n_trajectories": data.n_trajectories,
               "steps": data.steps, "dt": data.dt, "global": summarize(fit, data.params)}

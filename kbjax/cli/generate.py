@@ -1,10 +1,10 @@
 """`kbjax generate`: the identification data set (see `kbjax.dataset` for the distribution)."""
 
-import sys
 import time
 
 from ..dataset import generate_dataset, save_dataset
 from ..io import check_writable
+from ..progress import add_quiet_option
 from ..systems import SYSTEMS, get_system
 from ._types import nonnegative_int, positive_float, positive_int
 
@@ -24,6 +24,7 @@ def add_parser(sub):
     p.add_argument("--system", choices=sorted(SYSTEMS), default="tractor_trailer", help="system to simulate")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output .npz file")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -31,7 +32,7 @@ def run(args):
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,
-                            chunk=args.chunk, progress=sys.stderr.isatty())
+                            chunk=args.chunk, progress=not args.quiet)
     save_dataset(args.out, data)
     print(f"wrote {args.out}: {args.n} trajectories x {args.steps} steps, dt={args.dt} s, seed={args.seed} "
           f"({time.perf_counter() - start:.1f} s)")

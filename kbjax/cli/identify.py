@@ -1,9 +1,9 @@
 """`kbjax identify`: derivative lifting + bilinear EDMD on a data set, saved as a checkpoint."""
 
 import json
-import sys
 import time
 
+from ..progress import add_quiet_option
 from ._types import nonnegative_float, nonnegative_int, positive_int
 
 
@@ -20,6 +20,7 @@ def add_parser(sub):
     p.add_argument("--ridge", type=nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
     p.add_argument("--chunk", type=positive_int, default=1000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output checkpoint directory (replaced if it exists)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -31,7 +32,7 @@ def run(args):
     check_checkpoint_path(args.out)
     start = time.perf_counter()
     data = load_dataset(args.data)
-    model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=sys.stderr.isatty())
+    model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet)
     info = {"data_seed": data.seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
             "data_param_ranges": data.param_ranges, "report": report}
     save_model(args.out, model, info)

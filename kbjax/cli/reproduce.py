@@ -2,6 +2,7 @@
 
 import time
 
+from ..progress import add_quiet_option
 from ._types import nonnegative_int
 
 
@@ -20,6 +21,7 @@ def add_parser(sub):
     p.add_argument("--seed", type=nonnegative_int, default=0, help="training data seed (default 0)")
     p.add_argument("--quick", action="store_true", help="shipped checkpoint, smaller study (under a minute)")
     p.add_argument("--model", help="with --quick: the checkpoint to use (default: the shipped one)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -30,7 +32,7 @@ def run(args):
     if args.model is not None and not args.quick:
         raise InvalidInputError("--model applies to --quick only (the full run identifies its own model)")
     start = time.perf_counter()
-    result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=True, model=args.model)
+    result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.quiet, model=args.model)
     print(result["tables"])
     print(result["timing"])
     print(f"wrote {len(result['files'])} files to {args.out}/ (summary.md, reproduce.json, openloop/, "

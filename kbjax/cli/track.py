@@ -1,11 +1,11 @@
 """`kbjax track`: closed-loop tracking of a reference by K-BMPC, LMPC or NMPC (`kbjax.closed_loop`)."""
 
 import json
-import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
+from ..progress import add_quiet_option
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
@@ -42,6 +42,7 @@ def add_parser(sub):
                    help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
     p.add_argument("--out", required=True, help="output .json file")
     p.add_argument("--plot", help="also draw paths, errors, inputs, cost and solve time to this image file")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -87,7 +88,7 @@ def run(args):
     else:
         controller = nmpc(system, ref.dt, nmpc_config(config), params=params if args.oracle else None)
     result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps,
-                             progress=sys.stderr.isatty())
+                             progress=not args.quiet)
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
