@@ -4,7 +4,9 @@ Each episode is `closed_loop.run_closed_loop`'s loop with the Monte Carlo's rand
 controller (`IterativeMPC`, one OSQP workspace for all episodes) sees the plant state plus the
 episode's measurement noise (`batched.measurement_noise`, the same numbers as the batched
 backend), the plant is the same RK4 step with the episode's `mu`, `kappa`, under the same
-input delay and dead zone (`disturbances`).
+input delay and dead zone (`disturbances`). Each episode starts from a fresh OSQP workspace
+(`OSQPBackend.reset`: OSQP adapts its step size `rho` from solve to solve), so an episode's
+result does not depend on the episodes run before it in the same call.
 """
 
 import time
@@ -29,8 +31,9 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     """Run the episodes of `table` (`EpisodeTable`) with `controller` (an `IterativeMPC`, or
     anything with its `init`, `step` and `horizon`: `mpc.adaptive.AdaptiveKBMPC`) against
     `system` along `y_ref: (T, n_y)` for `steps` samples (all `T - 1` if omitted); `progress`
-    is called with 1 after each episode-step. Returns a `BatchResult` (`compile_s`: the first
-    two, compiling, controller steps and the plant's first, compiling, step)."""
+    is called with 1 after each episode-step; the controller's `backend` (if it has one, as an
+    `IterativeMPC` does) is reset before each episode. Returns a `BatchResult` (`compile_s`:
+    the first two, compiling, controller steps and the plant's first, compiling, step)."""
     start = time.perf_counter()
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
@@ -56,7 +59,10 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     u = np.empty((K, steps, m))
     u_plant = np.empty((K, steps, m))
     per_step = np.zeros((5, K, steps))  # cost, iterations, failures, inaccurate, qp_iterations
+    solver = getattr(controller, "backend", None)
     for k in range(K):
+        if solver is not None:
+            solver.reset()
         params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
         state = controller.init(table.x0[k])
@@ -74,3 +80,4 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     cost, iterations, failures, inaccurate, qp_iterations = per_step
     return BatchResult(x, u, u_plant, cost, iterations.astype(int), failures.astype(int), inaccurate.astype(int),
                        qp_iterations.astype(int), time.perf_counter() - start, compile_s)
+

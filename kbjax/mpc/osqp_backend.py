@@ -80,9 +80,15 @@ class OSQPBackend:
         # replaced by every solve; only the pattern matters here.
         P.data = (P_rows == P_cols).astype(np.float64)
         A.data = np.zeros(A.nnz)
-        self._solver = osqp.OSQP()
-        self._solver.setup(P, np.zeros(n), A, -np.ones(self.n_c), np.ones(self.n_c), **self.settings)
+        self._pattern = (P, A)
         self._x0 = np.zeros(n)
+        self.reset()
+
+    def reset(self):
+        """A fresh OSQP workspace: later solves no longer depend on the earlier ones' adapted `rho`."""
+        P, A = self._pattern
+        self._solver = osqp.OSQP()
+        self._solver.setup(P, np.zeros(self.n), A, -np.ones(self.n_c), np.ones(self.n_c), **self.settings)
         self._infinity = self._solver.constant("OSQP_INFTY")
         # Talk to the C extension object of OSQP 1.x's Python wrapper directly: the wrapper
         # ignores the return code of a rejected data update (it then solves the previous QP
