@@ -4,12 +4,12 @@ On a terminal (stderr a TTY) the display is tqdm's bar. Off a terminal (under `n
 scheduler, a pipe) it is one line to stderr every `interval` seconds (`$KBJAX_PROGRESS_INTERVAL`,
 default 10):
 
-    kbjax montecarlo: 1200/4000 steps (30 %), 95.2 steps/s, ETA 29 s
+    kbmpc (jax): 1200/4000 step (30 %), 95.2 step/s, ETA 29 s
 
 and a last line when the loop ends if lines came before and it advanced since the last one
-(a loop shorter than `interval` prints nothing). The rate is measured from the first update on, so neither a first call's
-compilation nor the part a resumed run found done counts in it. `enabled=False` (the
-commands' `--quiet`) shows nothing at all.
+(a loop shorter than `interval` prints nothing). The rate is measured from the first update
+on, so neither a first call's compilation nor the part a resumed run found done counts in
+it. `enabled=False` (the commands' `--quiet`) shows nothing at all.
 """
 
 import os

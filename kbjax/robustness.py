@@ -116,7 +116,7 @@ def _controllers(names, model, system, dt, config):
 
 def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, episodes=20, nmpc_episodes=2,
                    seed=0, backend="jax", steps=None, config=None, chunk=64, segment=100, progress=None,
-                   on_run=None):
+                   on_run=None, partial=None):
     """Run the `conditions` (names of `CONDITIONS`, all if omitted) with each of `controllers`
     (of `CONTROLLERS`) on `reference` (a `planning.Reference`): K-BMPC with the `KBM` `model`
     and LMPC on the `backend` (`"jax"`: batched, `chunk`, `segment`; `"osqp"`: sequential) for
@@ -124,7 +124,9 @@ def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, e
     `steps` samples (all if omitted), episodes seeded by `seed`; `config` (`MPCConfig`, the
     paper's if omitted; NMPC iterates it to convergence, `nmpc_config`); `chunk` is capped at
     the episodes per device (a chunk is padded to its size). `progress(n)` is called with
-    the episode-steps done, `on_run(condition, controller)` before each run. Returns the study
+    the episode-steps done, `on_run(condition, controller)` before each run. `partial`
+    (`montecarlo.partial.PartialRun`): each run keeps its finished chunks in its `child`
+    `"CONDITION.CONTROLLER"` and takes those an interrupted study left. Returns the study
     as a JSON-ready dict: `rows` (`condition_row`s), `conditions`, `checks` (the figures the
     study must reach), `info`."""
     names = list(CONDITIONS) if conditions is None else list(conditions)
@@ -155,7 +157,8 @@ def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, e
             nmpc = name == "nmpc"
             mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt,
                                 nmpc_episodes if nmpc else episodes, seed, CONDITIONS[cond].randomization,
-                                "osqp" if nmpc else backend, steps, chunk, segment, progress=progress)
+                                "osqp" if nmpc else backend, steps, chunk, segment, progress=progress,
+                                partial=None if partial is None else partial.child(f"{cond}.{name}"))
             rows.append(condition_row(cond, name, mc, system))
     return {"rows": rows, "checks": checks(rows),
             "conditions": {n: {"description": CONDITIONS[n].description,

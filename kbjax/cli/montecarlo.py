@@ -1,9 +1,11 @@
 """`kbjax montecarlo`: randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC (`kbjax.montecarlo`)."""
 
+import json
 import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..progress import Progress, add_quiet_option
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
@@ -52,9 +54,14 @@ def add_parser(sub):
                    help="jax, kbmpc: the batched controller's arithmetic (the plant and the lifting stay "
                    "float64); float32 is about twice as fast on CPU, its agreement with float64 and OSQP is "
                    "measured by experiments/bench_montecarlo.py --agreement (default float64)")
-    p.add_argument("--chunk", type=positive_int, default=64, help="jax: episodes per device per compiled call")
+    p.add_argument("--chunk", type=positive_int,
+                   help="episodes per chunk, the unit an interrupted run keeps in OUT/partial: jax, per device "
+                   "per compiled call (default 64); osqp (default 8)")
     p.add_argument("--segment", type=positive_int, default=100, help="jax: samples per compiled scan")
     p.add_argument("--no-plots", action="store_true", help="write no figures")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in --out (its finished chunks, OUT/partial): the same "
+                   "results as an uninterrupted run; refused if the options say another run")
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax: join a multi-process run (jax.distributed) with this coordinator")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
@@ -63,6 +70,7 @@ def add_parser(sub):
                    help="jax: run as N processes on this machine (a jax.distributed run on localhost, "
                    "this one the first; one per CPU core uses every core: one XLA CPU process keeps "
                    "about one core busy with this loop; default 1)")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -119,9 +127,9 @@ def _run(args):
 
         init_distributed(args.coordinator, args.num_processes, args.process_id)
     import jax
-    from tqdm.auto import tqdm
 
     from ..montecarlo import Randomization, run_montecarlo, write_study
+    from ..montecarlo.partial import PartialRun
     from ..mpc import kbmpc, lmpc
     from ..planning import load_reference
     from ..systems import TractorTrailer
@@ -135,7 +143,7 @@ def _run(args):
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
 
-        family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=sys.stderr.isatty())
+        family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=not args.quiet)
         controller = kbmpc_adaptive(family)
     else:
         controller = lmpc(TractorTrailer(), ref.dt)
@@ -145,11 +153,20 @@ def _run(args):
     if steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {steps}")
     main = jax.process_index() == 0
-    bar = tqdm(total=args.episodes * steps, desc=f"{args.controller} ({args.backend})", unit="step",
-               unit_scale=True, disable=not (main and sys.stderr.isatty()))
-    mc = run_montecarlo(controller, ref.y, ref.x0, ref.dt, args.episodes, args.seed, randomization, args.backend,
-                        steps, args.chunk, args.segment, precision=args.precision, position_tol=args.position_tol,
-                        heading_tol=args.heading_tol, progress=bar.update)
+    partial = PartialRun(Path(args.out) / "partial", _description(args, steps, randomization), args.resume,
+                         writer=main)
+    bar = Progress(args.episodes * steps, f"{args.controller} ({args.backend})", "step", main and not args.quiet)
+    try:
+        mc = run_montecarlo(controller, ref.y, ref.x0, ref.dt, args.episodes, args.seed, randomization,
+                            args.backend, steps, args.chunk, args.segment, precision=args.precision,
+                            position_tol=args.position_tol, heading_tol=args.heading_tol, progress=bar.update,
+                            partial=partial)
+    except KeyboardInterrupt:
+        bar.close()
+        if main:
+            print(f"kbjax: interrupted; {partial.episodes_kept()} of {args.episodes} episodes kept in "
+                  f"{partial.directory}, continue with --resume", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
     bar.close()
     if not main:
         return
@@ -157,9 +174,26 @@ def _run(args):
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    partial.remove()
     m = s["metrics"]
     print(f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
           f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
           f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
           f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
           f"episode-steps/s")
+
+
+def _description(args, steps, randomization):
+    """What the run is, for `partial/run.json`: every option its episodes' results depend on."""
+    import jax
+
+    from ..montecarlo.partial import file_digest
+    from ..montecarlo.study import BATCHED_CHUNK, SEQUENTIAL_CHUNK
+
+    model = None if args.model is None else json.loads((Path(args.model) / "kbjax.json").read_text()).get("sha256")
+    return {"command": "montecarlo", "reference": file_digest(args.reference), "model": model,
+            "controller": args.controller, "backend": args.backend, "seed": args.seed,
+            "randomization": randomization.as_dict(), "episodes": args.episodes, "steps": steps,
+            "chunk": args.chunk or (BATCHED_CHUNK if args.backend == "jax" else SEQUENTIAL_CHUNK),
+            "segment": args.segment, "precision": args.precision,
+            "devices": jax.device_count(), "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None}

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..progress import Progress, add_quiet_option
 from ._types import nonnegative_int, positive_int
 
 
@@ -39,6 +40,10 @@ def add_parser(sub):
                    help="K-BMPC's and LMPC's backend: jax (batched, default) or osqp (sequential)")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
     p.add_argument("--horizon", type=positive_int, default=20, help="prediction horizon N_p (default 20, the paper's)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted study in --out (its finished chunks, OUT/partial): the same "
+                   "results as an uninterrupted one; refused if the options say another study")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
@@ -46,8 +51,7 @@ def run(args):
     from ..io import check_output_dir
 
     out = check_output_dir(args.out)
-    from tqdm.auto import tqdm
-
+    from ..montecarlo.partial import PartialRun, file_digest
     from ..mpc import MPCConfig
     from ..planning import load_reference
     from ..robustness import CONDITIONS, run_robustness, write_robustness
@@ -57,22 +61,36 @@ def run(args):
     steps = len(ref.y) - 1 if args.steps is None else args.steps
     if steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {steps}")
-    model = None
+    model, model_digest = None, None
     if "kbmpc" in args.controllers:
         from ..checkpoint import load_model
 
-        model, _ = load_model(args.model, TractorTrailer())
+        model, meta = load_model(args.model, TractorTrailer())
+        model_digest = meta.get("sha256")
     controllers = list(dict.fromkeys(args.controllers))
     conditions = list(CONDITIONS) if args.conditions is None else list(dict.fromkeys(args.conditions))
     per_condition = sum(args.nmpc_episodes if c == "nmpc" else args.episodes for c in controllers)
-    bar = tqdm(total=len(conditions) * per_condition * steps, unit="step", unit_scale=True,
-               disable=not sys.stderr.isatty())
-    study = run_robustness(ref, model, conditions, controllers, args.episodes, args.nmpc_episodes, args.seed,
-                           args.backend, steps, MPCConfig(horizon=args.horizon), progress=bar.update,
-                           on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"))
+    import jax
+
+    description = {"command": "robustness", "reference": file_digest(args.reference), "model": model_digest,
+                   "conditions": conditions, "controllers": controllers, "episodes": args.episodes,
+                   "nmpc_episodes": args.nmpc_episodes, "seed": args.seed, "backend": args.backend, "steps": steps,
+                   "horizon": args.horizon, "devices": jax.device_count()}
+    partial = PartialRun(Path(out) / "partial", description, args.resume)
+    bar = Progress(len(conditions) * per_condition * steps, "robustness", "step", not args.quiet)
+    try:
+        study = run_robustness(ref, model, conditions, controllers, args.episodes, args.nmpc_episodes, args.seed,
+                               args.backend, steps, MPCConfig(horizon=args.horizon), progress=bar.update,
+                               on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"), partial=partial)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"kbjax: interrupted; {partial.episodes_kept()} of {len(conditions) * per_condition} episodes kept "
+              f"in {partial.directory}, continue with --resume", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
     bar.close()
     study["info"].update(reference=str(args.reference), model=args.model if model is not None else None)
     write_robustness(study, Path(out))
+    partial.remove()
     print(f"wrote {args.out}: {len(conditions)} conditions x {len(controllers)} controllers on {ref.scenario} "
           f"({steps} steps), {study['info']['wall_s']:.0f} s")
     sys.stdout.write(_table(study))

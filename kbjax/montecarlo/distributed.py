@@ -79,6 +79,13 @@ class BatchResult(NamedTuple):
     wall_s: float
     compile_s: float
 
+    @staticmethod
+    def concatenate(parts):
+        """The `BatchResult` of the episodes of `parts` (`BatchResult`s) one after another;
+        their `wall_s` and `compile_s` added."""
+        arrays = [np.concatenate([getattr(p, f) for p in parts]) for f in BatchResult._fields[:-2]]
+        return BatchResult(*arrays, float(sum(p.wall_s for p in parts)), float(sum(p.compile_s for p in parts)))
+
 
 @functools.lru_cache(maxsize=8)
 def _programs(system, length, mesh, delay):
@@ -128,6 +135,17 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
     `segment`: samples per compiled scan; `mesh`: `episode_mesh()` if omitted; `progress`:
     called with the number of episode-steps after each segment. Returns a `BatchResult`
     (every process gets all of it)."""
+    parts = batched_chunks(mpc, system, y_ref, dt, table, steps, chunk, segment, mesh, progress)
+    return BatchResult.concatenate([part for _, part in parts])
+
+
+def batched_chunks(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100, mesh=None, progress=None,
+                   skip=()):
+    """`run_batched` one chunk at a time: yield `(first, BatchResult)` for the chunk of the
+    `chunk * mesh.size` episodes of `table` from row `first` on (the last chunk shorter), in
+    order, except the chunks whose `first` is in `skip` (already done). A chunk's `wall_s`
+    and `compile_s` are its own (the compilation is in the first chunk run). Every process
+    must pass the same `skip`: a chunk is one collective call."""
     start = time.perf_counter()
     mesh = episode_mesh() if mesh is None else mesh
     own = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
@@ -145,8 +163,11 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
     per_call, positions = chunk * mesh.size, _local_positions(mesh)
     local_rows = np.concatenate([np.arange(p * chunk, (p + 1) * chunk) for p in positions])
     dt = jnp.float64(dt)
-    parts, compile_s, programs = [], 0.0, None
+    programs = None
     for first in range(0, len(table), per_call):
+        if first in skip:
+            continue
+        compile_s = 0.0
         rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
         ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
         params = system.make_params(mu=ep[0], kappa=ep[1])
@@ -169,9 +190,8 @@ def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100
                 progress(min(len(table) - first, per_call) * min(length, steps - t0))
         n = min(len(table) - first, per_call)
         x = np.concatenate([xs[0][:, None]] + xs[1:], axis=1)[:n, : steps + 1]
-        rec = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
-        parts.append((x, rec))
-    x = np.concatenate([p[0] for p in parts])
-    rec, u_plant = jax.tree.map(lambda *a: np.concatenate(a), *[p[1] for p in parts])
-    return BatchResult(x, rec.u, u_plant, rec.cost, rec.iterations, rec.failures, rec.inaccurate, rec.qp_iterations,
-                       time.perf_counter() - start, compile_s)
+        rec, u_plant = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
+        now = time.perf_counter()
+        yield first, BatchResult(x, rec.u, u_plant, rec.cost, rec.iterations, rec.failures, rec.inaccurate,
+                                 rec.qp_iterations, now - start, compile_s)
+        start = time.perf_counter()

@@ -81,3 +81,12 @@ def run_sequential(controller, system, y_ref, dt, table, steps=None, progress=No
     return BatchResult(x, u, u_plant, cost, iterations.astype(int), failures.astype(int), inaccurate.astype(int),
                        qp_iterations.astype(int), time.perf_counter() - start, compile_s)
 
+
+def sequential_chunks(controller, system, y_ref, dt, table, steps=None, chunk=8, progress=None, skip=()):
+    """`run_sequential` one chunk at a time: yield `(first, BatchResult)` for the chunk of the
+    `chunk` episodes of `table` from row `first` on (the last chunk shorter), in order, except
+    the chunks whose `first` is in `skip` (already done)."""
+    for first in range(0, len(table), chunk):
+        if first not in skip:
+            rows = np.arange(first, min(first + chunk, len(table)))
+            yield first, run_sequential(controller, system, y_ref, dt, table.take(rows), steps, progress)

@@ -29,6 +29,9 @@ from .episodes import Randomization, draw_episodes
 BACKENDS = ("jax", "osqp")
 
 POSITION_TOL, HEADING_TOL = 0.3, 0.1
+# Episodes per chunk: per device of the batched loop (one compiled call), and of the sequential
+# one (a chunk is the unit an interrupted run keeps: short enough to lose little).
+BATCHED_CHUNK, SEQUENTIAL_CHUNK = 64, 8
 _outputs = jax.jit(lambda system, x: jax.vmap(system.output)(x), static_argnums=0)
 SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "e_max", "mean_cost", "mean_stage_cost",
                    "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1", "mean_iterations",
@@ -73,24 +76,29 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
 
 
 def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, randomization=None,
-                   backend="jax", steps=None, chunk=64, segment=100, qp_settings=DEFAULT_QP_SETTINGS,
+                   backend="jax", steps=None, chunk=None, segment=100, qp_settings=DEFAULT_QP_SETTINGS,
                    precision="float64", position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None,
-                   progress=None):
+                   progress=None, partial=None):
     """Run `episodes` randomized episodes (`episodes.draw_episodes(seed, randomization)`;
     `Randomization()` if omitted) of `controller` (an `IterativeMPC`: `kbmpc(model)`,
     `lmpc(system)`, `mpc.adaptive.kbmpc_adaptive(family)`) along `y_ref: (T, n_y)` from around
     `x0_reference: (n_x,)`, every `dt` s, for `steps` samples (all if omitted).
 
-    `backend`: `"jax"` (the batched loop, `distributed.run_batched` with `chunk` episodes per
-    device, `segment` samples per scan, `qp_settings`, the controller's arithmetic in `precision`
-    (`BatchedMPC.precision`), over `mesh`) or `"osqp"` (the episodes
-    one after another with the controller itself, `sequential.run_sequential`; the only one
-    for adaptive K-BMPC, `mpc.adaptive.AdaptiveKBMPC`, whose model changes from step to step).
-    `progress` is called with the number of episode-steps done. Returns a `MonteCarloResult`.
+    `backend`: `"jax"` (the batched loop, `distributed.batched_chunks` with `chunk` episodes per
+    device (default 64), `segment` samples per scan, `qp_settings`, the controller's arithmetic
+    in `precision` (`BatchedMPC.precision`), over `mesh`) or `"osqp"` (the episodes one after
+    another with the controller itself, `sequential.sequential_chunks` in chunks of `chunk`
+    episodes (default `SEQUENTIAL_CHUNK`); the only one for adaptive K-BMPC,
+    `mpc.adaptive.AdaptiveKBMPC`, whose model changes from step to step). An episode's
+    results do not depend on the chunks. `progress` is called with the number of
+    episode-steps done (first with those of the chunks kept from an interrupted run).
+    `partial` (`partial.PartialRun`): the chunks of an interrupted run it holds are taken
+    instead of run again, and every chunk run is written to it when done. Returns a
+    `MonteCarloResult`.
     """
     from ..mpc.adaptive import AdaptiveKBMPC
-    from .distributed import run_batched
-    from .sequential import run_sequential
+    from .distributed import BatchResult, batched_chunks, episode_mesh
+    from .sequential import sequential_chunks
 
     if backend not in BACKENDS:
         raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -102,13 +110,34 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
     randomization = Randomization() if randomization is None else randomization
     table = draw_episodes(system, x0_reference, episodes, seed, randomization)
     y_ref = np.asarray(y_ref, np.float64)
+    steps = len(y_ref) - 1 if steps is None else int(steps)
+    if backend == "jax":
+        chunk = BATCHED_CHUNK if chunk is None else int(chunk)
+        mesh = episode_mesh() if mesh is None else mesh
+        per_chunk = chunk * mesh.size
+        devices = [str(d) for d in mesh.devices.flat]
+    else:
+        chunk = per_chunk = SEQUENTIAL_CHUNK if chunk is None else int(chunk)
+        devices = ["cpu (OSQP)"]
+    parts = {}
+    if partial is not None:
+        for first in range(0, len(table), per_chunk):
+            rows = table.take(np.arange(first, min(first + per_chunk, len(table))))
+            part = partial.load(first, rows, steps, system.n_x, system.n_u)
+            if part is not None:
+                parts[first] = part
+        if parts and progress is not None:
+            progress(sum(len(p.x) for p in parts.values()) * steps)
     if backend == "jax":
         mpc = BatchedMPC.from_controller(controller, qp_settings, precision)
-        result = run_batched(mpc, system, y_ref, dt, table, steps, chunk, segment, mesh, progress)
-        devices = [str(d) for d in (mesh.devices.flat if mesh is not None else jax.devices())]
+        run = batched_chunks(mpc, system, y_ref, dt, table, steps, chunk, segment, mesh, progress, skip=parts)
     else:
-        result = run_sequential(controller, system, y_ref, dt, table, steps, progress)
-        devices = ["cpu (OSQP)"]
+        run = sequential_chunks(controller, system, y_ref, dt, table, steps, chunk, progress, skip=parts)
+    for first, part in run:
+        parts[first] = part
+        if partial is not None:
+            partial.save(first, table.take(np.arange(first, first + len(part.x))), part)
+    result = BatchResult.concatenate([parts[first] for first in sorted(parts)])
     T1 = result.x.shape[1]
     y, metrics, success = episode_metrics(system, result, y_ref[:T1], controller.config.Q, controller.config.R,
                                           position_tol, heading_tol)

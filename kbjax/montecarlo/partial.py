@@ -1,0 +1,168 @@
+"""The finished chunks of a Monte Carlo run, kept in its output folder so it can be resumed.
+
+While a run goes, its folder `OUT/partial/` holds
+
+- `run.json`: what the run is (the caller's description: the reference's and the model's
+  digests, seed, randomization, episodes, steps, controller, backend, chunk size, ...);
+- `chunk-FFFFFF.npz`, one per finished chunk (`FFFFFF` the row of its first episode): the
+  chunk's `BatchResult` arrays, `wall_s`, `compile_s` and its episodes' `index` and `x0`,
+  each written atomically (`io.save_npz`) when the chunk is done;
+- for a study of several runs (`kbjax robustness`), one subfolder per run (`child`) with the
+  chunks of that run, all under the one `run.json`.
+
+Both are written from the first finished chunk on, so a run that stops earlier leaves nothing.
+Resuming reads `run.json` and refuses a different run, naming the fields that differ, then
+takes every chunk that passes `PartialRun.load`'s checks; a chunk that does not (unreadable,
+other episodes, wrong shapes or dtypes, a non-finite state, input or time) is recomputed.
+The final outputs are written by the caller when every chunk is done, then `remove` deletes
+the folder.
+"""
+
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataFileError, InvalidInputError
+from ..io import load_npz, save_npz, write_text
+from .distributed import BatchResult
+
+RUN_FILE = "run.json"
+_COUNTERS = ("iterations", "failures", "inaccurate", "qp_iterations")
+
+
+class PartialRun:
+    """The chunks of one run (or of one run of a study: `child`) in `directory`.
+
+    **Arguments:** `directory` (`OUT/partial`); `description`: a JSON-ready dict saying what the
+    run is (compared field by field on `resume`); `resume`: take the chunks a previous,
+    interrupted run of the same description left (a directory without `run.json` is a fresh
+    start); otherwise a non-empty `directory` is refused, so an interrupted run is never
+    overwritten by accident; `writer`: this process writes the files (process 0 of a
+    multi-process run; the others only read them, and only on `resume`); `parent`: the
+    `PartialRun` whose `run.json` covers this one (`child`).
+    """
+
+    def __init__(self, directory, description, resume=False, writer=True, parent=None):
+        self.directory = Path(directory)
+        self.description = json.loads(json.dumps(description))  # tuples as lists, as read back
+        self.resume, self.writer = bool(resume), bool(writer)
+        self.kept, self._parent, self._children = 0, parent, []
+        self._started = self._verified = False
+        if parent is not None:
+            self._verified = parent._verified
+            parent._children.append(self)
+            return
+        run_file = self.directory / RUN_FILE
+        if not (self.resume and run_file.is_file()):
+            if writer and self.directory.is_dir() and any(self.directory.iterdir()):
+                raise InvalidInputError(f"{str(self.directory)!r} holds an interrupted run: continue it with "
+                                        "--resume, or remove that folder to start afresh")
+            return
+        try:
+            theirs = json.loads(run_file.read_text())
+        except (OSError, ValueError) as err:
+            raise DataFileError(f"cannot resume: {str(run_file)!r} is not readable ({err})") from None
+        if not isinstance(theirs, dict):
+            raise DataFileError(f"cannot resume: {str(run_file)!r} is not a run description")
+        differ = [k for k in sorted(set(theirs) | set(self.description)) if theirs.get(k) != self.description.get(k)]
+        if differ:
+            raise InvalidInputError(f"cannot resume: {str(self.directory)!r} is from another run: " + "; ".join(
+                f"{k} {_short(theirs.get(k))} there, {_short(self.description.get(k))} now" for k in differ))
+        self._started = self._verified = True
+
+    def child(self, name):
+        """The `PartialRun` of one run of a study in the subfolder `name`, under this `run.json`."""
+        return PartialRun(self.directory / name, self.description, self.resume, self.writer, parent=self)
+
+    def episodes_kept(self):
+        """The episodes in the chunks kept so far (loaded or written), children included."""
+        return self.kept + sum(c.episodes_kept() for c in self._children)
+
+    def chunk_path(self, first):
+        return self.directory / f"chunk-{first:06d}.npz"
+
+    def load(self, first, table, steps, n_x, m):
+        """The kept `BatchResult` of the chunk from row `first` whose episodes are `table`
+        (`EpisodeTable` of the chunk's rows), `steps` samples of `n_x` states and `m` inputs;
+        `None` if there is none (not resuming, or not written) or it fails a check (said on
+        stderr: it is recomputed)."""
+        path = self.chunk_path(first)
+        if not (self._verified and path.is_file()):
+            return None
+        try:
+            part = _read_chunk(path, table, steps, n_x, m)
+        except DataFileError as err:
+            print(f"kbjax: {err}; recomputing that chunk", file=sys.stderr, flush=True)
+            return None
+        self.kept += len(table)
+        return part
+
+    def save(self, first, table, part):
+        """Write the chunk from row `first` (episodes `table`, result `part`) atomically."""
+        if not self.writer:
+            return
+        self._start()
+        save_npz(self.chunk_path(first), index=table.index, x0=table.x0, wall_s=np.float64(part.wall_s),
+                 compile_s=np.float64(part.compile_s),
+                 **{f: getattr(part, f) for f in BatchResult._fields[:-2]})
+        self.kept += len(table)
+
+    def _start(self):
+        if self._parent is not None:
+            self._parent._start()
+        if not self._started:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            if self._parent is None:
+                write_text(self.directory / RUN_FILE, json.dumps(self.description, indent=2) + "\n")
+            self._started = True
+
+    def remove(self):
+        """Delete the folder (all chunks done and the final outputs written)."""
+        if self.writer and self.directory.is_dir():
+            shutil.rmtree(self.directory)
+
+
+def file_digest(path):
+    """The sha256 of the file `path` (hex)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _short(value):
+    text = json.dumps(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _read_chunk(path, table, steps, n_x, m):
+    """The chunk file's `BatchResult`; `DataFileError` saying what is wrong with it."""
+    data = load_npz(path, "chunk")
+    name = f"chunk {str(path)!r}"
+    n = len(table)
+    shapes = {"index": (n,), "x0": (n, n_x), "wall_s": (), "compile_s": (), "x": (n, steps + 1, n_x),
+              "u": (n, steps, m), "u_plant": (n, steps, m), "cost": (n, steps),
+              **dict.fromkeys(_COUNTERS, (n, steps))}
+    for key, shape in shapes.items():
+        if key not in data or data[key].shape != shape:
+            got = data[key].shape if key in data else "missing"
+            raise DataFileError(f"{name}: {key} should have shape {shape}, got {got}")
+    for keys, kinds, what in ((_COUNTERS + ("index",), "iu", "integers"),
+                              (("x", "x0", "u", "u_plant", "cost", "wall_s", "compile_s"), "f", "floats")):
+        for key in keys:
+            if data[key].dtype.kind not in kinds:
+                raise DataFileError(f"{name}: {key} should be {what}, got {data[key].dtype}")
+    if not (np.array_equal(data["index"], table.index) and np.array_equal(data["x0"], table.x0)
+            and np.array_equal(data["x"][:, 0], table.x0)):
+        raise DataFileError(f"{name} holds other episodes than this run's rows there")
+    for key in ("x", "u", "u_plant", "wall_s", "compile_s"):
+        if not np.all(np.isfinite(data[key])):
+            raise DataFileError(f"{name}: {key} is not finite")
+    if data["wall_s"] < 0 or data["compile_s"] < 0:
+        raise DataFileError(f"{name}: negative wall_s or compile_s")
+    return BatchResult(*(data[f] for f in BatchResult._fields[:-2]), float(data["wall_s"]), float(data["compile_s"]))

@@ -1,0 +1,196 @@
+"""Interrupted Monte Carlo runs resumed from their kept chunks (`montecarlo.partial`): the same
+metrics as an uninterrupted run, a different run refused, a damaged chunk recomputed.
+
+Tiny runs: LMPC at `N_p = 5` on a short planner-like reference, a few episodes of a few steps in
+chunks of 2 episodes; the interruption is a progress callback raising `KeyboardInterrupt`, as
+Ctrl-C does, in the process.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from test_closed_loop import X0, planner_like_reference
+
+from kbjax import progress
+from kbjax.cli import main
+from kbjax.errors import InvalidInputError
+from kbjax.montecarlo import Randomization, run_montecarlo
+from kbjax.montecarlo.partial import PartialRun
+from kbjax.mpc import MPCConfig, lmpc
+from kbjax.planning import save_reference
+
+EPISODES, STEPS, CHUNK = 5, 4, 2
+RANDOM = Randomization(noise_std=(0.002, 0.002, 1e-3, 1e-3, 0, 0))
+
+
+@pytest.fixture(scope="module")
+def reference(tractor):
+    return planner_like_reference(tractor, X0, 2)
+
+
+@pytest.fixture(scope="module")
+def controller(tractor, reference):
+    return lmpc(tractor, reference.dt, MPCConfig(horizon=5))
+
+
+class Interrupt:
+    """A progress callback that raises `KeyboardInterrupt` once `after` episode-steps are done."""
+
+    def __init__(self, after):
+        self.after, self.done = after, 0
+
+    def __call__(self, n):
+        self.done += n
+        if self.done > self.after:
+            raise KeyboardInterrupt
+
+
+def _run(controller, reference, backend, partial=None, progress=None, seed=0):
+    return run_montecarlo(controller, reference.y, reference.x0, reference.dt, EPISODES, seed, RANDOM, backend,
+                          STEPS, CHUNK, segment=2, partial=partial, progress=progress)
+
+
+def _same_results(a, b):
+    for field in ("x", "u", "u_plant", "cost", "iterations", "failures", "inaccurate", "qp_iterations"):
+        np.testing.assert_array_equal(getattr(a.result, field), getattr(b.result, field), err_msg=field)
+    for key in a.metrics:
+        if not key.startswith("solve_ms"):  # the only metrics from the clock
+            np.testing.assert_array_equal(a.metrics[key], b.metrics[key], err_msg=key)
+
+
+@pytest.mark.parametrize("backend", ["osqp", pytest.param("jax", marks=pytest.mark.slow)])
+def test_resumed_run_equals_an_uninterrupted_one(tmp_path, controller, reference, backend):
+    """Interrupted in its second chunk (of 2, 2, 1 episodes; the jax backend pads the last),
+    then resumed: the same arrays and metrics as a run that was never interrupted."""
+    whole = _run(controller, reference, backend)
+    directory = tmp_path / "partial"
+    with pytest.raises(KeyboardInterrupt):
+        _run(controller, reference, backend, PartialRun(directory, {"run": 1}), Interrupt(CHUNK * STEPS))
+    assert sorted(p.name for p in directory.iterdir()) == ["chunk-000000.npz", "run.json"]
+    partial = PartialRun(directory, {"run": 1}, resume=True)
+    steps_done = []
+    resumed = _run(controller, reference, backend, partial, steps_done.append)
+    assert steps_done[0] == CHUNK * STEPS  # the kept chunk, counted first
+    assert sum(steps_done) == EPISODES * STEPS and partial.episodes_kept() == EPISODES
+    _same_results(whole, resumed)
+    assert sorted(p.name for p in directory.iterdir()) == [
+        "chunk-000000.npz", "chunk-000002.npz", "chunk-000004.npz", "run.json"]
+    partial.remove()
+    assert not directory.exists()
+
+
+def test_a_different_run_is_refused_and_a_run_is_never_overwritten(tmp_path, controller, reference):
+    directory = tmp_path / "partial"
+    with pytest.raises(KeyboardInterrupt):
+        _run(controller, reference, "osqp", PartialRun(directory, {"seed": 0, "steps": 4}), Interrupt(CHUNK * STEPS))
+    with pytest.raises(InvalidInputError, match=r"another run: seed 0 there, 1 now$"):  # only what differs
+        PartialRun(directory, {"seed": 1, "steps": 4}, resume=True)
+    with pytest.raises(InvalidInputError, match="holds an interrupted run: continue it with --resume"):
+        PartialRun(directory, {"seed": 0, "steps": 4})
+    assert PartialRun(tmp_path / "fresh", {"seed": 0}, resume=True).episodes_kept() == 0  # nothing to resume
+
+
+def _damage(path, how):
+    if how == "unreadable":
+        path.write_bytes(b"not a zip file")
+        return
+    data = dict(np.load(path))
+    if how == "nan":
+        data["x"][1, 2, 0] = np.nan
+    elif how == "shape":
+        data["u"] = data["u"][:, :-1]
+    elif how == "episodes":
+        data["x0"] = data["x0"] + 1e-9
+    np.savez(path, **data)
+
+
+@pytest.mark.parametrize("how", ["unreadable", "nan", "shape", "episodes"])
+def test_a_damaged_chunk_is_recomputed(tmp_path, controller, reference, capsys, how):
+    whole = _run(controller, reference, "osqp")
+    directory = tmp_path / "partial"
+    with pytest.raises(KeyboardInterrupt):
+        _run(controller, reference, "osqp", PartialRun(directory, {}), Interrupt(2 * CHUNK * STEPS))
+    _damage(directory / "chunk-000002.npz", how)
+    capsys.readouterr()
+    partial = PartialRun(directory, {}, resume=True)
+    steps_done = []
+    resumed = _run(controller, reference, "osqp", partial, steps_done.append)
+    err = capsys.readouterr().err
+    assert "chunk-000002.npz" in err and "recomputing that chunk" in err
+    assert steps_done[0] == CHUNK * STEPS  # chunk 0 kept, chunk 2 run again
+    _same_results(whole, resumed)
+
+
+@pytest.mark.slow
+def test_cli_interrupt_then_resume_gives_the_same_summary(tmp_path, tractor, monkeypatch, capsys):
+    """`kbjax montecarlo` interrupted after its second chunk: one line saying how to resume and no
+    final outputs; `--resume` with other options refused naming them; `--resume` then writes
+    the summary of an uninterrupted run (the same metrics, exactly) and removes `partial/`."""
+    save_reference(tmp_path / "ref.npz", planner_like_reference(tractor, X0, 2))
+    args = ["montecarlo", "--reference", str(tmp_path / "ref.npz"), "--controller", "lmpc", "--backend", "osqp",
+            "--episodes", str(EPISODES), "--steps", str(STEPS), "--no-plots", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0  # one chunk of 8 episodes
+    whole = json.loads((tmp_path / "whole" / "summary.json").read_text())
+
+    out = tmp_path / "resumed"
+    original = progress.Progress.update
+
+    def interrupt(self, n=1):
+        original(self, n)
+        if self.done > 2 * CHUNK * STEPS:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(progress.Progress, "update", interrupt)
+    chunked = [*args, "--chunk", str(CHUNK), "--out", str(out)]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(chunked)
+    assert exit_.value.code == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"kbjax: interrupted; 4 of {EPISODES} episodes kept in {out / 'partial'}, continue with --resume")
+    assert sorted(p.name for p in out.iterdir()) == ["partial"]
+    monkeypatch.setattr(progress.Progress, "update", original)
+
+    assert main([*chunked, "--seed", "1", "--resume"]) == 2
+    assert "seed 0 there, 1 now" in capsys.readouterr().err
+    assert main(chunked) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main([*chunked, "--resume"]) == 0
+    resumed = json.loads((out / "summary.json").read_text())
+    assert resumed["metrics"] == whole["metrics"]
+    assert resumed["success_rate"] == whole["success_rate"] and resumed["episodes"] == EPISODES
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.npz", "summary.json", "summary.md"]
+
+
+@pytest.mark.slow
+def test_robustness_interrupted_then_resumed(tmp_path, tractor, monkeypatch, capsys):
+    """`kbjax robustness` interrupted in its second run keeps the first run's chunks (one
+    subfolder per run under one run.json); `--resume` gives the rows of an uninterrupted study."""
+    save_reference(tmp_path / "ref.npz", planner_like_reference(tractor, X0, 2))
+    args = ["robustness", "--reference", str(tmp_path / "ref.npz"), "--controllers", "lmpc", "--backend", "osqp",
+            "--conditions", "nominal", "delay_1", "--episodes", "2", "--steps", str(STEPS), "--horizon", "5",
+            "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    out = tmp_path / "resumed"
+    original = progress.Progress.update
+
+    def interrupt(self, n=1):
+        original(self, n)
+        if self.done > 2 * STEPS:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(progress.Progress, "update", interrupt)
+    with pytest.raises(SystemExit):
+        main([*args, "--out", str(out)])
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("kbjax: interrupted; 2 of 4 episodes kept")
+    assert sorted(p.name for p in (out / "partial").iterdir()) == ["nominal.lmpc", "run.json"]
+    monkeypatch.setattr(progress.Progress, "update", original)
+    assert main([*args, "--conditions", "nominal", "--out", str(out), "--resume"]) == 2
+    assert "conditions" in capsys.readouterr().err
+    assert main([*args, "--out", str(out), "--resume"]) == 0
+    rows = [json.loads((d / "robustness.json").read_text())["rows"] for d in (tmp_path / "whole", out)]
+    for row in rows[0] + rows[1]:
+        del row["wall_s"], row["compile_s"]
+    assert rows[0] == rows[1] and len(rows[0]) == 2
+    assert not (out / "partial").exists()
