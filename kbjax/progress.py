@@ -7,9 +7,10 @@ default 10):
     kbmpc (jax): 1200/4000 step (30 %), 95.2 step/s, ETA 29 s
 
 and a last line when the loop ends if lines came before and it advanced since the last one
-(a loop shorter than `interval` prints nothing). The rate is measured from the first update
-on, so neither a first call's compilation nor the part a resumed run found done counts in
-it. `enabled=False` (the commands' `--quiet`) shows nothing at all.
+(a loop shorter than `interval` prints nothing). The rate is measured from the second update
+on, so neither what the first one counts (a first item's compilation, or the part a resumed
+run found done, counted at once) nor the time before it is in the rate. `enabled=False` (the
+commands' `--quiet`) shows nothing at all.
 """
 
 import os
@@ -61,7 +62,8 @@ class Progress:
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, unit_scale=True, file=self._stream)
         self._last = self._clock()
-        self._first, self._printed = None, None  # (time, done) at the first update; done at the last line
+        self._updates, self._since = 0, None  # the rate's start: (time, done) at the second update
+        self._printed = None  # done at the last line
 
     def update(self, n=1):
         """Count `n` more units; off a terminal, write a line if `interval` s passed since the last."""
@@ -70,8 +72,9 @@ class Progress:
             self._bar.update(n)
         elif self.enabled:
             now = self._clock()
-            if self._first is None:
-                self._first = (now, self.done)
+            self._updates += 1
+            if self._updates == 2:
+                self._since = (now, self.done)
             if now - self._last >= self._interval:
                 self._last = now
                 self._write(now)
@@ -85,7 +88,7 @@ class Progress:
     def line(self, now=None):
         """The line off a terminal: `desc: done/total unit (pct), rate unit/s, ETA`."""
         now = self._clock() if now is None else now
-        since, done_then = (now, self.done) if self._first is None else self._first
+        since, done_then = (now, self.done) if self._since is None else self._since
         rate = (self.done - done_then) / (now - since) if now > since else 0.0
         text = f"{self.desc}: " if self.desc else ""
         if self.total:

@@ -19,7 +19,7 @@ class FakeClock:
 def test_lines_at_the_interval_with_rate_and_eta():
     clock, stream = FakeClock(), io.StringIO()
     bar = Progress(200, "montecarlo", "step", interval=10, stream=stream, clock=clock)
-    for _ in range(9):  # 10 steps a second; the first update starts the rate's clock
+    for _ in range(9):  # 10 steps a second; the second update starts the rate's clock
         clock.now += 1.0
         bar.update(10)
     assert stream.getvalue() == ""  # 9 s since the start: before the interval
@@ -43,6 +43,19 @@ def test_one_line_per_interval_not_per_update():
     assert stream.getvalue().splitlines() == ["generate: 11/1001 chunk (1 %), 2 chunk/s, ETA 8:15",
                                               "generate: 21/1001 chunk (2 %), 2 chunk/s, ETA 8:10",
                                               "generate: 31/1001 chunk (3 %), 2 chunk/s, ETA 8:05"]
+
+
+def test_the_rate_leaves_out_the_first_update_and_the_time_before_the_second():
+    """A resumed run counts what it found done at once, then compiles (5 s), then runs 1 step/s."""
+    clock, stream = FakeClock(), io.StringIO()
+    bar = Progress(2000, "resumed", "step", interval=10, stream=stream, clock=clock)
+    bar.update(1000)
+    clock.now += 5.0
+    bar.update(1)
+    for _ in range(5):
+        clock.now += 1.0
+        bar.update(1)
+    assert stream.getvalue() == "resumed: 1006/2000 step (50 %), 1 step/s, ETA 16:34\n"
 
 
 def test_short_loops_quiet_and_unknown_totals_print_no_rate_they_cannot_know():
