@@ -34,6 +34,8 @@ def pytest_configure(config):
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # No progress lines in the commands' stderr, which tests read (tests/test_progress.py sets its own).
+    os.environ.setdefault("KBJAX_PROGRESS_INTERVAL", "1e9")
 
 
 # Shapes of the session data set; tests that regenerate it reuse them so nothing recompiles.
