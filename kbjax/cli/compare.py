@@ -2,6 +2,7 @@
 
 import time
 
+from ..progress import add_quiet_option
 from ._output import emit
 from ._types import positive_float, positive_int
 
@@ -20,12 +21,11 @@ def add_parser(sub):
     p.add_argument("--horizon", type=positive_int, default=20,
                    help="prediction horizon N_p in steps (default 20, the paper's)")
     p.add_argument("--out", required=True, help="output directory")
+    add_quiet_option(p)
     p.set_defaults(run=run)
 
 
 def run(args):
-    import sys
-
     from ..checkpoint import load_model
     from ..io import check_output_dir
     from ..mpc import MPCConfig
@@ -40,7 +40,7 @@ def run(args):
     reference = load_reference(args.reference)
     kbm, _ = load_model(args.model, system=system)
     results = run_tracking_study(reference, kbm, system, args.mu, args.kappa, config=MPCConfig(horizon=args.horizon),
-                                 progress=sys.stderr.isatty())
+                                 progress=not args.quiet)
     write_study(results, args.out, walls=reference.walls, footprint=reference.footprint)
     seconds = time.perf_counter() - start
     errors = ", ".join(f"{row} {r.metrics['e_x0y0']:.4f}" for row, r in results.items())
