@@ -51,20 +51,50 @@ def _system_constants(system):
     return {k: float(v) for k, v in vars(system).items() if isinstance(v, int | float)}
 
 
+_REQUIRED_FIELDS = ("format_version", "system", "rho", "n_raw", "N", "observables", "dt", "sha256")
+
+
+def _not_a_checkpoint(path):
+    """Why the directory `path` is not a complete kbjax checkpoint (one that holds exactly
+    `kbjax.json`, with kbjax's fields, and `arrays/`), or `None` if it is one. Cheap: lists the
+    directory and parses `kbjax.json`, without reading the arrays."""
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+    unexpected = [e for e in entries if e not in ("kbjax.json", "arrays/")]
+    if unexpected:
+        more = f" and {len(unexpected) - 5} more" if len(unexpected) > 5 else ""
+        return f"it holds {', '.join(map(repr, unexpected[:5]))}{more} besides kbjax.json and arrays/"
+    missing = sorted({"kbjax.json", "arrays/"} - set(entries))
+    if missing:
+        return f"it lacks {' and '.join(repr(m) for m in missing)}"
+    try:
+        meta = json.loads((path / "kbjax.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"its kbjax.json is not readable JSON ({err})"
+    absent = [k for k in _REQUIRED_FIELDS if k not in meta] if isinstance(meta, dict) else list(_REQUIRED_FIELDS)
+    if absent:
+        return f"its kbjax.json lacks kbjax's fields {absent}"
+    return None
+
+
 def check_checkpoint_path(path):
     """Raise `CheckpointError` unless a checkpoint can be written to `path`: its parent is a
-    writable directory, and `path` is absent, an empty directory, or a kbjax checkpoint (which
-    `save_model` replaces; any other directory is kept). Returns the absolute path."""
+    writable directory, and `path` is absent, an empty directory, or a complete kbjax checkpoint
+    with nothing else inside it (which `save_model` replaces). Any other directory is refused,
+    naming what is in it, and kept. Returns the absolute path."""
     path = Path(path).absolute()
     if not path.parent.is_dir():
         raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} does not exist")
     if not os.access(path.parent, os.W_OK):
         raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} is not writable")
+    if path.is_symlink():
+        raise CheckpointError(f"checkpoint path {str(path)!r} is a symbolic link; it is not replaced")
     if path.exists() and not path.is_dir():
         raise CheckpointError(f"checkpoint path {str(path)!r} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()) and not (path / "kbjax.json").is_file():
-        raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint; "
-                              "it is not replaced")
+    if path.is_dir() and any(path.iterdir()):
+        reason = _not_a_checkpoint(path)
+        if reason is not None:
+            raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint: "
+                                  f"{reason}; it is not replaced")
     return path
 
 

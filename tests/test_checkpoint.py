@@ -10,7 +10,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from kbjax import CheckpointError
-from kbjax.checkpoint import load_model, save_model
+from kbjax.checkpoint import check_checkpoint_path, load_model, save_model
+from kbjax.cli import main
+from kbjax.dataset import generate_dataset, save_dataset
 from kbjax.systems import Pendulum, TractorTrailer
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
@@ -70,6 +72,52 @@ def test_save_replaces_atomically(tractor_kbm, tmp_path):
     assert load_model(path)[1]["info"] == {"seed": 2}
     with pytest.raises(CheckpointError, match="parent directory"):
         save_model(tmp_path / "missing" / "kbm", model)
+
+
+def tree(path):
+    """Every entry under `path` with its bytes (`None` for a directory)."""
+    return {str(p.relative_to(path)): None if p.is_dir() else p.read_bytes() for p in sorted(path.rglob("*"))}
+
+
+def test_cli_identify_refuses_a_directory_that_only_looks_like_a_checkpoint(capsys, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    proj = tmp_path / "proj"
+    (proj / "src").mkdir(parents=True)
+    (proj / "kbjax.json").write_text("{}")
+    (proj / "notes.txt").write_text("x")
+    (proj / "src" / "main.py").write_text("print('keep me')")
+    before = tree(proj)
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(proj)])
+    _, err = capsys.readouterr()
+    assert status == 2 and "Traceback" not in err
+    assert "not a kbjax checkpoint" in err and "'notes.txt', 'src/'" in err, err
+    assert tree(proj) == before
+
+
+def test_a_checkpoint_with_anything_else_inside_is_not_replaced(saved, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    (copy / "notes.txt").write_text("keep")
+    with pytest.raises(CheckpointError, match="'notes.txt' besides kbjax.json and arrays/"):
+        save_model(copy, model)
+    assert (copy / "notes.txt").read_text() == "keep" and tree(copy / "arrays") == tree(saved / "arrays")
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda d: (d / "arrays").mkdir(), "lacks 'kbjax.json'"),
+    (lambda d: (d / "kbjax.json").write_text("{}"), "lacks 'arrays/'"),
+    (lambda d: ((d / "arrays").mkdir(), (d / "kbjax.json").write_text("[1]")), "lacks kbjax's fields"),
+    (lambda d: ((d / "arrays").mkdir(), (d / "kbjax.json").write_text("{")), "not readable JSON"),
+    (lambda d: ((d / "arrays").write_text(""), (d / "kbjax.json").write_text("{}")), "holds 'arrays'"),
+])
+def test_an_incomplete_or_foreign_checkpoint_is_refused(tmp_path, make, match):
+    path = tmp_path / "out"
+    path.mkdir()
+    make(path)
+    before = tree(path)
+    with pytest.raises(CheckpointError, match=match):
+        check_checkpoint_path(path)
+    assert tree(path) == before
 
 
 def test_the_shipped_default_model_loads():
