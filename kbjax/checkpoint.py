@@ -9,16 +9,23 @@ A checkpoint is a directory:
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
 
-The directory is assembled beside its destination and renamed into place (an old checkpoint
-there is moved aside first and restored if that fails), so a checkpoint is either complete or
-absent, and a failed save leaves the previous one.
+The directory is assembled beside its destination (`.NAME.PID-HOST.XXXXXXXX.tmp`, see
+`kbjax.io`) and renamed into place; an old checkpoint there is first moved aside (the same name
+plus `.old`) and put back if that fails, so a failed save leaves the previous checkpoint. A
+writer killed between the two renames leaves `NAME` absent and the previous checkpoint aside:
+the next `load_model` or `save_model` of `NAME` moves it back, and the next `save_model` removes
+what killed writers left.
 """
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
+import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -27,6 +34,7 @@ import orbax.checkpoint as ocp
 
 from . import __version__
 from .errors import CheckpointError, InvalidInputError
+from .io import stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
@@ -100,14 +108,20 @@ def check_checkpoint_path(path):
 
 def save_model(path, model, info=None):
     """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it is one; see
-    `check_checkpoint_path`).
+    `check_checkpoint_path`). Returns the absolute path.
+
+    An interrupt (KeyboardInterrupt, or any exception) during the save removes what it wrote,
+    keeps the previous checkpoint and re-raises.
 
     `info` is a dict stored alongside (e.g. the data set's `seed` and `n_trajectories`, and
     the identification report).
     """
     if not isinstance(model, KBM):
         raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
+    path = Path(path).absolute()
+    _restore_interrupted_swap(path)
     path = check_checkpoint_path(path)
+    _remove_stale_temporaries(path)
     arrays = {"A": np.asarray(model.A), "B": np.asarray(model.B), "H": np.asarray(model.H)}
     lifting = model.lifting
     meta = {
@@ -127,16 +141,18 @@ def save_model(path, model, info=None):
         "info": info or {},
     }
     meta["sha256"] = _digest(arrays, meta)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    _write_checkpoint(path, arrays, meta)
+    return path
+
+
+def _write_checkpoint(path, arrays, meta):
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp"))
+    old = None
     try:
-        with ocp.StandardCheckpointer() as ckpt:
-            ckpt.save(tmp / "arrays", arrays)
-            ckpt.wait_until_finished()
+        _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays))
         (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
-        # The old checkpoint is moved aside, not deleted, until the new one is in place: a
-        # failed rename puts it back.
-        old = tmp.with_name(tmp.name + ".old") if path.exists() else None
-        if old is not None:
+        if path.exists():
+            old = tmp.with_name(tmp.name + ".old")
             os.replace(path, old)
         try:
             os.replace(tmp, path)
@@ -149,7 +165,94 @@ def save_model(path, model, info=None):
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    return path
+
+
+def _save_arrays(directory, arrays):
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(directory, arrays)
+        ckpt.wait_until_finished()
+
+
+def _run_orbax(work):
+    """`work()` run to completion in a worker thread, its result returned or its exception raised.
+
+    orbax writes from background threads of its own: were the caller interrupted inside orbax
+    (Ctrl-C, or the exception a SIGTERM handler raises), those threads would go on writing into a
+    directory the caller is removing and log pages of tracebacks. Here the caller waits outside
+    orbax; on an interrupt it still waits for the worker (ignoring further interrupts: a save
+    takes as long as its writes) and then re-raises, so the caller's cleanup runs on a quiet
+    directory. orbax's log messages are silenced meanwhile: its errors reach the caller as the
+    exception.
+    """
+    _ignore_closed_event_loop_callbacks()
+    done, outcome = threading.Event(), {}
+
+    def target():
+        try:
+            outcome["result"] = work()
+        except BaseException as err:  # handed to the caller below
+            outcome["error"] = err
+        finally:
+            done.set()
+
+    absl = logging.getLogger("absl")
+    was_disabled, absl.disabled = absl.disabled, True
+    try:
+        threading.Thread(target=target, name="kbjax-orbax", daemon=True).start()
+        try:
+            done.wait()
+        except BaseException:
+            while not done.is_set():
+                with contextlib.suppress(BaseException):
+                    done.wait()
+            raise
+    finally:
+        absl.disabled = was_disabled
+    if "error" in outcome:
+        raise outcome.pop("error")
+    return outcome["result"]
+
+
+def _ignore_closed_event_loop_callbacks():
+    """Drop the `RuntimeError('Event loop is closed')` that tensorstore reports as an unraisable
+    exception when a write finishes after orbax closed the event loop of a failed save. Installed
+    once per process, in front of the hook that was there; every other report goes to that hook."""
+    hook = sys.unraisablehook
+    if getattr(hook, "kbjax_filter", False):
+        return
+
+    def filtered(report):
+        if isinstance(report.exc_value, RuntimeError) and str(report.exc_value) == "Event loop is closed":
+            return
+        hook(report)
+
+    filtered.kbjax_filter = True
+    sys.unraisablehook = filtered
+
+
+def _restore_interrupted_swap(path):
+    """Move back the previous checkpoint of `path` if a save died between its two renames: `path`
+    is absent or an empty directory and a dead writer's aside copy (`.NAME.PID-HOST.X.tmp.old`,
+    a complete checkpoint) lies beside it; the newest one if there are several."""
+    try:
+        if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
+            return
+    except OSError:
+        return
+    asides = [p for p in stale_temporaries(path) if p.name.endswith(".old") and p.is_dir()
+              and _not_a_checkpoint(p) is None]
+    if asides:
+        with contextlib.suppress(OSError):  # a concurrent reader restored it first
+            os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
+
+
+def _remove_stale_temporaries(path):
+    for tmp in stale_temporaries(path):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
 
 
 def load_model(path, system=None):
@@ -160,6 +263,7 @@ def load_model(path, system=None):
     match their recorded shapes and checksum.
     """
     path = Path(path).absolute()
+    _restore_interrupted_swap(path)
     meta_file = path / "kbjax.json"
     if not meta_file.is_file():
         raise CheckpointError(f"{str(path)!r} is not a kbjax checkpoint (no kbjax.json)")

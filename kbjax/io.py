@@ -1,7 +1,18 @@
-"""Atomic file output: a file is either completely written or not there at all."""
+"""Atomic file output: a file is either completely written or not there at all.
+
+An output is written to a temporary beside it, `.NAME.PID-HOST.XXXXXXXX.tmp` (`PID` the
+writer's process id, `HOST` a tag of its host name), and renamed onto `NAME` when complete. A
+writer killed before the rename leaves its temporary behind; the next write to the same `NAME`
+removes it (`stale_temporaries`): only names of exactly that pattern for that target, written on
+this host by a process that is no longer running. A live writer's temporary, another host's, and
+every other file are left alone.
+"""
 
 import contextlib
+import hashlib
 import os
+import re
+import socket
 import tempfile
 from pathlib import Path
 
@@ -39,11 +50,60 @@ def check_output_dir(path):
     return path
 
 
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def temporary_prefix(path):
+    """The prefix of this process's temporaries for the target `path`
+    (`.NAME.PID-HOST.`, for `tempfile.mkstemp`/`mkdtemp` with the suffix `.tmp`)."""
+    return f".{Path(path).name}.{os.getpid()}-{_HOST}."
+
+
+def _process_is_running(pid):
+    if pid <= 0 or os.name != "posix":  # os.kill(pid, 0) would signal a group, or kill on Windows
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def stale_temporaries(path):
+    """The temporaries (`.NAME.PID-HOST.XXXXXXXX.tmp`, and `....tmp.old` aside checkpoints) that
+    writers of `path` left beside it and that no running process owns: written on this host by a
+    process id that is not running now (a reused process id keeps its temporary until that
+    process ends). Symbolic links are never listed. Sorted by name."""
+    path = Path(path).absolute()
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(\d+)-{_HOST}\.[a-z0-9_]+\.tmp(\.old)?")
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return []
+    stale = []
+    for name in sorted(names):
+        match = pattern.fullmatch(name)
+        if match and not _process_is_running(int(match[1])) and not (path.parent / name).is_symlink():
+            stale.append(path.parent / name)
+    return stale
+
+
+def _remove_stale_files(path):
+    for tmp in stale_temporaries(path):
+        if tmp.is_file():
+            with contextlib.suppress(FileNotFoundError):  # a concurrent writer removed it first
+                tmp.unlink()
+
+
 @contextlib.contextmanager
 def atomic_path(path):
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds.
+    Stale temporaries of `path` left by killed writers are removed first."""
     path = check_writable(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    _remove_stale_files(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp")
     os.close(fd)
     try:
         yield Path(tmp)

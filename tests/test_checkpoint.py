@@ -2,7 +2,10 @@
 for every missing, truncated, edited or incompatible checkpoint."""
 
 import json
+import os
 import shutil
+import signal
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +16,11 @@ from kbjax import CheckpointError
 from kbjax.checkpoint import check_checkpoint_path, load_model, save_model
 from kbjax.cli import main
 from kbjax.dataset import generate_dataset, save_dataset
+from kbjax.io import temporary_prefix
 from kbjax.systems import Pendulum, TractorTrailer
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
+DEAD_PID = 2**22 + 1  # above Linux's largest pid_max: never a running process
 
 
 @pytest.fixture(scope="module")
@@ -249,3 +254,124 @@ def test_edited_model_fields_fail_the_checksum(copy, field):
     edit_json(copy, edit)
     with pytest.raises(CheckpointError, match="checksum"):
         load_model(copy)
+
+
+def temporary_of(path, pid, suffix=".tmp"):
+    """The name a writer with process id `pid` gives its temporary for `path`."""
+    ours = temporary_prefix(path)
+    return path.parent / (ours.replace(f".{os.getpid()}-", f".{pid}-", 1) + "abcd1234" + suffix)
+
+
+def interrupt_orbax_save(monkeypatch, signum):
+    """Make orbax's background thread send `signum` to this process before it finalizes a save,
+    and finalize only once the interrupted caller started removing files (or after 1 s)."""
+    real_finalize, real_rmtree, removing = ocp.StandardCheckpointHandler.finalize, shutil.rmtree, threading.Event()
+
+    def finalize(self, directory):
+        os.kill(os.getpid(), signum)
+        removing.wait(1.0)
+        real_finalize(self, directory)
+
+    def rmtree(*args, **kwargs):
+        removing.set()
+        real_rmtree(*args, **kwargs)
+
+    monkeypatch.setattr(ocp.StandardCheckpointHandler, "finalize", finalize)
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
+
+
+class Terminated(Exception):
+    """What a SIGTERM handler (as the CLI installs) raises."""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_save_keeps_the_old_checkpoint_and_leaves_nothing(monkeypatch, capfd, caplog, saved, copy,
+                                                                         tractor_kbm, signum):
+    model, _ = tractor_kbm
+    expected = KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+    def terminate(*_):
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        interrupt_orbax_save(monkeypatch, signum)
+        with pytest.raises(expected):
+            save_model(copy, model, {"seed": 9})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+    assert tree(copy) == tree(saved)
+    assert "Traceback" not in capfd.readouterr().err
+    assert not [r for r in caplog.records if r.levelname in ("ERROR", "WARNING")]
+
+
+@pytest.mark.slow
+def test_cli_identify_interrupted_while_saving_prints_one_line(monkeypatch, capfd, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    interrupt_orbax_save(monkeypatch, signal.SIGINT)
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    assert (status, capfd.readouterr().err) == (130, "kbjax: interrupted\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+class Crash(BaseException):
+    """A crash: no handler gets to run (every later rename fails)."""
+
+
+def crash_between_the_renames(monkeypatch, path, model):
+    """Save `model` over the checkpoint `path`, crashing after it moved the old one aside, and
+    leave what a killed writer leaves: the aside copy under a dead process id."""
+    real_replace, calls = os.replace, []
+
+    def replace(src, dst):
+        calls.append((src, dst))
+        if len(calls) > 1:
+            raise Crash
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(Crash):
+        save_model(path, model, {"seed": 9})
+    monkeypatch.undo()
+    (aside,) = [p for p in path.parent.iterdir() if p.name.endswith(".tmp.old")]
+    assert not path.exists()
+    os.rename(aside, temporary_of(path, DEAD_PID, ".tmp.old"))
+
+
+def test_load_restores_a_checkpoint_left_aside_by_a_crashed_save(monkeypatch, saved, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    crash_between_the_renames(monkeypatch, copy, model)
+    loaded, meta = load_model(copy)
+    assert meta["info"]["seed"] == 0 and tree(copy) == tree(saved)
+    np.testing.assert_array_equal(loaded.A, model.A)
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+
+
+def test_save_after_a_crashed_save_restores_then_replaces(monkeypatch, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    crash_between_the_renames(monkeypatch, copy, model)
+    monkeypatch.setattr(ocp.StandardCheckpointer, "save", lambda *a, **k: (_ for _ in ()).throw(OSError("disk")))
+    with pytest.raises(OSError):
+        save_model(copy, model, {"seed": 3})
+    assert load_model(copy)[1]["info"]["seed"] == 0  # the failed save left the restored checkpoint
+    monkeypatch.undo()
+    save_model(copy, model, {"seed": 3})
+    assert load_model(copy)[1]["info"]["seed"] == 3
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+
+
+def test_save_removes_only_dead_writers_temporaries_of_its_target(tmp_path, tractor_kbm):
+    model, _ = tractor_kbm
+    path = tmp_path / "kbm"
+    stale = [temporary_of(path, DEAD_PID), temporary_of(path, DEAD_PID, ".tmp.old")]
+    kept = [temporary_of(path, os.getpid()),  # a live writer's (this process)
+            temporary_of(tmp_path / "other", DEAD_PID),  # another target's
+            tmp_path / ".kbm.abcd1234.tmp",  # not our pattern
+            tmp_path / "notes.txt"]
+    for p in stale + kept:
+        p.mkdir()
+        (p / "data").write_text("x")
+    save_model(path, model)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in [path, *kept])

@@ -1,0 +1,79 @@
+"""Atomic output (`kbjax.io`): temporaries killed writers left are swept on the next write of
+the same target, and nothing else is touched."""
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kbjax.io import atomic_path, load_npz, save_npz, stale_temporaries, temporary_prefix, write_text
+
+DEAD_PID = 2**22 + 1  # above Linux's largest pid_max: never a running process
+
+
+def temporary_of(path, pid, host=None):
+    """The name a writer with process id `pid` (on `host`, a tag; default this one) gives its
+    temporary for `path`."""
+    ours = temporary_prefix(path)
+    name = ours.replace(f".{os.getpid()}-", f".{pid}-", 1)
+    if host is not None:
+        name = name[: name.rindex("-") + 1] + host + "."
+    return path.parent / (name + "abcd1234.tmp")
+
+
+def test_temporaries_are_named_for_their_target_and_writer(tmp_path):
+    out = tmp_path / "out.npz"
+    with atomic_path(out) as tmp:
+        assert tmp.parent == tmp_path and tmp.name.startswith(f".out.npz.{os.getpid()}-") and tmp.name.endswith(".tmp")
+        tmp.write_text("x")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz"]
+
+
+def test_a_write_removes_only_dead_writers_temporaries_of_its_target(tmp_path):
+    out = tmp_path / "out.npz"
+    stale = [temporary_of(out, DEAD_PID), temporary_of(out, DEAD_PID).with_suffix(".tmp.old")]
+    kept = [temporary_of(out, os.getpid()),  # a live writer's (this process)
+            temporary_of(out, DEAD_PID, host="0badf00d"),  # another host's: its writer may be running
+            temporary_of(tmp_path / "out.npz.1", DEAD_PID),  # another target's
+            temporary_of(tmp_path / "other.npz", DEAD_PID),
+            tmp_path / ".out.npz.abcd1234.tmp",  # not the pattern
+            tmp_path / f".out.npz.{DEAD_PID}.abcd1234.tmp",
+            tmp_path / "notes.txt"]
+    for p in stale + kept:
+        p.write_text("x")
+    link = Path(str(temporary_of(out, DEAD_PID)).replace("abcd1234", "linklink"))
+    link.symlink_to(tmp_path / "notes.txt")
+    assert stale_temporaries(out) == sorted(stale)
+    save_npz(out, a=np.arange(3))
+    assert sorted(tmp_path.iterdir()) == sorted([out, link, *kept])
+    np.testing.assert_array_equal(load_npz(out, "file")["a"], np.arange(3))
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    out = tmp_path / "out.txt"
+    write_text(out, "old")
+    with pytest.raises(RuntimeError), atomic_path(out) as tmp:
+        tmp.write_text("new")
+        raise RuntimeError
+    assert sorted(tmp_path.iterdir()) == [out] and out.read_text() == "old"
+
+
+@pytest.mark.slow
+def test_the_temporary_of_a_killed_writer_is_swept_by_the_next_write(tmp_path):
+    out = tmp_path / "out.txt"
+    script = ("import os, signal, sys\n"
+              "from kbjax.io import atomic_path\n"
+              "with atomic_path(sys.argv[1]) as tmp:\n"
+              "    tmp.write_bytes(b'x' * 100000)\n"
+              "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    killed = subprocess.run([sys.executable, "-c", script, str(out)], env=env, timeout=120)
+    assert killed.returncode == -signal.SIGKILL
+    (left,) = tmp_path.iterdir()
+    assert left.name.startswith(".out.txt.") and left.stat().st_size == 100000
+    write_text(out, "done")
+    assert sorted(tmp_path.iterdir()) == [out]
