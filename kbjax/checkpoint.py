@@ -18,6 +18,7 @@ what killed writers left.
 """
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -33,8 +34,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from . import __version__
-from .errors import CheckpointError, InvalidInputError
-from .io import stale_temporaries, temporary_prefix
+from .errors import CheckpointError, InvalidInputError, OutputError
+from .io import failed_writes_named, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
@@ -146,11 +147,16 @@ def save_model(path, model, info=None):
 
 
 def _write_checkpoint(path, arrays, meta):
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp"))
+    with failed_writes_named(path):
+        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp"))
     old = None
     try:
-        _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays))
-        (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
+        try:
+            _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays))
+        except Exception as err:
+            raise _orbax_write_error(err, path) from err
+        with failed_writes_named(path):
+            (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
         if path.exists():
             old = tmp.with_name(tmp.name + ".old")
             os.replace(path, old)
@@ -165,6 +171,17 @@ def _write_checkpoint(path, arrays, meta):
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _orbax_write_error(err, path):
+    """The `OutputError` naming the checkpoint `path` for orbax's failure `err` (tensorstore
+    reports a full disk as RESOURCE_EXHAUSTED, in a message of several hundred lines)."""
+    text = str(err)
+    if any(s in text for s in ("RESOURCE_EXHAUSTED", "No space left on device", "os_error_code='28'")):
+        return OutputError(errno.ENOSPC, f"no space left on device writing {str(path)!r}", str(path))
+    first_line = (text.splitlines() or [""])[0][:300]
+    return OutputError(getattr(err, "errno", None), f"cannot write checkpoint {str(path)!r} "
+                       f"({type(err).__name__}: {first_line})", str(path))
 
 
 def _save_arrays(directory, arrays):

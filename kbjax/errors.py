@@ -20,3 +20,11 @@ class DataFileError(KbjaxError, ValueError):
 
 class CheckpointError(KbjaxError, ValueError):
     """A checkpoint is missing, damaged, or incompatible with this library or system."""
+
+
+class OutputError(KbjaxError, OSError):
+    """An output file or checkpoint could not be written (full disk, quota, I/O error); the
+    message names the output, `errno` and `filename` are those of the failed write."""
+
+    def __str__(self):
+        return str(self.strerror)

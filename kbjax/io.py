@@ -9,6 +9,7 @@ every other file are left alone.
 """
 
 import contextlib
+import errno
 import hashlib
 import os
 import re
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, KbjaxError, OutputError
 
 
 def check_writable(path):
@@ -48,6 +49,23 @@ def check_output_dir(path):
     if not os.access(existing, os.W_OK):
         raise InvalidInputError(f"output directory {str(existing)!r} is not writable")
     return path
+
+
+_FAILED_WRITES = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
+
+
+@contextlib.contextmanager
+def failed_writes_named(path):
+    """Re-raise an `OSError` of a failed write inside the block (no space left on the device,
+    disk quota exceeded, file too large, I/O error), which names no file or a temporary one,
+    as an `OutputError` naming `path`: e.g. "no space left on device writing 'out.npz'"."""
+    try:
+        yield
+    except OSError as err:
+        if isinstance(err, KbjaxError) or err.errno not in _FAILED_WRITES:
+            raise
+        reason = os.strerror(err.errno)
+        raise OutputError(err.errno, f"{reason[0].lower()}{reason[1:]} writing {str(path)!r}", str(path)) from err
 
 
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
@@ -100,14 +118,17 @@ def _remove_stale_files(path):
 @contextlib.contextmanager
 def atomic_path(path):
     """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds.
-    Stale temporaries of `path` left by killed writers are removed first."""
+    Stale temporaries of `path` left by killed writers are removed first; a full disk (or
+    another failed write) raises `OutputError` naming `path`, and leaves no temporary."""
     path = check_writable(path)
     _remove_stale_files(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp")
+    with failed_writes_named(path):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp")
     os.close(fd)
     try:
-        yield Path(tmp)
-        os.replace(tmp, path)
+        with failed_writes_named(path):
+            yield Path(tmp)
+            os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

@@ -1,6 +1,7 @@
 """Checkpoints: a bit-identical round trip, atomic replacement, and a clear `CheckpointError`
 for every missing, truncated, edited or incompatible checkpoint."""
 
+import errno
 import json
 import os
 import shutil
@@ -16,6 +17,7 @@ from kbjax import CheckpointError
 from kbjax.checkpoint import check_checkpoint_path, load_model, save_model
 from kbjax.cli import main
 from kbjax.dataset import generate_dataset, save_dataset
+from kbjax.errors import OutputError
 from kbjax.io import temporary_prefix
 from kbjax.systems import Pendulum, TractorTrailer
 
@@ -375,3 +377,49 @@ def test_save_removes_only_dead_writers_temporaries_of_its_target(tmp_path, trac
         (p / "data").write_text("x")
     save_model(path, model)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in [path, *kept])
+
+
+TENSORSTORE_DISK_FULL = ('RESOURCE_EXHAUSTED: Error writing "A/0.0" in OCDBT database at local file "/x/": Failed '
+                         "to write 1201681 bytes to file 4: No space left on device [os_error_code='28']\n" * 300)
+
+
+def fill_the_disk(monkeypatch, where):
+    """Make the save's orbax arrays or its kbjax.json meet a full disk."""
+    if where == "arrays":
+        def save(*args, **kwargs):
+            raise ValueError(TENSORSTORE_DISK_FULL)
+
+        monkeypatch.setattr(ocp.StandardCheckpointer, "save", save)
+    else:
+        real_write_text = Path.write_text
+
+        def write_text(self, *args, **kwargs):
+            if self.name == "kbjax.json":
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real_write_text(self, *args, **kwargs)
+
+        monkeypatch.setattr(Path, "write_text", write_text)
+
+
+@pytest.mark.parametrize("where", ["arrays", "kbjax.json"])
+def test_a_full_disk_is_one_error_naming_the_checkpoint_and_keeps_the_old_one(monkeypatch, saved, copy, tractor_kbm,
+                                                                               where):
+    model, _ = tractor_kbm
+    fill_the_disk(monkeypatch, where)
+    with pytest.raises(OutputError) as caught:
+        save_model(copy, model)
+    assert str(caught.value) == f"no space left on device writing {str(copy)!r}"
+    assert isinstance(caught.value, OSError) and caught.value.errno == errno.ENOSPC
+    monkeypatch.undo()
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"] and tree(copy) == tree(saved)
+
+
+@pytest.mark.slow
+def test_cli_identify_on_a_full_disk_prints_one_line(monkeypatch, capfd, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    fill_the_disk(monkeypatch, "arrays")
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    assert status != 0
+    assert capfd.readouterr().err == f"kbjax: error: no space left on device writing {str(tmp_path / 'kbm')!r}\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]

@@ -1,15 +1,19 @@
 """Atomic output (`kbjax.io`): temporaries killed writers left are swept on the next write of
-the same target, and nothing else is touched."""
+the same target, nothing else is touched, and a full disk is one error naming the output."""
 
+import errno
 import os
+import pathlib
 import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from kbjax.errors import KbjaxError, OutputError
 from kbjax.io import atomic_path, load_npz, save_npz, stale_temporaries, temporary_prefix, write_text
 
 DEAD_PID = 2**22 + 1  # above Linux's largest pid_max: never a running process
@@ -77,3 +81,36 @@ def test_the_temporary_of_a_killed_writer_is_swept_by_the_next_write(tmp_path):
     assert left.name.startswith(".out.txt.") and left.stat().st_size == 100000
     write_text(out, "done")
     assert sorted(tmp_path.iterdir()) == [out]
+
+
+def disk_full(*args, **kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def write_half_then_fill_the_disk(file, **arrays):
+    file.write(b"PK" * 1000)
+    disk_full()
+
+
+@pytest.mark.parametrize("where", ["np.savez", "Path.write_text", "tempfile.mkstemp"])
+def test_a_full_disk_is_one_error_naming_the_output_and_leaves_the_old_file(monkeypatch, tmp_path, where):
+    out = tmp_path / "out.npz"
+    write_text(out, "old")
+    if where == "np.savez":
+        monkeypatch.setattr(np, "savez", write_half_then_fill_the_disk)
+    else:
+        monkeypatch.setattr(*{"Path.write_text": (pathlib.Path, "write_text"),
+                              "tempfile.mkstemp": (tempfile, "mkstemp")}[where], disk_full)
+    with pytest.raises(OutputError) as caught:
+        save_npz(out, a=np.arange(3)) if where == "np.savez" else write_text(out, "new")
+    assert str(caught.value) == f"no space left on device writing {str(out)!r}"
+    assert isinstance(caught.value, KbjaxError) and isinstance(caught.value, OSError)
+    assert caught.value.errno == errno.ENOSPC and caught.value.filename == str(out)
+    monkeypatch.undo()
+    assert sorted(tmp_path.iterdir()) == [out] and out.read_text() == "old"
+
+
+def test_other_errors_inside_an_atomic_write_are_not_renamed(tmp_path):
+    with pytest.raises(FileNotFoundError), atomic_path(tmp_path / "out.txt"):
+        open(tmp_path / "missing")
+    assert list(tmp_path.iterdir()) == []
