@@ -10,11 +10,11 @@ A checkpoint is a directory:
   edited checkpoint is detected.
 
 The directory is assembled beside its destination (`.NAME.PID-HOST.XXXXXXXX.tmp`, see
-`kbjax.io`) and renamed into place; an old checkpoint there is first moved aside (the same name
-plus `.old`) and put back if that fails, so a failed save leaves the previous checkpoint. A
-writer killed between the two renames leaves `NAME` absent and the previous checkpoint aside:
-the next `load_model` or `save_model` of `NAME` moves it back, and the next `save_model` removes
-what killed writers left.
+`kbjax.io`), given the mode `os.mkdir` would give it (umask respected), and renamed into place;
+an old checkpoint there is first moved aside (the same name plus `.old`) and put back if that
+fails, so a failed save leaves the previous checkpoint. A writer killed between the two renames
+leaves `NAME` absent and the previous checkpoint aside: the next `load_model` or `save_model` of
+`NAME` moves it back, and the next `save_model` removes what killed writers left.
 """
 
 import contextlib
@@ -35,7 +35,7 @@ import orbax.checkpoint as ocp
 
 from . import __version__
 from .errors import CheckpointError, InvalidInputError, OutputError
-from .io import failed_writes_named, stale_temporaries, temporary_prefix
+from .io import failed_writes_named, output_mode, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
@@ -157,6 +157,7 @@ def _write_checkpoint(path, arrays, meta):
             raise _orbax_write_error(err, path) from err
         with failed_writes_named(path):
             (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
+        os.chmod(tmp, output_mode(directory=True))
         if path.exists():
             old = tmp.with_name(tmp.name + ".old")
             os.replace(path, old)

@@ -5,7 +5,8 @@ writer's process id, `HOST` a tag of its host name), and renamed onto `NAME` whe
 writer killed before the rename leaves its temporary behind; the next write to the same `NAME`
 removes it (`stale_temporaries`): only names of exactly that pattern for that target, written on
 this host by a process that is no longer running. A live writer's temporary, another host's, and
-every other file are left alone.
+every other file are left alone. The output gets the mode an ordinary `open()` would give it
+(`output_mode`), not the temporary's 0600.
 """
 
 import contextlib
@@ -68,6 +69,29 @@ def failed_writes_named(path):
         raise OutputError(err.errno, f"{reason[0].lower()}{reason[1:]} writing {str(path)!r}", str(path)) from err
 
 
+def _umask():
+    """The process's umask. Linux reports it in /proc/self/status; elsewhere it is read by setting
+    and restoring it (`os.umask` has no read-only form), which is process-global: a thread that
+    creates a file in between would create it under the placeholder 0o022."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def output_mode(directory=False):
+    """The permission bits a new file (`open()`: 0o666) or directory (`os.mkdir`: 0o777) gets
+    under the current umask; given to outputs written atomically, whose temporaries are created
+    0o600 (`mkstemp`) or 0o700 (`mkdtemp`)."""
+    return (0o777 if directory else 0o666) & ~_umask()
+
+
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 
 
@@ -128,6 +152,7 @@ def atomic_path(path):
     try:
         with failed_writes_named(path):
             yield Path(tmp)
+            os.chmod(tmp, output_mode())
             os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -423,3 +423,17 @@ def test_cli_identify_on_a_full_disk_prints_one_line(monkeypatch, capfd, tmp_pat
     assert status != 0
     assert capfd.readouterr().err == f"kbjax: error: no space left on device writing {str(tmp_path / 'kbm')!r}\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_a_checkpoint_gets_the_modes_mkdir_and_open_would_give(tmp_path, tractor_kbm, umask):
+    model, _ = tractor_kbm
+    previous = os.umask(umask)
+    try:
+        path = save_model(tmp_path / "kbm", model)
+    finally:
+        os.umask(previous)
+    modes = {p.stat().st_mode & 0o777 for p in [path, *path.rglob("*")] if p.is_dir()}
+    assert modes == {0o777 & ~umask}
+    modes = {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()}
+    assert modes == {0o666 & ~umask}

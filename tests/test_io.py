@@ -14,7 +14,15 @@ import numpy as np
 import pytest
 
 from kbjax.errors import KbjaxError, OutputError
-from kbjax.io import atomic_path, load_npz, save_npz, stale_temporaries, temporary_prefix, write_text
+from kbjax.io import (
+    atomic_path,
+    load_npz,
+    output_mode,
+    save_npz,
+    stale_temporaries,
+    temporary_prefix,
+    write_text,
+)
 
 DEAD_PID = 2**22 + 1  # above Linux's largest pid_max: never a running process
 
@@ -114,3 +122,20 @@ def test_other_errors_inside_an_atomic_write_are_not_renamed(tmp_path):
     with pytest.raises(FileNotFoundError), atomic_path(tmp_path / "out.txt"):
         open(tmp_path / "missing")
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture(params=[0o022, 0o077], ids=["umask022", "umask077"])
+def umask(request):
+    previous = os.umask(request.param)
+    yield request.param
+    os.umask(previous)
+
+
+def test_outputs_get_the_mode_open_would_give(tmp_path, umask):
+    with open(tmp_path / "plain", "w") as plain:
+        plain.write("x")
+    save_npz(tmp_path / "a.npz", a=np.arange(3))
+    write_text(tmp_path / "b.txt", "x")
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == dict.fromkeys(["plain", "a.npz", "b.txt"], 0o666 & ~umask)
+    assert output_mode(directory=True) == 0o777 & ~umask
