@@ -151,10 +151,7 @@ def _write_checkpoint(path, arrays, meta):
         tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp"))
     old = None
     try:
-        try:
-            _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays))
-        except Exception as err:
-            raise _orbax_write_error(err, path) from err
+        _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays, path))
         with failed_writes_named(path):
             (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
         os.chmod(tmp, output_mode(directory=True))
@@ -185,10 +182,14 @@ def _orbax_write_error(err, path):
                        f"({type(err).__name__}: {first_line})", str(path))
 
 
-def _save_arrays(directory, arrays):
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(directory, arrays)
-        ckpt.wait_until_finished()
+def _save_arrays(directory, arrays, path):
+    """orbax's save of `arrays` to `directory`; its failures as an `OutputError` naming `path`."""
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            ckpt.save(directory, arrays)
+            ckpt.wait_until_finished()
+    except Exception as err:
+        raise _orbax_write_error(err, path) from err
 
 
 def _run_orbax(work):
