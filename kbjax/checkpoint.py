@@ -112,7 +112,8 @@ def save_model(path, model, info=None):
     `check_checkpoint_path`). Returns the absolute path.
 
     An interrupt (KeyboardInterrupt, or any exception) during the save removes what it wrote,
-    keeps the previous checkpoint and re-raises.
+    keeps the previous checkpoint and re-raises; a full disk or another failed write raises
+    `OutputError` naming `path`.
 
     `info` is a dict stored alongside (e.g. the data set's `seed` and `n_trajectories`, and
     the identification report).
@@ -275,7 +276,8 @@ def _remove_stale_temporaries(path):
 
 
 def load_model(path, system=None):
-    """Restore a `KBM` from `path`; returns `(model, meta)`.
+    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
+    while the previous checkpoint was moved aside, that checkpoint is moved back first.
 
     Raises `CheckpointError` if the directory is missing or damaged, was written by an
     incompatible format or for another system (`system`, if given), or its arrays do not
