@@ -102,8 +102,8 @@ def check_checkpoint_path(path):
     if path.is_dir() and any(path.iterdir()):
         reason = _not_a_checkpoint(path)
         if reason is not None:
-            raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint: "
-                                  f"{reason}; it is not replaced")
+            raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint; "
+                                  f"it is not replaced ({reason})")
     return path
 
 

@@ -158,7 +158,7 @@ def test_failure_while_writing_keeps_the_old_file_and_no_temp_file(capsys, tmp_p
     monkeypatch.setattr(kbjax.io.np, "savez", disk_full)
     status, _, err = run_cli(capsys, "generate", *SMALL, "--out", str(out_file))
     assert status == 2
-    assert err.count("\n") == 1 and err.startswith("kbjax: error: ") and "No space left" in err
+    assert err == f"kbjax: error: no space left on device writing {str(out_file)!r}\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
     assert out_file.read_text() == "old"
 
