@@ -15,6 +15,7 @@ once and the file runs in a few tens of seconds.
 
 import contextlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -250,9 +251,8 @@ def test_checkpoint_write_failures_leave_the_old_checkpoint(stage):
               "meta": (kbjax.checkpoint.Path, "write_text", fail),
               "rename": (kbjax.checkpoint.os, "replace", fail_into_place)}[stage]
     with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "ckpt"
-        path.mkdir()
-        (path / "kbjax.json").write_text("old")
-        with patched(*target), pytest.raises(OSError, match="No space"):
+        path = Path(shutil.copytree(SHIPPED, Path(d) / "ckpt"))
+        old = (path / "kbjax.json").read_text()
+        with patched(*target), pytest.raises(OSError, match="[Nn]o space"):
             save_model(path, model)
-        assert sorted(os.listdir(d)) == ["ckpt"] and (path / "kbjax.json").read_text() == "old"
+        assert sorted(os.listdir(d)) == ["ckpt"] and (path / "kbjax.json").read_text() == old
