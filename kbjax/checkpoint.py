@@ -35,7 +35,7 @@ import orbax.checkpoint as ocp
 
 from . import __version__
 from .errors import CheckpointError, InvalidInputError, OutputError
-from .io import failed_writes_named, output_mode, stale_temporaries, temporary_prefix
+from .io import failed_writes_named, output_mode, remove_stale_temporaries, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
@@ -123,7 +123,7 @@ def save_model(path, model, info=None):
     path = Path(path).absolute()
     _restore_interrupted_swap(path)
     path = check_checkpoint_path(path)
-    _remove_stale_temporaries(path)
+    remove_stale_temporaries(path)
     arrays = {"A": np.asarray(model.A), "B": np.asarray(model.B), "H": np.asarray(model.H)}
     lifting = model.lifting
     meta = {
@@ -264,15 +264,6 @@ def _restore_interrupted_swap(path):
     if asides:
         with contextlib.suppress(OSError):  # a concurrent reader restored it first
             os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
-
-
-def _remove_stale_temporaries(path):
-    for tmp in stale_temporaries(path):
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
 
 
 def load_model(path, system=None):

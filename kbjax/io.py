@@ -14,8 +14,10 @@ import errno
 import hashlib
 import os
 import re
+import shutil
 import socket
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +58,7 @@ _FAILED_WRITES = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
 
 
 @contextlib.contextmanager
-def failed_writes_named(path):
+def failed_writes_named(path: str | os.PathLike) -> Iterator[None]:
     """Re-raise an `OSError` of a failed write inside the block (no space left on the device,
     disk quota exceeded, file too large, I/O error), which names no file or a temporary one,
     as an `OutputError` naming `path`: e.g. "no space left on device writing 'out.npz'"."""
@@ -85,7 +87,7 @@ def _umask():
     return mask
 
 
-def output_mode(directory=False):
+def output_mode(directory: bool = False) -> int:
     """The permission bits a new file (`open()`: 0o666) or directory (`os.mkdir`: 0o777) gets
     under the current umask; given to outputs written atomically, whose temporaries are created
     0o600 (`mkstemp`) or 0o700 (`mkdtemp`)."""
@@ -95,7 +97,7 @@ def output_mode(directory=False):
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 
 
-def temporary_prefix(path):
+def temporary_prefix(path: str | os.PathLike) -> str:
     """The prefix of this process's temporaries for the target `path`
     (`.NAME.PID-HOST.`, for `tempfile.mkstemp`/`mkdtemp` with the suffix `.tmp`)."""
     return f".{Path(path).name}.{os.getpid()}-{_HOST}."
@@ -113,7 +115,7 @@ def _process_is_running(pid):
     return True
 
 
-def stale_temporaries(path):
+def stale_temporaries(path: str | os.PathLike) -> list[Path]:
     """The temporaries (`.NAME.PID-HOST.XXXXXXXX.tmp`, and `....tmp.old` aside checkpoints) that
     writers of `path` left beside it and that no running process owns: written on this host by a
     process id that is not running now (a reused process id keeps its temporary until that
@@ -132,9 +134,12 @@ def stale_temporaries(path):
     return stale
 
 
-def _remove_stale_files(path):
+def remove_stale_temporaries(path: str | os.PathLike) -> None:
+    """Remove `stale_temporaries(path)`: files, and directories with what is in them."""
     for tmp in stale_temporaries(path):
-        if tmp.is_file():
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
             with contextlib.suppress(FileNotFoundError):  # a concurrent writer removed it first
                 tmp.unlink()
 
@@ -145,7 +150,7 @@ def atomic_path(path):
     Stale temporaries of `path` left by killed writers are removed first; a full disk (or
     another failed write) raises `OutputError` naming `path`, and leaves no temporary."""
     path = check_writable(path)
-    _remove_stale_files(path)
+    remove_stale_temporaries(path)
     with failed_writes_named(path):
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp")
     os.close(fd)
