@@ -9,16 +9,24 @@ A checkpoint is a directory:
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
 
-The directory is assembled beside its destination and renamed into place (an old checkpoint
-there is moved aside first and restored if that fails), so a checkpoint is either complete or
-absent, and a failed save leaves the previous one.
+The directory is assembled beside its destination (`.NAME.PID-HOST.XXXXXXXX.tmp`, see
+`kbjax.io`), given the mode `os.mkdir` would give it (umask respected), and renamed into place;
+an old checkpoint there is first moved aside (the same name plus `.old`) and put back if that
+fails, so a failed save leaves the previous checkpoint. A writer killed between the two renames
+leaves `NAME` absent and the previous checkpoint aside: the next `load_model` or `save_model` of
+`NAME` moves it back, and the next `save_model` removes what killed writers left.
 """
 
+import contextlib
+import errno
 import hashlib
 import json
+import logging
 import os
 import shutil
+import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -26,7 +34,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from . import __version__
-from .errors import CheckpointError, InvalidInputError
+from .errors import CheckpointError, InvalidInputError, OutputError
+from .io import failed_writes_named, output_mode, remove_stale_temporaries, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
@@ -51,33 +60,70 @@ def _system_constants(system):
     return {k: float(v) for k, v in vars(system).items() if isinstance(v, int | float)}
 
 
+_REQUIRED_FIELDS = ("format_version", "system", "rho", "n_raw", "N", "observables", "dt", "sha256")
+
+
+def _not_a_checkpoint(path):
+    """Why the directory `path` is not a complete kbjax checkpoint (one that holds exactly
+    `kbjax.json`, with kbjax's fields, and `arrays/`), or `None` if it is one. Cheap: lists the
+    directory and parses `kbjax.json`, without reading the arrays."""
+    entries = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+    unexpected = [e for e in entries if e not in ("kbjax.json", "arrays/")]
+    if unexpected:
+        more = f" and {len(unexpected) - 5} more" if len(unexpected) > 5 else ""
+        return f"it holds {', '.join(map(repr, unexpected[:5]))}{more} besides kbjax.json and arrays/"
+    missing = sorted({"kbjax.json", "arrays/"} - set(entries))
+    if missing:
+        return f"it lacks {' and '.join(repr(m) for m in missing)}"
+    try:
+        meta = json.loads((path / "kbjax.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"its kbjax.json is not readable JSON ({err})"
+    absent = [k for k in _REQUIRED_FIELDS if k not in meta] if isinstance(meta, dict) else list(_REQUIRED_FIELDS)
+    if absent:
+        return f"its kbjax.json lacks kbjax's fields {absent}"
+    return None
+
+
 def check_checkpoint_path(path):
     """Raise `CheckpointError` unless a checkpoint can be written to `path`: its parent is a
-    writable directory, and `path` is absent, an empty directory, or a kbjax checkpoint (which
-    `save_model` replaces; any other directory is kept). Returns the absolute path."""
+    writable directory, and `path` is absent, an empty directory, or a complete kbjax checkpoint
+    with nothing else inside it (which `save_model` replaces). Any other directory is refused,
+    naming what is in it, and kept. Returns the absolute path."""
     path = Path(path).absolute()
     if not path.parent.is_dir():
         raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} does not exist")
     if not os.access(path.parent, os.W_OK):
         raise CheckpointError(f"checkpoint parent directory {str(path.parent)!r} is not writable")
+    if path.is_symlink():
+        raise CheckpointError(f"checkpoint path {str(path)!r} is a symbolic link; it is not replaced")
     if path.exists() and not path.is_dir():
         raise CheckpointError(f"checkpoint path {str(path)!r} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()) and not (path / "kbjax.json").is_file():
-        raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint; "
-                              "it is not replaced")
+    if path.is_dir() and any(path.iterdir()):
+        reason = _not_a_checkpoint(path)
+        if reason is not None:
+            raise CheckpointError(f"checkpoint path {str(path)!r} is a directory that is not a kbjax checkpoint; "
+                                  f"it is not replaced ({reason})")
     return path
 
 
 def save_model(path, model, info=None):
     """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it is one; see
-    `check_checkpoint_path`).
+    `check_checkpoint_path`). Returns the absolute path.
+
+    An interrupt (KeyboardInterrupt, or any exception) during the save removes what it wrote,
+    keeps the previous checkpoint and re-raises; a full disk or another failed write raises
+    `OutputError` naming `path`.
 
     `info` is a dict stored alongside (e.g. the data set's `seed` and `n_trajectories`, and
     the identification report).
     """
     if not isinstance(model, KBM):
         raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
+    path = Path(path).absolute()
+    _restore_interrupted_swap(path)
     path = check_checkpoint_path(path)
+    remove_stale_temporaries(path)
     arrays = {"A": np.asarray(model.A), "B": np.asarray(model.B), "H": np.asarray(model.H)}
     lifting = model.lifting
     meta = {
@@ -97,16 +143,21 @@ def save_model(path, model, info=None):
         "info": info or {},
     }
     meta["sha256"] = _digest(arrays, meta)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    _write_checkpoint(path, arrays, meta)
+    return path
+
+
+def _write_checkpoint(path, arrays, meta):
+    with failed_writes_named(path):
+        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp"))
+    old = None
     try:
-        with ocp.StandardCheckpointer() as ckpt:
-            ckpt.save(tmp / "arrays", arrays)
-            ckpt.wait_until_finished()
-        (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
-        # The old checkpoint is moved aside, not deleted, until the new one is in place: a
-        # failed rename puts it back.
-        old = tmp.with_name(tmp.name + ".old") if path.exists() else None
-        if old is not None:
+        _run_orbax(lambda: _save_arrays(tmp / "arrays", arrays, path))
+        with failed_writes_named(path):
+            (tmp / "kbjax.json").write_text(json.dumps(meta, indent=1))
+        os.chmod(tmp, output_mode(directory=True))
+        if path.exists():
+            old = tmp.with_name(tmp.name + ".old")
             os.replace(path, old)
         try:
             os.replace(tmp, path)
@@ -119,17 +170,112 @@ def save_model(path, model, info=None):
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    return path
+
+
+def _orbax_write_error(err, path):
+    """The `OutputError` naming the checkpoint `path` for orbax's failure `err` (tensorstore
+    reports a full disk as RESOURCE_EXHAUSTED, in a message of several hundred lines)."""
+    text = str(err)
+    if any(s in text for s in ("RESOURCE_EXHAUSTED", "No space left on device", "os_error_code='28'")):
+        return OutputError(errno.ENOSPC, f"no space left on device writing {str(path)!r}", str(path))
+    first_line = (text.splitlines() or [""])[0][:300]
+    return OutputError(getattr(err, "errno", None), f"cannot write checkpoint {str(path)!r} "
+                       f"({type(err).__name__}: {first_line})", str(path))
+
+
+def _save_arrays(directory, arrays, path):
+    """orbax's save of `arrays` to `directory`; its failures as an `OutputError` naming `path`."""
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            ckpt.save(directory, arrays)
+            ckpt.wait_until_finished()
+    except Exception as err:
+        raise _orbax_write_error(err, path) from err
+
+
+def _run_orbax(work):
+    """`work()` run to completion in a worker thread, its result returned or its exception raised.
+
+    orbax writes from background threads of its own: were the caller interrupted inside orbax
+    (Ctrl-C, or the exception a SIGTERM handler raises), those threads would go on writing into a
+    directory the caller is removing and log pages of tracebacks. Here the caller waits outside
+    orbax; on an interrupt it still waits for the worker (ignoring further interrupts: a save
+    takes as long as its writes) and then re-raises, so the caller's cleanup runs on a quiet
+    directory. orbax's log messages are silenced meanwhile: its errors reach the caller as the
+    exception.
+    """
+    _ignore_closed_event_loop_callbacks()
+    done, outcome = threading.Event(), {}
+
+    def target():
+        try:
+            outcome["result"] = work()
+        except BaseException as err:  # handed to the caller below
+            outcome["error"] = err
+        finally:
+            done.set()
+
+    absl = logging.getLogger("absl")
+    was_disabled, absl.disabled = absl.disabled, True
+    try:
+        threading.Thread(target=target, name="kbjax-orbax", daemon=True).start()
+        try:
+            done.wait()
+        except BaseException:
+            while not done.is_set():
+                with contextlib.suppress(BaseException):
+                    done.wait()
+            raise
+    finally:
+        absl.disabled = was_disabled
+    if "error" in outcome:
+        raise outcome.pop("error")
+    return outcome["result"]
+
+
+def _ignore_closed_event_loop_callbacks():
+    """Drop the `RuntimeError('Event loop is closed')` that tensorstore reports as an unraisable
+    exception when a write finishes after orbax closed the event loop of a failed save. Installed
+    once per process, in front of the hook that was there; every other report goes to that hook."""
+    hook = sys.unraisablehook
+    if getattr(hook, "kbjax_filter", False):
+        return
+
+    def filtered(report):
+        if isinstance(report.exc_value, RuntimeError) and str(report.exc_value) == "Event loop is closed":
+            return
+        hook(report)
+
+    filtered.kbjax_filter = True
+    sys.unraisablehook = filtered
+
+
+def _restore_interrupted_swap(path):
+    """Move back the previous checkpoint of `path` if a save died between its two renames: `path`
+    is absent or an empty directory and a dead writer's aside copy (`.NAME.PID-HOST.X.tmp.old`,
+    a complete checkpoint) lies beside it; the newest one if there are several."""
+    try:
+        if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
+            return
+    except OSError:
+        return
+    asides = [p for p in stale_temporaries(path) if p.name.endswith(".old") and p.is_dir()
+              and _not_a_checkpoint(p) is None]
+    if asides:
+        with contextlib.suppress(OSError):  # a concurrent reader restored it first
+            os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
 
 
 def load_model(path, system=None):
-    """Restore a `KBM` from `path`; returns `(model, meta)`.
+    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
+    while the previous checkpoint was moved aside, that checkpoint is moved back first.
 
     Raises `CheckpointError` if the directory is missing or damaged, was written by an
     incompatible format or for another system (`system`, if given), or its arrays do not
     match their recorded shapes and checksum.
     """
     path = Path(path).absolute()
+    _restore_interrupted_swap(path)
     meta_file = path / "kbjax.json"
     if not meta_file.is_file():
         raise CheckpointError(f"{str(path)!r} is not a kbjax checkpoint (no kbjax.json)")

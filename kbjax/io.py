@@ -1,13 +1,28 @@
-"""Atomic file output: a file is either completely written or not there at all."""
+"""Atomic file output: a file is either completely written or not there at all.
+
+An output is written to a temporary beside it, `.NAME.PID-HOST.XXXXXXXX.tmp` (`PID` the
+writer's process id, `HOST` a tag of its host name), and renamed onto `NAME` when complete. A
+writer killed before the rename leaves its temporary behind; the next write to the same `NAME`
+removes it (`stale_temporaries`): only names of exactly that pattern for that target, written on
+this host by a process that is no longer running. A live writer's temporary, another host's, and
+every other file are left alone. The output gets the mode an ordinary `open()` would give it
+(`output_mode`), not the temporary's 0600.
+"""
 
 import contextlib
+import errno
+import hashlib
 import os
+import re
+import shutil
+import socket
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, KbjaxError, OutputError
 
 
 def check_writable(path):
@@ -39,15 +54,111 @@ def check_output_dir(path):
     return path
 
 
+_FAILED_WRITES = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
+
+
+@contextlib.contextmanager
+def failed_writes_named(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise an `OSError` of a failed write inside the block (no space left on the device,
+    disk quota exceeded, file too large, I/O error), which names no file or a temporary one,
+    as an `OutputError` naming `path`: e.g. "no space left on device writing 'out.npz'"."""
+    try:
+        yield
+    except OSError as err:
+        if isinstance(err, KbjaxError) or err.errno not in _FAILED_WRITES:
+            raise
+        reason = os.strerror(err.errno)
+        raise OutputError(err.errno, f"{reason[0].lower()}{reason[1:]} writing {str(path)!r}", str(path)) from err
+
+
+def _umask():
+    """The process's umask. Linux reports it in /proc/self/status; elsewhere it is read by setting
+    and restoring it (`os.umask` has no read-only form), which is process-global: a thread that
+    creates a file in between would create it under the placeholder 0o022."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def output_mode(directory: bool = False) -> int:
+    """The permission bits a new file (`open()`: 0o666) or directory (`os.mkdir`: 0o777) gets
+    under the current umask; given to outputs written atomically, whose temporaries are created
+    0o600 (`mkstemp`) or 0o700 (`mkdtemp`)."""
+    return (0o777 if directory else 0o666) & ~_umask()
+
+
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def temporary_prefix(path: str | os.PathLike) -> str:
+    """The prefix of this process's temporaries for the target `path`
+    (`.NAME.PID-HOST.`, for `tempfile.mkstemp`/`mkdtemp` with the suffix `.tmp`)."""
+    return f".{Path(path).name}.{os.getpid()}-{_HOST}."
+
+
+def _process_is_running(pid):
+    if pid <= 0 or os.name != "posix":  # os.kill(pid, 0) would signal a group, or kill on Windows
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """The temporaries (`.NAME.PID-HOST.XXXXXXXX.tmp`, and `....tmp.old` aside checkpoints) that
+    writers of `path` left beside it and that no running process owns: written on this host by a
+    process id that is not running now (a reused process id keeps its temporary until that
+    process ends). Symbolic links are never listed. Sorted by name."""
+    path = Path(path).absolute()
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(\d+)-{_HOST}\.[a-z0-9_]+\.tmp(\.old)?")
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return []
+    stale = []
+    for name in sorted(names):
+        match = pattern.fullmatch(name)
+        if match and not _process_is_running(int(match[1])) and not (path.parent / name).is_symlink():
+            stale.append(path.parent / name)
+    return stale
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> None:
+    """Remove `stale_temporaries(path)`: files, and directories with what is in them."""
+    for tmp in stale_temporaries(path):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):  # a concurrent writer removed it first
+                tmp.unlink()
+
+
 @contextlib.contextmanager
 def atomic_path(path):
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds.
+    Stale temporaries of `path` left by killed writers are removed first; a full disk (or
+    another failed write) raises `OutputError` naming `path`, and leaves no temporary."""
     path = check_writable(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    remove_stale_temporaries(path)
+    with failed_writes_named(path):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temporary_prefix(path), suffix=".tmp")
     os.close(fd)
     try:
-        yield Path(tmp)
-        os.replace(tmp, path)
+        with failed_writes_named(path):
+            yield Path(tmp)
+            os.chmod(tmp, output_mode())
+            os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

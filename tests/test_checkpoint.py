@@ -1,8 +1,12 @@
 """Checkpoints: a bit-identical round trip, atomic replacement, and a clear `CheckpointError`
 for every missing, truncated, edited or incompatible checkpoint."""
 
+import errno
 import json
+import os
 import shutil
+import signal
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -10,10 +14,15 @@ import orbax.checkpoint as ocp
 import pytest
 
 from kbjax import CheckpointError
-from kbjax.checkpoint import load_model, save_model
+from kbjax.checkpoint import check_checkpoint_path, load_model, save_model
+from kbjax.cli import main
+from kbjax.dataset import generate_dataset, save_dataset
+from kbjax.errors import OutputError
+from kbjax.io import temporary_prefix
 from kbjax.systems import Pendulum, TractorTrailer
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
+DEAD_PID = 2**22 + 1  # above Linux's largest pid_max: never a running process
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +79,52 @@ def test_save_replaces_atomically(tractor_kbm, tmp_path):
     assert load_model(path)[1]["info"] == {"seed": 2}
     with pytest.raises(CheckpointError, match="parent directory"):
         save_model(tmp_path / "missing" / "kbm", model)
+
+
+def tree(path):
+    """Every entry under `path` with its bytes (`None` for a directory)."""
+    return {str(p.relative_to(path)): None if p.is_dir() else p.read_bytes() for p in sorted(path.rglob("*"))}
+
+
+def test_cli_identify_refuses_a_directory_that_only_looks_like_a_checkpoint(capsys, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    proj = tmp_path / "proj"
+    (proj / "src").mkdir(parents=True)
+    (proj / "kbjax.json").write_text("{}")
+    (proj / "notes.txt").write_text("x")
+    (proj / "src" / "main.py").write_text("print('keep me')")
+    before = tree(proj)
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(proj)])
+    _, err = capsys.readouterr()
+    assert status == 2 and "Traceback" not in err
+    assert "not a kbjax checkpoint" in err and "'notes.txt', 'src/'" in err, err
+    assert tree(proj) == before
+
+
+def test_a_checkpoint_with_anything_else_inside_is_not_replaced(saved, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    (copy / "notes.txt").write_text("keep")
+    with pytest.raises(CheckpointError, match="'notes.txt' besides kbjax.json and arrays/"):
+        save_model(copy, model)
+    assert (copy / "notes.txt").read_text() == "keep" and tree(copy / "arrays") == tree(saved / "arrays")
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda d: (d / "arrays").mkdir(), "lacks 'kbjax.json'"),
+    (lambda d: (d / "kbjax.json").write_text("{}"), "lacks 'arrays/'"),
+    (lambda d: ((d / "arrays").mkdir(), (d / "kbjax.json").write_text("[1]")), "lacks kbjax's fields"),
+    (lambda d: ((d / "arrays").mkdir(), (d / "kbjax.json").write_text("{")), "not readable JSON"),
+    (lambda d: ((d / "arrays").write_text(""), (d / "kbjax.json").write_text("{}")), "holds 'arrays'"),
+])
+def test_an_incomplete_or_foreign_checkpoint_is_refused(tmp_path, make, match):
+    path = tmp_path / "out"
+    path.mkdir()
+    make(path)
+    before = tree(path)
+    with pytest.raises(CheckpointError, match=match):
+        check_checkpoint_path(path)
+    assert tree(path) == before
 
 
 def test_the_shipped_default_model_loads():
@@ -201,3 +256,184 @@ def test_edited_model_fields_fail_the_checksum(copy, field):
     edit_json(copy, edit)
     with pytest.raises(CheckpointError, match="checksum"):
         load_model(copy)
+
+
+def temporary_of(path, pid, suffix=".tmp"):
+    """The name a writer with process id `pid` gives its temporary for `path`."""
+    ours = temporary_prefix(path)
+    return path.parent / (ours.replace(f".{os.getpid()}-", f".{pid}-", 1) + "abcd1234" + suffix)
+
+
+def interrupt_orbax_save(monkeypatch, signum):
+    """Make orbax's background thread send `signum` to this process before it finalizes a save,
+    and finalize only once the interrupted caller started removing files (or after 1 s)."""
+    real_finalize, real_rmtree, removing = ocp.StandardCheckpointHandler.finalize, shutil.rmtree, threading.Event()
+
+    def finalize(self, directory):
+        os.kill(os.getpid(), signum)
+        removing.wait(1.0)
+        real_finalize(self, directory)
+
+    def rmtree(*args, **kwargs):
+        removing.set()
+        real_rmtree(*args, **kwargs)
+
+    monkeypatch.setattr(ocp.StandardCheckpointHandler, "finalize", finalize)
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
+
+
+class Terminated(Exception):
+    """What a SIGTERM handler (as the CLI installs) raises."""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_save_keeps_the_old_checkpoint_and_leaves_nothing(monkeypatch, capfd, caplog, saved, copy,
+                                                                         tractor_kbm, signum):
+    model, _ = tractor_kbm
+    expected = KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+    def terminate(*_):
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        interrupt_orbax_save(monkeypatch, signum)
+        with pytest.raises(expected):
+            save_model(copy, model, {"seed": 9})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+    assert tree(copy) == tree(saved)
+    assert "Traceback" not in capfd.readouterr().err
+    assert not [r for r in caplog.records if r.levelname in ("ERROR", "WARNING")]
+
+
+@pytest.mark.slow
+def test_cli_identify_interrupted_while_saving_prints_one_line(monkeypatch, capfd, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    interrupt_orbax_save(monkeypatch, signal.SIGINT)
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    assert (status, capfd.readouterr().err) == (130, "kbjax: interrupted\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+class Crash(BaseException):
+    """A crash: no handler gets to run (every later rename fails)."""
+
+
+def crash_between_the_renames(monkeypatch, path, model):
+    """Save `model` over the checkpoint `path`, crashing after it moved the old one aside, and
+    leave what a killed writer leaves: the aside copy under a dead process id."""
+    real_replace, calls = os.replace, []
+
+    def replace(src, dst):
+        calls.append((src, dst))
+        if len(calls) > 1:
+            raise Crash
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(Crash):
+        save_model(path, model, {"seed": 9})
+    monkeypatch.undo()
+    (aside,) = [p for p in path.parent.iterdir() if p.name.endswith(".tmp.old")]
+    assert not path.exists()
+    os.rename(aside, temporary_of(path, DEAD_PID, ".tmp.old"))
+
+
+def test_load_restores_a_checkpoint_left_aside_by_a_crashed_save(monkeypatch, saved, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    crash_between_the_renames(monkeypatch, copy, model)
+    loaded, meta = load_model(copy)
+    assert meta["info"]["seed"] == 0 and tree(copy) == tree(saved)
+    np.testing.assert_array_equal(loaded.A, model.A)
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+
+
+def test_save_after_a_crashed_save_restores_then_replaces(monkeypatch, copy, tractor_kbm):
+    model, _ = tractor_kbm
+    crash_between_the_renames(monkeypatch, copy, model)
+    monkeypatch.setattr(ocp.StandardCheckpointer, "save", lambda *a, **k: (_ for _ in ()).throw(OSError("disk")))
+    with pytest.raises(OSError):
+        save_model(copy, model, {"seed": 3})
+    assert load_model(copy)[1]["info"]["seed"] == 0  # the failed save left the restored checkpoint
+    monkeypatch.undo()
+    save_model(copy, model, {"seed": 3})
+    assert load_model(copy)[1]["info"]["seed"] == 3
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+
+
+def test_save_removes_only_dead_writers_temporaries_of_its_target(tmp_path, tractor_kbm):
+    model, _ = tractor_kbm
+    path = tmp_path / "kbm"
+    stale = [temporary_of(path, DEAD_PID), temporary_of(path, DEAD_PID, ".tmp.old")]
+    kept = [temporary_of(path, os.getpid()),  # a live writer's (this process)
+            temporary_of(tmp_path / "other", DEAD_PID),  # another target's
+            tmp_path / ".kbm.abcd1234.tmp",  # not our pattern
+            tmp_path / "notes.txt"]
+    for p in stale + kept:
+        p.mkdir()
+        (p / "data").write_text("x")
+    save_model(path, model)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in [path, *kept])
+
+
+TENSORSTORE_DISK_FULL = ('RESOURCE_EXHAUSTED: Error writing "A/0.0" in OCDBT database at local file "/x/": Failed '
+                         "to write 1201681 bytes to file 4: No space left on device [os_error_code='28']\n" * 300)
+
+
+def fill_the_disk(monkeypatch, where):
+    """Make the save's orbax arrays or its kbjax.json meet a full disk."""
+    if where == "arrays":
+        def save(*args, **kwargs):
+            raise ValueError(TENSORSTORE_DISK_FULL)
+
+        monkeypatch.setattr(ocp.StandardCheckpointer, "save", save)
+    else:
+        real_write_text = Path.write_text
+
+        def write_text(self, *args, **kwargs):
+            if self.name == "kbjax.json":
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real_write_text(self, *args, **kwargs)
+
+        monkeypatch.setattr(Path, "write_text", write_text)
+
+
+@pytest.mark.parametrize("where", ["arrays", "kbjax.json"])
+def test_a_full_disk_is_one_error_naming_the_checkpoint_and_keeps_the_old_one(monkeypatch, saved, copy, tractor_kbm,
+                                                                               where):
+    model, _ = tractor_kbm
+    fill_the_disk(monkeypatch, where)
+    with pytest.raises(OutputError) as caught:
+        save_model(copy, model)
+    assert str(caught.value) == f"no space left on device writing {str(copy)!r}"
+    assert isinstance(caught.value, OSError) and caught.value.errno == errno.ENOSPC
+    monkeypatch.undo()
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"] and tree(copy) == tree(saved)
+
+
+@pytest.mark.slow
+def test_cli_identify_on_a_full_disk_prints_one_line(monkeypatch, capfd, tmp_path, pendulum):
+    data = tmp_path / "d.npz"
+    save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
+    fill_the_disk(monkeypatch, "arrays")
+    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    assert status != 0
+    assert capfd.readouterr().err == f"kbjax: error: no space left on device writing {str(tmp_path / 'kbm')!r}\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_a_checkpoint_gets_the_modes_mkdir_and_open_would_give(tmp_path, tractor_kbm, umask):
+    model, _ = tractor_kbm
+    previous = os.umask(umask)
+    try:
+        path = save_model(tmp_path / "kbm", model)
+    finally:
+        os.umask(previous)
+    modes = {p.stat().st_mode & 0o777 for p in [path, *path.rglob("*")] if p.is_dir()}
+    assert modes == {0o777 & ~umask}
+    modes = {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()}
+    assert modes == {0o666 & ~umask}
