@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from . import __version__
 from .errors import DataFileError, InvalidInputError
 from .io import load_npz, save_npz
+from .resources import check_dt, check_fits, dataset_bytes
 from .simulate import _simulate
 from .systems import get_system
 from .validation import check_positive
@@ -89,7 +90,7 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     """
     n = check_positive("n", n, integer=True)
     steps = check_positive("steps", steps, integer=True)
-    dt = check_positive("dt", dt)
+    dt = check_dt(check_positive("dt", dt))
     chunk = check_positive("chunk", chunk, integer=True)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
@@ -103,6 +104,8 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
             raise InvalidInputError(f"param_ranges[{name!r}] must have low <= high, got ({lo}, {hi})")
         system.check_params(system.make_params(**{name: np.array([lo, hi])}))
 
+    check_fits(f"generate_dataset(n={n}, steps={steps})",
+               dataset_bytes(n, steps, system.n_x, system.n_u, len(param_ranges)))
     x = np.empty((n, steps + 1, system.n_x))
     u = np.empty((n, steps, system.n_u))
     params = {name: np.empty(n) for name in param_ranges}

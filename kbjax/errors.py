@@ -20,3 +20,8 @@ class DataFileError(KbjaxError, ValueError):
 
 class CheckpointError(KbjaxError, ValueError):
     """A checkpoint is missing, damaged, or incompatible with this library or system."""
+
+
+class ResourceError(KbjaxError, MemoryError):
+    """A job would need more memory than this machine has available (`kbjax.resources`)."""
+

@@ -18,6 +18,7 @@ from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
+from .resources import check_fits, edmd_bytes
 from .systems import get_system
 from .validation import check_positive
 
@@ -55,10 +56,12 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     flat = data.x.reshape(-1, system.n_x)
     samples = flat[rng.choice(len(flat), size=min(n_prune_samples, len(flat)), replace=False)]
     lifting = build_lifting(system, rho, samples=samples)
-    t1 = time.perf_counter()
-    eqs = NormalEquations(lifting.N, system.n_u)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
+    check_fits(f"identify's EDMD (N = {lifting.N}, chunks of {chunk} trajectories of {data.steps} steps)",
+               edmd_bytes(lifting.N, system.n_u, chunk, data.steps))
+    t1 = time.perf_counter()
+    eqs = NormalEquations(lifting.N, system.n_u)
     for start in tqdm(range(0, K, chunk), desc="identify", unit="chunk", disable=not progress):
         n = min(chunk, K - start)
         x, u = data.x[start : start + n], data.u[start : start + n]

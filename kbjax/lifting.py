@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InvalidInputError
+from .resources import check_fits, check_order, lifting_bytes, raw_lifting_size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,8 +225,11 @@ def build_lifting(system, rho=2, samples=None, n_samples=2000, seed=12345, zero_
     `samples: (M, n_x)` are states to decide pruning on; if omitted, `n_samples` states are
     drawn with `system.sample_state` from `seed`.
     """
-    if isinstance(rho, bool) or not isinstance(rho, int | np.integer) or rho < 0:
-        raise InvalidInputError(f"rho must be a non-negative integer, got {rho!r}")
+    rho = check_order(rho)
+    n_prune = n_samples if samples is None else len(samples)
+    check_fits(f"the derivative lifting of order {rho} ({raw_lifting_size(system.n_x, system.n_y, system.n_u, rho)} "
+               f"raw observables on {n_prune} states)",
+               lifting_bytes(system.n_x, system.n_y, system.n_u, rho, n_prune))
     raw = raw_observables(system, rho)
     if samples is None:
         keys = jax.random.split(jax.random.key(seed), n_samples)

@@ -3,14 +3,17 @@
 import argparse
 import math
 
+from ..resources import DT_RANGE, MAX_HORIZON, MAX_ORDER
 
-def _number(kind, minimum, strict, what):
+
+def _number(kind, minimum, strict, what, maximum=math.inf):
     def parse(text):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if (kind is float and not math.isfinite(value)) or value < minimum or (strict and value == minimum):
+        if ((kind is float and not math.isfinite(value)) or value < minimum or (strict and value == minimum)
+                or value > maximum):
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
         return value
 
@@ -22,6 +25,10 @@ positive_int = _number(int, 0, True, "a positive integer")
 nonnegative_int = _number(int, 0, False, "a non-negative integer")
 positive_float = _number(float, 0.0, True, "a positive finite number")
 nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
+order = _number(int, 0, False, f"an integer order in [0, {MAX_ORDER}]", MAX_ORDER)
+horizon = _number(int, 0, True, f"a horizon in [1, {MAX_HORIZON}] steps", MAX_HORIZON)
+sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s",
+                        DT_RANGE[1])
 
 
 def check_plot_path(path):

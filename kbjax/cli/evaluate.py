@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..resources import MAX_ORDER
 from ._types import nonnegative_int, positive_int
 
 
@@ -15,8 +16,8 @@ def _orders(text):
         orders = sorted({int(t) for t in text.split(",")})
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated orders such as 0,1,2,3, got {text!r}") from None
-    if orders[0] < 0:
-        raise argparse.ArgumentTypeError(f"orders must be non-negative, got {text!r}")
+    if orders[0] < 0 or orders[-1] > MAX_ORDER:
+        raise argparse.ArgumentTypeError(f"orders must lie in [0, {MAX_ORDER}], got {text!r}")
     return orders
 
 
@@ -37,7 +38,8 @@ def add_parser(sub):
     p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
     p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
     p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
-    p.add_argument("--orders", type=_orders, default=None, help="derivative orders to sweep, e.g. 0,1,2,3")
+    p.add_argument("--orders", type=_orders, default=None,
+                   help=f"derivative orders to sweep, e.g. 0,1,2,3 (each at most {MAX_ORDER})")
     p.add_argument("--train-n", type=positive_int, default=10_000,
                    help="training trajectories for the order sweep (default 10000)")
     p.add_argument("--fit-n", type=positive_int, default=1000,

@@ -5,8 +5,9 @@ import time
 
 from ..dataset import generate_dataset, save_dataset
 from ..io import check_writable
+from ..resources import DT_RANGE
 from ..systems import SYSTEMS, get_system
-from ._types import nonnegative_int, positive_float, positive_int
+from ._types import nonnegative_int, positive_int, sampling_time
 
 
 def add_parser(sub):
@@ -17,9 +18,12 @@ def add_parser(sub):
         "parameters and save them as .npz (arrays x (N, STEPS+1, n_x), u (N, STEPS, m), one array "
         "per parameter, dt, seed, system and the sampling bounds).",
     )
-    p.add_argument("--n", type=positive_int, default=50_000, help="number of trajectories (default 50000)")
+    p.add_argument("--n", type=positive_int, default=50_000,
+                   help="number of trajectories (default 50000; a data set larger than the available memory is "
+                   "refused)")
     p.add_argument("--steps", type=positive_int, default=40, help="steps per trajectory (default 40)")
-    p.add_argument("--dt", type=positive_float, default=0.05, help="sampling time in s (default 0.05)")
+    p.add_argument("--dt", type=sampling_time, default=0.05,
+                   help=f"sampling time in s (default 0.05; in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}])")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     p.add_argument("--system", choices=sorted(SYSTEMS), default="tractor_trailer", help="system to simulate")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")

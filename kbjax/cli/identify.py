@@ -4,7 +4,8 @@ import json
 import sys
 import time
 
-from ._types import nonnegative_float, nonnegative_int, positive_int
+from ..resources import MAX_ORDER
+from ._types import nonnegative_float, order, positive_int
 
 
 def add_parser(sub):
@@ -16,7 +17,9 @@ def add_parser(sub):
         "as an orbax checkpoint directory.",
     )
     p.add_argument("--data", required=True, help="data set .npz written by `kbjax generate`")
-    p.add_argument("--order", type=nonnegative_int, default=2, help="derivative order rho (default 2)")
+    p.add_argument("--order", type=order, default=2, help=f"derivative order rho (default 2, at most {MAX_ORDER}; "
+                   "the raw lifting grows like (m+1)^(rho+1), and a job that needs more memory than is available "
+                   "is refused)")
     p.add_argument("--ridge", type=nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
     p.add_argument("--chunk", type=positive_int, default=1000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output checkpoint directory (replaced if it exists)")

@@ -29,7 +29,9 @@ def add_parser(sub):
     p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
     p.add_argument("--family-n", type=positive_int, default=5000,
                    help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
-    p.add_argument("--episodes", type=positive_int, default=1000, help="number of episodes (default 1000)")
+    p.add_argument("--episodes", type=positive_int, default=1000,
+                   help="number of episodes (default 1000; a study whose results would not fit in the available "
+                   "memory is refused)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")

@@ -5,7 +5,8 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
-from ._types import nonnegative_int, positive_int
+from ..resources import MAX_HORIZON
+from ._types import horizon, nonnegative_int, positive_int
 
 
 def add_parser(sub):
@@ -38,7 +39,8 @@ def add_parser(sub):
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax",
                    help="K-BMPC's and LMPC's backend: jax (batched, default) or osqp (sequential)")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
-    p.add_argument("--horizon", type=positive_int, default=20, help="prediction horizon N_p (default 20, the paper's)")
+    p.add_argument("--horizon", type=horizon, default=20,
+                   help=f"prediction horizon N_p (default 20, the paper's; at most {MAX_HORIZON})")
     p.set_defaults(run=run)
 
 

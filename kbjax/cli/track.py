@@ -6,8 +6,9 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..io import atomic_path, check_writable, write_text
+from ..resources import MAX_HORIZON
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
-from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
+from ._types import check_plot_path, horizon, nonnegative_int, positive_float, positive_int
 
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
 
@@ -33,8 +34,8 @@ def add_parser(sub):
     p.add_argument("--oracle", action="store_true",
                    help="lmpc/nmpc predict with the plant's true mu, kappa (a lower bound)")
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
-    p.add_argument("--horizon", type=positive_int, default=20,
-                   help="prediction horizon N_p in steps (default 20, the paper's)")
+    p.add_argument("--horizon", type=horizon, default=20,
+                   help=f"prediction horizon N_p in steps (default 20, the paper's; at most {MAX_HORIZON})")
     p.add_argument("--precision", choices=("float64", "float32"), default="float64",
                    help="kbmpc: the arithmetic of its jitted linearization, condensing and update (default "
                    "float64; float32 is faster on a CPU, see kbjax.mpc.precision); OSQP solves in float64")

@@ -23,6 +23,8 @@ import numpy as np
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
 from ..io import save_npz, write_text
+from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes
+from ..validation import check_positive
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
 from .episodes import Randomization, draw_episodes
 
@@ -72,6 +74,21 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
     return y, metrics, success
 
 
+def _check_memory(controller, backend, episodes, steps, chunk):
+    """`resources.check_fits` of the study's results and, with the batched engine, of the
+    `chunk` condensed QPs each local device holds at a time."""
+    episodes = check_positive("episodes", episodes, integer=True)
+    steps = check_positive("steps", steps, integer=True)
+    system = controller.system
+    need = montecarlo_bytes(episodes, steps, system.n_x, system.n_y, system.n_u)
+    if backend == "jax":
+        c = controller.problem.constraints
+        N = jax.eval_shape(controller.problem.model.lift, jax.numpy.zeros(system.n_x)).shape[0]
+        qp = condensed_qp_bytes(controller.horizon, N, system.n_u, c.n_input_rows, c.n_output_rows)
+        need += min(check_positive("chunk", chunk, integer=True), episodes) * jax.local_device_count() * qp
+    check_fits(f"a Monte Carlo study of {episodes} episodes x {steps} steps", need)
+
+
 def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, randomization=None,
                    backend="jax", steps=None, chunk=64, segment=100, qp_settings=DEFAULT_QP_SETTINGS,
                    precision="float64", position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None,
@@ -100,6 +117,7 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
                                 "the batched jax loop takes a fixed model")
     system = controller.system
     randomization = Randomization() if randomization is None else randomization
+    _check_memory(controller, backend, episodes, len(y_ref) - 1 if steps is None else steps, chunk)
     table = draw_episodes(system, x0_reference, episodes, seed, randomization)
     y_ref = np.asarray(y_ref, np.float64)
     if backend == "jax":

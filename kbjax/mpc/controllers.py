@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..models import KBM, NM, PredictionModel
+from ..resources import check_fits, condensed_qp_bytes
 from ..systems.base import LinearConstraints
 from ..validation import check_array
 from .condense import (
@@ -266,6 +267,10 @@ class IterativeMPC:
         self.problem = jax.tree.map(jnp.asarray, MPCProblem(
             model, config.Q, config.R, config.Q_N, constraints, u_min, u_max,
             *((config.soft_output_weight, config.soft_output_quadratic) if soft else ())))
+        N = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0]
+        check_fits(f"{name}'s condensed QP (horizon {self.horizon}, lifted dimension {N}, {self.m} inputs)",
+                   condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
+                                      soft))
         pattern = constraint_pattern(constraints, self.horizon, soft=soft)
         self.backend = OSQPBackend(pattern.shape[1], pattern,
                                    hessian_pattern(constraints, self.horizon, self.m, soft=soft),
@@ -281,7 +286,7 @@ class IterativeMPC:
         # Read once: an equinox module's attribute costs microseconds, and a step reads these.
         self._sizes = (system.n_x, system.n_y)
         self._stop = (config.tol, config.defect_tol, config.iter_max, config.max_step_time)
-        N, n = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0], self.horizon * self.m
+        n = self.horizon * self.m
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
 

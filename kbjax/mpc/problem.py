@@ -27,6 +27,7 @@ import equinox as eqx
 import numpy as np
 
 from ..errors import InvalidInputError
+from ..resources import check_horizon
 from ..validation import check_positive
 
 # The paper's tuning (section V-B) for the tractor-trailer's output
@@ -95,7 +96,7 @@ class MPCConfig(eqx.Module):
 
     def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3,
                  soft_output_weight=None, soft_output_quadratic=None, max_step_time=None):
-        self.horizon = check_positive("horizon", horizon, integer=True)
+        self.horizon = check_horizon(check_positive("horizon", horizon, integer=True))
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
         self.Q_N = 10.0 * self.Q if Q_N is None else _weight("Q_N", Q_N, definite=False)
