@@ -20,14 +20,13 @@ the same run, since other load on the machine moves both alike. The adaptive row
 the estimate at the end of each episode and how many steps each parameter spent on the prior.
 """
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from .closed_loop import run_closed_loop
 from .errors import InvalidInputError
-from .io import write_text
+from .io import write_json, write_text
 from .mpc.adaptive import kbmpc_adaptive
 from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
@@ -167,5 +166,5 @@ def write_adapt_study(study, out_dir):
     out.mkdir(parents=True, exist_ok=True)
     text = adapt_table(study)
     write_text(out / "adapt_study.md", text)
-    write_text(out / "adapt_study.json", json.dumps(study, indent=1) + "\n")
+    write_json(out / "adapt_study.json", study)
     return text

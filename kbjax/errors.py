@@ -25,3 +25,7 @@ class CheckpointError(KbjaxError, ValueError):
 class ResourceError(KbjaxError, MemoryError):
     """A job would need more memory than this machine has available (`kbjax.resources`)."""
 
+
+class RunFailedError(KbjaxError, RuntimeError):
+    """A run finished without a usable result (e.g. every QP failed); its output file was
+    written with the failure recorded."""

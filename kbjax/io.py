@@ -1,6 +1,7 @@
 """Atomic file output: a file is either completely written or not there at all."""
 
 import contextlib
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -79,3 +80,39 @@ def load_npz(path, what):
         raise DataFileError(f"{name} does not exist") from None
     except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
         raise DataFileError(f"{name} is not a readable .npz file ({err})") from None
+
+
+NON_FINITE_KEY = "non_finite_written_as_null"
+
+
+def strict_json(obj, indent=None):
+    """`obj` as standard JSON text (RFC 8259: no `NaN`, `Infinity`), for every output file.
+
+    numpy and jax scalars and arrays become numbers and lists. A non-finite float is written
+    as `null`; if `obj` is a dict, its key `non_finite_written_as_null` then lists where
+    (`"metrics.e_x0y0"`, `"errors[3]"`), so a reader can tell a missing value from a failed one.
+    """
+    where = []
+
+    def clean(value, path):
+        if isinstance(value, dict):
+            return {k: clean(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [clean(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        if hasattr(value, "__array__") and not isinstance(value, str | bytes | bool | int | float):
+            array = np.asarray(value)
+            return clean(array.tolist() if array.ndim else array.item(), path)
+        if isinstance(value, float) and not np.isfinite(value):
+            where.append(path)
+            return None
+        return value
+
+    data = clean(obj, "")
+    if where and isinstance(data, dict):
+        data[NON_FINITE_KEY] = where
+    return json.dumps(data, indent=indent, allow_nan=False)
+
+
+def write_json(path, obj, indent=1):
+    """Write `strict_json(obj, indent)` and a final newline to `path` atomically."""
+    write_text(path, strict_json(obj, indent) + "\n")

@@ -27,13 +27,12 @@ solve and stage times live only in the timing section and the JSON.
 
 import contextlib
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
 from .errors import InvalidInputError
-from .io import write_text
+from .io import write_json, write_text
 from .openloop import ERRORS, MODEL_ORDER, PAPER_TABLE_II
 from .validation import check_positive
 
@@ -184,7 +183,7 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
                "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II},
                "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}}
-    write_text(out / "reproduce.json", json.dumps(payload, indent=1, default=float) + "\n")
+    write_json(out / "reproduce.json", payload)
     files += [out / "summary.md", out / "reproduce.json"]
     return {"tables": tables, "timing": timing, "stage_s": stage.seconds, "openloop": openloop,
             "tracking": tracking, "files": [str(f) for f in files], "sizes": sizes, "config": config}
@@ -203,7 +202,7 @@ def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
               "n": sizes["n_test"], "steps": sizes["test_steps"], "seed": test_seed, "train_seed": train_seed,
               "param_ranges": ranges, "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
     write_text(out / "table.md", openloop_table(result, config))
-    write_text(out / "openloop.json", json.dumps(openloop_json(result, config), indent=1))
+    write_json(out / "openloop.json", openloop_json(result, config))
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     return result.mean, config
 

@@ -21,7 +21,6 @@ applied, computed from the arrays (not trusting the controller's clipping).
 """
 
 import dataclasses
-import json
 import math
 import time
 
@@ -29,7 +28,7 @@ import jax
 import numpy as np
 
 from .errors import InvalidInputError
-from .io import write_text
+from .io import write_json, write_text
 from .montecarlo.episodes import Randomization
 from .montecarlo.study import BACKENDS, run_montecarlo
 
@@ -221,5 +220,5 @@ def write_robustness(study, out_dir):
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "robustness.json", json.dumps(study, indent=2) + "\n")
+    write_json(out / "robustness.json", study, indent=2)
     write_text(out / "robustness.md", robustness_markdown(study))

@@ -9,12 +9,11 @@ cost, eq. 14's stage cost evaluated on the plant's actual outputs and inputs,
 with its own model (a nominal model believes it tracks perfectly), the realized one is not.
 """
 
-import json
 
 import numpy as np
 
 from .closed_loop import run_closed_loop
-from .io import write_text
+from .io import write_json, write_text
 from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
 
@@ -107,6 +106,6 @@ def write_study(results, out_dir, walls=None, footprint=None):
     payload = {row: {"params": r.params, "metrics": r.metrics} for row, r in results.items()}
     payload["paper"] = PAPER_TABLE_III
     payload["targets"] = checks
-    write_text(out / "tracking.json", json.dumps(payload, indent=1, default=float))
+    write_json(out / "tracking.json", payload)
     plot_tracking(results, out, walls=walls, footprint=footprint)
     return text

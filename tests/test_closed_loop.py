@@ -1,6 +1,7 @@
 """Closed-loop tracking: metrics against hand-computed values, exact tracking with the true
 model, K-BMPC on a planner-like reference with the identified model, and `kbjax track`."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -226,3 +227,23 @@ def test_cli_track_errors(tmp_path, tractor, capsys):
                  "--out", str(tmp_path / "r.json")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_cli_track_writes_strict_json_and_fails_when_every_qp_fails(tmp_path, tractor, capsys):
+    """A reference whose trailer position is 1e300 m: every QP has non-finite data. The result file
+    is standard JSON (the non-finite costs null and listed), and the command exits non-zero with one
+    line."""
+    ref = planner_like_reference(tractor, X0, 4)
+    save_reference(tmp_path / "ref.npz", dataclasses.replace(ref, y=ref.y + np.r_[np.zeros(6), 1e300, 0.0]))
+    out = tmp_path / "result.json"
+    rc = main(["track", "--reference", str(tmp_path / "ref.npz"), "--controller", "lmpc", "--mu", "0.98",
+               "--steps", "5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc != 0 and "every one of the 5 steps ended in a failed QP" in err and len(err.strip().splitlines()) == 1
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    result = json.loads(out.read_text(), parse_constant=refuse)
+    assert result["qp_failures"] == result["steps"] == 5 and result["status"].startswith("failed")
+    assert result["mean_cost"] is None and "mean_cost" in result["non_finite_written_as_null"]

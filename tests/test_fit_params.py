@@ -242,3 +242,26 @@ def test_bad_input_other(tractor, small_dataset):
         fitted_nominal(tractor, DT, {"mu": 0.98})
     with pytest.raises(InvalidInputError, match="dt"):
         fitted_nominal(tractor, 0.0, {"mu": 0.98, "kappa": 0.94})
+
+
+def test_cli_fit_params_writes_strict_json_when_a_true_parameter_is_nan(tmp_path, small_dataset, capsys):
+    """A NaN true mu makes the errors against the truth NaN: written as null and listed (or the
+    data set refused), never as a non-standard `NaN`."""
+    mu = small_dataset.params["mu"].copy()
+    mu[0] = np.nan
+    path, out = tmp_path / "data.npz", tmp_path / "fit.json"
+    save_dataset(path, dataclasses.replace(small_dataset, params={**small_dataset.params, "mu": mu}))
+    rc = main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory", "--batch", str(BATCH),
+               "--max-iter", "2"])
+    captured = capsys.readouterr()
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    if rc != 0:  # refused at input: one line, no report
+        assert len(captured.err.strip().splitlines()) == 1 and not out.exists()
+        return
+    report = json.loads(out.read_text(), parse_constant=refuse)
+    assert report["per_trajectory"]["params"]["mu"]["vs_true"]["mae"] is None
+    assert "per_trajectory.params.mu.vs_true.mae" in report["non_finite_written_as_null"]
+    assert json.loads(captured.out, parse_constant=refuse)["per_trajectory"]["mu"]["mae"] is None

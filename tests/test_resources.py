@@ -1,7 +1,8 @@
 """Tests of kbjax.resources: the memory estimates against the real sizes of small allocations, the
 refusal of jobs that do not fit (with the available memory made small, never by allocating), the
-caps on order, horizon and dt."""
+caps on order, horizon and dt, and the strict JSON writer of kbjax.io."""
 
+import json
 import math
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 from kbjax import resources
 from kbjax.cli import main
 from kbjax.errors import InvalidInputError, KbjaxError, ResourceError
+from kbjax.io import NON_FINITE_KEY, strict_json, write_json
 from kbjax.lifting import build_lifting, raw_observables
 from kbjax.mpc import MPCConfig, lmpc
 from kbjax.mpc.controllers import step_qp
@@ -26,6 +28,13 @@ def small_memory(monkeypatch):
     state = types.SimpleNamespace(limit=1000)
     monkeypatch.setattr(resources, "available_memory", lambda: state.limit)
     return state
+
+
+def _strict_loads(text):
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
 
 
 def test_available_memory_is_at_most_memavailable_and_the_address_space_limit():
@@ -161,3 +170,28 @@ def test_cli_help_states_the_caps(capsys):
             main([command, "--help"])
         assert words in " ".join(capsys.readouterr().out.split())
 
+
+def test_strict_json_writes_non_finite_values_as_null_and_says_where(tmp_path):
+    obj = {"e": float("nan"), "m": {"cost": np.float64(np.inf), "ok": np.float32(0.5)}, "v": [1.0, -np.inf],
+           "a": np.array([1, 2]), "flag": np.bool_(True), "x": 0.1}
+    text = strict_json(obj)
+    data = _strict_loads(text)
+    assert data == {"e": None, "m": {"cost": None, "ok": 0.5}, "v": [1.0, None], "a": [1, 2], "flag": True,
+                    "x": 0.1, NON_FINITE_KEY: ["e", "m.cost", "v[1]"]}
+    assert NON_FINITE_KEY not in _strict_loads(strict_json({"x": 1.5}))
+    assert strict_json({"x": 1.5, "y": [1, 2]}, indent=1) == json.dumps({"x": 1.5, "y": [1, 2]}, indent=1)
+    write_json(tmp_path / "r.json", obj)
+    assert _strict_loads((tmp_path / "r.json").read_text()) == data
+
+
+def test_every_output_json_goes_through_the_strict_writer():
+    """No module writes a JSON file or JSON on stdout with `json.dumps` of its own (the checkpoint's
+    digest and its `kbjax.json`, read back by kbjax itself, excepted)."""
+    from pathlib import Path
+
+    import kbjax
+
+    root = Path(kbjax.__file__).parent
+    users = sorted(str(p.relative_to(root)) for p in root.rglob("*.py") if "json.dumps(" in p.read_text()
+                   and p.name not in ("io.py", "checkpoint.py", "dataset.py"))
+    assert users == []

@@ -72,7 +72,7 @@ def _fitted_params(args, system, train):
 def run(args):
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
-    from ..io import check_output_dir, write_text
+    from ..io import check_output_dir, write_json, write_text
     from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
     from ..plots import plot_error_propagation, plot_order_sweep
 
@@ -113,6 +113,6 @@ def run(args):
         plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
         written += ["order_sweep.md", "order_sweep.png"]
     write_text(out / "table.md", table)
-    write_text(out / "openloop.json", json.dumps(report, indent=1))
+    write_json(out / "openloop.json", report)
     print(table)
     print(f"wrote {', '.join(str(out / f) for f in written)} ({time.perf_counter() - start:.1f} s)")

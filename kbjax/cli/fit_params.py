@@ -1,12 +1,11 @@
 """`kbjax fit-params`: fit the physical parameters of a data set's system through the simulator."""
 
 import argparse
-import json
 import sys
 import time
 
 from ..errors import InvalidInputError
-from ..io import check_writable, save_npz, write_text
+from ..io import check_writable, save_npz, strict_json, write_json
 from ._types import positive_int
 
 
@@ -78,7 +77,7 @@ def run(args):
         fit = fit_params(data, per_modes, init=init, batch=args.batch, max_iter=args.max_iter, progress=progress)
         report["per_trajectory"] = summarize(fit, data.params)
     report["time_s"] = time.perf_counter() - start
-    write_text(args.out, json.dumps(report, indent=1) + "\n")
+    write_json(args.out, report)
     if args.out_npz is not None:
         arrays = {"loss": fit.loss, "well_conditioned": fit.well_conditioned}
         for name, info in fit.information.items():
@@ -91,4 +90,4 @@ def run(args):
                                    for n, e in per["params"].items() if e["mode"] == "per-trajectory"}
         brief["n_poorly_conditioned"] = per["n_poorly_conditioned"]
     brief["time_s"] = report["time_s"]
-    print(json.dumps(brief))
+    print(strict_json(brief))

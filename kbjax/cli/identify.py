@@ -1,9 +1,9 @@
 """`kbjax identify`: derivative lifting + bilinear EDMD on a data set, saved as a checkpoint."""
 
-import json
 import sys
 import time
 
+from ..io import strict_json
 from ..resources import MAX_ORDER
 from ._types import nonnegative_float, order, positive_int
 
@@ -39,5 +39,5 @@ def run(args):
             "data_param_ranges": data.param_ranges, "report": report}
     save_model(args.out, model, info)
     report["identify_s"] = time.perf_counter() - start
-    print(json.dumps({"out": str(args.out), **{k: report[k] for k in
+    print(strict_json({"out": str(args.out), **{k: report[k] for k in
                       ("N", "n_raw", "rho", "n_samples", "condition_number", "identify_s")}}))

@@ -3,7 +3,7 @@
 import sys
 from pathlib import Path
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, RunFailedError
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
@@ -19,7 +19,7 @@ def add_parser(sub):
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
         "OSQP controller of `kbjax track` (the only backend for kbmpc-adaptive, whose model changes at "
-        "every step).",
+        "every step). A study in which every step's QP failed writes its files and then exits with an error.",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
     p.add_argument("--controller", required=True, choices=("kbmpc", "kbmpc-adaptive", "lmpc"),
@@ -159,6 +159,9 @@ def _run(args):
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    if s["qp_failures"] == s["episodes"] * s["steps"]:
+        raise RunFailedError(f"every step of the {s['episodes']} episodes ended in a failed QP; wrote {args.out} "
+                             "with the failures recorded")
     m = s["metrics"]
     print(f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
           f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "

@@ -1,11 +1,10 @@
 """`kbjax track`: closed-loop tracking of a reference by K-BMPC, LMPC or NMPC (`kbjax.closed_loop`)."""
 
-import json
 import sys
 from pathlib import Path
 
-from ..errors import InvalidInputError
-from ..io import atomic_path, check_writable, write_text
+from ..errors import InvalidInputError, RunFailedError
+from ..io import atomic_path, check_writable, write_json
 from ..resources import MAX_HORIZON
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import check_plot_path, horizon, nonnegative_int, positive_float, positive_int
@@ -20,7 +19,9 @@ def add_parser(sub):
         description="Run a controller against the RK4 tractor-trailer plant with slip (mu, kappa) "
         "along a reference written by `kbjax plan`, every 0.05 s, and write the tracking metrics "
         "(e_x0y0, e_x1y1 in m, e_th0, e_th1 in rad, mean_cost, solve_ms_median/p95/max, "
-        "qp_failures, max_constraint_violation, steps, ...) as JSON.",
+        "qp_failures, max_constraint_violation, steps, ...) and `status` as JSON (standard JSON: a NaN/inf metric "
+        "is written as null and listed under non_finite_written_as_null). A run in which every step's QP failed "
+        "writes the file and then exits with an error.",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES,
@@ -97,7 +98,12 @@ def run(args):
         states = controller.estimator.run(result.x, result.u)
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))
         summary["family_n"] = args.family_n
-    write_text(args.out, json.dumps(summary, indent=2) + "\n")
+    failed = m["steps"] > 0 and m["qp_failures"] == m["steps"]
+    summary["status"] = "failed: every step's QP failed" if failed else "ok"
+    write_json(args.out, summary, indent=2)
+    if failed:
+        raise RunFailedError(f"every one of the {m['steps']} steps ended in a failed QP (the controller applied "
+                             f"its fallback input throughout); wrote {args.out} with the failures recorded")
     print(f"wrote {args.out}: {args.controller} on {ref.scenario} ({m['steps']} steps), plant mu={values['mu']:.4f} "
           f"kappa={values['kappa']:.4f}: e_x0y0 {m['e_x0y0']:.4f} m, e_x1y1 {m['e_x1y1']:.4f} m, "
           f"e_th0 {m['e_th0']:.4f} rad, e_th1 {m['e_th1']:.4f} rad, mean cost {m['mean_cost']:.4g}, "

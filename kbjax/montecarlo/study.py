@@ -15,14 +15,13 @@ to a third of a metre and about 6 degrees; the shipped K-BMPC ends parking withi
 """
 
 import dataclasses
-import json
 
 import jax
 import numpy as np
 
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
-from ..io import save_npz, write_text
+from ..io import save_npz, write_json, write_text
 from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes
 from ..validation import check_positive
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
@@ -187,7 +186,7 @@ def write_study(mc, out_dir, walls=None, plot=True):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary, indent=2)
     write_text(out / "summary.md", summary_markdown(summary))
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
