@@ -86,7 +86,8 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     """Generate `n` trajectories of `steps` RK4 steps of `dt` seconds (see module docstring).
 
     Memory stays bounded by `chunk` trajectories of JAX work at a time; the result arrays are
-    filled in place. Returns a `Dataset`.
+    filled in place, and a data set larger than the available memory is refused beforehand
+    (`ResourceError`, `kbjax.resources`); `dt` must lie in `resources.DT_RANGE`. Returns a `Dataset`.
     """
     n = check_positive("n", n, integer=True)
     steps = check_positive("steps", steps, integer=True)

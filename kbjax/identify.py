@@ -39,7 +39,8 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     """Identify a `KBM` of order `rho` from a `Dataset`.
 
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
-    number, the number of samples, and the time of each stage in seconds.
+    number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
+    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
     """
     if not isinstance(data, Dataset):
         raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")

@@ -223,7 +223,8 @@ def build_lifting(system, rho=2, samples=None, n_samples=2000, seed=12345, zero_
     """Build the pruned derivative lifting of order `rho` for `system` (nominal parameters).
 
     `samples: (M, n_x)` are states to decide pruning on; if omitted, `n_samples` states are
-    drawn with `system.sample_state` from `seed`.
+    drawn with `system.sample_state` from `seed`. `rho <= resources.MAX_ORDER`; a raw lifting
+    that would not fit in memory is refused (`ResourceError`) before it is listed.
     """
     rho = check_order(rho)
     n_prune = n_samples if samples is None else len(samples)

@@ -11,7 +11,7 @@ memory available instead of an OOM kill or a `MemoryError` traceback half way.
 Caps on what no user can mean (checked as `InvalidInputError`): the derivative order
 `rho <= MAX_ORDER` (the raw lifting has `n_y + (n_y + n_x) sum_{k=1}^{rho+1} (m+1)^k`
 observables: tractor-trailer 554 at rho = 2, 4e48 at rho = 99; the memory check refuses its
-rho = 8 on a 24 GB machine), the horizon
+rho = 9 on a 24 GB machine), the horizon
 `N_p <= MAX_HORIZON` steps, and the sampling time `DT_RANGE` (s).
 
 This module imports no jax, so the CLI can use its constants in `--help`.
@@ -153,11 +153,12 @@ def raw_lifting_size(n_x: int, n_y: int, m: int, rho: int) -> int:
 
 def lifting_bytes(n_x: int, n_y: int, m: int, rho: int, n_samples: int) -> int:
     """Working memory of `lifting.build_lifting`: the values of every raw observable on the
-    `n_samples` states (kept for the pruning, and stacked once more for it), and the deepest
-    level's Lie derivatives along each of the `m + 1` vector fields."""
+    `n_samples` states (kept for the pruning) and those of the deepest level once more (the
+    level being differentiated). Tractor-trailer, 2000 states: 136 MB and 408 MB at rho = 4, 5,
+    where the peak RSS grew by 120 MB and 290 MB."""
     raw = raw_lifting_size(n_x, n_y, m, rho)
     deepest = (n_y + n_x) * (m + 1) ** (rho + 1)
-    return _FLOAT * n_samples * (2 * raw + (m + 1) * deepest)
+    return _FLOAT * n_samples * (raw + deepest)
 
 
 def edmd_bytes(N: int, m: int, chunk: int, steps: int) -> int:

@@ -102,7 +102,8 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
     (`BatchedMPC.precision`), over `mesh`) or `"osqp"` (the episodes
     one after another with the controller itself, `sequential.run_sequential`; the only one
     for adaptive K-BMPC, `mpc.adaptive.AdaptiveKBMPC`, whose model changes from step to step).
-    `progress` is called with the number of episode-steps done. Returns a `MonteCarloResult`.
+    `progress` is called with the number of episode-steps done. Returns a `MonteCarloResult`;
+    a study whose results would not fit in memory is refused first (`ResourceError`).
     """
     from ..mpc.adaptive import AdaptiveKBMPC
     from .distributed import run_batched
