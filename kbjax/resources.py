@@ -2,9 +2,10 @@
 
 The big jobs of kbjax allocate arrays whose sizes follow from their arguments: a data set
 `x: (n, S+1, n_x)`, the raw derivative lifting (`n_raw` observables on `M` sample states), the
-condensed QP of a horizon `N_p` (`Z: (N_p+1, N, N_p m)`, `P: (N_p m, N_p m)`, ...), a Monte Carlo
-study's per-episode tables. The `*_bytes` functions estimate those sizes (float64, the arrays
-that dominate, not the interpreter or compiled code), and the entry points call `check_fits`
+condensed QP of a horizon `N_p` (`Z: (N_p+1, N, N_p m)`, `P: (N_p m, N_p m)`, ...) and the
+compiled step that builds it, a Monte Carlo study's per-episode tables. The `*_bytes` functions
+estimate those sizes (the arrays that dominate, in float64; the interpreter and jax's own few
+hundred MB are not counted), and the entry points call `check_fits`
 before allocating, so an absurd request ends in one `ResourceError` naming the estimate and the
 memory available instead of an OOM kill or a `MemoryError` traceback half way.
 
@@ -183,6 +184,15 @@ def condensed_qp_bytes(horizon: int, N: int, m: int, n_input_rows: int, n_output
     cols, rows = n + 2 * n_s, (n_input_rows + n_output_rows) * horizon + 2 * n_s
     floats = 2 * (horizon + 1) * N * n + 3 * (cols * cols + rows * cols) + (cols + rows) ** 2 // 2
     return _FLOAT * floats + cols * cols + rows * cols
+
+
+def step_program_bytes(horizon: int, N: int, m: int) -> int:
+    """Memory XLA takes to compile and run a controller's jitted step, which unrolls the
+    condensing over the horizon: 3 MB per stage and 300 B per `N m` stage^2, fitted to the
+    tractor-trailer KBM (`N = 48`, `m = 2`), whose first step grew the peak RSS by 423, 780 and
+    1070 MB at `N_p = 50, 100, 150` (this gives 222, 588 and 1098 MB, beyond the first 200 MB
+    that any horizon takes)."""
+    return int(3e6 * horizon + 300 * N * m * horizon**2)
 
 
 def montecarlo_bytes(episodes: int, steps: int, n_x: int, n_y: int, m: int) -> int:

@@ -22,7 +22,7 @@ import numpy as np
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
 from ..io import save_npz, write_json, write_text
-from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes
+from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes, step_program_bytes
 from ..validation import check_positive
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
 from .episodes import Randomization, draw_episodes
@@ -75,7 +75,7 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
 
 def _check_memory(controller, backend, episodes, steps, chunk):
     """`resources.check_fits` of the study's results and, with the batched engine, of the
-    `chunk` condensed QPs each local device holds at a time."""
+    `chunk` condensed QPs each local device holds at a time and its compiled program."""
     episodes = check_positive("episodes", episodes, integer=True)
     steps = check_positive("steps", steps, integer=True)
     system = controller.system
@@ -84,7 +84,8 @@ def _check_memory(controller, backend, episodes, steps, chunk):
         c = controller.problem.constraints
         N = jax.eval_shape(controller.problem.model.lift, jax.numpy.zeros(system.n_x)).shape[0]
         qp = condensed_qp_bytes(controller.horizon, N, system.n_u, c.n_input_rows, c.n_output_rows)
-        need += min(check_positive("chunk", chunk, integer=True), episodes) * jax.local_device_count() * qp
+        batch = min(check_positive("chunk", chunk, integer=True), episodes) * jax.local_device_count()
+        need += batch * qp + step_program_bytes(controller.horizon, N, system.n_u)
     check_fits(f"a Monte Carlo study of {episodes} episodes x {steps} steps", need)
 
 

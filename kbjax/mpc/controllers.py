@@ -53,7 +53,7 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..models import KBM, NM, PredictionModel
-from ..resources import check_fits, condensed_qp_bytes
+from ..resources import check_fits, condensed_qp_bytes, step_program_bytes
 from ..systems.base import LinearConstraints
 from ..validation import check_array
 from .condense import (
@@ -270,7 +270,7 @@ class IterativeMPC:
         N = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0]
         check_fits(f"{name}'s condensed QP (horizon {self.horizon}, lifted dimension {N}, {self.m} inputs)",
                    condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
-                                      soft))
+                                      soft) + step_program_bytes(self.horizon, N, self.m))
         pattern = constraint_pattern(constraints, self.horizon, soft=soft)
         self.backend = OSQPBackend(pattern.shape[1], pattern,
                                    hessian_pattern(constraints, self.horizon, self.m, soft=soft),
