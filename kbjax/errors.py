@@ -28,3 +28,12 @@ class OutputError(KbjaxError, OSError):
 
     def __str__(self):
         return str(self.strerror)
+
+
+class ResourceError(KbjaxError, MemoryError):
+    """A job would need more memory than this machine has available (`kbjax.resources`)."""
+
+
+class RunFailedError(KbjaxError, RuntimeError):
+    """A run finished without a usable result (e.g. every QP failed); its output file was
+    written with the failure recorded."""

@@ -18,6 +18,7 @@ from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
 from .progress import iterate
+from .resources import check_fits, edmd_bytes
 from .systems import get_system
 from .validation import check_positive
 
@@ -38,7 +39,8 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     """Identify a `KBM` of order `rho` from a `Dataset`.
 
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
-    number, the number of samples, and the time of each stage in seconds.
+    number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
+    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
     """
     if not isinstance(data, Dataset):
         raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")
@@ -55,10 +57,12 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     flat = data.x.reshape(-1, system.n_x)
     samples = flat[rng.choice(len(flat), size=min(n_prune_samples, len(flat)), replace=False)]
     lifting = build_lifting(system, rho, samples=samples)
-    t1 = time.perf_counter()
-    eqs = NormalEquations(lifting.N, system.n_u)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
+    check_fits(f"identify's EDMD (N = {lifting.N}, chunks of {chunk} trajectories of {data.steps} steps)",
+               edmd_bytes(lifting.N, system.n_u, chunk, data.steps))
+    t1 = time.perf_counter()
+    eqs = NormalEquations(lifting.N, system.n_u)
     for start in iterate(range(0, K, chunk), desc="identify", unit="chunk", enabled=progress):
         n = min(chunk, K - start)
         x, u = data.x[start : start + n], data.u[start : start + n]

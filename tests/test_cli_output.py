@@ -3,13 +3,14 @@ object, on every command; ranges as `--NAME-range LOW HIGH` (the old `LOW,HIGH` 
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kbjax.cli import build_parser, main
-from kbjax.cli._output import strict_json
 from kbjax.cli._types import split_comma_ranges
+from kbjax.io import NON_FINITE_KEY, strict_json
 
 
 def test_every_command_takes_json():
@@ -20,10 +21,11 @@ def test_every_command_takes_json():
 
 
 def test_strict_json():
-    value = {"a": np.float64(np.nan), "b": [np.int64(3), np.inf, 1.5], "c": np.arange(2), 4: (True, None)}
-    text = json.dumps(strict_json(value), allow_nan=False)
-    assert json.loads(text) == {"a": None, "b": [3, None, 1.5], "c": [0, 1], "4": [True, None]}
-    assert strict_json(-math.inf) is None
+    value = {"a": np.float64(np.nan), "b": [np.int64(3), np.inf, 1.5], "c": np.arange(2), 4: (True, None),
+             "p": Path("x/y.npz")}
+    assert json.loads(strict_json(value)) == {"a": None, "b": [3, None, 1.5], "c": [0, 1], "4": [True, None],
+                                              "p": "x/y.npz", NON_FINITE_KEY: ["a", "b[1]"]}
+    assert strict_json(-math.inf) == "null"
 
 
 def test_ranges_low_high_and_the_old_comma_form(capsys):

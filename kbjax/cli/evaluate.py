@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..progress import add_quiet_option
+from ..resources import MAX_ORDER
 from ._output import emit
 from ._types import nonnegative_int, positive_int
 
@@ -16,8 +17,8 @@ def _orders(text):
         orders = sorted({int(t) for t in text.split(",")})
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated orders such as 0,1,2,3, got {text!r}") from None
-    if orders[0] < 0:
-        raise argparse.ArgumentTypeError(f"orders must be non-negative, got {text!r}")
+    if orders[0] < 0 or orders[-1] > MAX_ORDER:
+        raise argparse.ArgumentTypeError(f"orders must lie in [0, {MAX_ORDER}], got {text!r}")
     return orders
 
 
@@ -38,7 +39,8 @@ def add_parser(sub):
     p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
     p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
     p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
-    p.add_argument("--orders", type=_orders, default=None, help="derivative orders to sweep, e.g. 0,1,2,3")
+    p.add_argument("--orders", type=_orders, default=None,
+                   help=f"derivative orders to sweep, e.g. 0,1,2,3 (each at most {MAX_ORDER})")
     p.add_argument("--train-n", type=positive_int, default=10_000,
                    help="training trajectories for the order sweep (default 10000)")
     p.add_argument("--fit-n", type=positive_int, default=1000,
@@ -72,7 +74,7 @@ def _fitted_params(args, system, train):
 def run(args):
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
-    from ..io import check_output_dir, write_text
+    from ..io import check_output_dir, write_json, write_text
     from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
     from ..plots import plot_error_propagation, plot_order_sweep
 
@@ -113,7 +115,7 @@ def run(args):
         plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
         written += ["order_sweep.md", "order_sweep.png"]
     write_text(out / "table.md", table)
-    write_text(out / "openloop.json", json.dumps(report, indent=1))
+    write_json(out / "openloop.json", report)
     seconds = time.perf_counter() - start
     means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
     emit(args, f"wrote {out}/ ({', '.join(written)}): {args.n} trajectories x {args.steps} steps, mean e_x0y0 "

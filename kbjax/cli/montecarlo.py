@@ -4,7 +4,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, RunFailedError
 from ..progress import Progress, add_quiet_option
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
@@ -22,7 +22,7 @@ def add_parser(sub):
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
         "OSQP controller of `kbjax track` (the only backend for kbmpc-adaptive, whose model changes at "
-        "every step).",
+        "every step). A study in which every step's QP failed writes its files and then exits with an error.",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
     p.add_argument("--controller", required=True, choices=("kbmpc", "kbmpc-adaptive", "lmpc"),
@@ -32,7 +32,9 @@ def add_parser(sub):
     p.add_argument("--model", help="checkpoint directory of the KBM (written by `kbjax identify`)")
     p.add_argument("--family-n", type=positive_int, default=5000,
                    help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
-    p.add_argument("--episodes", type=positive_int, default=1000, help="number of episodes (default 1000)")
+    p.add_argument("--episodes", type=positive_int, default=1000,
+                   help="number of episodes (default 1000; a study whose results would not fit in the available "
+                   "memory is refused)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")
@@ -176,6 +178,9 @@ def _run(args):
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
     partial.remove()
+    if s["qp_failures"] == s["episodes"] * s["steps"]:
+        raise RunFailedError(f"every step of the {s['episodes']} episodes ended in a failed QP; wrote {args.out} "
+                             "with the failures recorded")
     m = s["metrics"]
     emit(args, f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
          f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "

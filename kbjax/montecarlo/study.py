@@ -15,14 +15,15 @@ to a third of a metre and about 6 degrees; the shipped K-BMPC ends parking withi
 """
 
 import dataclasses
-import json
 
 import jax
 import numpy as np
 
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
-from ..io import save_npz, write_text
+from ..io import save_npz, write_json, write_text
+from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes, step_program_bytes
+from ..validation import check_positive
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
 from .episodes import Randomization, draw_episodes
 
@@ -75,6 +76,22 @@ def episode_metrics(system, result, y_ref, Q, R, position_tol=POSITION_TOL, head
     return y, metrics, success
 
 
+def _check_memory(controller, backend, episodes, steps, chunk):
+    """`resources.check_fits` of the study's results and, with the batched engine, of the
+    `chunk` condensed QPs each local device holds at a time and its compiled program."""
+    episodes = check_positive("episodes", episodes, integer=True)
+    steps = check_positive("steps", steps, integer=True)
+    system = controller.system
+    need = montecarlo_bytes(episodes, steps, system.n_x, system.n_y, system.n_u)
+    if backend == "jax":
+        c = controller.problem.constraints
+        N = jax.eval_shape(controller.problem.model.lift, jax.numpy.zeros(system.n_x)).shape[0]
+        qp = condensed_qp_bytes(controller.horizon, N, system.n_u, c.n_input_rows, c.n_output_rows)
+        batch = min(check_positive("chunk", chunk, integer=True), episodes) * jax.local_device_count()
+        need += batch * qp + step_program_bytes(controller.horizon, N, system.n_u)
+    check_fits(f"a Monte Carlo study of {episodes} episodes x {steps} steps", need)
+
+
 def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, randomization=None,
                    backend="jax", steps=None, chunk=None, segment=100, qp_settings=DEFAULT_QP_SETTINGS,
                    precision="float64", position_tol=POSITION_TOL, heading_tol=HEADING_TOL, mesh=None,
@@ -94,7 +111,8 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
     episode-steps done (first with those of the chunks kept from an interrupted run).
     `partial` (`partial.PartialRun`): the chunks of an interrupted run it holds are taken
     instead of run again, and every chunk run is written to it when done. Returns a
-    `MonteCarloResult`.
+    `MonteCarloResult`; a study whose results would not fit in memory is refused first
+    (`ResourceError`).
     """
     from ..mpc.adaptive import AdaptiveKBMPC
     from .distributed import BatchResult, batched_chunks, episode_mesh
@@ -108,6 +126,7 @@ def run_montecarlo(controller, y_ref, x0_reference, dt, episodes, seed=0, random
                                 "the batched jax loop takes a fixed model")
     system = controller.system
     randomization = Randomization() if randomization is None else randomization
+    _check_memory(controller, backend, episodes, len(y_ref) - 1 if steps is None else steps, chunk)
     table = draw_episodes(system, x0_reference, episodes, seed, randomization)
     y_ref = np.asarray(y_ref, np.float64)
     steps = len(y_ref) - 1 if steps is None else int(steps)
@@ -198,7 +217,7 @@ def write_study(mc, out_dir, walls=None, plot=True):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary, indent=2)
     write_text(out / "summary.md", summary_markdown(summary))
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
