@@ -252,7 +252,7 @@ def test_cli_fit_params_writes_strict_json_when_a_true_parameter_is_nan(tmp_path
     path, out = tmp_path / "data.npz", tmp_path / "fit.json"
     save_dataset(path, dataclasses.replace(small_dataset, params={**small_dataset.params, "mu": mu}))
     rc = main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory", "--batch", str(BATCH),
-               "--max-iter", "2"])
+               "--max-iter", "2", "--json"])
     captured = capsys.readouterr()
 
     def refuse(name):

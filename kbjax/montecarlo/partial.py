@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataFileError, InvalidInputError
-from ..io import load_npz, save_npz, write_text
+from ..io import load_npz, save_npz, strict_json, write_json
 from .distributed import BatchResult
 
 RUN_FILE = "run.json"
@@ -48,7 +48,7 @@ class PartialRun:
 
     def __init__(self, directory, description, resume=False, writer=True, parent=None):
         self.directory = Path(directory)
-        self.description = json.loads(json.dumps(description))  # tuples as lists, as read back
+        self.description = json.loads(strict_json(description))  # tuples as lists, as read back
         self.resume, self.writer = bool(resume), bool(writer)
         self.kept, self._parent, self._children = 0, parent, []
         self._started = self._verified = False
@@ -117,7 +117,7 @@ class PartialRun:
         if not self._started:
             self.directory.mkdir(parents=True, exist_ok=True)
             if self._parent is None:
-                write_text(self.directory / RUN_FILE, json.dumps(self.description, indent=2) + "\n")
+                write_json(self.directory / RUN_FILE, self.description, indent=2)
             self._started = True
 
     def remove(self):
@@ -136,7 +136,7 @@ def file_digest(path):
 
 
 def _short(value):
-    text = json.dumps(value)
+    text = strict_json(value)
     return text if len(text) <= 80 else text[:77] + "..."
 
 
