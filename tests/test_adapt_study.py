@@ -35,7 +35,7 @@ def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
     assert result["plant"] == {"mu": 0.95, "kappa": 0.9} and result["qp_failures"] == 0
     assert set(result["estimate"]) == {"mu", "kappa"} and abs(result["estimate"]["mu"] - 0.95) < 0.01
     assert main(["track", "--reference", str(files / "ref.npz"), "--controller", "kbmpc-adaptive",
-                 "--out", str(out)]) == 2
+                 "--out", str(out)]) == 1
     assert "--model" in capsys.readouterr().err
 
 
@@ -90,5 +90,5 @@ def test_cli_adapt_study_rejects_bad_ranges(files, capsys):
     assert "--mu-range" in capsys.readouterr().err and not (files / "x").exists()
     (files / "taken").write_text("")
     assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
-                 "--out", str(files / "taken")]) == 2
+                 "--out", str(files / "taken")]) == 1
     assert "not a directory" in capsys.readouterr().err

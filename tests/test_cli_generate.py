@@ -131,7 +131,7 @@ def no_generation(monkeypatch):
 def test_unwritable_output_fails_before_simulating(capsys, tmp_path, no_generation, target, words):
     (tmp_path / "file.txt").write_text("keep")
     status, out, err = run_cli(capsys, "generate", *SMALL, "--out", str(target(tmp_path)))
-    assert status == 2 and out == ""
+    assert status == 1 and out == ""
     assert err.count("\n") == 1 and err.startswith("kbjax: error: ")
     assert_one_error_line(err, *words)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]
@@ -142,7 +142,7 @@ def test_read_only_directory(capsys, tmp_path, no_generation):
     locked = tmp_path / "locked"
     locked.mkdir(mode=0o555)
     status, _, err = run_cli(capsys, "generate", *SMALL, "--out", str(locked / "d.npz"))
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, "not writable")
     assert list(locked.iterdir()) == []
 
@@ -157,7 +157,7 @@ def test_failure_while_writing_keeps_the_old_file_and_no_temp_file(capsys, tmp_p
 
     monkeypatch.setattr(kbjax.io.np, "savez", disk_full)
     status, _, err = run_cli(capsys, "generate", *SMALL, "--out", str(out_file))
-    assert status == 2
+    assert status == 1
     assert err.count("\n") == 1 and err.startswith("kbjax: error: ") and "No space left" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
     assert out_file.read_text() == "old"

@@ -94,7 +94,7 @@ def test_predict_rejects_bad_inputs(capsys, tmp_path, checkpoint, inputs, case):
     np.savez(bad, **arrays)
     out = tmp_path / "y.npz"
     status, _, err = run_cli(capsys, "predict", "--model", checkpoint[0], "--inputs", bad, "--out", out)
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, message)
     assert not out.exists()
 
@@ -103,15 +103,15 @@ def test_predict_rejects_unreadable_files_and_options(capsys, tmp_path, checkpoi
     ckpt, in_file, out = checkpoint[0], inputs[0], tmp_path / "y.npz"
     garbage = tmp_path / "garbage.npz"
     garbage.write_text("not a zip")
-    for argv, words in (
-        (["--model", ckpt, "--inputs", tmp_path / "none.npz", "--out", out], ["does not exist"]),
-        (["--model", ckpt, "--inputs", garbage, "--out", out], ["not a readable .npz"]),
-        (["--model", tmp_path, "--inputs", in_file, "--out", out], ["not a kbjax checkpoint"]),
-        (["--model", ckpt, "--inputs", in_file, "--out", tmp_path / "no" / "y.npz"], ["does not exist"]),
-        (["--model", ckpt, "--predictor", "mpc", "--inputs", in_file, "--out", out], ["--predictor"]),
+    for argv, words, expected in (  # 1: a data error, 2: a usage error
+        (["--model", ckpt, "--inputs", tmp_path / "none.npz", "--out", out], ["does not exist"], 1),
+        (["--model", ckpt, "--inputs", garbage, "--out", out], ["not a readable .npz"], 1),
+        (["--model", tmp_path, "--inputs", in_file, "--out", out], ["not a kbjax checkpoint"], 1),
+        (["--model", ckpt, "--inputs", in_file, "--out", tmp_path / "no" / "y.npz"], ["does not exist"], 1),
+        (["--model", ckpt, "--predictor", "mpc", "--inputs", in_file, "--out", out], ["--predictor"], 2),
     ):
         status, _, err = run_cli(capsys, "predict", *argv)
-        assert status == 2
+        assert status == expected, argv
         assert_one_error_line(err, *words)
     assert not out.exists()
 
@@ -145,7 +145,7 @@ def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
 def test_evaluate_rejects_the_training_seed_and_bad_orders(capsys, tmp_path, checkpoint):
     out = tmp_path / "r"
     status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--seed", 0, "--out", out)
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, "training data's seed")
     status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--orders", "1,x", "--out", out)
     assert status == 2
@@ -169,5 +169,5 @@ def test_evaluate_takes_the_fitted_parameters_from_a_fit_params_report(capsys, t
     assert report["mean"][FITTED]["e_x0y0"] > 2 * report["mean"]["calibrated nominal"]["e_x0y0"]
     fitted.write_text(json.dumps({"global": {"params": {"mu": {"estimate": 0.9}}}}))
     status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--fitted", fitted, "--out", out)
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, "--fitted", "kappa")

@@ -216,13 +216,13 @@ def test_cli_track_errors(tmp_path, tractor, capsys):
     ref = planner_like_reference(tractor, X0, 2)
     save_reference(tmp_path / "ref.npz", ref)
     args = ["track", "--reference", str(tmp_path / "ref.npz"), "--out", str(tmp_path / "r.json")]
-    assert main([*args, "--controller", "kbmpc"]) == 2
+    assert main([*args, "--controller", "kbmpc"]) == 1
     assert "--model" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 2
+    assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 1
     assert "--model" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
+    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 1
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err
     assert main(["track", "--reference", str(tmp_path / "missing.npz"), "--controller", "lmpc",
-                 "--out", str(tmp_path / "r.json")]) == 2
+                 "--out", str(tmp_path / "r.json")]) == 1
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()

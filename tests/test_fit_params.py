@@ -195,12 +195,12 @@ def test_cli_fit_params(tmp_path, small_dataset, capsys):
         assert f["mu_information"].shape == f["loss"].shape == (256,) and f["well_conditioned"].all()
     assert json.loads(capsys.readouterr().out)["out"] == str(out)
 
-    assert main(["fit-params", "--data", str(tmp_path / "missing.npz"), "--out", str(out)]) == 2
-    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "slip=global"]) == 2
+    assert main(["fit-params", "--data", str(tmp_path / "missing.npz"), "--out", str(out)]) == 1
+    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "slip=global"]) == 1
     assert main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory",
-                 "--mode", "mu=global"]) == 2
-    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=sometimes"]) == 2
-    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=nan"]) == 2
+                 "--mode", "mu=global"]) == 1
+    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=sometimes"]) == 1
+    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=nan"]) == 1
     err = capsys.readouterr().err
     assert err.count("kbjax: error:") == 5 and "kappa" in err
     with pytest.raises(SystemExit):

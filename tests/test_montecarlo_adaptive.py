@@ -73,8 +73,8 @@ def test_cli(tmp_path, tractor, tractor_family, reference, capsys):
     assert s["episodes"] == 2 and s["steps"] == STEPS and s["qp_failures"] == 0
     assert "wrote" in capsys.readouterr().out
     for backend in ([], ["--backend", "jax"]):  # jax is the default
-        assert main([*args, *backend, "--episodes", "2"]) == 2
+        assert main([*args, *backend, "--episodes", "2"]) == 1
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--backend osqp only" in err, err
-    assert main([*args[:-4], "--backend", "osqp", "--out", str(tmp_path / "mc2")]) == 2  # no --model
+    assert main([*args[:-4], "--backend", "osqp", "--out", str(tmp_path / "mc2")]) == 1  # no --model
     assert "--model" in capsys.readouterr().err

@@ -262,16 +262,16 @@ def test_cli_writes_a_loadable_file_and_a_plot(cli_plan, tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line(cli_plan, parking, tmp_path, capsys, monkeypatch):
-    assert main(["plan", "--out", str(tmp_path / "missing" / "ref.npz")]) == 2
+    assert main(["plan", "--out", str(tmp_path / "missing" / "ref.npz")]) == 1
     out = str(tmp_path / "ref.npz")
-    assert main(["plan", "--out", out, "--plot", str(tmp_path / "ref.xyz")]) == 2
+    assert main(["plan", "--out", out, "--plot", str(tmp_path / "ref.xyz")]) == 1
     import dataclasses
 
     import kbjax.cli.plan as cli
 
     failed = dataclasses.replace(parking, report={**parking.report, "converged": 0.0})
     monkeypatch.setattr(cli, "plan", lambda scenario: failed)
-    assert main(["plan", "--out", str(tmp_path / "ref.npz")]) == 2
+    assert main(["plan", "--out", str(tmp_path / "ref.npz")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("kbjax: error: ") for line in err)
     assert "does not exist" in err[0] and "suffix" in err[1] and "did not converge" in err[2]

@@ -213,13 +213,13 @@ def patched(obj, name, value):
 @settings(max_examples=6, deadline=None)
 @given(n_bytes=st.integers(0, 4096), old=st.booleans())
 def test_cli_never_leaves_a_partial_file(n_bytes, old):
-    """`kbjax generate` failing half-way through writing: exit 2, no temporary file left, and
+    """`kbjax generate` failing half-way through writing: exit 1, no temporary file left, and
     the previous output (if any) unchanged."""
     with tempfile.TemporaryDirectory() as d, patched(kbjax.io.np, "savez", failing_after(n_bytes)):
         out = Path(d) / "data.npz"
         if old:
             out.write_bytes(b"previous")
-        assert main(["generate", "--n", "6", "--steps", "4", "--out", str(out)]) == 2
+        assert main(["generate", "--n", "6", "--steps", "4", "--out", str(out)]) == 1
         assert sorted(os.listdir(d)) == (["data.npz"] if old else [])
         if old:
             assert out.read_bytes() == b"previous"

@@ -123,9 +123,9 @@ def test_rejects_bad_arguments(tmp_path):
 
 
 def test_cli(tmp_path, capsys, monkeypatch):
-    assert main(["reproduce", "--model", "x", "--out", str(tmp_path)]) == 2
+    assert main(["reproduce", "--model", "x", "--out", str(tmp_path)]) == 1
     assert "--model applies to --quick" in capsys.readouterr().err
-    assert main(["reproduce", "--quick", "--model", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["reproduce", "--quick", "--model", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.splitlines()
     assert err[-1].startswith("kbjax: error:") and "checkpoint" in err[-1] and len(err) == 2  # the stage, the error
     assert not (tmp_path / "o").exists()

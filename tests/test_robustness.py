@@ -170,7 +170,7 @@ def test_cli_writes_the_study_and_fails_cleanly(tmp_path, reference, capsys):
     with pytest.raises(SystemExit) as err:
         main(base + ["--conditions", "windy", "--out", str(bad)])
     assert err.value.code != 0
-    assert main(base + ["--controllers", "kbmpc", "--model", str(tmp_path / "missing"), "--out", str(bad)]) == 2
-    assert main(base + ["--steps", "10000", "--out", str(bad)]) == 2
+    assert main(base + ["--controllers", "kbmpc", "--model", str(tmp_path / "missing"), "--out", str(bad)]) == 1
+    assert main(base + ["--steps", "10000", "--out", str(bad)]) == 1
     assert not bad.exists()
     assert sorted(p.name for p in out.iterdir()) == ["robustness.json", "robustness.md"]

@@ -53,9 +53,9 @@ def test_write_study_files(study, tmp_path):
 def test_cli_compare_rejects_bad_input(tmp_path, tractor, capsys):
     ref = planner_like_reference(tractor, X0, 2)
     save_reference(tmp_path / "ref.npz", ref)
-    assert main(["compare", "--reference", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["compare", "--reference", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o")]) == 1
     assert "error" in capsys.readouterr().err
     assert main(["compare", "--reference", str(tmp_path / "ref.npz"), "--model", str(tmp_path / "nope"),
-                 "--out", str(tmp_path / "o")]) == 2
+                 "--out", str(tmp_path / "o")]) == 1
     assert "checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

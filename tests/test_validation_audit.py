@@ -175,7 +175,7 @@ def test_cli_identify_checks_its_output_before_reading_the_data(capsys, tmp_path
                        (tmp_path / "file", [str(tmp_path / "file"), "not a directory"]),
                        (tmp_path / "work", [str(tmp_path / "work"), "not a kbjax checkpoint"])):
         status, stdout, err = run_cli(capsys, "identify", "--data", str(data), "--order", "0", "--out", str(out))
-        assert status == 2 and stdout == ""
+        assert status == 1 and stdout == ""
         assert_one_error_line(err, *words)
     assert (tmp_path / "work" / "a.txt").read_text() == "keep"
 
@@ -190,7 +190,7 @@ def test_cli_studies_check_their_output_directory_first(capsys, tmp_path, monkey
     for out, words in ((tmp_path / "file", ["exists and is not a directory"]),
                        (tmp_path / "file" / "out", ["cannot be created", "is a file"])):
         status, _, err = run_cli(capsys, command, *extra, "--out", str(out))
-        assert status == 2
+        assert status == 1
         assert_one_error_line(err, *words)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
@@ -204,7 +204,7 @@ def test_cli_track_rejects_a_reference_sampled_at_another_dt(capsys, tmp_path, t
     save_npz(tmp_path / "slow.npz", **arrays)
     status, _, err = run_cli(capsys, "track", "--reference", str(tmp_path / "slow.npz"), "--controller", "lmpc",
                              "--out", str(tmp_path / "r.json"))
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, "slow.npz", "sampled every 0.1 s, expected dt = 0.05 s")
     assert not (tmp_path / "r.json").exists()
 
@@ -222,6 +222,6 @@ def test_cli_rejects_a_checkpoint_of_another_version_or_system(capsys, tmp_path,
     save_npz(tmp_path / "in.npz", x0=np.zeros((1, 6)), u=np.zeros((1, 2, 2)))
     status, _, err = run_cli(capsys, "predict", "--model", str(ckpt), "--inputs", str(tmp_path / "in.npz"),
                              "--out", str(tmp_path / "y.npz"))
-    assert status == 2
+    assert status == 1
     assert_one_error_line(err, str(ckpt), *words)
     assert not (tmp_path / "y.npz").exists()

@@ -1,10 +1,10 @@
 """The `kbjax` command line: one subcommand module each, registered in `COMMANDS`.
 
 Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
-parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Errors from kbjax
-(bad input, unreadable files) print one line `kbjax: error: ...` and exit with status 2; an
-interrupted command exits with 130. Outputs are written atomically, so neither leaves a
-half-written file.
+parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. A usage
+error (argparse) exits with status 2; errors from kbjax (bad input, unreadable files) print one
+line `kbjax: error: ...` and exit with status 1; an interrupted command exits with 130.
+Outputs are written atomically, so none of these leaves a half-written file.
 """
 
 import argparse
@@ -31,6 +31,14 @@ COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, tr
             adapt_study, robustness]
 
 
+EXIT_STATUSES = """exit status:
+  0    success
+  1    error in the data or at run time (one line `kbjax: error: ...`)
+  2    usage error (unknown option, missing or malformed argument)
+  130  interrupted (SIGINT, Ctrl-C)
+"""
+
+
 class _Parser(argparse.ArgumentParser):
     """An argparse parser whose usage errors are one line (`kbjax COMMAND: error: ...`)."""
 
@@ -42,6 +50,8 @@ def build_parser():
     parser = _Parser(
         prog="kbjax",
         description="Koopman bilinear identification and K-BMPC for control-affine systems.",
+        epilog=EXIT_STATUSES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
@@ -73,5 +83,5 @@ def main(argv=None):
         return 130
     except (KbjaxError, OSError) as err:
         print(f"kbjax: error: {err}", file=sys.stderr)
-        return 2
+        return 1
     return 0
