@@ -3,13 +3,16 @@
 Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
 parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. A usage
 error (argparse) exits with status 2; errors from kbjax (bad input, unreadable files) print one
-line `kbjax: error: ...` and exit with status 1; an interrupted command exits with 130.
-Outputs are written atomically, so none of these leaves a half-written file.
+line `kbjax: error: ...` and exit with status 1; SIGINT exits with 130 and SIGTERM with 143
+after one line (`_interrupts`). Outputs are written atomically, so none of these leaves a
+half-written file.
 """
 
 import argparse
+import contextlib
 import os
 import sys
+import threading
 
 from ..errors import KbjaxError
 from . import (
@@ -26,6 +29,8 @@ from . import (
     robustness,
     track,
 )
+from ._interrupts import exit_now, handle_interrupts, message_of, status_of
+from ._workers import exit_with_parent
 
 COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
             adapt_study, robustness]
@@ -36,6 +41,7 @@ EXIT_STATUSES = """exit status:
   1    error in the data or at run time (one line `kbjax: error: ...`)
   2    usage error (unknown option, missing or malformed argument)
   130  interrupted (SIGINT, Ctrl-C)
+  143  terminated (SIGTERM)
 """
 
 
@@ -72,16 +78,31 @@ def _enable_compilation_cache():
 
 
 def main(argv=None):
+    """Run `kbjax ARGV...`; returns the exit status (`EXIT_STATUSES`).
+
+    Without `argv` this is the `kbjax` program (`sys.argv`, the console script and `python -m
+    kbjax`): SIGINT and SIGTERM are handled (`_interrupts.handle_interrupts`), and a run that
+    fails or is interrupted ends the process with `os._exit` once its own cleanup has run,
+    skipping the interpreter's teardown, which can segfault under a live XLA compilation or
+    wait minutes for the other processes of a `jax.distributed` run (see `_interrupts`). With
+    `argv` (a call from Python) the process's signal handlers are left alone and a
+    `KeyboardInterrupt` returns 130."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    program = argv is None and threading.current_thread() is threading.main_thread()
     args.argv = list(sys.argv[1:] if argv is None else argv)  # for commands that start workers
-    _enable_compilation_cache()
-    try:
-        args.run(args)
-    except KeyboardInterrupt:
-        print("kbjax: interrupted", file=sys.stderr)
-        return 130
-    except (KbjaxError, OSError) as err:
-        print(f"kbjax: error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    with handle_interrupts() if program else contextlib.nullcontext():
+        if program:
+            exit_with_parent()
+        try:
+            _enable_compilation_cache()
+            args.run(args)
+            return 0
+        except KeyboardInterrupt as err:
+            status, line = status_of(err), message_of(err)
+        except (KbjaxError, OSError) as err:
+            status, line = 1, f"kbjax: error: {err}"
+        if program:
+            exit_now(status, line)
+        print(line, file=sys.stderr)
+        return status

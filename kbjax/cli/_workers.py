@@ -4,13 +4,55 @@ import contextlib
 import os
 import socket
 import subprocess
+import sys
 import tempfile
+import threading
+import time
 
 from ..errors import KbjaxError
+
+PARENT_ENV = "KBJAX_PARENT_PID"
+_running = []  # the `Popen`s of the workers this process has started and not yet stopped
 
 
 class WorkerError(KbjaxError):
     """A worker process of a local multi-process run failed."""
+
+
+def stop_workers(wait_s=1.0):
+    """Terminate every worker this process started (SIGTERM, then SIGKILL after `wait_s` s)
+    and reap them. Safe to call from any thread, more than once."""
+    procs = list(_running)
+    for proc in procs:
+        with contextlib.suppress(OSError):
+            proc.terminate()
+    deadline = time.monotonic() + wait_s
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(OSError):
+                proc.kill()
+            proc.wait()
+        with contextlib.suppress(ValueError):
+            _running.remove(proc)
+
+
+def exit_with_parent(poll_s=0.5):
+    """In a worker started by `local_workers`: a daemon thread that ends this process (status
+    1) as soon as its parent is gone, so that no worker outlives a killed parent. Does nothing
+    in a process that `local_workers` did not start."""
+    parent = os.environ.get(PARENT_ENV)
+    if parent is None:
+        return
+
+    def watch():
+        while os.getppid() == int(parent):
+            time.sleep(poll_s)
+        print(f"kbjax: error: the parent process {parent} is gone", file=sys.stderr, flush=True)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="kbjax-parent-watch", daemon=True).start()
 
 
 def _free_port():
@@ -51,19 +93,23 @@ def local_workers(cmd, n):
     each other (two unpinned processes on 2 cores ran 5x slower than two pinned ones). On
     leaving, shuts `jax.distributed` down here, waits for the workers and restores this
     process's cores; a worker that fails raises `WorkerError` with the end of its stderr, and an
-    exception here terminates them."""
+    exception here (an interrupt included) terminates them without that shutdown, which would
+    wait for them. The workers are listed for `stop_workers` and end themselves when this
+    process is gone (`exit_with_parent`, through `$KBJAX_PARENT_PID`)."""
     import jax
 
     coordinator = f"127.0.0.1:{_free_port()}"
     groups, own = core_groups(n), os.sched_getaffinity(0)
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", PARENT_ENV: str(os.getpid())}
     workers = []
     try:
         for i in range(1, n):
             log = tempfile.TemporaryFile()
             args = ["--coordinator", coordinator, "--num-processes", str(n), "--process-id", str(i)]
             os.sched_setaffinity(0, groups[i])  # inherited by the child (no preexec_fn: no fork here)
-            workers.append((subprocess.Popen(cmd + args, stdout=subprocess.DEVNULL, stderr=log, env=env), log))
+            proc = subprocess.Popen(cmd + args, stdout=subprocess.DEVNULL, stderr=log, env=env)
+            _running.append(proc)
+            workers.append((proc, log))
         jax.config.update("jax_platforms", "cpu")
         os.sched_setaffinity(0, groups[0])
         yield coordinator
@@ -75,9 +121,7 @@ def local_workers(cmd, n):
                 raise WorkerError(f"worker process {i} of {n} exited with status {proc.returncode}: "
                                   + " | ".join(tail))
     finally:
-        for proc, log in workers:
-            if proc.poll() is None:
-                proc.terminate()
-                proc.wait()
+        stop_workers()
+        for _, log in workers:
             log.close()
         os.sched_setaffinity(0, own)

@@ -49,9 +49,11 @@ AXIS = "episodes"
 
 def init_distributed(coordinator_address, num_processes, process_id):
     """Join a multi-process run (`jax.distributed.initialize`), with gloo collectives for the
-    CPU devices' final gather (the setting only concerns the CPU backend). Call it before any
-    other JAX call of the process: the backends are set up from it."""
+    CPU devices' final gather (the setting only concerns the CPU backend) and without jax's
+    preemption service, whose own SIGTERM handler would replace the program's and ignore the
+    signal. Call it before any other JAX call of the process: the backends are set up from it."""
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_enable_preemption_service", False)
     jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
                                process_id=process_id)
 
