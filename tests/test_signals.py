@@ -138,10 +138,12 @@ def test_a_signal_during_compilation_ends_the_program(montecarlo_args, signum, s
 @pytest.mark.parametrize("name, target, status, line", [
     ("SIGINT", "group", 130, "kbjax: interrupted"),
     ("SIGTERM", "parent", 143, "kbjax: terminated"),
+    ("SIGKILL", "worker", 1, "kbjax: error: worker process 1 of 2 exited with status -9"),
 ])
 def test_local_processes_stop_together(montecarlo_args, name, target, status, line):
     """`--local-processes 2`, signalled while both processes compile: the parent and its
-    worker are gone within `STOP_S` s, the parent with one line and 130 / 143."""
+    worker are gone within `STOP_S` s, the parent with one line and 130 / 143, or 1 when
+    its worker was killed (before: it waited for the worker in a collective)."""
     program = _Program([*montecarlo_args, "--local-processes", "2"])
     workers = []
     try:
@@ -152,14 +154,15 @@ def test_local_processes_stop_together(montecarlo_args, name, target, status, li
         if target == "group":
             os.killpg(program.proc.pid, getattr(signal, name))
         else:
-            program.proc.send_signal(getattr(signal, name))
+            os.kill(program.proc.pid if target == "parent" else workers[0], getattr(signal, name))
         rc, _ = program.wait(60)
         while _alive(workers[0]) and time.monotonic() - tic < 60:
             time.sleep(0.05)
         waited = time.monotonic() - tic
         assert rc == status, f"exit {rc}: " + "\n".join(program.lines[before:][-20:])
         assert not _alive(workers[0]) and waited < STOP_S, f"worker alive: {_alive(workers[0])}, {waited:.1f} s"
-        assert _ours(program.lines[before:]) == [line]
+        ours = _ours(program.lines[before:])
+        assert len(ours) == 1 and ours[0].startswith(line), ours
     finally:
         program.kill(workers)
 

@@ -13,6 +13,7 @@ import contextlib
 import os
 import sys
 import threading
+import traceback
 
 from ..errors import KbjaxError
 from . import (
@@ -84,7 +85,8 @@ def main(argv=None):
     kbjax`): SIGINT and SIGTERM are handled (`_interrupts.handle_interrupts`), and a run that
     fails or is interrupted ends the process with `os._exit` once its own cleanup has run,
     skipping the interpreter's teardown, which can segfault under a live XLA compilation or
-    wait minutes for the other processes of a `jax.distributed` run (see `_interrupts`). With
+    wait minutes for the other processes of a `jax.distributed` run (see `_interrupts`); an
+    unexpected exception prints its traceback first. With
     `argv` (a call from Python) the process's signal handlers are left alone and a
     `KeyboardInterrupt` returns 130."""
     parser = build_parser()
@@ -102,6 +104,11 @@ def main(argv=None):
             status, line = status_of(err), message_of(err)
         except (KbjaxError, OSError) as err:
             status, line = 1, f"kbjax: error: {err}"
+        except Exception:
+            if not program:
+                raise
+            traceback.print_exc()
+            status, line = 1, None
         if program:
             exit_now(status, line)
         print(line, file=sys.stderr)

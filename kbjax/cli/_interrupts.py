@@ -8,7 +8,8 @@ main thread, and makes sure the process ends even where that exception cannot en
   collective waiting for a process that is gone or interrupted too), where Python runs no
   signal handler at all. A watcher thread learns of the signal at once through
   `signal.set_wakeup_fd`, stops the local worker processes (`_workers.stop_workers`), and
-  ends the process itself with `os._exit` after `GRACE_S` seconds.
+  ends the process itself with `os._exit` after `GRACE_S` seconds. It also ends it (status
+  1) when a local worker fails, which would leave this process waiting for it.
 - The exception can be swallowed: raised inside a garbage-collector callback (jax's
   `_xla_gc_callback`) or a `__del__`, it is printed as "Exception ignored" and the command
   runs on. The watcher raises it again every `RETRY_S` seconds (`_thread.interrupt_main`),
@@ -58,9 +59,10 @@ _said = threading.Lock()
 
 
 def exit_now(status, line):
-    """Print `line` on stderr (once per process, whoever comes first), flush, and end the
-    process with `status` without the interpreter's teardown (see the module docstring)."""
-    if _said.acquire(blocking=False):
+    """Print `line` (if not None) on stderr (once per process, whoever comes first), flush,
+    and end the process with `status` without the interpreter's teardown (see the module
+    docstring)."""
+    if _said.acquire(blocking=False) and line is not None:
         print(line, file=sys.stderr)
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
@@ -84,8 +86,9 @@ def _unraisable(hook):
 
 def _watch(read_fd, main_done):
     """The watcher thread: on the first signal stop the workers and keep re-raising it in
-    the main thread; after `GRACE_S` s, or on a second signal, end the process."""
-    from ._workers import stop_workers
+    the main thread; after `GRACE_S` s, or on a second signal, end the process. Before any
+    signal, a local worker that fails ends the process (status 1, its `WorkerError`)."""
+    from ._workers import failed_worker, stop_workers
 
     first, deadline, echoes = None, None, 0  # echoes: the wake-up bytes of our `interrupt_main`
     while True:
@@ -98,7 +101,12 @@ def _watch(read_fd, main_done):
         while echoes and first in signums:
             signums.remove(first)
             echoes -= 1
-        if first is None and signums:
+        if first is None and not signums:
+            failed = failed_worker()  # the main thread may wait for it in a collective forever
+            if failed is not None and not select.select([read_fd], [], [], RETRY_S / 2)[0]:  # not a signal
+                stop_workers()
+                exit_now(1, f"kbjax: error: {failed}")
+        elif first is None:
             first, deadline = signums[0], time.monotonic() + GRACE_S
             stop_workers()
         elif first is not None and (signums or time.monotonic() >= deadline):

@@ -12,11 +12,29 @@ import time
 from ..errors import KbjaxError
 
 PARENT_ENV = "KBJAX_PARENT_PID"
-_running = []  # the `Popen`s of the workers this process has started and not yet stopped
+_running = {}  # the workers this process has started and not yet stopped: Popen -> (index, n, log)
 
 
 class WorkerError(KbjaxError):
     """A worker process of a local multi-process run failed."""
+
+
+def _worker_error(proc, i, n, log):
+    """`WorkerError` for worker `i` of `n`, which has exited, with the end of its stderr."""
+    tail = []
+    with contextlib.suppress(OSError, ValueError):  # ValueError: the log is closed already
+        log.seek(0)
+        tail = log.read().decode(errors="replace").strip().splitlines()[-3:]
+    return WorkerError(f"worker process {i} of {n} exited with status {proc.returncode}: " + " | ".join(tail))
+
+
+def failed_worker():
+    """A `WorkerError` for a running local worker that has exited non-zero, or None. Safe
+    to call from any thread."""
+    for proc, (i, n, log) in list(_running.items()):
+        if proc.poll() not in (None, 0):
+            return _worker_error(proc, i, n, log)
+    return None
 
 
 def stop_workers(wait_s=1.0):
@@ -34,8 +52,7 @@ def stop_workers(wait_s=1.0):
             with contextlib.suppress(OSError):
                 proc.kill()
             proc.wait()
-        with contextlib.suppress(ValueError):
-            _running.remove(proc)
+        _running.pop(proc, None)
 
 
 def exit_with_parent(poll_s=0.5):
@@ -94,7 +111,8 @@ def local_workers(cmd, n):
     leaving, shuts `jax.distributed` down here, waits for the workers and restores this
     process's cores; a worker that fails raises `WorkerError` with the end of its stderr, and an
     exception here (an interrupt included) terminates them without that shutdown, which would
-    wait for them. The workers are listed for `stop_workers` and end themselves when this
+    wait for them; an exception here while a worker has failed becomes that worker's
+    `WorkerError`. The workers are listed for `stop_workers` and end themselves when this
     process is gone (`exit_with_parent`, through `$KBJAX_PARENT_PID`)."""
     import jax
 
@@ -108,7 +126,7 @@ def local_workers(cmd, n):
             args = ["--coordinator", coordinator, "--num-processes", str(n), "--process-id", str(i)]
             os.sched_setaffinity(0, groups[i])  # inherited by the child (no preexec_fn: no fork here)
             proc = subprocess.Popen(cmd + args, stdout=subprocess.DEVNULL, stderr=log, env=env)
-            _running.append(proc)
+            _running[proc] = (i, n, log)
             workers.append((proc, log))
         jax.config.update("jax_platforms", "cpu")
         os.sched_setaffinity(0, groups[0])
@@ -116,10 +134,12 @@ def local_workers(cmd, n):
         jax.distributed.shutdown()  # the workers wait for this process at the shutdown barrier
         for i, (proc, log) in enumerate(workers, start=1):
             if proc.wait() != 0:
-                log.seek(0)
-                tail = log.read().decode(errors="replace").strip().splitlines()[-3:]
-                raise WorkerError(f"worker process {i} of {n} exited with status {proc.returncode}: "
-                                  + " | ".join(tail))
+                raise _worker_error(proc, i, n, log)
+    except Exception as err:  # e.g. a collective that failed because a worker is gone: say which
+        failed = None if isinstance(err, KbjaxError) else failed_worker()
+        if failed is not None:
+            raise failed from err
+        raise
     finally:
         stop_workers()
         for _, log in workers:
