@@ -144,17 +144,15 @@ def test_cli_interrupt_then_resume_gives_the_same_summary(tmp_path, tractor, mon
     monkeypatch.setattr(progress.Progress, "update", interrupt)
     chunked = [*args, "--chunk", str(CHUNK), "--out", str(out)]
     capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_:
-        main(chunked)
-    assert exit_.value.code == 130
+    assert main(chunked) == 130
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"kbjax: interrupted; 4 of {EPISODES} episodes kept in {out / 'partial'}, continue with --resume")
     assert sorted(p.name for p in out.iterdir()) == ["partial"]
     monkeypatch.setattr(progress.Progress, "update", original)
 
-    assert main([*chunked, "--seed", "1", "--resume"]) == 2
+    assert main([*chunked, "--seed", "1", "--resume"]) == 1
     assert "seed 0 there, 1 now" in capsys.readouterr().err
-    assert main(chunked) == 2
+    assert main(chunked) == 1
     assert "--resume" in capsys.readouterr().err
     assert main([*chunked, "--resume"]) == 0
     resumed = json.loads((out / "summary.json").read_text())
@@ -181,12 +179,11 @@ def test_robustness_interrupted_then_resumed(tmp_path, tractor, monkeypatch, cap
             raise KeyboardInterrupt
 
     monkeypatch.setattr(progress.Progress, "update", interrupt)
-    with pytest.raises(SystemExit):
-        main([*args, "--out", str(out)])
+    assert main([*args, "--out", str(out)]) == 130
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("kbjax: interrupted; 2 of 4 episodes kept")
     assert sorted(p.name for p in (out / "partial").iterdir()) == ["nominal.lmpc", "run.json"]
     monkeypatch.setattr(progress.Progress, "update", original)
-    assert main([*args, "--conditions", "nominal", "--out", str(out), "--resume"]) == 2
+    assert main([*args, "--conditions", "nominal", "--out", str(out), "--resume"]) == 1
     assert "conditions" in capsys.readouterr().err
     assert main([*args, "--out", str(out), "--resume"]) == 0
     rows = [json.loads((d / "robustness.json").read_text())["rows"] for d in (tmp_path / "whole", out)]

@@ -3,15 +3,19 @@
 Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
 parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Every
 command prints one human-readable line on stdout, or with `--json` one JSON object
-(`_output.emit`); ranges are `--NAME-range LOW HIGH`. Errors from kbjax
-(bad input, unreadable files) print one line `kbjax: error: ...` and exit with status 2; an
-interrupted command exits with 130. Outputs are written atomically, so neither leaves a
+(`_output.emit`); ranges are `--NAME-range LOW HIGH`. A usage
+error (argparse) exits with status 2; errors from kbjax (bad input, unreadable files) print one
+line `kbjax: error: ...` and exit with status 1; SIGINT exits with 130 and SIGTERM with 143
+after one line (`_interrupts`). Outputs are written atomically, so none of these leaves a
 half-written file.
 """
 
 import argparse
+import contextlib
 import os
 import sys
+import threading
+import traceback
 
 from ..errors import KbjaxError
 from . import (
@@ -28,11 +32,22 @@ from . import (
     robustness,
     track,
 )
+from ._interrupts import exit_now, handle_interrupts, message_of, status_of
 from ._output import add_json_option
-from ._types import split_comma_ranges
+from ._types import UsageError, split_comma_ranges
+from ._workers import exit_with_parent
 
 COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
             adapt_study, robustness]
+
+
+EXIT_STATUSES = """exit status:
+  0    success
+  1    error in the data or at run time (one line `kbjax: error: ...`)
+  2    usage error (unknown option, missing or malformed argument, options that contradict each other)
+  130  interrupted (SIGINT, Ctrl-C)
+  143  terminated (SIGTERM)
+"""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -48,6 +63,8 @@ def build_parser():
         description="Koopman bilinear identification and K-BMPC for control-affine systems. Every command "
         "prints one human-readable line on stdout, or with --json one JSON object; ranges are given as "
         "--NAME-range LOW HIGH.",
+        epilog=EXIT_STATUSES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
@@ -70,17 +87,40 @@ def _enable_compilation_cache():
 
 
 def main(argv=None):
+    """Run `kbjax ARGV...`; returns the exit status (`EXIT_STATUSES`).
+
+    Without `argv` this is the `kbjax` program (`sys.argv`, the console script and `python -m
+    kbjax`): SIGINT and SIGTERM are handled (`_interrupts.handle_interrupts`), and a run that
+    fails or is interrupted ends the process with `os._exit` once its own cleanup has run,
+    skipping the interpreter's teardown, which can segfault under a live XLA compilation or
+    wait minutes for the other processes of a `jax.distributed` run (see `_interrupts`); an
+    unexpected exception prints its traceback first. With
+    `argv` (a call from Python) the process's signal handlers are left alone and a
+    `KeyboardInterrupt` returns 130."""
+    program = argv is None and threading.current_thread() is threading.main_thread()
     parser = build_parser()
     argv = split_comma_ranges(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = list(argv)  # for commands that start workers
-    _enable_compilation_cache()
-    try:
-        args.run(args)
-    except KeyboardInterrupt:
-        print("kbjax: interrupted", file=sys.stderr)
-        return 130
-    except (KbjaxError, OSError) as err:
-        print(f"kbjax: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+    with handle_interrupts() if program else contextlib.nullcontext():
+        if program:
+            exit_with_parent()
+        try:
+            _enable_compilation_cache()
+            args.run(args)
+            return 0
+        except KeyboardInterrupt as err:
+            status, line = status_of(err), message_of(err)
+        except UsageError as err:
+            status, line = 2, f"kbjax {args.command}: error: {err} (see kbjax {args.command} --help)"
+        except (KbjaxError, OSError) as err:
+            status, line = 1, f"kbjax: error: {err}"
+        except Exception:
+            if not program:
+                raise
+            traceback.print_exc()
+            status, line = 1, None
+        if program:
+            exit_now(status, line)
+        print(line, file=sys.stderr)
+        return status

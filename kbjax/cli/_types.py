@@ -5,7 +5,13 @@ import math
 import re
 import sys
 
+from ..errors import InvalidInputError
 from ..resources import DT_RANGE, MAX_HORIZON, MAX_ORDER
+
+
+class UsageError(InvalidInputError):
+    """Options that contradict each other or a value argparse cannot check alone: a usage error
+    (exit status 2, as argparse's own), not a data error (1)."""
 
 
 def _number(kind, minimum, strict, what, maximum=math.inf):

@@ -6,7 +6,7 @@ from pathlib import Path
 from ..progress import add_quiet_option
 from ._models import load_tractor_kbm
 from ._output import emit
-from ._types import nonnegative_int, positive_float, positive_int
+from ._types import UsageError, nonnegative_int, positive_float, positive_int
 
 
 def add_parser(sub):
@@ -48,7 +48,7 @@ def run(args):
     for name in ("mu_range", "kappa_range"):
         low, high = getattr(args, name)
         if low > high:
-            raise InvalidInputError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
+            raise UsageError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
     ref = load_reference(args.reference)
     kbm = load_tractor_kbm(args.model, ref.dt)
     if args.steps is not None and args.steps > len(ref.y) - 1:

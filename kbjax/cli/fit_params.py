@@ -7,7 +7,7 @@ from ..errors import InvalidInputError
 from ..io import check_writable, save_npz, write_json
 from ..progress import add_quiet_option
 from ._output import emit
-from ._types import positive_int
+from ._types import UsageError, positive_int
 
 
 def _mode(text):
@@ -63,11 +63,11 @@ def run(args):
         raise InvalidInputError(f"--mode names unknown parameters {unknown}; the data set has {list(names)}")
     bad = {name: mode for name, mode in modes.items() if isinstance(mode, str) and mode not in MODES}
     if bad:
-        raise InvalidInputError(f"--mode must give one of {list(MODES)} or a number, got {bad}")
+        raise UsageError(f"--mode must give one of {list(MODES)} or a number, got {bad}")
     first = next(iter(names))
     per_modes = {name: modes.get(name, "per-trajectory" if name == first else "global") for name in names}
     if args.per_trajectory and "per-trajectory" not in per_modes.values():
-        raise InvalidInputError(f"--per-trajectory needs a per-trajectory parameter, but --mode gives {per_modes}")
+        raise UsageError(f"--per-trajectory needs a per-trajectory parameter, but --mode gives {per_modes}")
     global_modes = {name: mode if not isinstance(mode, str) else "global" for name, mode in per_modes.items()}
 
     progress = not args.quiet

@@ -8,7 +8,7 @@ from ..errors import InvalidInputError, RunFailedError
 from ..progress import Progress, add_quiet_option
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
-from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
+from ._types import UsageError, nonnegative_float, nonnegative_int, positive_float, positive_int
 
 
 def add_parser(sub):
@@ -81,29 +81,29 @@ def _check_args(args):
     from ..io import check_writable
 
     if args.controller in KBM_CONTROLLERS and args.model is None:
-        raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
+        raise UsageError(f"--controller {args.controller} needs --model CKPT_DIR "
                                 "(e.g. checkpoints/tractor_trailer_rho2)")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
-        raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
+        raise UsageError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.controller == "kbmpc-adaptive" and args.backend != "osqp":
-        raise InvalidInputError("--controller kbmpc-adaptive runs with --backend osqp only "
+        raise UsageError("--controller kbmpc-adaptive runs with --backend osqp only "
                                 "(the batched jax loop takes a fixed model)")
     distributed = (args.coordinator, args.num_processes, args.process_id)
     if any(a is not None for a in distributed) and not all(a is not None for a in distributed):
-        raise InvalidInputError("--coordinator, --num-processes and --process-id go together")
+        raise UsageError("--coordinator, --num-processes and --process-id go together")
     if args.coordinator is not None and args.backend != "jax":
-        raise InvalidInputError("--coordinator needs --backend jax")
+        raise UsageError("--coordinator needs --backend jax")
     if args.precision == "float32" and (args.backend != "jax" or args.controller != "kbmpc"):
-        raise InvalidInputError("--precision float32 applies to --controller kbmpc with --backend jax "
+        raise UsageError("--precision float32 applies to --controller kbmpc with --backend jax "
                                 "(the OSQP controllers and LMPC run in float64)")
     if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
-        raise InvalidInputError("--local-processes needs --backend jax and no --coordinator")
+        raise UsageError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:
-        raise InvalidInputError(f"--process-id must be below --num-processes {args.num_processes}")
+        raise UsageError(f"--process-id must be below --num-processes {args.num_processes}")
     for name in ("mu_range", "kappa_range"):
         low, high = getattr(args, name)
         if low > high:
-            raise InvalidInputError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
+            raise UsageError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
@@ -164,12 +164,12 @@ def _run(args):
                             args.backend, steps, args.chunk, args.segment, precision=args.precision,
                             position_tol=args.position_tol, heading_tol=args.heading_tol, progress=bar.update,
                             partial=partial)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()
         if main:
-            print(f"kbjax: interrupted; {partial.episodes_kept()} of {args.episodes} episodes kept in "
-                  f"{partial.directory}, continue with --resume", file=sys.stderr, flush=True)
-        raise SystemExit(130) from None
+            err.add_note(f"{partial.episodes_kept()} of {args.episodes} episodes kept in {partial.directory}, "
+                         "continue with --resume")
+        raise
     bar.close()
     if not main:
         return

@@ -4,7 +4,7 @@ import time
 
 from ..progress import add_quiet_option
 from ._output import emit
-from ._types import nonnegative_int
+from ._types import UsageError, nonnegative_int
 
 
 def add_parser(sub):
@@ -27,11 +27,10 @@ def add_parser(sub):
 
 
 def run(args):
-    from ..errors import InvalidInputError
     from ..reproduce import reproduce
 
     if args.model is not None and not args.quick:
-        raise InvalidInputError("--model applies to --quick only (the full run identifies its own model)")
+        raise UsageError("--model applies to --quick only (the full run identifies its own model)")
     start = time.perf_counter()
     result = reproduce(args.out, seed=args.seed, quick=args.quick, progress=not args.quiet, model=args.model)
     seconds = time.perf_counter() - start

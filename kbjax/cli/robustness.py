@@ -1,7 +1,6 @@
 """`kbjax robustness`: K-BMPC, LMPC and NMPC under pose noise, input delay, dead zone, initial-pose
 error and slip outside the training range (`kbjax.robustness`)."""
 
-import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
@@ -85,11 +84,11 @@ def run(args):
         study = run_robustness(ref, model, conditions, controllers, args.episodes, args.nmpc_episodes, args.seed,
                                args.backend, steps, MPCConfig(horizon=args.horizon), progress=bar.update,
                                on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"), partial=partial)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()
-        print(f"kbjax: interrupted; {partial.episodes_kept()} of {len(conditions) * per_condition} episodes kept "
-              f"in {partial.directory}, continue with --resume", file=sys.stderr, flush=True)
-        raise SystemExit(130) from None
+        err.add_note(f"{partial.episodes_kept()} of {len(conditions) * per_condition} episodes kept in "
+                     f"{partial.directory}, continue with --resume")
+        raise
     bar.close()
     study["info"].update(reference=str(args.reference), model=args.model if model is not None else None)
     write_robustness(study, Path(out))

@@ -2,13 +2,13 @@
 
 from pathlib import Path
 
-from ..errors import InvalidInputError, RunFailedError
+from ..errors import RunFailedError
 from ..io import atomic_path, check_writable, write_json
 from ..progress import add_quiet_option
 from ..resources import MAX_HORIZON
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
-from ._types import check_plot_path, horizon, nonnegative_int, positive_float, positive_int
+from ._types import UsageError, check_plot_path, horizon, nonnegative_int, positive_float, positive_int
 
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
 
@@ -52,14 +52,14 @@ def add_parser(sub):
 def _check_args(args):
     check_writable(args.out)
     if args.controller in KBM_CONTROLLERS and args.model is None:
-        raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
+        raise UsageError(f"--controller {args.controller} needs --model CKPT_DIR "
                                 "(e.g. checkpoints/tractor_trailer_rho2)")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
-        raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
+        raise UsageError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.oracle and args.controller in KBM_CONTROLLERS:
-        raise InvalidInputError("--oracle applies to lmpc and nmpc only")
+        raise UsageError("--oracle applies to lmpc and nmpc only")
     if args.precision == "float32" and args.controller != "kbmpc":
-        raise InvalidInputError(f"--precision float32 applies to --controller kbmpc only, not {args.controller}")
+        raise UsageError(f"--precision float32 applies to --controller kbmpc only, not {args.controller}")
     if args.plot is not None:
         check_plot_path(args.plot)
 
