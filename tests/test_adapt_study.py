@@ -35,7 +35,7 @@ def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
     assert result["plant"] == {"mu": 0.95, "kappa": 0.9} and result["qp_failures"] == 0
     assert set(result["estimate"]) == {"mu", "kappa"} and abs(result["estimate"]["mu"] - 0.95) < 0.01
     assert main(["track", "--reference", str(files / "ref.npz"), "--controller", "kbmpc-adaptive",
-                 "--out", str(out)]) == 1
+                 "--out", str(out)]) == 2
     assert "--model" in capsys.readouterr().err
 
 

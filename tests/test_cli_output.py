@@ -42,7 +42,7 @@ def test_ranges_low_high_and_the_old_comma_form(capsys):
                                                                                  "1", "2"]
     with pytest.raises(SystemExit):
         parser.parse_args(base + ["--mu-range", "0.9"])
-    assert main(base + ["--mu-range", "1.0", "0.9"]) == 2
+    assert main(base + ["--mu-range", "1.0", "0.9"]) == 2  # a usage error
     assert "--mu-range: LOW must not exceed HIGH" in capsys.readouterr().err
 
 

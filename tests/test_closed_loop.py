@@ -217,11 +217,11 @@ def test_cli_track_errors(tmp_path, tractor, capsys):
     ref = planner_like_reference(tractor, X0, 2)
     save_reference(tmp_path / "ref.npz", ref)
     args = ["track", "--reference", str(tmp_path / "ref.npz"), "--out", str(tmp_path / "r.json")]
-    assert main([*args, "--controller", "kbmpc"]) == 1
+    assert main([*args, "--controller", "kbmpc"]) == 2
     assert "--model" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 1
+    assert main([*args, "--controller", "lmpc", "--model", str(tmp_path)]) == 2
     assert "--model" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 1
+    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err
     assert main(["track", "--reference", str(tmp_path / "missing.npz"), "--controller", "lmpc",
                  "--out", str(tmp_path / "r.json")]) == 1

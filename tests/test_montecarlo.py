@@ -347,13 +347,13 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert s["episodes"] == 2 and s["steps"] == 3 and s["backend"] == "osqp" and s["controller"] == "lmpc"
     assert not (tmp_path / "mc" / "histograms.png").exists()
     assert "wrote" in capsys.readouterr().out
-    assert main([*args, "--controller", "kbmpc"]) == 1
+    assert main([*args, "--controller", "kbmpc"]) == 2
     assert "--model" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--coordinator", "localhost:1"]) == 1
+    assert main([*args, "--controller", "lmpc", "--coordinator", "localhost:1"]) == 2
     assert "go together" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--backend", "osqp", "--local-processes", "2"]) == 1
+    assert main([*args, "--controller", "lmpc", "--backend", "osqp", "--local-processes", "2"]) == 2
     assert "--local-processes needs" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 1
+    assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 2
     assert "LOW" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 1
+    assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err

@@ -145,7 +145,7 @@ def test_rejects_bad_arguments(tmp_path):
 
 
 def test_cli(tmp_path, capsys, monkeypatch):
-    assert main(["reproduce", "--model", "x", "--out", str(tmp_path)]) == 1
+    assert main(["reproduce", "--model", "x", "--out", str(tmp_path)]) == 2
     assert "--model applies to --quick" in capsys.readouterr().err
     assert main(["reproduce", "--quick", "--model", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.splitlines()
