@@ -29,7 +29,8 @@ from tqdm.auto import tqdm
 
 from .errors import InvalidInputError
 from .simulate import rk4_step
-from .validation import check_array, check_positive
+from .systems.base import ControlAffineSystem
+from .validation import as_real_array, check_array, check_positive
 
 _plant_step = eqx.filter_jit(rk4_step)
 _output = eqx.filter_jit(lambda system, x: system.output(x.T).T)
@@ -134,7 +135,13 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
     first `steps` steps (all `T-1` if omitted; the windows still see the reference beyond).
     Returns a `ClosedLoopResult` whose arrays cover the steps run.
     """
-    y_ref = check_array("y_ref", y_ref, (None, system.n_y))
+    if not isinstance(system, ControlAffineSystem):
+        raise InvalidInputError(f"system must be a kbjax system (kbjax.systems), got {type(system).__name__}")
+    missing = [a for a in ("init", "step", "horizon", "config", "name") if not hasattr(controller, a)]
+    if missing:
+        raise InvalidInputError(f"controller must be a kbjax controller (kbjax.mpc), got "
+                                f"{type(controller).__name__} without {missing}")
+    y_ref = check_array("y_ref", y_ref, (None, system.n_y), axes=("sample", "output"))
     if len(y_ref) < 2:
         raise InvalidInputError(f"y_ref must hold at least 2 samples, got {len(y_ref)}")
     x0 = check_array("x0", x0, (system.n_x,))
@@ -143,6 +150,10 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
     if model_dt is not None and abs(model_dt - dt) > 1e-9 * dt:
         raise InvalidInputError(f"the controller's model is sampled every {model_dt} s, the loop (dt) every {dt} s")
     params = system.nominal_params() if params is None else params
+    if not all(hasattr(params, name) for name in system.param_names):
+        raise InvalidInputError(f"params must be {system.name}'s parameters (system.make_params), got {params!r}")
+    for name in system.param_names:
+        as_real_array(f"parameter {name}", getattr(params, name))
     system.check_params(params)
     horizon, total = controller.horizon, len(y_ref) - 1
     steps = total if steps is None else check_positive("steps", steps, integer=True)

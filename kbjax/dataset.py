@@ -17,6 +17,7 @@ a seed and does not depend on the chunk size used to generate it.
 
 import dataclasses
 import json
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +28,9 @@ from . import __version__
 from .errors import DataFileError, InvalidInputError
 from .io import load_npz, save_npz
 from .simulate import _simulate
-from .systems import get_system
-from .validation import check_positive
+from .systems import SYSTEMS, get_system
+from .systems.base import ControlAffineSystem
+from .validation import as_real_array, as_real_scalar, check_array, check_finite, check_positive, check_seed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +50,11 @@ class Dataset:
     input_high: np.ndarray
     param_ranges: dict
 
+    def __post_init__(self):
+        """Check every field (`check_dataset`); the arrays are stored as float64."""
+        for name, value in check_dataset(self).items():
+            object.__setattr__(self, name, value)
+
     @property
     def n_trajectories(self):
         return self.x.shape[0]
@@ -55,6 +62,52 @@ class Dataset:
     @property
     def steps(self):
         return self.u.shape[1]
+
+
+def check_dataset(data):
+    """The fields of `data` as checked: raises `InvalidInputError` naming the field (and the
+    trajectory and step of a NaN/inf) unless `x: (K, S+1, n_x)` and `u: (K, S, m)` (S >= 1) and
+    each parameter `(K,)` hold finite real numbers, `dt` is a positive finite number, `seed` a
+    non-negative integer, and the sampling bounds `(n_x,)`, `(m,)` and `param_ranges`
+    (`{name: (low, high)}`) are finite. For a registered system (`kbjax.systems.get_system`;
+    `identify` needs one) the sizes and parameter names are the system's and the parameters
+    inside its bounds. Returns `{field: checked value}` (arrays as float64)."""
+    if not isinstance(data.system, str):
+        raise InvalidInputError(f"system must be a system's name, got {data.system!r}")
+    system = get_system(data.system) if data.system in SYSTEMS else None  # else a user-defined system
+    x, u = as_real_array("x", data.x), as_real_array("u", data.u)
+    if system is not None:
+        n_x, m = system.n_x, system.n_u
+    else:
+        n_x, m = x.shape[-1] if x.ndim else 0, u.shape[-1] if u.ndim else 0
+    if x.ndim != 3 or u.ndim != 3 or x.shape[1] < 2 or u.shape != (x.shape[0], x.shape[1] - 1, m) \
+            or x.shape[2] != n_x:
+        raise InvalidInputError(f"x {x.shape} and u {u.shape} do not fit (K, S+1, {n_x}), (K, S >= 1, {m})")
+    axes = ("trajectory", "step", "component")
+    check_finite("x", x, axes)
+    check_finite("u", u, axes)
+    if not isinstance(data.params, dict):
+        raise InvalidInputError(f"params must be a dict of parameter arrays, got {type(data.params).__name__}")
+    names = system.param_names if system is not None else tuple(data.params)
+    got = sorted(map(str, data.params))
+    if got != sorted(names):
+        raise InvalidInputError(f"params must hold the parameter arrays {list(names)}, got {got}")
+    params = {name: check_array(f"parameter array {name!r}", data.params[name], (x.shape[0],),
+                                axes=("trajectory",)) for name in names}
+    if system is not None:
+        system.check_params(system.make_params(**params))
+    bounds = {name: check_array(name, getattr(data, name), (size,))
+              for name, size in (("state_low", n_x), ("state_high", n_x), ("input_low", m), ("input_high", m))}
+    if not isinstance(data.param_ranges, dict):
+        raise InvalidInputError(f"param_ranges must be a dict {{name: (low, high)}}, got {data.param_ranges!r}")
+    ranges = {}
+    for name, pair in data.param_ranges.items():
+        lo, hi = check_array(f"param_ranges[{name!r}]", pair, (2,))
+        if not lo <= hi:
+            raise InvalidInputError(f"param_ranges[{name!r}] must have low <= high, got ({lo}, {hi})")
+        ranges[name] = (float(lo), float(hi))
+    return dict(x=x, u=u, params=params, dt=check_positive("dt", data.dt), seed=check_seed("seed", data.seed),
+                **bounds, param_ranges=ranges)
 
 
 def _unit_uniform(key, n):
@@ -87,17 +140,19 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     Memory stays bounded by `chunk` trajectories of JAX work at a time; the result arrays are
     filled in place. Returns a `Dataset`.
     """
+    if not isinstance(system, ControlAffineSystem):
+        raise InvalidInputError(f"system must be a kbjax system (kbjax.systems), got {type(system).__name__}")
     n = check_positive("n", n, integer=True)
     steps = check_positive("steps", steps, integer=True)
     dt = check_positive("dt", dt)
     chunk = check_positive("chunk", chunk, integer=True)
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
-    param_ranges = dict(system.training_param_ranges() if param_ranges is None else param_ranges)
-    if set(param_ranges) != set(system.param_names):
-        raise InvalidInputError(
-            f"param_ranges must give a range for each of {system.param_names}, got {sorted(param_ranges)}"
-        )
+    seed = check_seed("seed", seed)
+    param_ranges = system.training_param_ranges() if param_ranges is None else param_ranges
+    if not isinstance(param_ranges, Mapping) or set(param_ranges) != set(system.param_names):
+        got = sorted(map(str, param_ranges)) if isinstance(param_ranges, Mapping) else repr(param_ranges)
+        raise InvalidInputError(f"param_ranges must give a range for each of {system.param_names}, got {got}")
+    param_ranges = {name: tuple(check_array(f"param_ranges[{name!r}]", pair, (2,)).tolist())
+                    for name, pair in param_ranges.items()}
     for name, (lo, hi) in param_ranges.items():
         if not lo <= hi:
             raise InvalidInputError(f"param_ranges[{name!r}] must have low <= high, got ({lo}, {hi})")
@@ -157,16 +212,13 @@ def load_dataset(path):
         raise DataFileError(
             f"data file {str(path)!r} has an unknown system or unreadable meta ({err})"
         ) from None
-    x, u = arrays["x"], arrays["u"]
-    if x.ndim != 3 or x.shape[2] != system.n_x or u.ndim != 3 or u.shape[:2] != (x.shape[0], x.shape[1] - 1):
-        raise DataFileError(f"data file {str(path)!r}: x {x.shape} and u {u.shape} do not fit (K, S+1, n_x), (K, S, m)")
-    params = {}
-    for name in system.param_names:
-        if name not in arrays or arrays[name].shape != (x.shape[0],):
-            raise DataFileError(f"data file {str(path)!r}: parameter array {name!r} missing or not ({x.shape[0]},)")
-        params[name] = arrays[name]
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-        raise DataFileError(f"data file {str(path)!r} contains NaN/inf")
-    return Dataset(x, u, params, float(arrays["dt"]), int(arrays["seed"]), system.name,
-                   arrays["state_low"], arrays["state_high"], arrays["input_low"], arrays["input_high"],
-                   param_ranges)
+    params = {name: arrays[name] for name in system.param_names if name in arrays}
+    try:
+        seed = arrays["seed"]
+        if seed.shape != () or seed.dtype.kind not in "iu":
+            raise InvalidInputError(f"seed must be one integer, got {seed!r}")
+        return Dataset(arrays["x"], arrays["u"], params, as_real_scalar("dt", arrays["dt"]), seed[()],
+                       system.name, arrays["state_low"], arrays["state_high"], arrays["input_low"],
+                       arrays["input_high"], param_ranges)
+    except InvalidInputError as err:
+        raise DataFileError(f"data file {str(path)!r}: {err}") from None

@@ -48,12 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .dataset import Dataset
+from .dataset import Dataset, check_dataset
 from .errors import InvalidInputError
 from .models import NM
 from .simulate import rollout
 from .systems import get_system
-from .validation import check_array, check_positive
+from .validation import as_real_array, check_array, check_positive
 
 MODES = ("global", "per-trajectory")
 
@@ -193,6 +193,7 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
     start_time = time.perf_counter()
     if not isinstance(data, Dataset):
         raise InvalidInputError(f"data must be a kbjax.dataset.Dataset, got {type(data).__name__}")
+    check_dataset(data)  # again: its arrays may have been changed in place since it was made
     system = get_system(data.system) if system is None else system
     if system.name != data.system:
         raise InvalidInputError(f"system {system.name!r} does not match the data set's system {data.system!r}")
@@ -261,7 +262,7 @@ def _initial_values(system, free, init, n):
     nominal = system.nominal_params()
     theta = np.empty((len(free), n))
     for i, name in enumerate(free):
-        value = np.asarray(init.get(name, getattr(nominal, name)), dtype=np.float64)
+        value = as_real_array(f"init[{name!r}]", init.get(name, getattr(nominal, name)))
         if value.shape not in ((), (n,)):
             raise InvalidInputError(f"init[{name!r}] must be a scalar or have shape ({n},), got {value.shape}")
         system.check_params(system.make_params(**{name: value}))

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .dataset import Dataset
+from .dataset import Dataset, check_dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
@@ -42,6 +42,7 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     """
     if not isinstance(data, Dataset):
         raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")
+    check_dataset(data)  # again: its arrays may have been changed in place since it was made
     system = get_system(data.system)
     if data.n_trajectories == 0:
         raise InvalidInputError("the data set holds no trajectories")
@@ -68,7 +69,14 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
         mask = (np.arange(chunk) < n).astype(np.float64)
         eqs.add(_chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u), jnp.asarray(mask)), n * data.steps)
     t2 = time.perf_counter()
-    fit = eqs.solve(ridge)
+    if not (np.all(np.isfinite(eqs.G)) and np.all(np.isfinite(eqs.R))):
+        raise InvalidInputError(f"the lifted data set is not finite: its states (largest |x| = "
+                                f"{np.max(np.abs(data.x)):.3g}) are too large for the lifting of order {rho}")
+    try:
+        fit = eqs.solve(ridge)
+    except np.linalg.LinAlgError:
+        raise InvalidInputError("the data set does not determine the model (its normal equations are "
+                                "singular): give more varied trajectories or a ridge > 0") from None
     t3 = time.perf_counter()
     model = KBM(jnp.asarray(fit.A), jnp.asarray(fit.B), jnp.asarray(fit.H), lifting, float(data.dt))
     report = {

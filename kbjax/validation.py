@@ -2,6 +2,10 @@
 
 Each check raises `InvalidInputError` naming the argument and the offending value, so that
 nothing downstream ever sees a silently wrong array.
+
+Dtypes: an array must hold real numbers. Floats and integers are accepted and returned as
+float64 (an integer state or input is an exact float); booleans, complex numbers (their
+imaginary part would be dropped), strings and objects are refused.
 """
 
 import math
@@ -10,22 +14,67 @@ import numpy as np
 
 from .errors import InvalidInputError
 
+_REAL_KINDS = "fiu"  # float, signed and unsigned integer
 
-def check_array(name, value, shape, *, finite=True):
-    """Return `value` as a float64 numpy array after checking its shape and finiteness.
+
+def as_real_array(name, value):
+    """`value` as a float64 numpy array (any shape); `InvalidInputError` unless it holds real
+    numbers (floats or integers; module docstring)."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as err:  # ragged nested lists, objects numpy cannot convert
+        raise InvalidInputError(f"{name} must be a numeric array, got {type(value).__name__} ({err})") from None
+    if arr.dtype.kind not in _REAL_KINDS:
+        what = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "objects"}
+        got = what.get(arr.dtype.kind, f"dtype {arr.dtype}")
+        raise InvalidInputError(f"{name} must be a numeric array of real numbers (float or int), "
+                                f"got {got} ({arr.dtype})")
+    return arr.astype(np.float64, copy=False)
+
+
+def as_real_scalar(name, value):
+    """`value` as a Python float; `InvalidInputError` unless it is one real number (a 0-d array
+    or a scalar; not checked for finiteness)."""
+    arr = as_real_array(name, value)
+    if arr.shape != ():
+        raise InvalidInputError(f"{name} must be a single number, got an array of shape {arr.shape}")
+    return float(arr)
+
+
+def first_nonfinite(arr):
+    """The index tuple of the first NaN/inf of `arr` in C order, or None if all are finite."""
+    finite = np.isfinite(arr)
+    if finite.all():
+        return None
+    return tuple(int(i) for i in np.unravel_index(int(np.argmin(finite.ravel())), arr.shape))
+
+
+def check_finite(name, arr, axes=None):
+    """Raise `InvalidInputError` if `arr` holds NaN/inf, naming `name`, the count and the first
+    one's index, by `axes` (names of the leading axes, e.g. `("trajectory", "step")`) if given."""
+    where = first_nonfinite(arr)
+    if where is None:
+        return arr
+    bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+    if axes:
+        at = ", ".join(f"{axis} {i}" for axis, i in zip(axes, where))
+    else:
+        at = f"index {where}" if where else "the value"
+    raise InvalidInputError(f"{name} contains {bad} NaN/inf value(s), the first at {at} ({arr[where]})")
+
+
+def check_array(name, value, shape, *, finite=True, axes=None):
+    """Return `value` as a float64 numpy array after checking its dtype (module docstring),
+    shape and finiteness (`axes` names the axes in the NaN/inf message, see `check_finite`).
 
     `shape` is a tuple whose entries are ints (must match) or None (any size).
     """
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise InvalidInputError(f"{name} must be a numeric array, got {type(value).__name__}") from err
+    arr = as_real_array(name, value)
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise InvalidInputError(f"{name} must have shape {want}, got {arr.shape}")
-    if finite and not np.all(np.isfinite(arr)):
-        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-        raise InvalidInputError(f"{name} contains {bad} NaN/inf value(s)")
+    if finite:
+        check_finite(name, arr, axes)
     return arr
 
 
@@ -35,6 +84,8 @@ def check_positive(name, value, *, integer=False):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
             raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
         return int(value)
+    if isinstance(value, bool | np.bool_ | str | bytes) or np.iscomplexobj(value):
+        raise InvalidInputError(f"{name} must be a positive number, got {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError) as err:
@@ -44,9 +95,16 @@ def check_positive(name, value, *, integer=False):
     return v
 
 
+def check_seed(name, value):
+    """Return `value` as an int after checking that it is an integer in [0, 2^63) (a PRNG seed)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value < 2**63:
+        raise InvalidInputError(f"{name} must be a non-negative integer, got {value!r} (at most 2**63 - 1)")
+    return int(value)
+
+
 def check_in_range(name, value, low, high, *, low_open=False):
     """Check low <= value <= high elementwise (low < value if `low_open`); return float64 array."""
-    arr = np.asarray(value, dtype=np.float64)
+    arr = as_real_array(name, value)
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"{name} contains NaN/inf")
     below = arr <= low if low_open else arr < low
