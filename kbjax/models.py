@@ -17,19 +17,38 @@ LLNM linearizes at `u_0 = us[0]`; for a system with a constant input matrix g (t
 tractor-trailer) the result does not depend on `u_0`, since the dynamics are affine in u.
 
 All methods work on one sample (`x: (n_x,)`, `z: (N,)`, `u: (m,)`); callers `vmap`.
+
+Checked predictions. `predict` called on arrays (not traced by `jit`/`vmap`) checks them like
+`kbjax.openloop.predict_batch` does for a batch (`check_prediction_inputs`, `check_predictions`):
+`x0` and `us` must be real, finite and of the model's sizes (`InvalidInputError` otherwise), an
+initial state or an input outside an identified model's training domain (the state domain of
+`kbjax.mpc.domain`, the input box its data set was drawn from) gives an `OutOfDomainWarning`,
+and a prediction that is not finite is an `InvalidInputError`. Traced, `predict` is the bare
+computation.
 """
+
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
+from .errors import InvalidInputError
 from .simulate import rk4_step
-from .validation import check_positive
+from .systems.base import LinearConstraints
+from .validation import as_real_array, check_finite, check_positive, first_nonfinite
 
 
 class PredictionModel(eqx.Module):
-    """Interface: `lift(x) -> z`, `step(z, u) -> z+`, `output(z) -> y`; `rollout`, `predict`."""
+    """Interface: `lift(x) -> z`, `step(z, u) -> z+`, `output(z) -> y`; `rollout`, `predict`;
+    `system` (the system it predicts) and `identified_model()`."""
+
+    def identified_model(self):
+        """The identified `KBM` the predictions rest on (its training domain applies), or None
+        for a nominal model."""
+        return None
 
     def lift(self, x):
         raise NotImplementedError
@@ -51,7 +70,20 @@ class PredictionModel(eqx.Module):
         return jnp.concatenate([z0[None], zs])
 
     def predict(self, x0, us):
-        """Predicted outputs `(S+1, n_y)` from the state `x0: (n_x,)` under `us: (S, m)`."""
+        """Predicted outputs `(S+1, n_y)` from the state `x0: (n_x,)` under `us: (S, m)`, checked
+        unless traced (module docstring)."""
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((self, x0, us))):
+            return self._predict(x0, us)
+        x0, us = as_real_array("x0", x0), as_real_array("us", us)
+        if x0.ndim != 1 or us.ndim != 2:
+            raise InvalidInputError(f"x0 must be (n_x,) and us (S, m), got {x0.shape} and {us.shape}")
+        x0, us = check_prediction_inputs(self, x0[None], us[None])
+        y = self._predict(jnp.asarray(x0[0]), jnp.asarray(us[0]))
+        check_predictions(np.asarray(y)[None])
+        return y
+
+    def _predict(self, x0, us):
+        """`predict` without the checks (traceable)."""
         return jax.vmap(self.output)(self.rollout(self.lift(x0), us))
 
 
@@ -65,8 +97,15 @@ class KBM(PredictionModel):
     dt: float = eqx.field(static=True)
 
     @property
+    def system(self):
+        return self.lifting.system
+
+    @property
     def n_y(self):
         return self.lifting.system.n_y
+
+    def identified_model(self):
+        return self
 
     def lift(self, x):
         return self.lifting.lift(x)
@@ -93,6 +132,13 @@ class AffineModel(PredictionModel):
     c: jax.Array
     base: PredictionModel
 
+    @property
+    def system(self):
+        return self.base.system
+
+    def identified_model(self):
+        return self.base.identified_model()
+
     def lift(self, x):
         return self.base.lift(x)
 
@@ -114,11 +160,18 @@ class LKBM(PredictionModel):
         if self.u0 not in ("zero", "first"):
             raise ValueError(f"u0 must be 'zero' or 'first', got {self.u0!r}")
 
-    def predict(self, x0, us):
+    @property
+    def system(self):
+        return self.kbm.system
+
+    def identified_model(self):
+        return self.kbm
+
+    def _predict(self, x0, us):
         z0 = self.kbm.lift(x0)
         u0 = jnp.zeros_like(us[0]) if self.u0 == "zero" else us[0]
         model = self.kbm.linearize_at(z0, u0)
-        return jax.vmap(model.output)(model.rollout(z0, us))  # `model.predict` would lift x0 again
+        return jax.vmap(model.output)(model.rollout(z0, us))  # `model._predict` would lift x0 again
 
 
 class NM(PredictionModel):
@@ -151,7 +204,11 @@ class LLNM(PredictionModel):
 
     nm: NM
 
-    def predict(self, x0, us):
+    @property
+    def system(self):
+        return self.nm.system
+
+    def _predict(self, x0, us):
         system, params, dt = self.nm.system, self.nm.params, self.nm.dt
         u0 = us[0]
         F = lambda x, u: system.dynamics(x, u, params)  # noqa: E731
@@ -163,4 +220,61 @@ class LLNM(PredictionModel):
         M = M.at[:n, -1].set(F(x0, u0) - Ac @ x0 - Bc @ u0)
         E = jsl.expm(M * dt)
         lin = AffineModel(E[:n, :n], E[:n, n : n + m], E[:n, -1], self.nm)
-        return lin.predict(x0, us)
+        return lin._predict(x0, us)
+
+
+def check_prediction_inputs(model, x0, us):
+    """`x0: (M, n_x)` and `us: (M, S, m)` as float64 arrays, checked for `model` (a
+    `PredictionModel`; module docstring): `InvalidInputError` if they are not real, finite or
+    of its sizes (M, S >= 1), an `OutOfDomainWarning` if an initial state or an input is
+    outside the training domain of its identified model."""
+    x0, us = as_real_array("x0", x0), as_real_array("us", us)
+    if x0.ndim != 2 or us.ndim != 3 or us.shape[0] != x0.shape[0] or us.shape[1] < 1:
+        raise InvalidInputError(f"x0 must be (M, n_x) and us (M, S >= 1, m), got {x0.shape} and {us.shape}")
+    n_x, m = model.system.n_x, model.system.n_u
+    if x0.shape[1] != n_x or us.shape[2] != m:
+        raise InvalidInputError(f"x0 {x0.shape} and us {us.shape} do not fit the model (n_x = {n_x}, m = {m})")
+    check_finite("x0", x0, ("trajectory", "component"))
+    check_finite("us", us, ("trajectory", "step", "component"))
+    kbm = model.identified_model()
+    if kbm is not None:
+        _warn_outside_training(type(model).__name__, kbm, x0, us)
+    return x0, us
+
+
+def _warn_outside_training(name, kbm, x0, us):
+    """The `OutOfDomainWarning` of `check_prediction_inputs`, once per call: the first initial
+    state of `x0: (M, n_x)` outside `kbm`'s state domain, or the first input of `us: (M, S, m)`
+    outside its input box, by more than the controllers' `MARGIN` (`kbjax.mpc.domain`)."""
+    from .mpc.domain import OutOfDomainWarning, outside_test, training_domain  # mpc imports models
+
+    system = kbm.system
+    u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+    inputs = LinearConstraints(np.eye(system.n_u), u_min, u_max, tuple(system.input_names))
+    # Inputs inside the box itself (the usual case) cannot be outside it by the margin: only
+    # a batch with some outside the box is tested input by input.
+    in_box = not (np.any(us < u_min) or np.any(us > u_max))
+    for what, domain, samples in (("initial state", training_domain(kbm), x0),
+                                  ("input", None if in_box else inputs, us.reshape(-1, system.n_u))):
+        outside = outside_test(domain)
+        i = next((i for i, x in enumerate(samples) if outside(x)), None)
+        if i is None:
+            continue
+        g = domain.G @ samples[i]
+        row = int(np.argmax(np.maximum(domain.lower - g, g - domain.upper)))
+        steps = us.shape[1]
+        where = f"trajectory {i}" if what == "initial state" else f"trajectory {i // steps}, step {i % steps}"
+        warnings.warn(f"{name}.predict: the {what} of {where} is outside the model's training domain "
+                      f"({domain.names[row]} = {g[row]:.4g}, trained on [{domain.lower[row]:.4g}, "
+                      f"{domain.upper[row]:.4g}]); its predictions are extrapolated", OutOfDomainWarning,
+                      stacklevel=4)
+        return
+
+
+def check_predictions(y):
+    """Raise `InvalidInputError` if the predictions `y: (M, S+1, n_y)` hold NaN/inf, naming the
+    first trajectory and step."""
+    where = first_nonfinite(y)
+    if where is not None:
+        raise InvalidInputError(f"the prediction of trajectory {where[0]} is not finite from step {where[1]} on: "
+                                "its initial state or inputs are too far from what the model can predict")

@@ -42,9 +42,8 @@ from .dataset import generate_dataset
 from .errors import InvalidInputError
 from .fit_params import fitted_nominal
 from .identify import identify
-from .models import LKBM, LLNM, NM
+from .models import LKBM, LLNM, NM, check_prediction_inputs, check_predictions
 from .systems import get_system
-from .validation import check_array
 
 # (key, output names combined, description, unit); values are reported in units of 1e-4.
 ERRORS = (
@@ -71,14 +70,13 @@ def _predict_batch(model, x0, us):
 
 
 def predict_batch(model, x0, us):
-    """Predictions `(M, S+1, n_y)` of `model` from `x0: (M, n_x)` under `us: (M, S, m)`."""
-    x0, us = check_array("x0", x0, (None,) * np.ndim(x0)), check_array("us", us, (None,) * np.ndim(us))
-    if x0.ndim != 2 or us.ndim != 3 or us.shape[0] != x0.shape[0] or us.shape[1] < 1:
-        raise InvalidInputError(f"x0 must be (M, n_x) and us (M, S >= 1, m), got {x0.shape} and {us.shape}")
-    try:
-        return np.asarray(_predict_batch(model, jnp.asarray(x0), jnp.asarray(us)))
-    except (TypeError, ValueError) as err:  # raised while tracing: n_x or m is not the model's
-        raise InvalidInputError(f"x0 {x0.shape} and us {us.shape} do not fit the model ({err})") from None
+    """Predictions `(M, S+1, n_y)` of `model` from `x0: (M, n_x)` under `us: (M, S, m)`, checked
+    (`kbjax.models.check_prediction_inputs`, `check_predictions`): `InvalidInputError` for bad
+    inputs or non-finite predictions, `OutOfDomainWarning` outside the training domain."""
+    x0, us = check_prediction_inputs(model, x0, us)
+    y = np.asarray(_predict_batch(model, jnp.asarray(x0), jnp.asarray(us)))
+    check_predictions(y)
+    return y
 
 
 def _error_indices(system):

@@ -82,8 +82,8 @@ def _bad_inputs(data):
         "x0 width": ({"x0": x0[:, :5], "u": u}, "x0 must have shape"),
         "u count": ({"x0": x0, "u": u[:3]}, "u must have shape"),
         "u zero steps": ({"x0": x0, "u": u[:, :0]}, "u must have shape"),
-        "nan": ({"x0": nan, "u": u}, "x0 contains NaN"),
-        "text": ({"x0": np.array(["a", "b"]), "u": u}, "must be numeric"),
+        "nan": ({"x0": nan, "u": u}, "x0 contains 1 NaN"),
+        "text": ({"x0": np.array(["a", "b"]), "u": u}, "must be a numeric array"),
     }
 
 

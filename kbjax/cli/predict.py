@@ -1,9 +1,8 @@
 """`kbjax predict`: open-loop predictions of a model from initial states and input sequences."""
 
-import numpy as np
-
-from ..errors import DataFileError
-from ..io import check_writable, save_npz
+from ..errors import DataFileError, InvalidInputError
+from ..io import check_writable, load_npz, save_npz
+from ..validation import check_array, check_finite
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
 
@@ -25,30 +24,25 @@ def add_parser(sub):
 
 
 def read_inputs(path, system):
-    """`x0: (M, n_x)`, `u: (M, S, m)` from the .npz file `path`; `DataFileError` if unusable."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files if k in ("x0", "u")}
-    except FileNotFoundError:
-        raise DataFileError(f"inputs file {str(path)!r} does not exist") from None
-    except Exception as err:  # zipfile/pickle/OS errors: a corrupt or foreign file
-        raise DataFileError(f"inputs file {str(path)!r} is not a readable .npz file ({err})") from None
+    """`x0: (M, n_x)`, `u: (M, S, m)` from the .npz file `path`; `DataFileError` if unusable
+    (missing, not of these shapes, not real numbers, NaN/inf)."""
+    arrays = load_npz(path, "inputs file")
     missing = [k for k in ("x0", "u") if k not in arrays]
     if missing:
         raise DataFileError(f"inputs file {str(path)!r} is missing arrays {missing}")
-    x0, u = arrays["x0"], arrays["u"]
     n_x, m = system.n_x, system.n_u
-    if not (np.issubdtype(x0.dtype, np.number) and np.issubdtype(u.dtype, np.number)):
-        raise DataFileError(f"inputs file {str(path)!r}: x0 and u must be numeric, got {x0.dtype} and {u.dtype}")
-    if x0.ndim != 2 or x0.shape[1] != n_x or x0.shape[0] == 0:
-        raise DataFileError(f"inputs file {str(path)!r}: x0 must have shape (M >= 1, {n_x}), got {x0.shape}")
-    if u.ndim != 3 or u.shape[0] != x0.shape[0] or u.shape[1] == 0 or u.shape[2] != m:
-        raise DataFileError(f"inputs file {str(path)!r}: u must have shape ({x0.shape[0]}, S >= 1, {m}), "
-                            f"got {u.shape}")
-    for name, a in (("x0", x0), ("u", u)):
-        if not np.all(np.isfinite(a)):
-            raise DataFileError(f"inputs file {str(path)!r}: {name} contains NaN/inf")
-    return x0.astype(np.float64), u.astype(np.float64)
+    try:
+        x0 = check_array("x0", arrays["x0"], (None, n_x), finite=False)
+        u = check_array("u", arrays["u"], (len(x0), None, m), finite=False)
+        if len(x0) == 0:
+            raise InvalidInputError(f"x0 must have shape (M >= 1, {n_x}), got {x0.shape}")
+        if u.shape[1] == 0:
+            raise InvalidInputError(f"u must have shape ({len(x0)}, S >= 1, {m}), got {u.shape}")
+        check_finite("x0", x0, ("trajectory", "component"))
+        check_finite("u", u, ("trajectory", "step", "component"))
+    except InvalidInputError as err:
+        raise DataFileError(f"inputs file {str(path)!r}: {err}") from None
+    return x0, u
 
 
 def build_predictor(name, kbm):
