@@ -140,8 +140,9 @@ def load_model(path, system=None):
         observables = tuple(Observable(int(b), tuple(int(i) for i in w)) for b, w in meta["observables"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json ({err})") from None
-    if fmt != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt}; this kbjax reads {FORMAT_VERSION}")
+    if type(fmt) is not int or fmt != FORMAT_VERSION:  # not `==`: the string "1" or 1.0 is no format
+        kind = "" if type(fmt) is int else f" ({type(fmt).__name__}, not int)"
+        raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt!r}{kind}; this kbjax reads {FORMAT_VERSION}")
     if system is not None and system.name != name:
         raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
     if system is None:

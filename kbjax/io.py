@@ -3,6 +3,7 @@
 import contextlib
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +73,8 @@ def load_npz(path, what):
     from .errors import DataFileError
 
     name = f"{what} {str(path)!r}"
+    if Path(path).is_file() and not zipfile.is_zipfile(path):  # np.load would say "pickled data"
+        raise DataFileError(f"{name} is not a readable .npz file: it is not a zip archive of arrays")
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}

@@ -28,6 +28,7 @@ from ..errors import DataFileError, InvalidInputError
 from ..io import load_npz, save_npz
 from ..simulate import rk4_step
 from ..systems import TractorTrailer
+from ..validation import as_real_array, as_real_scalar, check_positive
 
 # defect_max, defect_mean: of d_k above; node_defect: max |x_{k+1} - RK4(x_k, u_k, dt_plan)|
 # over the plan's intervals; violation: the plan's largest limit or collision violation at the
@@ -113,6 +114,7 @@ def save_reference(path, ref):
 def load_reference(path, dt=0.05):
     """Read and check a reference written by `save_reference`; it must be sampled every `dt`
     s. Raises `DataFileError` naming what is wrong."""
+    dt = check_positive("dt", dt)
     name = f"reference file {str(path)!r}"
     a = load_npz(path, "reference file")
     required = ("t", "x", "y", "u", "x0", "dt", "scenario", "walls", "footprint", "x_plan",
@@ -123,22 +125,26 @@ def load_reference(path, dt=0.05):
     n_x, n_y, n_u = (len(TractorTrailer.state_names), len(TractorTrailer.output_names),
                      len(TractorTrailer.input_names))
     try:
-        t = a["t"].astype(np.float64)
-        scalars = {k: float(a[k]) for k in ("dt", "dt_plan") + REPORT_KEYS}
-        scenario = str(a["scenario"])
-    except (TypeError, ValueError) as err:
-        raise DataFileError(f"{name}: a scalar or the scenario name is malformed ({err})") from None
-    big_t = len(t) if t.ndim == 1 else -1
-    n_plan = len(a["u_plan"]) if a["u_plan"].ndim == 2 else -1
-    shapes = {"t": (big_t,), "x": (big_t, n_x), "y": (big_t, n_y), "u": (big_t - 1, n_u),
+        arrays = {k: as_real_array(k, a[k]) for k in ("t", "x", "y", "u", "x0", "walls", "footprint", "x_plan",
+                                                        "u_plan")}
+        scalars = {k: as_real_scalar(k, a[k]) for k in ("dt", "dt_plan") + REPORT_KEYS}
+    except InvalidInputError as err:
+        raise DataFileError(f"{name}: {err}") from None
+    if a["scenario"].shape != () or a["scenario"].dtype.kind != "U":
+        raise DataFileError(f"{name}: scenario must be a name (a string), got {a['scenario']!r}")
+    scenario = str(a["scenario"])
+    t = arrays["t"]
+    if t.ndim != 1 or len(t) < 2:
+        raise DataFileError(f"{name}: a reference needs T >= 2 samples, t has shape {t.shape}")
+    big_t = len(t)
+    n_plan = len(arrays["u_plan"]) if arrays["u_plan"].ndim == 2 else -1
+    shapes = {"x": (big_t, n_x), "y": (big_t, n_y), "u": (big_t - 1, n_u),
               "x0": (n_x,), "footprint": (5,), "x_plan": (n_plan + 1, n_x), "u_plan": (n_plan, n_u)}
     for key, shape in shapes.items():
-        if a[key].shape != shape or big_t < 2:
-            raise DataFileError(f"{name}: {key} has shape {a[key].shape}, expected {shape} "
-                                f"(T = {big_t} >= 2 samples)")
-    if a["walls"].ndim != 3 or a["walls"].shape[1:] != (4, 2):
-        raise DataFileError(f"{name}: walls has shape {a['walls'].shape}, expected (n, 4, 2)")
-    arrays = {k: a[k].astype(np.float64) for k in shapes.keys() | {"walls"}}
+        if arrays[key].shape != shape:
+            raise DataFileError(f"{name}: {key} has shape {arrays[key].shape}, expected {shape} (T = {big_t})")
+    if arrays["walls"].ndim != 3 or arrays["walls"].shape[1:] != (4, 2):
+        raise DataFileError(f"{name}: walls has shape {arrays['walls'].shape}, expected (n, 4, 2)")
     bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
     bad += [k for k, v in scalars.items() if not np.isfinite(v)]
     if bad:
