@@ -136,6 +136,8 @@ def load_model(path, system=None):
     try:
         meta = json.loads(meta_file.read_text())
         fmt, name = meta["format_version"], meta["system"]
+        if not isinstance(name, str):
+            raise TypeError(f"system {name!r} is not a name")
         rho, n_raw, n_kept, dt = int(meta["rho"]), int(meta["n_raw"]), int(meta["N"]), float(meta["dt"])
         observables = tuple(Observable(int(b), tuple(int(i) for i in w)) for b, w in meta["observables"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:

@@ -7,15 +7,21 @@
 - the condensed QP equals the stacked (numpy) form in cost and constraint rows;
 - K-BMPC on the shipped model returns finite inputs within the limits from any state inside
   the constraint set, and with soft output constraints solves every QP from states beyond it;
-- a failure in the middle of writing leaves no partial file and keeps the previous one.
+- a failure in the middle of writing leaves no partial file and keeps the previous one;
+- the public entry points (`generate_dataset`, `identify`, `KBM.predict`, `run_closed_loop`,
+  `load_reference`, `load_model`) give a result or a `KbjaxError` for arbitrary arguments.
 
 Example counts are small and deadlines off: the shapes are fixed, so each property compiles
 once and the file runs in a few tens of seconds.
 """
 
 import contextlib
+import dataclasses
+import json
 import os
+import shutil
 import tempfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -24,6 +30,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from test_closed_loop import X0, planner_like_reference
 from test_edmd import bilinear_step, lstsq_reference, random_bilinear
 from test_identify import lifted_pairs
 from test_mpc_condense import (
@@ -38,12 +46,16 @@ from test_mpc_condense import (
 
 import kbjax.checkpoint
 import kbjax.io
+from kbjax import KbjaxError
+from kbjax.checkpoint import load_model, save_model
 from kbjax.cli import main
+from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import generate_dataset
 from kbjax.edmd import fit_bilinear
 from kbjax.identify import identify
 from kbjax.lifting import Observable, build_lifting
-from kbjax.mpc import MPCConfig, kbmpc
+from kbjax.mpc import MPCConfig, OutOfDomainWarning, kbmpc, lmpc
+from kbjax.planning import load_reference, save_reference
 from kbjax.systems import Pendulum, TractorTrailer
 
 SHIPPED = Path(__file__).parent.parent / "checkpoints" / "tractor_trailer_rho2"
@@ -256,3 +268,141 @@ def test_checkpoint_write_failures_leave_the_old_checkpoint(stage):
         with patched(*target), pytest.raises(OSError, match="No space"):
             save_model(path, model)
         assert sorted(os.listdir(d)) == ["ckpt"] and (path / "kbjax.json").read_text() == "old"
+
+
+# --- the public entry points refuse bad input with a KbjaxError -----------------------------------
+# Each property feeds one entry point arbitrary arguments (shapes, dtypes, NaN/inf, huge and
+# wrong-typed values): the outcome is a result or a `KbjaxError`, never another exception (pytest
+# turns warnings into errors, so a stray RuntimeWarning fails too; the out-of-domain warning is
+# the one expected). Arguments that pass the checks keep the fixed shapes, so nothing
+# recompiles per example.
+
+ENTRY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                         HealthCheck.function_scoped_fixture])
+DTYPES = (np.float64, np.float32, np.int64, np.bool_, np.complex128, np.dtype("<U3"), np.uint8)
+
+
+def any_array(shape):
+    """Arrays mostly of `shape` (any dtype of `DTYPES`, any float including NaN, inf and huge
+    values), sometimes of another small shape; or a non-array value."""
+    values = hnp.arrays(st.sampled_from(DTYPES), st.one_of(st.just(shape), st.just(shape), hnp.array_shapes(
+        min_dims=0, max_dims=len(shape) + 1, min_side=0, max_side=4)))
+    real = hnp.arrays(np.float64, shape, elements=st.floats(width=64))
+    return st.one_of(real, real, values, st.sampled_from([None, "x", [1.0, [2.0]], {"a": 1}]))
+
+
+def scalars():
+    return st.one_of(st.floats(), st.integers(-3, 2**70), st.booleans(), st.none(), st.text(max_size=3),
+                     st.complex_numbers(max_magnitude=1.0), st.just(np.array([0.05, 0.05])))
+
+
+@contextlib.contextmanager
+def result_or_kbjax_error():
+    """The block may raise a `KbjaxError` (or give the `OutOfDomainWarning`); nothing else."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OutOfDomainWarning)
+        try:
+            yield
+        except KbjaxError:
+            pass
+
+
+@pytest.fixture(scope="module")
+def pendulum_kbm(pendulum_data):
+    return identify(pendulum_data, rho=1)[0]
+
+
+@pytest.mark.slow  # about 10 s: an eager predict compiles its scan on every call
+@ENTRY
+@given(x0=any_array((2,)), us=any_array((3, 1)))
+def test_kbm_predict_gives_a_prediction_or_a_kbjax_error(pendulum_kbm, x0, us):
+    with result_or_kbjax_error():
+        y = pendulum_kbm.predict(x0, us)
+        assert y.shape == (np.shape(us)[0] + 1, 2) and np.all(np.isfinite(np.asarray(y)))
+
+
+@ENTRY
+@given(field=st.sampled_from(["x", "u", "mass", "dt", "seed", "state_low", "system", "param_ranges"]),
+       data=st.data(), rho=st.sampled_from([0, 0, 1, -1, 1.5, "1", None, True]))
+def test_identify_gives_a_model_or_a_kbjax_error(pendulum_data, field, data, rho):
+    shapes = {"x": pendulum_data.x.shape, "u": pendulum_data.u.shape, "mass": (9,), "state_low": (2,)}
+    if field in shapes:
+        value = data.draw(any_array(shapes[field]))
+    elif field == "param_ranges":
+        value = {"mass": data.draw(any_array((2,))), "damping": (0.1, 0.1)}
+    else:
+        value = data.draw(scalars() if field != "system" else st.one_of(st.text(max_size=8), scalars()))
+    with result_or_kbjax_error():
+        if field == "mass":
+            changed = dataclasses.replace(pendulum_data, params={**pendulum_data.params, "mass": value})
+        else:
+            changed = dataclasses.replace(pendulum_data, **{field: value})
+        model, _ = identify(changed, rho=rho)
+        assert np.all(np.isfinite(np.asarray(model.A)))
+
+
+@ENTRY
+@given(n=st.one_of(st.sampled_from([1, 2]), scalars()), steps=st.one_of(st.just(2), scalars()),
+       dt=st.one_of(st.just(0.05), scalars()), seed=st.one_of(st.just(0), scalars()),
+       ranges=st.one_of(st.none(), st.dictionaries(st.sampled_from(["mass", "damping", "mu"]),
+                                                   any_array((2,)), max_size=2)))
+def test_generate_dataset_gives_a_data_set_or_a_kbjax_error(n, steps, dt, seed, ranges):
+    with result_or_kbjax_error():
+        data = generate_dataset(Pendulum(), n, steps, dt, seed, param_ranges=ranges)
+        assert np.all(np.isfinite(data.x))
+
+
+@pytest.fixture(scope="module")
+def pendulum_loop():
+    return lmpc(Pendulum(), 0.05, MPCConfig(horizon=2, Q=np.ones(2), R=np.ones(1)))
+
+
+@pytest.mark.slow  # about 7 s
+@ENTRY
+@given(y_ref=any_array((3, 2)), x0=any_array((2,)), dt=st.one_of(st.just(0.05), scalars()),
+       steps=st.one_of(st.none(), st.just(1), scalars()))
+def test_run_closed_loop_gives_a_run_or_a_kbjax_error(pendulum_loop, y_ref, x0, dt, steps):
+    with result_or_kbjax_error():
+        result = run_closed_loop(pendulum_loop, Pendulum(), y_ref, x0, dt=dt, steps=steps)
+        assert result.u.shape[1] == 1
+
+
+@pytest.fixture(scope="module")
+def reference_arrays(tractor):
+    with tempfile.TemporaryDirectory() as d:
+        save_reference(Path(d) / "ref.npz", planner_like_reference(tractor, X0, 2))
+        with np.load(Path(d) / "ref.npz") as f:
+            return {k: f[k] for k in f.files}
+
+
+@ENTRY
+@given(key=st.sampled_from(["t", "x", "y", "u", "dt", "walls", "scenario", "x_plan", "defect_max"]), data=st.data())
+def test_load_reference_gives_a_reference_or_a_kbjax_error(reference_arrays, key, data):
+    value = data.draw(hnp.arrays(st.sampled_from(DTYPES), st.one_of(
+        st.just(reference_arrays[key].shape), hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=3))))
+    with tempfile.TemporaryDirectory() as d, result_or_kbjax_error():
+        kbjax.io.save_npz(Path(d) / "ref.npz", **{**reference_arrays, key: value})
+        load_reference(Path(d) / "ref.npz")
+
+
+json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats(), st.text(max_size=4)),
+                           lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=3), inner,
+                                                                                      max_size=3), max_leaves=6)
+
+
+@pytest.fixture(scope="module")
+def pendulum_checkpoint(pendulum_kbm, tmp_path_factory):
+    return save_model(tmp_path_factory.mktemp("ckpt") / "ckpt", pendulum_kbm)
+
+
+@ENTRY
+@given(key=st.sampled_from(["format_version", "system", "system_constants", "rho", "n_raw", "N", "observables",
+                            "dt", "sha256", None]), value=json_values)
+def test_load_model_gives_a_model_or_a_kbjax_error(pendulum_checkpoint, key, value):
+    """Integers stay small: a `rho` of a million would make any reader enumerate its observables."""
+    meta = json.loads((pendulum_checkpoint / "kbjax.json").read_text())
+    with tempfile.TemporaryDirectory() as d, result_or_kbjax_error():
+        ckpt = Path(d) / "ckpt"
+        shutil.copytree(pendulum_checkpoint, ckpt)
+        (ckpt / "kbjax.json").write_text(json.dumps(value if key is None else {**meta, key: value}))
+        load_model(ckpt)
