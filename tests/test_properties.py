@@ -291,8 +291,10 @@ def any_array(shape):
     return st.one_of(real, real, values, st.sampled_from([None, "x", [1.0, [2.0]], {"a": 1}]))
 
 
-def scalars():
-    return st.one_of(st.floats(), st.integers(-3, 2**70), st.booleans(), st.none(), st.text(max_size=3),
+def scalars(max_int=2**70):
+    """Any scalar-like value; integers up to `max_int` (sizes stay small: a billion trajectories
+    is the memory check's case, not this property's)."""
+    return st.one_of(st.floats(), st.integers(-3, max_int), st.booleans(), st.none(), st.text(max_size=3),
                      st.complex_numbers(max_magnitude=1.0), st.just(np.array([0.05, 0.05])))
 
 
@@ -342,7 +344,7 @@ def test_identify_gives_a_model_or_a_kbjax_error(pendulum_data, field, data, rho
 
 
 @ENTRY
-@given(n=st.one_of(st.sampled_from([1, 2]), scalars()), steps=st.one_of(st.just(2), scalars()),
+@given(n=st.one_of(st.sampled_from([1, 2]), scalars(3)), steps=st.one_of(st.just(2), scalars(3)),
        dt=st.one_of(st.just(0.05), scalars()), seed=st.one_of(st.just(0), scalars()),
        ranges=st.one_of(st.none(), st.dictionaries(st.sampled_from(["mass", "damping", "mu"]),
                                                    any_array((2,)), max_size=2)))
@@ -360,7 +362,7 @@ def pendulum_loop():
 @pytest.mark.slow  # about 7 s
 @ENTRY
 @given(y_ref=any_array((3, 2)), x0=any_array((2,)), dt=st.one_of(st.just(0.05), scalars()),
-       steps=st.one_of(st.none(), st.just(1), scalars()))
+       steps=st.one_of(st.none(), st.just(1), scalars(3)))
 def test_run_closed_loop_gives_a_run_or_a_kbjax_error(pendulum_loop, y_ref, x0, dt, steps):
     with result_or_kbjax_error():
         result = run_closed_loop(pendulum_loop, Pendulum(), y_ref, x0, dt=dt, steps=steps)
