@@ -282,12 +282,15 @@ def load_model(path, system=None):
     try:
         meta = json.loads(meta_file.read_text())
         fmt, name = meta["format_version"], meta["system"]
+        if not isinstance(name, str):
+            raise TypeError(f"system {name!r} is not a name")
         rho, n_raw, n_kept, dt = int(meta["rho"]), int(meta["n_raw"]), int(meta["N"]), float(meta["dt"])
         observables = tuple(Observable(int(b), tuple(int(i) for i in w)) for b, w in meta["observables"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json ({err})") from None
-    if fmt != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt}; this kbjax reads {FORMAT_VERSION}")
+    if type(fmt) is not int or fmt != FORMAT_VERSION:  # not `==`: the string "1" or 1.0 is no format
+        kind = "" if type(fmt) is int else f" ({type(fmt).__name__}, not int)"
+        raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt!r}{kind}; this kbjax reads {FORMAT_VERSION}")
     if system is not None and system.name != name:
         raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
     if system is None:
