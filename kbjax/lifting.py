@@ -209,6 +209,9 @@ def _live_values(system, rho, samples, zero_tol):
         nodes = sorted((Observable(o.base, o.word + (j,)) for o in live for j in range(n_fields)), key=_order)
         per_level.append(nodes)
         out = np.asarray(jax.jit(_level_functions(system, per_level, params)[-1])(x))
+        if not np.all(np.isfinite(out)):
+            raise InvalidInputError(f"the order-{len(per_level) - 1} Lie derivatives of {system.name} are not finite "
+                                    f"on the pruning samples (states up to {np.max(np.abs(samples)):.3g} in size)")
         live = []
         for o, v in zip(nodes, out):
             if np.std(v) > zero_tol * max(np.sqrt(np.mean(v**2)), 1.0):
@@ -236,10 +239,15 @@ def build_lifting(system, rho=2, samples=None, n_samples=2000, seed=12345, zero_
         keys = jax.random.split(jax.random.key(seed), n_samples)
         samples = jax.vmap(system.sample_state)(keys)
     samples = jnp.asarray(samples, jnp.float64)
-    live = _live_values(system, int(rho), samples, zero_tol)
-    candidates = [o for o in raw if o in live]
-    values = np.stack([live[o] for o in candidates], axis=1)
-    if not np.all(np.isfinite(values)):
-        raise InvalidInputError("raw observables are not finite on the sample states")
-    keep = select_observables(values, system.n_y, zero_tol, dependence_tol)
+    try:
+        with np.errstate(over="raise"):  # the pruning's sums of squares must stay finite
+            live = _live_values(system, int(rho), samples, zero_tol)
+            candidates = [o for o in raw if o in live]
+            values = np.stack([live[o] for o in candidates], axis=1)
+            if not np.all(np.isfinite(values)):
+                raise InvalidInputError("raw observables are not finite on the sample states")
+            keep = select_observables(values, system.n_y, zero_tol, dependence_tol)
+    except FloatingPointError:
+        raise InvalidInputError(f"the derivative lifting of {system.name} overflows float64 on the pruning samples "
+                                f"(states up to {np.max(np.abs(np.asarray(samples))):.3g} in size)") from None
     return Lifting(system, int(rho), tuple(candidates[i] for i in keep), len(raw))
