@@ -8,20 +8,75 @@ Notation, used throughout the package (paper: Wang, Zhang, Wang, "K-BMPC"):
 - `Ts` (`dt` in code) the sampling step in seconds, `S` the number of steps of a trajectory,
   `K` the number of trajectories in a batch, `N_p` the MPC horizon.
 
-Importing kbjax turns on float64 in JAX (`jax_enable_x64`): identification and control need it.
+float64: importing kbjax (or any of its modules) turns on float64 in JAX (`jax_enable_x64`):
+identification and control need it. kbjax itself does not import jax: the names below load on
+first use (PEP 562), so `kbjax --help` starts without jax. If jax is already imported, the
+flag is set at once; otherwise `JAX_ENABLE_X64=1` is put in the environment, which jax reads
+when it is first imported (by kbjax's modules or by you), and which processes started from
+this one inherit.
+
+The shipped model, `shipped_model_path()`, is package data: found the same way from any
+working directory, in an editable install and in an installed wheel.
 """
 
-import jax
-
-jax.config.update("jax_enable_x64", True)
-
-from . import systems as systems  # noqa: E402
-from .errors import CheckpointError as CheckpointError  # noqa: E402
-from .errors import DataFileError as DataFileError  # noqa: E402
-from .errors import InvalidInputError as InvalidInputError  # noqa: E402
-from .errors import KbjaxError as KbjaxError  # noqa: E402
-from .simulate import rk4_step as rk4_step  # noqa: E402
-from .simulate import rollout as rollout  # noqa: E402
-from .simulate import simulate as simulate  # noqa: E402
+import os
+import sys
+import types
+from importlib import import_module
 
 __version__ = "0.1.0"
+
+
+def _enable_x64() -> None:
+    jax = sys.modules.get("jax")
+    if jax is not None:
+        jax.config.update("jax_enable_x64", True)
+    else:
+        os.environ["JAX_ENABLE_X64"] = "1"
+
+
+_enable_x64()
+
+# name -> the module that defines it (or that it is, for `systems`); each loads on first access.
+_LAZY = {
+    "systems": ".systems",
+    "CheckpointError": ".errors",
+    "DataFileError": ".errors",
+    "InvalidInputError": ".errors",
+    "KbjaxError": ".errors",
+    "rk4_step": ".simulate",
+    "rollout": ".simulate",
+    "simulate": ".simulate",
+    "shipped_model_path": ".shipped",
+    "SHIPPED_MODEL": ".shipped",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = import_module(_LAZY[name], __name__)
+    value = module if name == "systems" else getattr(module, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
+
+class _Package(types.ModuleType):
+    """kbjax's module type: `kbjax.simulate` stays the function `simulate.simulate`.
+
+    Importing the submodule `kbjax.simulate` would otherwise bind the package attribute
+    `simulate` to the submodule (the import system sets it), hiding the re-exported function."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "simulate" and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -31,6 +31,7 @@ from .io import write_text
 from .mpc.adaptive import kbmpc_adaptive
 from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
+from .provenance import versions, versions_markdown
 from .validation import check_positive
 
 ROWS = ("K-BMPC", "K-BMPC (family at prior)", "adaptive K-BMPC", "NMPC", "LMPC", "oracle NMPC")
@@ -165,7 +166,7 @@ def write_adapt_study(study, out_dir):
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"out_dir {str(out)!r} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    text = adapt_table(study)
+    text = adapt_table(study) + "\n" + versions_markdown()
     write_text(out / "adapt_study.md", text)
-    write_text(out / "adapt_study.json", json.dumps(study, indent=1) + "\n")
+    write_text(out / "adapt_study.json", json.dumps({**study, "versions": versions()}, indent=1) + "\n")
     return text

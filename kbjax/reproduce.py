@@ -22,7 +22,8 @@ stage times), `reproduce.json` (every figure behind them), `model/` (without `qu
 
 Determinism: every stage is deterministic for a seed, so `result["tables"]` (the part of
 `summary.md` above its timing section) is identical between runs with the same seed and sizes;
-solve and stage times live only in the timing section and the JSON.
+solve and stage times, and the versions and device (`kbjax.provenance`), live only in the
+timing section and the JSON.
 """
 
 import contextlib
@@ -35,9 +36,11 @@ from pathlib import Path
 from .errors import InvalidInputError
 from .io import write_text
 from .openloop import ERRORS, MODEL_ORDER, PAPER_TABLE_II
+from .provenance import versions, versions_markdown
+from .shipped import shipped_model_path
 from .validation import check_positive
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "checkpoints" / "tractor_trailer_rho2"
+DEFAULT_MODEL = shipped_model_path()
 FULL_SIZES = {"n_train": 50_000, "train_steps": 40, "n_test": 1000, "test_steps": 20, "track_steps": None}
 QUICK_TRACK_STEPS = 400
 QUICK_SIZES = {"n_test": 200, "test_steps": 20, "track_steps": QUICK_TRACK_STEPS}
@@ -102,7 +105,7 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     - `sizes`: override `n_train`, `train_steps`, `n_test`, `test_steps` (trajectories and their
       steps) or `track_steps` (track at most the reference's first `track_steps` steps; None: all).
 
-    **Returns:** a dict: `tables` (Markdown, deterministic), `timing` (Markdown), `stage_s`
+    **Returns:** a dict: `tables` (Markdown, deterministic), `timing` (Markdown, ending with the versions), `stage_s`
     (`{stage: s}`), `openloop` (`{model: {error: mean, 1e-4 m or rad}}`), `tracking`
     (`{controller: metrics}`), `files` (the paths written), `sizes`, `config`.
     """
@@ -179,11 +182,11 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
         "plant": next(iter(results.values())).params, "plan_report": reference.report}}
     tracking = {row: r.metrics for row, r in results.items()}
     tables = _tables(openloop, tracking, config, scope)
-    timing = _timing(tracking, stage.seconds)
+    timing = _timing(tracking, stage.seconds) + "\n" + versions_markdown()
     write_text(out / "summary.md", tables + "\n" + timing)
     payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
                "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II},
-               "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}}
+               "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}, "versions": versions()}
     write_text(out / "reproduce.json", json.dumps(payload, indent=1, default=float) + "\n")
     files += [out / "summary.md", out / "reproduce.json"]
     return {"tables": tables, "timing": timing, "stage_s": stage.seconds, "openloop": openloop,
@@ -202,8 +205,8 @@ def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
     config = {"model": model_name, "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
               "n": sizes["n_test"], "steps": sizes["test_steps"], "seed": test_seed, "train_seed": train_seed,
               "param_ranges": ranges, "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
-    write_text(out / "table.md", openloop_table(result, config))
-    write_text(out / "openloop.json", json.dumps(openloop_json(result, config), indent=1))
+    write_text(out / "table.md", openloop_table(result, config) + "\n" + versions_markdown())
+    write_text(out / "openloop.json", json.dumps({**openloop_json(result, config), "versions": versions()}, indent=1))
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     return result.mean, config
 

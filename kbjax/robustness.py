@@ -32,6 +32,7 @@ from .errors import InvalidInputError
 from .io import write_text
 from .montecarlo.episodes import Randomization
 from .montecarlo.study import BACKENDS, run_montecarlo
+from .provenance import versions, versions_markdown
 
 _DEG = math.pi / 180.0
 
@@ -221,5 +222,5 @@ def write_robustness(study, out_dir):
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "robustness.json", json.dumps(study, indent=2) + "\n")
-    write_text(out / "robustness.md", robustness_markdown(study))
+    write_text(out / "robustness.json", json.dumps({**study, "versions": versions()}, indent=2) + "\n")
+    write_text(out / "robustness.md", robustness_markdown(study) + "\n" + versions_markdown())

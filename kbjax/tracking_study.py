@@ -17,6 +17,7 @@ from .closed_loop import run_closed_loop
 from .io import write_text
 from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
+from .provenance import versions, versions_markdown
 
 PAPER_TABLE_III = {
     "K-BMPC": {"e_x0y0": 0.0861, "e_x1y1": 0.1783, "e_th0": 0.0347, "e_th1": 0.0213},
@@ -103,10 +104,12 @@ def write_study(results, out_dir, walls=None, footprint=None):
     out.mkdir(parents=True, exist_ok=True)
     checks = target_checks(results)
     text = tracking_table(results) + "\n## Targets\n\n" + "\n".join(f"- {k}: {v}" for k, v in checks.items()) + "\n"
+    text += "\n" + versions_markdown()
     write_text(out / "table.md", text)
     payload = {row: {"params": r.params, "metrics": r.metrics} for row, r in results.items()}
     payload["paper"] = PAPER_TABLE_III
     payload["targets"] = checks
+    payload["versions"] = versions()
     write_text(out / "tracking.json", json.dumps(payload, indent=1, default=float))
     plot_tracking(results, out, walls=walls, footprint=footprint)
     return text

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import kbjax.cli.generate
+import kbjax.dataset
 import kbjax.io
 from kbjax.cli import main
 from kbjax.dataset import generate_dataset, load_dataset
@@ -116,7 +116,7 @@ def no_generation(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("generate_dataset ran although the output was unwritable")
 
-    monkeypatch.setattr(kbjax.cli.generate, "generate_dataset", refuse)
+    monkeypatch.setattr(kbjax.dataset, "generate_dataset", refuse)
 
 
 @pytest.mark.parametrize(
@@ -167,7 +167,7 @@ def test_interrupt_exits_130_and_writes_nothing(capsys, tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(kbjax.cli.generate, "generate_dataset", interrupted)
+    monkeypatch.setattr(kbjax.dataset, "generate_dataset", interrupted)
     status, _, err = run_cli(capsys, "generate", *SMALL, "--out", str(tmp_path / "d.npz"))
     assert status == 130 and err == "kbjax: interrupted\n"
     assert list(tmp_path.iterdir()) == []

@@ -29,8 +29,8 @@ def test_runs_top_to_bottom(path):
 
     nb = nbformat.read(path, as_version=4)
     start = time.perf_counter()
-    # The notebook's own folder is the working directory, so its relative paths (the shipped
-    # checkpoint in ../checkpoints) resolve as they do in Jupyter.
+    # The notebook's own folder is the working directory, so its relative paths resolve as
+    # they do in Jupyter.
     NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()
     errors = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs if o.output_type == "error"]
     assert not errors

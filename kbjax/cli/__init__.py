@@ -1,7 +1,8 @@
 """The `kbjax` command line: one subcommand module each, registered in `COMMANDS`.
 
-Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
-parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Errors from kbjax
+Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports jax, numpy
+and the parts of kbjax that use them inside `run`, so `kbjax --help`, `kbjax COMMAND --help` and
+`kbjax --version` start without them (tests/test_packaging.py checks). Errors from kbjax
 (bad input, unreadable files) print one line `kbjax: error: ...` and exit with status 2; an
 interrupted command exits with 130. Outputs are written atomically, so neither leaves a
 half-written file.
@@ -11,6 +12,7 @@ import argparse
 import os
 import sys
 
+from .. import __version__
 from ..errors import KbjaxError
 from . import (
     adapt_study,
@@ -43,6 +45,7 @@ def build_parser():
         prog="kbjax",
         description="Koopman bilinear identification and K-BMPC for control-affine systems.",
     )
+    parser.add_argument("--version", action="version", version=f"kbjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         module.add_parser(sub)

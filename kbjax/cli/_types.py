@@ -38,7 +38,7 @@ def check_plot_path(path):
         matplotlib.use("Agg")
         from matplotlib.figure import Figure
     except ImportError:
-        raise InvalidInputError("--plot needs matplotlib (pip install 'kbjax[plot]')") from None
+        raise InvalidInputError("--plot needs matplotlib, a dependency of kbjax (pip install matplotlib)") from None
     formats = Figure().canvas.get_supported_filetypes()
     if Path(path).suffix.lstrip(".").lower() not in formats:
         raise InvalidInputError(f"--plot {path!r}: the suffix must be one of {sorted(formats)}")

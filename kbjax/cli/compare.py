@@ -2,6 +2,7 @@
 
 import time
 
+from ..shipped import shipped_model_path
 from ._types import positive_float, positive_int
 
 
@@ -13,7 +14,8 @@ def add_parser(sub):
         "oracle NMPC that knows the plant's mu and kappa; write table.md, tracking.json and figures.",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
-    p.add_argument("--model", default="checkpoints/tractor_trailer_rho2", help="KBM checkpoint directory")
+    p.add_argument("--model", default=str(shipped_model_path()),
+                   help="KBM checkpoint directory (default: the shipped tractor_trailer_rho2)")
     p.add_argument("--mu", type=positive_float, default=0.98, help="plant's longitudinal slip (default 0.98)")
     p.add_argument("--kappa", type=positive_float, default=0.94, help="plant's side slip (default 0.94)")
     p.add_argument("--horizon", type=positive_int, default=20,

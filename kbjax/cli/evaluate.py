@@ -73,6 +73,7 @@ def run(args):
     from ..io import check_output_dir, write_text
     from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
     from ..plots import plot_error_propagation, plot_order_sweep
+    from ..provenance import versions, versions_markdown
 
     check_output_dir(args.out)
     start = time.perf_counter()
@@ -107,10 +108,12 @@ def run(args):
         sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=sys.stderr.isatty())
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
-        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
+        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]) + "\n"
+                   + versions_markdown())
         plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
         written += ["order_sweep.md", "order_sweep.png"]
+    table += "\n" + versions_markdown()
     write_text(out / "table.md", table)
-    write_text(out / "openloop.json", json.dumps(report, indent=1))
+    write_text(out / "openloop.json", json.dumps({**report, "versions": versions()}, indent=1))
     print(table)
     print(f"wrote {', '.join(str(out / f) for f in written)} ({time.perf_counter() - start:.1f} s)")

@@ -6,7 +6,6 @@ import sys
 import time
 
 from ..errors import InvalidInputError
-from ..io import check_writable, save_npz, write_text
 from ._types import positive_int
 
 
@@ -49,6 +48,8 @@ def add_parser(sub):
 def run(args):
     from ..dataset import load_dataset
     from ..fit_params import MODES, fit_params, summarize
+    from ..io import check_writable, save_npz, write_text
+    from ..provenance import versions
 
     start = time.perf_counter()
     check_writable(args.out)
@@ -78,6 +79,7 @@ def run(args):
         fit = fit_params(data, per_modes, init=init, batch=args.batch, max_iter=args.max_iter, progress=progress)
         report["per_trajectory"] = summarize(fit, data.params)
     report["time_s"] = time.perf_counter() - start
+    report["versions"] = versions()
     write_text(args.out, json.dumps(report, indent=1) + "\n")
     if args.out_npz is not None:
         arrays = {"loss": fit.loss, "well_conditioned": fit.well_conditioned}

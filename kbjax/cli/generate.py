@@ -3,9 +3,7 @@
 import sys
 import time
 
-from ..dataset import generate_dataset, save_dataset
-from ..io import check_writable
-from ..systems import SYSTEMS, get_system
+from ._names import SYSTEM_NAMES
 from ._types import nonnegative_int, positive_float, positive_int
 
 
@@ -21,13 +19,17 @@ def add_parser(sub):
     p.add_argument("--steps", type=positive_int, default=40, help="steps per trajectory (default 40)")
     p.add_argument("--dt", type=positive_float, default=0.05, help="sampling time in s (default 0.05)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
-    p.add_argument("--system", choices=sorted(SYSTEMS), default="tractor_trailer", help="system to simulate")
+    p.add_argument("--system", choices=SYSTEM_NAMES, default="tractor_trailer", help="system to simulate")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output .npz file")
     p.set_defaults(run=run)
 
 
 def run(args):
+    from ..dataset import generate_dataset, save_dataset
+    from ..io import check_writable
+    from ..systems import get_system
+
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,

@@ -27,14 +27,17 @@ def run(args):
     from ..checkpoint import check_checkpoint_path, save_model
     from ..dataset import load_dataset
     from ..identify import identify
+    from ..provenance import versions
 
     check_checkpoint_path(args.out)
     start = time.perf_counter()
     data = load_dataset(args.data)
     model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=sys.stderr.isatty())
+    produced_by = versions()
     info = {"data_seed": data.seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
-            "data_param_ranges": data.param_ranges, "report": report}
+            "data_param_ranges": data.param_ranges, "report": report, "versions": produced_by}
     save_model(args.out, model, info)
     report["identify_s"] = time.perf_counter() - start
     print(json.dumps({"out": str(args.out), **{k: report[k] for k in
-                      ("N", "n_raw", "rho", "n_samples", "condition_number", "identify_s")}}))
+                      ("N", "n_raw", "rho", "n_samples", "condition_number", "identify_s")},
+                      "versions": produced_by}))

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
@@ -71,7 +72,7 @@ def _check_args(args):
 
     if args.controller in KBM_CONTROLLERS and args.model is None:
         raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
-                                "(e.g. checkpoints/tractor_trailer_rho2)")
+                                f"(e.g. the shipped model {shipped_model_path()})")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
         raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.controller == "kbmpc-adaptive" and args.backend != "osqp":

@@ -3,8 +3,7 @@
 from pathlib import Path
 
 from ..errors import KbjaxError
-from ..io import atomic_path, check_writable
-from ..planning import SCENARIOS, plan, save_reference
+from ._names import SCENARIO_NAMES
 from ._types import check_plot_path
 
 
@@ -17,7 +16,7 @@ def add_parser(sub):
         "save it as .npz (t, x, y, u, x0, dt, scenario, walls, the plan's nodes and its report). "
         "Prints the planning time and the reference's dynamic defect at 0.05 s.",
     )
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="parking",
+    p.add_argument("--scenario", choices=SCENARIO_NAMES, default="parking",
                    help="scenario (default parking)")
     p.add_argument("--out", required=True, help="output .npz file")
     p.add_argument("--plot", help="also draw the reference to this image file (needs matplotlib)")
@@ -25,6 +24,9 @@ def add_parser(sub):
 
 
 def run(args):
+    from ..io import atomic_path, check_writable
+    from ..planning import plan, save_reference
+
     check_writable(args.out)
     if args.plot is not None:
         check_plot_path(args.plot)

@@ -1,9 +1,6 @@
 """`kbjax predict`: open-loop predictions of a model from initial states and input sequences."""
 
-import numpy as np
-
 from ..errors import DataFileError
-from ..io import check_writable, save_npz
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
 
@@ -26,6 +23,8 @@ def add_parser(sub):
 
 def read_inputs(path, system):
     """`x0: (M, n_x)`, `u: (M, S, m)` from the .npz file `path`; `DataFileError` if unusable."""
+    import numpy as np
+
     try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files if k in ("x0", "u")}
@@ -61,6 +60,7 @@ def build_predictor(name, kbm):
 
 def run(args):
     from ..checkpoint import load_model
+    from ..io import check_writable, save_npz
     from ..openloop import predict_batch
 
     check_writable(args.out)

@@ -5,12 +5,12 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
+from ..shipped import shipped_model_path
+from ._names import CONDITION_NAMES, ROBUSTNESS_CONTROLLERS
 from ._types import nonnegative_int, positive_int
 
 
 def add_parser(sub):
-    from ..robustness import CONDITIONS, CONTROLLERS
-
     p = sub.add_parser(
         "robustness",
         help="seeded closed-loop episodes of K-BMPC, LMPC and NMPC under measurement noise, input delay, "
@@ -19,20 +19,22 @@ def add_parser(sub):
         "montecarlo`) under each robustness condition and write robustness.md (one table row per condition "
         "and controller: success rate, mean and p95 errors, QP failures, non-finite inputs, input-bound "
         "violations) and robustness.json into --out. K-BMPC and LMPC run --episodes episodes on --backend; "
-        "NMPC, on the OSQP backend only and slow, runs the first --nmpc-episodes of them. Conditions: "
-        + "; ".join(f"{c.name} ({c.description})" for c in CONDITIONS.values()) + ".",
+        "NMPC, on the OSQP backend only and slow, runs the first --nmpc-episodes of them. Conditions "
+        "(each described in robustness.md): "
+        + ", ".join(CONDITION_NAMES) + ".",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
-    p.add_argument("--model", default="checkpoints/tractor_trailer_rho2",
-                   help="checkpoint directory of K-BMPC's KBM (default checkpoints/tractor_trailer_rho2)")
+    p.add_argument("--model", default=str(shipped_model_path()),
+                   help="checkpoint directory of K-BMPC's KBM (default: the shipped tractor_trailer_rho2)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--episodes", type=positive_int, default=20,
                    help="episodes per condition of K-BMPC and LMPC (default 20)")
     p.add_argument("--nmpc-episodes", type=positive_int, default=2,
                    help="episodes per condition of NMPC (default 2; about 5 ms per step, sequential)")
-    p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), metavar="NAME",
-                   help="conditions to run (default all): " + ", ".join(CONDITIONS))
-    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS), metavar="NAME",
+    p.add_argument("--conditions", nargs="+", choices=CONDITION_NAMES, metavar="NAME",
+                   help="conditions to run (default all): " + ", ".join(CONDITION_NAMES))
+    p.add_argument("--controllers", nargs="+", choices=ROBUSTNESS_CONTROLLERS, default=list(ROBUSTNESS_CONTROLLERS),
+                   metavar="NAME",
                    help="controllers to run (default kbmpc lmpc nmpc)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the episodes (default 0)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax",

@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InvalidInputError
-from ..io import atomic_path, check_writable, write_text
+from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._types import check_plot_path, nonnegative_int, positive_float, positive_int
 
@@ -46,10 +46,12 @@ def add_parser(sub):
 
 
 def _check_args(args):
+    from ..io import check_writable
+
     check_writable(args.out)
     if args.controller in KBM_CONTROLLERS and args.model is None:
         raise InvalidInputError(f"--controller {args.controller} needs --model CKPT_DIR "
-                                "(e.g. checkpoints/tractor_trailer_rho2)")
+                                f"(e.g. the shipped model {shipped_model_path()})")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
         raise InvalidInputError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.oracle and args.controller in KBM_CONTROLLERS:
@@ -63,8 +65,10 @@ def _check_args(args):
 def run(args):
     _check_args(args)
     from ..closed_loop import draw_params, run_closed_loop
+    from ..io import atomic_path, write_text
     from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
+    from ..provenance import versions
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
@@ -91,7 +95,7 @@ def run(args):
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
-               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision}
+               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision, "versions": versions()}
     if args.controller == "kbmpc-adaptive":
         states = controller.estimator.run(result.x, result.u)
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))

@@ -23,6 +23,7 @@ import numpy as np
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
 from ..io import save_npz, write_text
+from ..provenance import versions, versions_markdown
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
 from .episodes import Randomization, draw_episodes
 
@@ -169,8 +170,8 @@ def write_study(mc, out_dir, walls=None, plot=True):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    write_text(out / "summary.md", summary_markdown(summary))
+    write_text(out / "summary.json", json.dumps({**summary, "versions": versions()}, indent=2) + "\n")
+    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
              noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,

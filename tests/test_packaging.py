@@ -1,0 +1,123 @@
+"""The package as a user meets it: start-up without jax, `--version`, the shipped model found
+from any directory, float64 however kbjax and jax are imported, and versions in the outputs."""
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+import types
+from pathlib import Path
+
+import pytest
+
+import kbjax
+from kbjax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("jax", "jaxlib", "numpy", "equinox", "optax", "orbax", "scipy", "matplotlib", "osqp", "tqdm")
+
+
+def _python(code, cwd=None):
+    """Run `code` in a fresh interpreter that imports this checkout's kbjax; returns its stdout."""
+    done = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, check=False,
+                          env={**_environ_without_x64(), "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def _environ_without_x64():
+    """This environment less `JAX_ENABLE_X64`, which importing kbjax here may have set."""
+    return {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+
+
+def test_help_of_every_command_imports_no_numerical_library():
+    code = f"""
+import contextlib, io, sys
+from kbjax.cli import COMMANDS, build_parser
+names = [m.__name__.rsplit(".", 1)[1].replace("_", "-") for m in COMMANDS]
+for argv in (["--help"], ["--version"], *([name, "--help"] for name in names)):
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):
+        build_parser().parse_args(argv)
+print(sorted({{m.split(".")[0] for m in sys.modules}} & set({HEAVY!r})))
+"""
+    assert _python(code).strip() == "[]"
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out == f"kbjax {kbjax.__version__}\n"
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert pyproject["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "kbjax.__version__"}
+
+
+@pytest.mark.parametrize("imports", ["import kbjax.simulate; import jax", "import jax; import kbjax.cli"])
+def test_float64_in_either_import_order(imports):
+    assert _python(f"{imports}; print(jax.numpy.zeros(1).dtype)").strip() == "float64"
+
+
+def test_simulate_stays_the_function_after_its_module_is_imported():
+    import kbjax.closed_loop  # noqa: F401  (imports the submodule kbjax.simulate)
+
+    assert not isinstance(kbjax.simulate, types.ModuleType)
+    assert kbjax.simulate is sys.modules["kbjax.simulate"].simulate
+    with pytest.raises(AttributeError, match="no attribute 'nonesuch'"):
+        kbjax.nonesuch  # noqa: B018
+
+
+def test_shipped_model_from_another_directory(tmp_path, monkeypatch):
+    from kbjax.checkpoint import load_model
+    from kbjax.reproduce import DEFAULT_MODEL
+
+    path = kbjax.shipped_model_path()
+    assert path == ROOT / "checkpoints" / kbjax.SHIPPED_MODEL == DEFAULT_MODEL
+    monkeypatch.chdir(tmp_path)
+    model, _ = load_model(kbjax.shipped_model_path())
+    assert model.lifting.rho == 2
+    defaults = {cmd: build(cmd).get_default("model") for cmd in ("compare", "robustness")}
+    assert defaults == {"compare": str(path), "robustness": str(path)}
+
+
+def build(command):
+    """The subparser of `command`."""
+    from kbjax.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sub.choices[command]
+
+
+def test_shipped_model_is_package_data_of_the_wheel():
+    """setup.py installs the top-level checkpoints/ as kbjax/checkpoints/ (checked end to end by
+    .ci/run, which builds the wheel and runs `kbjax reproduce --quick` from it)."""
+    code = (ROOT / "setup.py").read_text()
+    assert '"kbjax.checkpoints": "checkpoints"' in code and '"kbjax.checkpoints": ["**/*"]' in code
+    assert (ROOT / "checkpoints" / kbjax.SHIPPED_MODEL / "kbjax.json").is_file()
+
+
+def test_parser_names_match_the_library():
+    from kbjax.cli import _names
+    from kbjax.planning import SCENARIOS
+    from kbjax.robustness import CONDITIONS, CONTROLLERS
+    from kbjax.systems import SYSTEMS
+
+    assert _names.SYSTEM_NAMES == tuple(sorted(SYSTEMS))
+    assert _names.SCENARIO_NAMES == tuple(sorted(SCENARIOS))
+    assert _names.CONDITION_NAMES == tuple(CONDITIONS)
+    assert _names.ROBUSTNESS_CONTROLLERS == tuple(CONTROLLERS)
+
+
+def test_written_json_records_the_versions(tmp_path, capsys, pendulum):
+    import jax
+    import numpy as np
+
+    from kbjax.dataset import generate_dataset, save_dataset
+
+    save_dataset(tmp_path / "d.npz", generate_dataset(pendulum, 2, 2, 0.05))
+    assert main(["identify", "--data", str(tmp_path / "d.npz"), "--order", "0", "--out", str(tmp_path / "m")]) == 0
+    versions = json.loads(capsys.readouterr().out)["versions"]
+    assert json.loads((tmp_path / "m" / "kbjax.json").read_text())["info"]["versions"] == versions
+    assert set(versions) == {"kbjax", "jax", "jaxlib", "numpy", "osqp", "python", "platform", "device"}
+    assert versions["kbjax"] == kbjax.__version__ and versions["jax"] == jax.__version__
+    assert versions["numpy"] == np.__version__ and versions["device"].startswith(jax.default_backend())
