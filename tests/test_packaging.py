@@ -88,12 +88,25 @@ def build(command):
     return sub.choices[command]
 
 
-def test_shipped_model_is_package_data_of_the_wheel():
-    """setup.py installs the top-level checkpoints/ as kbjax/checkpoints/ (checked end to end by
-    .ci/run, which builds the wheel and runs `kbjax reproduce --quick` from it)."""
-    code = (ROOT / "setup.py").read_text()
-    assert '"kbjax.checkpoints": "checkpoints"' in code and '"kbjax.checkpoints": ["**/*"]' in code
-    assert (ROOT / "checkpoints" / kbjax.SHIPPED_MODEL / "kbjax.json").is_file()
+def test_shipped_model_is_package_data_of_the_wheel(tmp_path):
+    """setup.py's build step (what a wheel holds) puts every file of the top-level checkpoints/
+    in kbjax/checkpoints/; .ci/run checks the wheel end to end (`kbjax reproduce --quick`)."""
+    done = subprocess.run([sys.executable, "setup.py", "-q", "build_py", "-d", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    source = ROOT / "checkpoints"
+    files = [p.relative_to(source) for p in source.rglob("*") if p.is_file()]
+    assert Path(kbjax.SHIPPED_MODEL, "kbjax.json") in files
+    for name in files:
+        assert (tmp_path / "kbjax" / "checkpoints" / name).read_bytes() == (source / name).read_bytes(), name
+
+
+def test_lower_bounds_are_the_versions_ci_installs():
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    bounds = dict(d.split(">=") for d in pyproject["project"]["dependencies"])
+    lines = (ROOT / ".ci" / "lower-bounds.txt").read_text().splitlines()
+    pins = dict(line.split("==") for line in lines if line and not line.startswith("#"))
+    assert bounds == pins
 
 
 def test_parser_names_match_the_library():

@@ -243,10 +243,10 @@ def test_load_rejects_missing_and_foreign_files(tmp_path):
 # --- the command line (planning itself is the fixture's: the CLI is monkeypatched to it) --------
 @pytest.fixture
 def cli_plan(parking, monkeypatch):
-    import kbjax.cli.plan as cli
+    import kbjax.planning
 
     calls = []
-    monkeypatch.setattr(cli, "plan", lambda scenario: calls.append(scenario) or parking)
+    monkeypatch.setattr(kbjax.planning, "plan", lambda scenario: calls.append(scenario) or parking)
     return calls
 
 
@@ -267,10 +267,10 @@ def test_cli_errors_are_one_line(cli_plan, parking, tmp_path, capsys, monkeypatc
     assert main(["plan", "--out", out, "--plot", str(tmp_path / "ref.xyz")]) == 2
     import dataclasses
 
-    import kbjax.cli.plan as cli
+    import kbjax.planning
 
     failed = dataclasses.replace(parking, report={**parking.report, "converged": 0.0})
-    monkeypatch.setattr(cli, "plan", lambda scenario: failed)
+    monkeypatch.setattr(kbjax.planning, "plan", lambda scenario: failed)
     assert main(["plan", "--out", str(tmp_path / "ref.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("kbjax: error: ") for line in err)
