@@ -53,9 +53,10 @@ def test_version(capsys):
     assert pyproject["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "kbjax.__version__"}
 
 
-@pytest.mark.parametrize("imports", ["import kbjax.simulate; import jax", "import jax; import kbjax.cli"])
-def test_float64_in_either_import_order(imports):
-    assert _python(f"{imports}; print(jax.numpy.zeros(1).dtype)").strip() == "float64"
+def test_float64_when_kbjax_is_imported_before_jax():
+    """kbjax first: float64 through JAX_ENABLE_X64 (jax first is conftest.py's order, and its
+    `_float64` fixture checks that case)."""
+    assert _python("import kbjax.simulate; import jax; print(jax.numpy.zeros(1).dtype)").strip() == "float64"
 
 
 def test_simulate_stays_the_function_after_its_module_is_imported():
