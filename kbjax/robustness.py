@@ -31,6 +31,7 @@ from .errors import InvalidInputError
 from .io import write_json, write_text
 from .montecarlo.episodes import Randomization
 from .montecarlo.study import BACKENDS, run_montecarlo
+from .provenance import versions, versions_markdown
 
 _DEG = math.pi / 180.0
 
@@ -223,5 +224,5 @@ def write_robustness(study, out_dir):
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "robustness.json", study, indent=2)
-    write_text(out / "robustness.md", robustness_markdown(study))
+    write_json(out / "robustness.json", {**study, "versions": versions()}, indent=2)
+    write_text(out / "robustness.md", robustness_markdown(study) + "\n" + versions_markdown())

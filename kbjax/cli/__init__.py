@@ -1,11 +1,12 @@
 """The `kbjax` command line: one subcommand module each, registered in `COMMANDS`.
 
-Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports the heavy
-parts of kbjax (orbax, matplotlib, optax) inside `run`, so `kbjax --help` starts fast. Every
+Each subcommand module defines `add_parser(subparsers)` and `run(args)`, and imports jax, numpy
+and the parts of kbjax that use them inside `run`, so `kbjax --help`, `kbjax COMMAND --help` and
+`kbjax --version` start without them (tests/test_packaging.py checks). Every
 command prints one human-readable line on stdout, or with `--json` one JSON object
 (`_output.emit`); ranges are `--NAME-range LOW HIGH`. A usage
-error (argparse) exits with status 2; errors from kbjax (bad input, unreadable files) print one
-line `kbjax: error: ...` and exit with status 1; SIGINT exits with 130 and SIGTERM with 143
+error (argparse, or `_types.UsageError`) exits with status 2; errors from kbjax (bad input, unreadable files)
+print one line `kbjax: error: ...` and exit with status 1; SIGINT exits with 130 and SIGTERM with 143
 after one line (`_interrupts`). Outputs are written atomically, so none of these leaves a
 half-written file.
 """
@@ -17,6 +18,7 @@ import sys
 import threading
 import traceback
 
+from .. import __version__
 from ..errors import KbjaxError
 from . import (
     adapt_study,
@@ -66,6 +68,7 @@ def build_parser():
         epilog=EXIT_STATUSES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"kbjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS:
         module.add_parser(sub)

@@ -77,6 +77,7 @@ def run(args):
     from ..io import check_output_dir, write_json, write_text
     from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
     from ..plots import plot_error_propagation, plot_order_sweep
+    from ..provenance import versions, versions_markdown
 
     check_output_dir(args.out)
     start = time.perf_counter()
@@ -111,11 +112,13 @@ def run(args):
         sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=not args.quiet)
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
-        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
+        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]) + "\n"
+                   + versions_markdown())
         plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
         written += ["order_sweep.md", "order_sweep.png"]
+    table += "\n" + versions_markdown()
     write_text(out / "table.md", table)
-    write_json(out / "openloop.json", report)
+    write_json(out / "openloop.json", {**report, "versions": versions()})
     seconds = time.perf_counter() - start
     means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
     emit(args, f"wrote {out}/ ({', '.join(written)}): {args.n} trajectories x {args.steps} steps, mean e_x0y0 "

@@ -4,7 +4,6 @@ import argparse
 import time
 
 from ..errors import InvalidInputError
-from ..io import check_writable, save_npz, write_json
 from ..progress import add_quiet_option
 from ._output import emit
 from ._types import UsageError, positive_int
@@ -50,6 +49,8 @@ def add_parser(sub):
 def run(args):
     from ..dataset import load_dataset
     from ..fit_params import MODES, fit_params, summarize
+    from ..io import check_writable, save_npz, write_json
+    from ..provenance import versions
 
     start = time.perf_counter()
     check_writable(args.out)
@@ -79,6 +80,7 @@ def run(args):
         fit = fit_params(data, per_modes, init=init, batch=args.batch, max_iter=args.max_iter, progress=progress)
         report["per_trajectory"] = summarize(fit, data.params)
     report["time_s"] = time.perf_counter() - start
+    report["versions"] = versions()
     write_json(args.out, report)
     if args.out_npz is not None:
         arrays = {"loss": fit.loss, "well_conditioned": fit.well_conditioned}

@@ -2,11 +2,9 @@
 
 import time
 
-from ..dataset import generate_dataset, save_dataset
-from ..io import check_writable
 from ..progress import add_quiet_option
 from ..resources import DT_RANGE
-from ..systems import SYSTEMS, get_system
+from ._names import SYSTEM_NAMES
 from ._output import emit
 from ._types import nonnegative_int, positive_int, sampling_time
 
@@ -26,7 +24,7 @@ def add_parser(sub):
     p.add_argument("--dt", type=sampling_time, default=0.05,
                    help=f"sampling time in s (default 0.05; in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}])")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
-    p.add_argument("--system", choices=sorted(SYSTEMS), default="tractor_trailer", help="system to simulate")
+    p.add_argument("--system", choices=SYSTEM_NAMES, default="tractor_trailer", help="system to simulate")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output .npz file")
     add_quiet_option(p)
@@ -34,6 +32,10 @@ def add_parser(sub):
 
 
 def run(args):
+    from ..dataset import generate_dataset, save_dataset
+    from ..io import check_writable
+    from ..systems import get_system
+
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,

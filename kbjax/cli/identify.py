@@ -31,13 +31,15 @@ def run(args):
     from ..checkpoint import check_checkpoint_path, save_model
     from ..dataset import load_dataset
     from ..identify import identify
+    from ..provenance import versions
 
     check_checkpoint_path(args.out)
     start = time.perf_counter()
     data = load_dataset(args.data)
     model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet)
+    produced_by = versions()
     info = {"data_seed": data.seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
-            "data_param_ranges": data.param_ranges, "report": report}
+            "data_param_ranges": data.param_ranges, "report": report, "versions": produced_by}
     save_model(args.out, model, info)
     report["identify_s"] = time.perf_counter() - start
     r = report
@@ -45,4 +47,4 @@ def run(args):
          f"fitted to {r['n_samples']} samples, condition number {r['condition_number']:.3g} "
          f"({r['identify_s']:.1f} s)",
          {"out": str(args.out), **{k: r[k] for k in ("N", "n_raw", "rho", "n_samples", "condition_number",
-                                                      "identify_s")}})
+                                                      "identify_s")}, "versions": produced_by})

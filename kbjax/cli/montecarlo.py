@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..errors import InvalidInputError, RunFailedError
 from ..progress import Progress, add_quiet_option
+from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
 from ._types import UsageError, nonnegative_float, nonnegative_int, positive_float, positive_int
@@ -82,12 +83,12 @@ def _check_args(args):
 
     if args.controller in KBM_CONTROLLERS and args.model is None:
         raise UsageError(f"--controller {args.controller} needs --model CKPT_DIR "
-                                "(e.g. checkpoints/tractor_trailer_rho2)")
+                         f"(e.g. the shipped model {shipped_model_path()})")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
         raise UsageError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.controller == "kbmpc-adaptive" and args.backend != "osqp":
         raise UsageError("--controller kbmpc-adaptive runs with --backend osqp only "
-                                "(the batched jax loop takes a fixed model)")
+                         "(the batched jax loop takes a fixed model)")
     distributed = (args.coordinator, args.num_processes, args.process_id)
     if any(a is not None for a in distributed) and not all(a is not None for a in distributed):
         raise UsageError("--coordinator, --num-processes and --process-id go together")
@@ -95,7 +96,7 @@ def _check_args(args):
         raise UsageError("--coordinator needs --backend jax")
     if args.precision == "float32" and (args.backend != "jax" or args.controller != "kbmpc"):
         raise UsageError("--precision float32 applies to --controller kbmpc with --backend jax "
-                                "(the OSQP controllers and LMPC run in float64)")
+                         "(the OSQP controllers and LMPC run in float64)")
     if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
         raise UsageError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:

@@ -1,9 +1,6 @@
 """`kbjax predict`: open-loop predictions of a model from initial states and input sequences."""
 
-
 from ..errors import DataFileError, InvalidInputError
-from ..io import check_writable, load_npz, save_npz
-from ..validation import check_array, check_finite
 from ._output import emit
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
@@ -28,6 +25,9 @@ def add_parser(sub):
 def read_inputs(path, system):
     """`x0: (M, n_x)`, `u: (M, S, m)` from the .npz file `path`; `DataFileError` if unusable
     (missing, not of these shapes, not real numbers, NaN/inf)."""
+    from ..io import load_npz
+    from ..validation import check_array, check_finite
+
     arrays = load_npz(path, "inputs file")
     missing = [k for k in ("x0", "u") if k not in arrays]
     if missing:
@@ -57,6 +57,7 @@ def build_predictor(name, kbm):
 
 def run(args):
     from ..checkpoint import load_model
+    from ..io import check_writable, save_npz
     from ..openloop import predict_batch
 
     check_writable(args.out)

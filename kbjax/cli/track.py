@@ -3,9 +3,9 @@
 from pathlib import Path
 
 from ..errors import RunFailedError
-from ..io import atomic_path, check_writable, write_json
 from ..progress import add_quiet_option
 from ..resources import MAX_HORIZON
+from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
 from ._types import UsageError, check_plot_path, horizon, nonnegative_int, positive_float, positive_int
@@ -50,10 +50,12 @@ def add_parser(sub):
 
 
 def _check_args(args):
+    from ..io import check_writable
+
     check_writable(args.out)
     if args.controller in KBM_CONTROLLERS and args.model is None:
         raise UsageError(f"--controller {args.controller} needs --model CKPT_DIR "
-                                "(e.g. checkpoints/tractor_trailer_rho2)")
+                         f"(e.g. the shipped model {shipped_model_path()})")
     if args.controller not in KBM_CONTROLLERS and args.model is not None:
         raise UsageError(f"--model applies to --controller kbmpc and kbmpc-adaptive only, not {args.controller}")
     if args.oracle and args.controller in KBM_CONTROLLERS:
@@ -67,8 +69,10 @@ def _check_args(args):
 def run(args):
     _check_args(args)
     from ..closed_loop import draw_params, run_closed_loop
+    from ..io import atomic_path, write_json
     from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
+    from ..provenance import versions
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
@@ -95,7 +99,7 @@ def run(args):
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
-               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision}
+               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision, "versions": versions()}
     if args.controller == "kbmpc-adaptive":
         states = controller.estimator.run(result.x, result.u)
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))

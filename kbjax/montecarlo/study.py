@@ -22,6 +22,7 @@ import numpy as np
 from ..closed_loop import tracking_metrics, wrap_angle
 from ..errors import InvalidInputError
 from ..io import save_npz, write_json, write_text
+from ..provenance import versions, versions_markdown
 from ..resources import check_fits, condensed_qp_bytes, montecarlo_bytes, step_program_bytes
 from ..validation import check_positive
 from .batched import DEFAULT_QP_SETTINGS, BatchedMPC
@@ -217,8 +218,8 @@ def write_study(mc, out_dir, walls=None, plot=True):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_json(out / "summary.json", summary, indent=2)
-    write_text(out / "summary.md", summary_markdown(summary))
+    write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
+    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
              noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
