@@ -56,6 +56,11 @@ class Dataset:
     def steps(self):
         return self.u.shape[1]
 
+    def blocks(self, size):
+        """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... (the last may be shorter)."""
+        for start in range(0, self.n_trajectories, size):
+            yield self.x[start : start + size], self.u[start : start + size]
+
 
 def _unit_uniform(key, n):
     """`n` uniforms in (0, 1) from 32 random bits each: half the cost of float64 draws, and a
@@ -79,6 +84,18 @@ def _sample_chunk(system, param_ranges, steps, seed, start, size):
 
     x0, us, p = jax.vmap(one)(start + jnp.arange(size))
     return x0, us, dict(zip(param_ranges, p))
+
+
+_sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
+
+
+def simulate_chunk(system, param_ranges, steps, dt, seed, start, size):
+    """Trajectories `start .. start+size-1` of the data set of `seed` (each from `(seed, i)`
+    alone): states `x: (size, steps+1, n_x)`, inputs `u: (size, steps, m)` and parameters
+    `{name: (size,)}` as float64 numpy arrays."""
+    x0, us, p = _sample(system, _frozen(param_ranges), steps, seed, start, size)
+    xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))
+    return np.asarray(xs), np.asarray(us), {name: np.asarray(v) for name, v in p.items()}
 
 
 def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_000, progress=False):
@@ -106,16 +123,13 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     x = np.empty((n, steps + 1, system.n_x))
     u = np.empty((n, steps, system.n_u))
     params = {name: np.empty(n) for name in param_ranges}
-    sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
     starts = range(0, n, chunk)
     for start in iterate(starts, desc="generate", unit="chunk", enabled=progress):
         size = min(chunk, n - start)
-        x0, us, p = sample(system, _frozen(param_ranges), steps, seed, start, size)
-        xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))
-        x[start : start + size] = np.asarray(xs)
-        u[start : start + size] = np.asarray(us)
+        xs, us, p = simulate_chunk(system, param_ranges, steps, dt, seed, start, size)
+        x[start : start + size], u[start : start + size] = xs, us
         for name in params:
-            params[name][start : start + size] = np.asarray(p[name])
+            params[name][start : start + size] = p[name]
     s_low, s_high = system.state_box()
     i_low, i_high = system.input_bounds
     return Dataset(x, u, params, dt, int(seed), system.name, np.asarray(s_low), np.asarray(s_high),
@@ -142,7 +156,13 @@ def save_dataset(path, data):
 
 
 def load_dataset(path):
-    """Read and check a data set written by `save_dataset`; raise `DataFileError` if it is not one."""
+    """Read and check a data set written by `save_dataset` (a `.npz` file), or open a chunked
+    store written by `kbjax.store.write_store` (a `.zarr` directory) lazily; raise
+    `DataFileError` if it is not one."""
+    if str(path).rstrip("/").endswith(".zarr"):
+        from .store import open_store
+
+        return open_store(path)
     arrays = load_npz(path, "data file")
     required = ["x", "u", "dt", "seed", "system", "meta",
                 "state_low", "state_high", "input_low", "input_high"]

@@ -3,7 +3,9 @@
 `identify(data, rho)` builds the pruned derivative lifting of the data's system (deciding
 pruning on states of the data set), lifts every state of the data set chunk by chunk, and
 accumulates the EDMD normal equations for all pairs `(x_k, u_k, x_{k+1})`; each chunk is one
-jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once.
+jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once. The chunks
+come from the data set's `blocks`: slices of arrays in memory (`Dataset`), or of a chunked store
+read as it goes, the next chunk read in a thread while this one is lifted (`StoredDataset`).
 """
 
 import time
@@ -18,6 +20,7 @@ from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
 from .progress import iterate
+from .store import StoredDataset
 from .systems import get_system
 from .validation import check_positive
 
@@ -40,8 +43,9 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds.
     """
-    if not isinstance(data, Dataset):
-        raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")
+    if not isinstance(data, Dataset | StoredDataset):
+        raise InvalidInputError(f"data must be a Dataset or a StoredDataset (generate_dataset, load_dataset), "
+                                f"got {type(data).__name__}")
     system = get_system(data.system)
     if data.n_trajectories == 0:
         raise InvalidInputError("the data set holds no trajectories")
@@ -52,16 +56,16 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
         raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
-    flat = data.x.reshape(-1, system.n_x)
-    samples = flat[rng.choice(len(flat), size=min(n_prune_samples, len(flat)), replace=False)]
+    n_states = data.n_trajectories * (data.steps + 1)
+    flat = rng.choice(n_states, size=min(n_prune_samples, n_states), replace=False)
+    samples = data.x[flat // (data.steps + 1), flat % (data.steps + 1)]
     lifting = build_lifting(system, rho, samples=samples)
     t1 = time.perf_counter()
     eqs = NormalEquations(lifting.N, system.n_u)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
-    for start in iterate(range(0, K, chunk), desc="identify", unit="chunk", enabled=progress):
-        n = min(chunk, K - start)
-        x, u = data.x[start : start + n], data.u[start : start + n]
+    for x, u in iterate(data.blocks(chunk), desc="identify", unit="chunk", enabled=progress, total=-(-K // chunk)):
+        n = len(x)
         if n < chunk:  # pad so every chunk has the compiled shape
             x = np.concatenate([x, np.repeat(x[:1], chunk - n, axis=0)])
             u = np.concatenate([u, np.repeat(u[:1], chunk - n, axis=0)])

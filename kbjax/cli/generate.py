@@ -7,6 +7,7 @@ from ..io import check_writable
 from ..progress import add_quiet_option
 from ..systems import SYSTEMS, get_system
 from ._output import emit
+from ._store import add_store_options, check_npz_options, is_store_path, run_store
 from ._types import nonnegative_int, positive_float, positive_int
 
 
@@ -24,12 +25,22 @@ def add_parser(sub):
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     p.add_argument("--system", choices=sorted(SYSTEMS), default="tractor_trailer", help="system to simulate")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")
-    p.add_argument("--out", required=True, help="output .npz file")
+    p.add_argument("--out", required=True, help="output .npz file, or a chunked store NAME.zarr (a directory "
+                   "written chunk by chunk as simulated: memory bounded by --chunk, whatever --n)")
+    add_store_options(p)
     add_quiet_option(p)
     p.set_defaults(run=run)
 
 
 def run(args):
+    if is_store_path(args.out):
+        info = run_store(args)
+        emit(args, f"wrote {args.out}: {args.n} trajectories x {args.steps} steps in {info['chunks']} chunks, "
+             f"dt={args.dt} s, seed={args.seed}, {args.dtype} ({info['time_s']:.1f} s)",
+             {"out": args.out, "system": args.system, "n": args.n, "steps": args.steps, "dt": args.dt,
+              "seed": args.seed, **info})
+        return
+    check_npz_options(args)
     check_writable(args.out)
     start = time.perf_counter()
     data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,

@@ -1,0 +1,204 @@
+"""Chunked data stores (`kbjax.store`): the same trajectories as in memory, interrupted and
+resumed runs, streaming identification, damaged or foreign stores, a full disk, the CLI."""
+
+import errno
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import kbjax.store
+from kbjax.cli import main
+from kbjax.dataset import generate_dataset, load_dataset
+from kbjax.errors import DataFileError, InvalidInputError
+from kbjax.identify import identify
+from kbjax.store import StoreSpec, create_store, open_store, prefetched, write_chunks, write_store
+
+N, STEPS, DT, SEED, CHUNK = 24, 4, 0.05, 5, 8  # three chunks of 8
+
+
+@pytest.fixture(scope="module")
+def in_memory(tractor):
+    return generate_dataset(tractor, N, STEPS, DT, seed=SEED, chunk=12)
+
+
+def spec(tractor, **changes):
+    return StoreSpec(**{"system": tractor, "n": N, "steps": STEPS, "dt": DT, "seed": SEED, "chunk": CHUNK,
+                        **changes})
+
+
+@pytest.fixture(scope="module")
+def store(tractor, tmp_path_factory):
+    return write_store(tmp_path_factory.mktemp("store") / "data.zarr", spec(tractor))
+
+
+def arrays(data):
+    return [np.asarray(data.x[:]), np.asarray(data.u[:])] + [np.asarray(v[:]) for v in data.params.values()]
+
+
+def test_store_holds_the_in_memory_trajectories_bit_for_bit(store, in_memory):
+    opened = load_dataset(store.path)
+    assert isinstance(opened, kbjax.store.StoredDataset)
+    for got, want in zip(arrays(opened), arrays(in_memory), strict=True):
+        assert got.dtype == np.float64 and np.array_equal(got, want)
+    assert (opened.dt, opened.seed, opened.system, opened.steps) == (DT, SEED, "tractor_trailer", STEPS)
+    assert opened.param_ranges == {k: tuple(v) for k, v in in_memory.param_ranges.items()}
+    assert np.array_equal(opened.state_low, in_memory.state_low)
+    assert opened.meta["complete"] and opened.meta["kbjax_version"] == kbjax.__version__
+    # blocks cut across the store's chunks as the in-memory slices do
+    for (x, u), (xm, um) in zip(opened.blocks(5), in_memory.blocks(5), strict=True):
+        assert np.array_equal(x, xm) and np.array_equal(u, um)
+
+
+def disk_bytes(path):
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def test_float32_store_is_the_data_rounded_and_says_so(tractor, store, in_memory, tmp_path):
+    stored = write_store(tmp_path / "f32.zarr", spec(tractor, dtype="float32"))
+    assert stored.meta["dtype"] == "float32"
+    assert np.array_equal(stored.x[:], in_memory.x.astype(np.float32).astype(np.float64))
+    assert disk_bytes(Path(stored.path) / "x") < 0.75 * disk_bytes(Path(store.path) / "x")
+
+
+def test_interrupted_run_is_refused_then_resumed_to_the_same_store(tractor, store, tmp_path):
+    path = tmp_path / "part.zarr"
+    written = []
+
+    def interrupt_after_two(i):
+        written.append(i)
+        if len(written) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_store(path, spec(tractor), on_chunk=interrupt_after_two)
+    with pytest.raises(DataFileError, match=r"incomplete: 1 chunks \(2\) of 3 not written"):
+        load_dataset(path)
+    assert open_store(path, allow_incomplete=True).x[:16].shape == (16, STEPS + 1, tractor.n_x)
+    with pytest.raises(DataFileError, match="NaN"):  # the unwritten chunk is never read as data
+        open_store(path, allow_incomplete=True).x[16:]
+    with pytest.raises(InvalidInputError, match="exists"):
+        create_store(path, spec(tractor))
+    resumed = []
+    write_store(path, spec(tractor), resume=True, on_chunk=resumed.append)
+    assert resumed == [2]
+    for got, want in zip(arrays(open_store(path)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("change, named", [({"seed": 6}, "seed 5"), ({"steps": 5}, "steps 4"),
+                                           ({"dt": 0.1}, "dt 0.05"), ({"n": 25}, "n 24"),
+                                           ({"dtype": "float32"}, "dtype 'float64'")])
+def test_resume_of_another_run_is_refused_naming_the_difference(tractor, store, change, named):
+    with pytest.raises(InvalidInputError, match=f"another run: {named}"):
+        create_store(store.path, spec(tractor, **change), resume=True)
+
+
+@pytest.mark.slow
+def test_identify_from_a_store_is_identify_in_memory(store, in_memory):
+    a, _ = identify(in_memory, rho=1, chunk=10)
+    b, report = identify(load_dataset(store.path), rho=1, chunk=10)
+    assert report["n_samples"] == N * STEPS
+    for name in ("A", "B", "H"):
+        want, got = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.max(np.abs(want)))
+
+
+def copy_store(store, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(store.path, tmp_path / "copy.zarr"))
+
+
+def test_damaged_chunk_is_refused_naming_the_array(store, tmp_path):
+    path = copy_store(store, tmp_path)
+    chunk = path / "x" / "c" / "1" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    opened = open_store(path)
+    assert opened.x[:8].shape[0] == 8  # the other chunks still read
+    with pytest.raises(DataFileError, match="array 'x'.*damaged"):
+        opened.x[8:16]
+    with pytest.raises(DataFileError, match="damaged"):
+        list(opened.blocks(10))
+
+
+def test_deleted_chunk_is_refused(store, tmp_path):
+    path = copy_store(store, tmp_path)
+    (path / "u" / "c" / "2" / "0" / "0").unlink()
+    with pytest.raises(DataFileError, match="array 'u' holds NaN"):
+        identify(open_store(path), rho=1, chunk=10)
+
+
+def test_foreign_or_mismatched_store_is_refused(store, tmp_path):
+    import zarr
+
+    path = copy_store(store, tmp_path)
+    group = zarr.open_group(path, mode="r+")
+    group.attrs["kbjax_dataset"] = {**group.attrs["kbjax_dataset"], "system": "pendulum"}
+    with pytest.raises(DataFileError, match="'x' has shape .* system 'pendulum'"):
+        open_store(path)
+    zarr.open_group(tmp_path / "other.zarr", mode="w")
+    with pytest.raises(DataFileError, match="not a kbjax data store"):
+        load_dataset(tmp_path / "other.zarr")
+    with pytest.raises(DataFileError, match="does not exist"):
+        load_dataset(tmp_path / "none.zarr")
+
+
+def test_full_disk_keeps_the_chunks_written_and_resumes(tractor, store, tmp_path, monkeypatch):
+    import zarr
+
+    path = tmp_path / "full.zarr"
+    create_store(path, spec(tractor))
+    real = zarr.Array.__setitem__
+    calls = []
+
+    def fill_disk_in_second_chunk(self, key, value):
+        calls.append(self.path)
+        if len(calls) == 6:  # chunk 0 wrote x, u, mu, kappa and its marker; now chunk 1's x
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, key, value)
+
+    monkeypatch.setattr(zarr.Array, "__setitem__", fill_disk_in_second_chunk)
+    with pytest.raises(DataFileError, match=r"chunk 1 .*the disk is full; the 1 chunks written are kept"):
+        write_chunks(path)
+    monkeypatch.setattr(zarr.Array, "__setitem__", real)
+    assert calls[:6] == ["x", "u", "params/kappa", "params/mu", "done", "x"]
+    assert write_store(path, spec(tractor), resume=True) is not None
+    for got, want in zip(arrays(open_store(path)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
+
+
+def test_prefetched_keeps_order_and_raises_the_producers_error():
+    assert list(prefetched(iter(range(5)))) == list(range(5))
+
+    def failing():
+        yield 1
+        raise DataFileError("chunk 3 is damaged")
+
+    with pytest.raises(DataFileError, match="chunk 3"):
+        list(prefetched(failing()))
+
+
+def test_cli_generate_store_and_identify(store, tmp_path, capsys):
+    out = tmp_path / "cli.zarr"
+    argv = ["generate", "--n", str(N), "--steps", str(STEPS), "--seed", str(SEED), "--chunk", str(CHUNK),
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
+    assert main(argv) == 2  # exists, no --resume
+    assert main(argv[:-1] + ["--resume", "--seed", "6", "--quiet"]) == 2
+    assert main(["generate", "--n", "3", "--out", str(tmp_path / "d.npz"), "--dtype", "float32"]) == 2
+    err = capsys.readouterr().err
+    assert "another run: seed 5 (store) vs 6 (now)" in err and "only for a chunked store" in err
+
+
+@pytest.mark.slow
+def test_cli_two_processes_write_the_same_store(store, tmp_path):
+    out = tmp_path / "two.zarr"
+    assert main(["generate", "--n", str(N), "--steps", str(STEPS), "--seed", str(SEED), "--chunk", str(CHUNK),
+                 "--out", str(out), "--local-processes", "2", "--quiet"]) == 0
+    for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
