@@ -56,10 +56,21 @@ class Dataset:
     def steps(self):
         return self.u.shape[1]
 
-    def blocks(self, size):
-        """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... (the last may be shorter)."""
-        for start in range(0, self.n_trajectories, size):
-            yield self.x[start : start + size], self.u[start : start + size]
+    def blocks(self, size, part=(0, 1)):
+        """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... (the last may be shorter);
+        with `part = (index, count)` only the `index`-th of `count` contiguous runs of them."""
+        rows = block_rows(self.n_trajectories, size, part)
+        for start in range(rows.start, rows.stop, size):
+            yield self.x[start : min(start + size, rows.stop)], self.u[start : min(start + size, rows.stop)]
+
+
+def block_rows(n, size, part):
+    """The trajectories `range(start, stop)` of part `part = (index, count)` of `n` trajectories
+    cut into blocks of `size`: the blocks are split into `count` contiguous runs as evenly as
+    can be, and every block belongs to exactly one part."""
+    index, count = part
+    blocks = -(-n // size)
+    return range(min(n, blocks * index // count * size), min(n, blocks * (index + 1) // count * size))
 
 
 def _unit_uniform(key, n):

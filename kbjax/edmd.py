@@ -43,6 +43,16 @@ class NormalEquations:
         self.T += T
         self.count += int(count)
 
+    def sum_across_processes(self):
+        """Replace the sums by their totals over the processes of a `jax.distributed` run (added
+        in process order), the same on every process."""
+        from jax.experimental import multihost_utils
+
+        parts = multihost_utils.process_allgather(
+            {"G": self.G, "R": self.R, "T": self.T, "count": np.int64(self.count)})
+        self.G, self.R, self.T = (np.sum(np.asarray(parts[k]), axis=0) for k in ("G", "R", "T"))
+        self.count = int(np.sum(np.asarray(parts["count"])))
+
     def solve(self, ridge=0.0):
         """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`."""
         if self.count == 0:

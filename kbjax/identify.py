@@ -6,15 +6,18 @@ accumulates the EDMD normal equations for all pairs `(x_k, u_k, x_{k+1})`; each 
 jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once. The chunks
 come from the data set's `blocks`: slices of arrays in memory (`Dataset`), or of a chunked store
 read as it goes, the next chunk read in a thread while this one is lifted (`StoredDataset`).
+In a `jax.distributed` run each process accumulates its part of the blocks and the sums are
+added across the processes, so every process identifies the same model.
 """
 
 import time
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dataset import Dataset
+from .dataset import Dataset, block_rows
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
@@ -64,13 +67,17 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     eqs = NormalEquations(lifting.N, system.n_u)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
-    for x, u in iterate(data.blocks(chunk), desc="identify", unit="chunk", enabled=progress, total=-(-K // chunk)):
+    part = (jax.process_index(), jax.process_count())
+    n_blocks = -(-len(block_rows(K, chunk, part)) // chunk)
+    for x, u in iterate(data.blocks(chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks):
         n = len(x)
         if n < chunk:  # pad so every chunk has the compiled shape
             x = np.concatenate([x, np.repeat(x[:1], chunk - n, axis=0)])
             u = np.concatenate([u, np.repeat(u[:1], chunk - n, axis=0)])
         mask = (np.arange(chunk) < n).astype(np.float64)
         eqs.add(_chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u), jnp.asarray(mask)), n * data.steps)
+    if part[1] > 1:
+        eqs.sum_across_processes()
     t2 = time.perf_counter()
     fit = eqs.solve(ridge)
     t3 = time.perf_counter()

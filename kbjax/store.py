@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .dataset import Dataset, simulate_chunk
+from .dataset import Dataset, block_rows, simulate_chunk
 from .errors import DataFileError, InvalidInputError
 from .io import check_output_dir
 from .progress import iterate
@@ -295,17 +295,17 @@ class StoredDataset:
     def steps(self):
         return self.meta["steps"]
 
-    def blocks(self, size: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    def blocks(self, size: int, part: tuple[int, int] = (0, 1)) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... as float64 (the last may be
-        shorter), the same blocks `Dataset.blocks` gives; each stored chunk is read once, the next
-        one in a thread while the caller works on the current one."""
-        return prefetched(self._blocks(size))
+        shorter), the blocks `Dataset.blocks(size, part)` gives; each stored chunk they cover is
+        read once, the next one in a thread while the caller works on the current one."""
+        return prefetched(self._blocks(size, block_rows(self.n_trajectories, size, part)))
 
-    def _blocks(self, size):
+    def _blocks(self, size, rows):
         pieces, have = [], 0
-        for start in range(0, self.n_trajectories, self.chunk):
-            rows = slice(start, start + self.chunk)
-            x, u = self.x[rows], self.u[rows]
+        for start in range(rows.start - rows.start % self.chunk, rows.stop, self.chunk):
+            read = slice(max(start, rows.start), min(start + self.chunk, rows.stop))
+            x, u = self.x[read], self.u[read]
             at = 0
             while at < len(x):
                 take = min(size - have, len(x) - at)

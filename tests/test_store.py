@@ -2,6 +2,7 @@
 resumed runs, streaming identification, damaged or foreign stores, a full disk, the CLI."""
 
 import errno
+import os
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +103,55 @@ def test_identify_from_a_store_is_identify_in_memory(store, in_memory):
     for name in ("A", "B", "H"):
         want, got = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.max(np.abs(want)))
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 5])
+def test_parts_of_the_blocks_are_the_blocks(store, in_memory, count):
+    whole = list(in_memory.blocks(5))
+    for data in (in_memory, store):
+        parts = [block for index in range(count) for block in data.blocks(5, (index, count))]
+        assert len(parts) == len(whole)
+        for (x, u), (xw, uw) in zip(parts, whole, strict=True):
+            assert np.array_equal(x, xw) and np.array_equal(u, uw)
+
+
+IDENTIFY_PROCESS = """
+import sys
+import numpy as np
+from kbjax.montecarlo import init_distributed
+init_distributed(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))
+from kbjax.dataset import load_dataset
+from kbjax.identify import identify
+model, report = identify(load_dataset(sys.argv[4]), rho=1, chunk=50)
+np.savez(sys.argv[5], A=model.A, B=model.B, H=model.H, n_samples=report["n_samples"])
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_identify_the_model_of_one(tractor, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    # 960 samples: a well-posed fit (at 96 the Gram's condition number is ~4e7, and the two
+    # summation orders differ by ~1e-8 through it, as the same sums added in one process do)
+    many = write_store(tmp_path / "many.zarr", spec(tractor, n=240))
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", IDENTIFY_PROCESS, address, "2", str(i), many.path,
+                               str(tmp_path / f"p{i}.npz")], env=env, stderr=subprocess.PIPE) for i in range(2)]
+    for proc in procs:
+        assert proc.wait(timeout=300) == 0, proc.stderr.read().decode()[-2000:]
+    one, _ = identify(many.load(), rho=1, chunk=50)
+    for i in range(2):
+        got = np.load(tmp_path / f"p{i}.npz")
+        assert int(got["n_samples"]) == 240 * STEPS
+        for name in ("A", "B", "H"):
+            want = np.asarray(getattr(one, name))
+            np.testing.assert_allclose(got[name], want, rtol=1e-10, atol=1e-10 * np.max(np.abs(want)))
 
 
 def copy_store(store, tmp_path):

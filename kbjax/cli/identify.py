@@ -15,7 +15,8 @@ def add_parser(sub):
         "fit z+ = A z + B u + sum_j u_j H_j z to every step of the data set, and save the model "
         "as an orbax checkpoint directory.",
     )
-    p.add_argument("--data", required=True, help="data set .npz written by `kbjax generate`")
+    p.add_argument("--data", required=True, help="data set written by `kbjax generate`: a .npz file, or a "
+                   ".zarr store (read chunk by chunk: memory bounded by --chunk)")
     p.add_argument("--order", type=nonnegative_int, default=2, help="derivative order rho (default 2)")
     p.add_argument("--ridge", type=nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
     p.add_argument("--chunk", type=positive_int, default=1000, help="trajectories per batch (bounds memory)")
