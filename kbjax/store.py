@@ -30,7 +30,7 @@ from . import __version__
 from .dataset import Dataset, block_rows, simulate_chunk
 from .errors import DataFileError, InvalidInputError
 from .io import check_output_dir
-from .progress import iterate
+from .progress import Progress
 from .systems import get_system
 from .validation import check_positive
 
@@ -138,31 +138,39 @@ def write_chunks(path, chunk_ids: Iterable[int] | None = None, progress: bool = 
     resumed run writes the rest). Returns the number of chunks written."""
     group = _open_group(Path(path), "r+")
     meta = _metadata(path, group)
-    system = get_system(meta["system"])
-    ranges = {k: tuple(v) for k, v in meta["param_ranges"].items()}
-    done = group["done"]
     ids = range(n_chunks(meta)) if chunk_ids is None else list(chunk_ids)
-    todo = [i for i in ids if not done[i]]
-    for i in iterate(todo, desc="generate", unit="chunk", enabled=progress):
-        start = i * meta["chunk"]
-        size = min(meta["chunk"], meta["n"] - start)
-        x, u, p = simulate_chunk(system, ranges, meta["steps"], meta["dt"], meta["seed"], start, size)
-        rows = slice(start, start + size)
-        try:
-            group["x"][rows] = x.astype(meta["dtype"])
-            group["u"][rows] = u.astype(meta["dtype"])
-            for name, values in p.items():
-                group["params"][name][rows] = values.astype(meta["dtype"])
-            done[i] = 1
-        except OSError as err:
-            why = "the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else str(err)
-            raise DataFileError(
-                f"cannot write chunk {i} of {str(path)!r}: {why}; the {int(np.sum(done[:]))} chunks "
-                "written are kept: free space and rerun with --resume (resume=True)"
-            ) from None
-        if on_chunk is not None:
-            on_chunk(i)
+    todo = [i for i in ids if not group["done"][i]]
+    sizes = {i: min(meta["chunk"], meta["n"] - i * meta["chunk"]) for i in todo}
+    with Progress(sum(sizes.values()), desc="generate", unit="trajectories", enabled=progress) as shown:
+        for i in todo:
+            _write_chunk(path, group, meta, i)
+            shown.update(sizes[i])
+            if on_chunk is not None:
+                on_chunk(i)
     return len(todo)
+
+
+def _write_chunk(path, group, meta, i):
+    """Simulate chunk `i` of the store `path` (its `group`, metadata `meta`), write its arrays,
+    then its marker."""
+    start = i * meta["chunk"]
+    size = min(meta["chunk"], meta["n"] - start)
+    ranges = {k: tuple(v) for k, v in meta["param_ranges"].items()}
+    x, u, p = simulate_chunk(get_system(meta["system"]), ranges, meta["steps"], meta["dt"], meta["seed"],
+                             start, size)
+    rows = slice(start, start + size)
+    try:
+        group["x"][rows] = x.astype(meta["dtype"])
+        group["u"][rows] = u.astype(meta["dtype"])
+        for name, values in p.items():
+            group["params"][name][rows] = values.astype(meta["dtype"])
+        group["done"][i] = 1
+    except OSError as err:
+        why = "the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else str(err)
+        raise DataFileError(
+            f"cannot write chunk {i} of {str(path)!r}: {why}; the {int(np.sum(group['done'][:]))} chunks "
+            "written are kept: free space and rerun with --resume (resume=True)"
+        ) from None
 
 
 def finish_store(path) -> list[int]:
