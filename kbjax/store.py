@@ -17,9 +17,13 @@ at float64, and a run interrupted and resumed (`write_store(..., resume=True)`) 
 store as one that was not.
 """
 
+import contextlib
 import dataclasses
 import errno
+import os
 import queue
+import shutil
+import tempfile
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -101,8 +105,6 @@ def create_store(path, spec: StoreSpec, resume: bool = False):
     """Create the empty store `path` for `spec` (its arrays, no chunk written), or with `resume`
     open the existing one, refusing one whose run differs (naming each field that differs).
     Returns the zarr group. A path that exists is refused without `resume` (nothing deleted)."""
-    import zarr
-
     meta = spec.metadata()
     path = Path(path)
     if path.exists():
@@ -116,6 +118,15 @@ def create_store(path, spec: StoreSpec, resume: bool = False):
             raise InvalidInputError(f"cannot resume {str(path)!r}: it was written by another run: " + "; ".join(diff))
         return group
     check_output_dir(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(path) as tmp:  # an interrupted creation leaves no half-made store at `path`
+        _create_arrays(tmp, meta)
+    return _open_group(path, "r+")
+
+
+def _create_arrays(path, meta):
+    import zarr
+
     K, S, c = meta["n"], meta["steps"], meta["chunk"]
     group = zarr.open_group(path, mode="w-")
     for name, shape in (("x", (K, S + 1, meta["n_x"])), ("u", (K, S, meta["m"]))):
@@ -127,7 +138,22 @@ def create_store(path, spec: StoreSpec, resume: bool = False):
                             fill_value=np.nan)
     group.create_array("done", shape=(n_chunks(meta),), chunks=(1,), dtype="uint8", fill_value=0)
     group.attrs[ATTRIBUTE] = meta
-    return group
+
+
+@contextlib.contextmanager
+def atomic_dir(path):
+    """Yield a temporary directory path beside `path`; rename it onto `path` (which must not
+    exist) only if the block succeeds, else remove it."""
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        tmp.chmod(0o777 & ~umask)  # the mode an ordinary mkdir gives, not mkdtemp's 0700
+        yield tmp
+        os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def write_chunks(path, chunk_ids: Iterable[int] | None = None, progress: bool = False,

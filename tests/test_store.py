@@ -87,6 +87,22 @@ def test_interrupted_run_is_refused_then_resumed_to_the_same_store(tractor, stor
         assert np.array_equal(got, want)
 
 
+def test_interrupted_creation_leaves_nothing_and_a_store_gets_the_umask_mode(tractor, tmp_path, monkeypatch):
+    def interrupt(path, meta):
+        (Path(path) / "x").mkdir()
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(kbjax.store, "_create_arrays", interrupt)
+        with pytest.raises(KeyboardInterrupt):
+            create_store(tmp_path / "new.zarr", spec(tractor))
+    assert list(tmp_path.iterdir()) == []
+    create_store(tmp_path / "new.zarr", spec(tractor))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "new.zarr").stat().st_mode & 0o777 == 0o777 & ~umask
+
+
 @pytest.mark.parametrize("change, named", [({"seed": 6}, "seed 5"), ({"steps": 5}, "steps 4"),
                                            ({"dt": 0.1}, "dt 0.05"), ({"n": 25}, "n 24"),
                                            ({"dtype": "float32"}, "dtype 'float64'")])
