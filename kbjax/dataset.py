@@ -64,6 +64,22 @@ class Dataset:
     def steps(self):
         return self.u.shape[1]
 
+    def blocks(self, size, part=(0, 1)):
+        """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... (the last may be shorter);
+        with `part = (index, count)` only the `index`-th of `count` contiguous runs of them."""
+        rows = block_rows(self.n_trajectories, size, part)
+        for start in range(rows.start, rows.stop, size):
+            yield self.x[start : min(start + size, rows.stop)], self.u[start : min(start + size, rows.stop)]
+
+
+def block_rows(n, size, part):
+    """The trajectories `range(start, stop)` of part `part = (index, count)` of `n` trajectories
+    cut into blocks of `size`: the blocks are split into `count` contiguous runs as evenly as
+    can be, and every block belongs to exactly one part."""
+    index, count = part
+    blocks = -(-n // size)
+    return range(min(n, blocks * index // count * size), min(n, blocks * (index + 1) // count * size))
+
 
 def check_dataset(data):
     """The fields of `data` as checked: raises `InvalidInputError` naming the field (and the
@@ -135,6 +151,18 @@ def _sample_chunk(system, param_ranges, steps, seed, start, size):
     return x0, us, dict(zip(param_ranges, p))
 
 
+_sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
+
+
+def simulate_chunk(system, param_ranges, steps, dt, seed, start, size):
+    """Trajectories `start .. start+size-1` of the data set of `seed` (each from `(seed, i)`
+    alone): states `x: (size, steps+1, n_x)`, inputs `u: (size, steps, m)` and parameters
+    `{name: (size,)}` as float64 numpy arrays."""
+    x0, us, p = _sample(system, _frozen(param_ranges), steps, seed, start, size)
+    xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))
+    return np.asarray(xs), np.asarray(us), {name: np.asarray(v) for name, v in p.items()}
+
+
 def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_000, progress=False):
     """Generate `n` trajectories of `steps` RK4 steps of `dt` seconds (see module docstring).
 
@@ -165,16 +193,13 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     x = np.empty((n, steps + 1, system.n_x))
     u = np.empty((n, steps, system.n_u))
     params = {name: np.empty(n) for name in param_ranges}
-    sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
     starts = range(0, n, chunk)
     for start in iterate(starts, desc="generate", unit="chunk", enabled=progress):
         size = min(chunk, n - start)
-        x0, us, p = sample(system, _frozen(param_ranges), steps, seed, start, size)
-        xs = _simulate(system, x0, us, system.make_params(**p), jnp.float64(dt))
-        x[start : start + size] = np.asarray(xs)
-        u[start : start + size] = np.asarray(us)
+        xs, us, p = simulate_chunk(system, param_ranges, steps, dt, seed, start, size)
+        x[start : start + size], u[start : start + size] = xs, us
         for name in params:
-            params[name][start : start + size] = np.asarray(p[name])
+            params[name][start : start + size] = p[name]
     s_low, s_high = system.state_box()
     i_low, i_high = system.input_bounds
     return Dataset(x, u, params, dt, int(seed), system.name, np.asarray(s_low), np.asarray(s_high),
@@ -201,7 +226,13 @@ def save_dataset(path, data):
 
 
 def load_dataset(path):
-    """Read and check a data set written by `save_dataset`; raise `DataFileError` if it is not one."""
+    """Read and check a data set written by `save_dataset` (a `.npz` file), or open a chunked
+    store written by `kbjax.store.write_store` (a `.zarr` directory) lazily; raise
+    `DataFileError` if it is not one."""
+    if str(path).rstrip("/").endswith(".zarr"):
+        from .store import open_store
+
+        return open_store(path)
     arrays = load_npz(path, "data file")
     required = ["x", "u", "dt", "seed", "system", "meta",
                 "state_low", "state_high", "input_low", "input_high"]

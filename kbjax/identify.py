@@ -3,22 +3,28 @@
 `identify(data, rho)` builds the pruned derivative lifting of the data's system (deciding
 pruning on states of the data set), lifts every state of the data set chunk by chunk, and
 accumulates the EDMD normal equations for all pairs `(x_k, u_k, x_{k+1})`; each chunk is one
-jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once.
+jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once. The chunks
+come from the data set's `blocks`: slices of arrays in memory (`Dataset`), or of a chunked store
+read as it goes, the next chunk read in a thread while this one is lifted (`StoredDataset`).
+In a `jax.distributed` run each process accumulates its part of the blocks and the sums are
+added across the processes, so every process identifies the same model.
 """
 
 import time
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dataset import Dataset, check_dataset
+from .dataset import Dataset, block_rows, check_dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import build_lifting
 from .models import KBM
 from .progress import iterate
 from .resources import check_fits, edmd_bytes
+from .store import StoredDataset
 from .systems import get_system
 from .validation import check_positive
 
@@ -42,9 +48,11 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
     (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
     """
-    if not isinstance(data, Dataset):
-        raise InvalidInputError(f"data must be a Dataset (generate_dataset, load_dataset), got {type(data).__name__}")
-    check_dataset(data)  # again: its arrays may have been changed in place since it was made
+    if not isinstance(data, Dataset | StoredDataset):
+        raise InvalidInputError(f"data must be a Dataset or a StoredDataset (generate_dataset, load_dataset), "
+                                f"got {type(data).__name__}")
+    if isinstance(data, Dataset):  # a store checks each chunk as it is read
+        check_dataset(data)  # again: its arrays may have been changed in place since it was made
     system = get_system(data.system)
     if data.n_trajectories == 0:
         raise InvalidInputError("the data set holds no trajectories")
@@ -55,8 +63,9 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
         raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
-    flat = data.x.reshape(-1, system.n_x)
-    samples = flat[rng.choice(len(flat), size=min(n_prune_samples, len(flat)), replace=False)]
+    n_states = data.n_trajectories * (data.steps + 1)
+    flat = rng.choice(n_states, size=min(n_prune_samples, n_states), replace=False)
+    samples = data.x[flat // (data.steps + 1), flat % (data.steps + 1)]
     lifting = build_lifting(system, rho, samples=samples)
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
@@ -64,14 +73,17 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
                edmd_bytes(lifting.N, system.n_u, chunk, data.steps))
     t1 = time.perf_counter()
     eqs = NormalEquations(lifting.N, system.n_u)
-    for start in iterate(range(0, K, chunk), desc="identify", unit="chunk", enabled=progress):
-        n = min(chunk, K - start)
-        x, u = data.x[start : start + n], data.u[start : start + n]
+    part = (jax.process_index(), jax.process_count())
+    n_blocks = -(-len(block_rows(K, chunk, part)) // chunk)
+    for x, u in iterate(data.blocks(chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks):
+        n = len(x)
         if n < chunk:  # pad so every chunk has the compiled shape
             x = np.concatenate([x, np.repeat(x[:1], chunk - n, axis=0)])
             u = np.concatenate([u, np.repeat(u[:1], chunk - n, axis=0)])
         mask = (np.arange(chunk) < n).astype(np.float64)
         eqs.add(_chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u), jnp.asarray(mask)), n * data.steps)
+    if part[1] > 1:
+        eqs.sum_across_processes()
     t2 = time.perf_counter()
     if not (np.all(np.isfinite(eqs.G)) and np.all(np.isfinite(eqs.R))):
         raise InvalidInputError(f"the lifted data set is not finite: its states (largest |x| = "

@@ -16,7 +16,8 @@ def add_parser(sub):
         "fit z+ = A z + B u + sum_j u_j H_j z to every step of the data set, and save the model "
         "as an orbax checkpoint directory.",
     )
-    p.add_argument("--data", required=True, help="data set .npz written by `kbjax generate`")
+    p.add_argument("--data", required=True, help="data set written by `kbjax generate`: a .npz file, or a "
+                   ".zarr store (read chunk by chunk: memory bounded by --chunk)")
     p.add_argument("--order", type=order, default=2, help=f"derivative order rho (default 2, at most {MAX_ORDER}; "
                    "the raw lifting grows like (m+1)^(rho+1), and a job that needs more memory than is available "
                    "is refused)")
