@@ -254,9 +254,9 @@ def test_cli_generate_store_and_identify(store, tmp_path, capsys):
     assert main(argv) == 0
     for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
         assert np.array_equal(got, want)
-    assert main(argv) == 2  # exists, no --resume
-    assert main(argv[:-1] + ["--resume", "--seed", "6", "--quiet"]) == 2
-    assert main(["generate", "--n", "3", "--out", str(tmp_path / "d.npz"), "--dtype", "float32"]) == 2
+    assert main(argv) == 1  # exists, no --resume
+    assert main(argv[:-1] + ["--resume", "--seed", "6", "--quiet"]) == 1
+    assert main(["generate", "--n", "3", "--out", str(tmp_path / "d.npz"), "--dtype", "float32"]) == 2  # a usage error
     err = capsys.readouterr().err
     assert "another run: seed 5 (store) vs 6 (now)" in err and "only for a chunked store" in err
 

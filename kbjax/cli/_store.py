@@ -28,13 +28,12 @@ def add_store_options(p):
 
 def check_npz_options(args):
     """Refuse the store-only options for a `.npz` output."""
-    from ..errors import InvalidInputError
+    from ._types import UsageError
 
     used = [flag for flag, on in (("--dtype float32", args.dtype != "float64"), ("--resume", args.resume),
                                   ("--local-processes", args.local_processes > 1)) if on]
     if used:
-        raise InvalidInputError(f"{', '.join(used)}: only for a chunked store (--out NAME.zarr), "
-                                f"not {args.out!r}")
+        raise UsageError(f"{', '.join(used)}: only for a chunked store (--out NAME.zarr), not {args.out!r}")
 
 
 def run_store(args) -> dict:
