@@ -97,7 +97,7 @@ def test_cli_identify_refuses_a_directory_that_only_looks_like_a_checkpoint(caps
     before = tree(proj)
     status = main(["identify", "--data", str(data), "--order", "1", "--out", str(proj)])
     _, err = capsys.readouterr()
-    assert status == 2 and "Traceback" not in err
+    assert status == 1 and "Traceback" not in err
     assert "not a kbjax checkpoint" in err and "'notes.txt', 'src/'" in err, err
     assert tree(proj) == before
 

@@ -47,7 +47,10 @@ def public_names(path):
     for node in tree.body:
         targets = node.targets if isinstance(node, ast.Assign) else []
         if any(isinstance(t, ast.Name) and t.id == "__all__" for t in targets):
-            return sorted(ast.literal_eval(node.value))
+            try:
+                return sorted(ast.literal_eval(node.value))
+            except ValueError:  # built from other names (a lazy package's re-exports): its own definitions count
+                break
     names = []
     for node in tree.body:
         if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and _is_public(node.name):

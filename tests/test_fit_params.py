@@ -198,11 +198,11 @@ def test_cli_fit_params(tmp_path, small_dataset, capsys):
     assert main(["fit-params", "--data", str(tmp_path / "missing.npz"), "--out", str(out)]) == 1
     assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "slip=global"]) == 1
     assert main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory",
-                 "--mode", "mu=global"]) == 1
-    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=sometimes"]) == 1
+                 "--mode", "mu=global"]) == 2  # options that contradict each other: a usage error
+    assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=sometimes"]) == 2
     assert main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa=nan"]) == 1
     err = capsys.readouterr().err
-    assert err.count("kbjax: error:") == 5 and "kappa" in err
+    assert err.count("kbjax: error:") == 3 and err.count("kbjax fit-params: error:") == 2 and "kappa" in err
     with pytest.raises(SystemExit):
         main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa"])
 
@@ -250,7 +250,9 @@ def test_cli_fit_params_writes_strict_json_when_a_true_parameter_is_nan(tmp_path
     mu = small_dataset.params["mu"].copy()
     mu[0] = np.nan
     path, out = tmp_path / "data.npz", tmp_path / "fit.json"
-    save_dataset(path, dataclasses.replace(small_dataset, params={**small_dataset.params, "mu": mu}))
+    save_dataset(path, small_dataset)
+    with np.load(path) as f:  # the NaN written into the file: a Dataset with it is refused when it is made
+        np.savez(path, **{k: mu if k == "mu" else f[k] for k in f.files})
     rc = main(["fit-params", "--data", str(path), "--out", str(out), "--per-trajectory", "--batch", str(BATCH),
                "--max-iter", "2", "--json"])
     captured = capsys.readouterr()

@@ -43,14 +43,16 @@ def test_each_episode_is_the_closed_loop_alone(tractor, tractor_family, controll
     offline = kbmpc(tractor_family.at(jnp.array([0.98, 0.94])), controller.config)
     for k in range(2):
         params = tractor.make_params(mu=mc.table.mu[k], kappa=mc.table.kappa[k])
+        controller.backend.reset()  # as the Monte Carlo engine does before each episode
         alone = run_closed_loop(controller, tractor, reference.y, mc.table.x0[k], params, reference.dt,
                                 steps=STEPS)
-        # OSQP's adapted rho carries over between solves, so the runs agree to its tolerances.
-        np.testing.assert_allclose(mc.result.u[k], alone.u, atol=1e-6)
-        np.testing.assert_allclose(mc.result.x[k], alone.x, atol=1e-8)
-        np.testing.assert_allclose(mc.result.cost[k], alone.cost, rtol=1e-6, atol=1e-9)
+        # run_closed_loop's compiling first step leaves OSQP's adapted rho in the fresh workspace
+        # (the engine's episodes start without it), so the runs agree to OSQP's tolerances.
+        np.testing.assert_allclose(mc.result.u[k], alone.u, atol=3e-5)
+        np.testing.assert_allclose(mc.result.x[k], alone.x, atol=1e-6)
+        np.testing.assert_allclose(mc.result.cost[k], alone.cost, rtol=1e-4, atol=1e-9)
         np.testing.assert_array_equal(mc.result.iterations[k], alone.iterations)
-        assert mc.metrics["e_x0y0"][k] == pytest.approx(alone.metrics["e_x0y0"], rel=1e-6)
+        assert mc.metrics["e_x0y0"][k] == pytest.approx(alone.metrics["e_x0y0"], rel=1e-4)
         # ... and it is not the offline K-BMPC: the model did adapt.
         fixed = run_closed_loop(offline, tractor, reference.y, mc.table.x0[k], params, reference.dt, steps=STEPS)
         assert np.abs(fixed.u - alone.u).max() > 1e-3
@@ -73,8 +75,8 @@ def test_cli(tmp_path, tractor, tractor_family, reference, capsys):
     assert s["episodes"] == 2 and s["steps"] == STEPS and s["qp_failures"] == 0
     assert "wrote" in capsys.readouterr().out
     for backend in ([], ["--backend", "jax"]):  # jax is the default
-        assert main([*args, *backend, "--episodes", "2"]) == 1
+        assert main([*args, *backend, "--episodes", "2"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--backend osqp only" in err, err
-    assert main([*args[:-4], "--backend", "osqp", "--out", str(tmp_path / "mc2")]) == 1  # no --model
+    assert main([*args[:-4], "--backend", "osqp", "--out", str(tmp_path / "mc2")]) == 2  # no --model
     assert "--model" in capsys.readouterr().err

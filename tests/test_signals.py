@@ -129,7 +129,8 @@ def test_a_signal_during_compilation_ends_the_program(montecarlo_args, signum, s
         rc, waited = program.wait(60)
         assert rc == status, f"exit {rc} after {waited:.1f} s: " + "\n".join(program.lines[before:][-20:])
         assert waited < STOP_S, waited
-        assert _ours(program.lines[before:]) == [line]
+        ours = _ours(program.lines[before:])  # the line may go on to say how to resume
+        assert len(ours) == 1 and ours[0].startswith(line), ours
     finally:
         program.kill()
 
