@@ -34,7 +34,7 @@ from . import (
     robustness,
     track,
 )
-from ._interrupts import exit_now, handle_interrupts, message_of, status_of
+from ._interrupts import begin_exit, exit_now, handle_interrupts, message_of, status_of
 from ._output import add_json_option
 from ._types import UsageError, split_comma_ranges
 from ._workers import exit_with_parent
@@ -113,6 +113,8 @@ def main(argv=None):
             args.run(args)
             return 0
         except KeyboardInterrupt as err:
+            if program:
+                begin_exit()
             status, line = status_of(err), message_of(err)
         except UsageError as err:
             status, line = 2, f"kbjax {args.command}: error: {err} (see kbjax {args.command} --help)"

@@ -58,23 +58,33 @@ def message_of(err):
 
 
 _said = threading.Lock()
+_exiting = threading.Event()
+
+
+def begin_exit():
+    """From here on the process is ending: signals raise nothing more and the watcher stops
+    re-raising (an `Interrupted` raised in the exit path would escape it)."""
+    _exiting.set()
 
 
 def exit_now(status, line):
     """Print `line` (if not None) on stderr (once per process, whoever comes first), flush,
     and end the process with `status` without the interpreter's teardown (see the module
-    docstring)."""
-    if _said.acquire(blocking=False) and line is not None:
-        print(line, file=sys.stderr)
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(status)
+    docstring). An interrupt arriving meanwhile cannot stop it (`begin_exit`, `finally`)."""
+    try:
+        begin_exit()
+        if _said.acquire(blocking=False) and line is not None:
+            print(line, file=sys.stderr)
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+    finally:
+        os._exit(status)
 
 
 def _handler(signum, frame):
     current = sys.exc_info()[1]
-    if isinstance(current, Interrupted):  # already unwinding it: let its cleanup finish
+    if _exiting.is_set() or isinstance(current, Interrupted):  # ending, or unwinding it: let that finish
         return
     raise Interrupted(signum)
 
@@ -113,7 +123,7 @@ def _watch(read_fd, main_done):
             stop_workers()
         elif first is not None and (signums or time.monotonic() >= deadline):
             exit_now(STATUS[first], MESSAGE[first])
-        elif first is not None:
+        elif first is not None and not _exiting.is_set():
             echoes += 1
             _thread.interrupt_main(first)
 
