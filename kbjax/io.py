@@ -199,7 +199,7 @@ def load_npz(path, what):
 NON_FINITE_KEY = "non_finite_written_as_null"
 
 
-def strict_json(obj, indent=None):
+def strict_json(obj, indent: int | None = None) -> str:
     """`obj` as standard JSON text (RFC 8259: no `NaN`, `Infinity`), for every output file.
 
     numpy and jax scalars and arrays become numbers and lists, paths strings. A non-finite float is written
@@ -229,6 +229,6 @@ def strict_json(obj, indent=None):
     return json.dumps(data, indent=indent, allow_nan=False)
 
 
-def write_json(path, obj, indent=1):
+def write_json(path: str | os.PathLike, obj, indent: int = 1) -> None:
     """Write `strict_json(obj, indent)` and a final newline to `path` atomically."""
     write_text(path, strict_json(obj, indent) + "\n")

@@ -65,7 +65,7 @@ class Progress:
         self._updates, self._since = 0, None  # the rate's start: (time, done) at the second update
         self._printed = None  # done at the last line
 
-    def update(self, n=1):
+    def update(self, n: int = 1) -> None:
         """Count `n` more units; off a terminal, write a line if `interval` s passed since the last."""
         self.done += n
         if self._bar is not None:
@@ -79,13 +79,13 @@ class Progress:
                 self._last = now
                 self._write(now)
 
-    def set_description(self, desc):
+    def set_description(self, desc: str) -> None:
         """Name what runs now (the bar's label; the lines' prefix)."""
         self.desc = desc
         if self._bar is not None:
             self._bar.set_description(desc)
 
-    def line(self, now=None):
+    def line(self, now: float | None = None) -> str:
         """The line off a terminal: `desc: done/total unit (pct), rate unit/s, ETA`."""
         now = self._clock() if now is None else now
         since, done_then = (now, self.done) if self._since is None else self._since
@@ -105,7 +105,7 @@ class Progress:
         print(self.line(now), file=self._stream, flush=True)
         self._printed = self.done
 
-    def close(self):
+    def close(self) -> None:
         """End the display (the bar's last state; off a terminal, a last line if any came before)."""
         if self._bar is not None:
             self._bar.close()
@@ -120,7 +120,7 @@ class Progress:
         self.close()
 
 
-def iterate(iterable, desc="", unit="it", enabled=True, total=None):
+def iterate(iterable, desc: str = "", unit: str = "it", enabled: bool = True, total: int | None = None):
     """Yield the items of `iterable`, counting each in a `Progress` (`total`: `len(iterable)` if
     it has one)."""
     if total is None and hasattr(iterable, "__len__"):
@@ -131,6 +131,6 @@ def iterate(iterable, desc="", unit="it", enabled=True, total=None):
             progress.update(1)
 
 
-def add_quiet_option(parser):
+def add_quiet_option(parser) -> None:
     """The commands' `--quiet`: no progress display."""
     parser.add_argument("--quiet", action="store_true", help="show no progress (bar or lines on stderr)")

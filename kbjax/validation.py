@@ -17,7 +17,7 @@ from .errors import InvalidInputError
 _REAL_KINDS = "fiu"  # float, signed and unsigned integer
 
 
-def as_real_array(name, value):
+def as_real_array(name: str, value) -> np.ndarray:
     """`value` as a float64 numpy array (any shape); `InvalidInputError` unless it holds real
     numbers (floats or integers; module docstring)."""
     try:
@@ -32,7 +32,7 @@ def as_real_array(name, value):
     return arr.astype(np.float64, copy=False)
 
 
-def as_real_scalar(name, value):
+def as_real_scalar(name: str, value) -> float:
     """`value` as a Python float; `InvalidInputError` unless it is one real number (a 0-d array
     or a scalar; not checked for finiteness)."""
     arr = as_real_array(name, value)
@@ -41,7 +41,7 @@ def as_real_scalar(name, value):
     return float(arr)
 
 
-def first_nonfinite(arr):
+def first_nonfinite(arr: np.ndarray) -> tuple[int, ...] | None:
     """The index tuple of the first NaN/inf of `arr` in C order, or None if all are finite."""
     finite = np.isfinite(arr)
     if finite.all():
@@ -49,7 +49,7 @@ def first_nonfinite(arr):
     return tuple(int(i) for i in np.unravel_index(int(np.argmin(finite.ravel())), arr.shape))
 
 
-def check_finite(name, arr, axes=None):
+def check_finite(name: str, arr: np.ndarray, axes: tuple[str, ...] | None = None) -> np.ndarray:
     """Raise `InvalidInputError` if `arr` holds NaN/inf, naming `name`, the count and the first
     one's index, by `axes` (names of the leading axes, e.g. `("trajectory", "step")`) if given."""
     where = first_nonfinite(arr)
@@ -95,7 +95,7 @@ def check_positive(name, value, *, integer=False):
     return v
 
 
-def check_seed(name, value):
+def check_seed(name: str, value) -> int:
     """Return `value` as an int after checking that it is an integer in [0, 2^63) (a PRNG seed)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value < 2**63:
         raise InvalidInputError(f"{name} must be a non-negative integer, got {value!r} (at most 2**63 - 1)")

@@ -78,11 +78,11 @@ class PartialRun:
         """The `PartialRun` of one run of a study in the subfolder `name`, under this `run.json`."""
         return PartialRun(self.directory / name, self.description, self.resume, self.writer, parent=self)
 
-    def episodes_kept(self):
+    def episodes_kept(self) -> int:
         """The episodes in the chunks kept so far (loaded or written), children included."""
         return self.kept + sum(c.episodes_kept() for c in self._children)
 
-    def chunk_path(self, first):
+    def chunk_path(self, first: int) -> Path:
         return self.directory / f"chunk-{first:06d}.npz"
 
     def load(self, first, table, steps, n_x, m):
@@ -120,13 +120,13 @@ class PartialRun:
                 write_json(self.directory / RUN_FILE, self.description, indent=2)
             self._started = True
 
-    def remove(self):
+    def remove(self) -> None:
         """Delete the folder (all chunks done and the final outputs written)."""
         if self.writer and self.directory.is_dir():
             shutil.rmtree(self.directory)
 
 
-def file_digest(path):
+def file_digest(path) -> str:
     """The sha256 of the file `path` (hex)."""
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
