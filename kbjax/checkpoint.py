@@ -4,7 +4,10 @@ A checkpoint is a directory:
 
 - `arrays/`: the model's matrices `A (N, N)`, `B (N, m)`, `H (m, N, N)`, written by orbax;
 - `kbjax.json`: everything needed to rebuild the lifting exactly and to check compatibility:
-  format version, kbjax version, system name and constants, nominal parameters, `rho`, the kept
+  format version, kbjax version, system name and constants, the nominal system's class import
+  path, constructor fields and a fingerprint of its dynamics (`kbjax.systems.identity`: a
+  checkpoint of a user's own system rebuilds that system, and one whose class is missing or whose
+  `f`/`g` changed is refused), nominal parameters, `rho`, the kept
   observables `[[base, [word...]], ...]`, `dt`, the data set's seed and size, the fit report,
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
@@ -39,17 +42,19 @@ from .io import failed_writes_named, output_mode, remove_stale_temporaries, stal
 from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
+from .systems.identity import SystemIdentityError, check_fingerprint, describe, rebuild
 
 FORMAT_VERSION = 1
 
 
-_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt")
+_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system")
 
 
 def _digest(arrays, meta):
     """SHA-256 of the matrices and of the fields that define the model (an edited `dt` or a
-    swapped observable must not load silently)."""
-    h = hashlib.sha256(json.dumps({k: meta[k] for k in _DIGESTED_FIELDS}, sort_keys=True).encode())
+    swapped observable must not load silently); a field an older checkpoint lacks
+    (`nominal_system`) is left out, so its digest is what it was."""
+    h = hashlib.sha256(json.dumps({k: meta[k] for k in _DIGESTED_FIELDS if k in meta}, sort_keys=True).encode())
     for name in ("A", "B", "H"):
         a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
         h.update(name.encode() + str(a.shape).encode() + a.tobytes())
@@ -132,6 +137,7 @@ def save_model(path, model, info=None):
         "model": "KBM",
         "system": lifting.system.name,
         "system_constants": _system_constants(lifting.system),
+        "nominal_system": describe(lifting.system),
         "nominal_params": {k: float(getattr(lifting.system.nominal_params(), k))
                            for k in lifting.system.param_names},
         "rho": lifting.rho,
@@ -266,13 +272,42 @@ def _restore_interrupted_swap(path):
             os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
 
 
+def _nominal_system(path, meta, system):
+    """The checkpoint's nominal system: `system` if given, else rebuilt from its record (or, in an
+    older checkpoint without one, the registered system of its name); its constants and then its
+    dynamics (against the recorded fingerprint, when there is one) checked."""
+    description = meta.get("nominal_system")
+    try:
+        if description is None:
+            system = get_system(meta["system"]) if system is None else system
+        elif not isinstance(description, dict) or not {"class", "fields", "fingerprint"} <= set(description):
+            raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json (nominal_system)")
+        elif system is None:
+            system = rebuild(description)
+            if system.name != meta["system"]:
+                raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json: system {meta['system']!r} "
+                                      f"but its class {description['class']} is {system.name!r}")
+        if _system_constants(system) != meta.get("system_constants"):
+            raise CheckpointError(f"checkpoint {str(path)!r} was identified for other {meta['system']} constants "
+                                  f"{meta.get('system_constants')}")
+        return system if description is None else check_fingerprint(system, description)
+    except (SystemIdentityError, InvalidInputError) as err:
+        raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
+
+
 def load_model(path, system=None):
     """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
     while the previous checkpoint was moved aside, that checkpoint is moved back first.
 
+    The lifting's system is rebuilt from the recorded class and fields (a user's own class must
+    be importable under the recorded path, or be passed as `system`) and its dynamics checked
+    against the recorded fingerprint; checkpoints written before kbjax recorded these look the
+    system up by name (`kbjax.systems.get_system`).
+
     Raises `CheckpointError` if the directory is missing or damaged, was written by an
-    incompatible format or for another system (`system`, if given), or its arrays do not
-    match their recorded shapes and checksum.
+    incompatible format or for another system (`system`, if given), its system class cannot be
+    imported or has other dynamics than recorded, or its arrays do not match their recorded
+    shapes and checksum.
     """
     path = Path(path).absolute()
     _restore_interrupted_swap(path)
@@ -293,14 +328,7 @@ def load_model(path, system=None):
         raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt!r}{kind}; this kbjax reads {FORMAT_VERSION}")
     if system is not None and system.name != name:
         raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
-    if system is None:
-        try:
-            system = get_system(name)
-        except InvalidInputError as err:
-            raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
-    if _system_constants(system) != meta.get("system_constants"):
-        raise CheckpointError(f"checkpoint {str(path)!r} was identified for other {name} constants "
-                              f"{meta.get('system_constants')}")
+    system = _nominal_system(path, meta, system)
     raw = set(raw_observables(system, rho)) if rho >= 0 else set()
     outputs = tuple(Observable(i, ()) for i in range(system.n_y))
     if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs

@@ -151,8 +151,14 @@ def test_other_system_or_constants(saved):
 EDITS = {
     "bad JSON": None,
     "format version": (lambda m: m.update(format_version=2), "format 2"),
-    "other system": (lambda m: m.update(system="pendulum"), "constants"),
+    "other system": (lambda m: m.update(system="pendulum"), "system 'pendulum' but its class .*TractorTrailer is "
+                                                            "'tractor_trailer'"),
     "unknown system": (lambda m: m.update(system="no_such_system"), "no_such_system"),
+    "other system, written before the class was recorded": (lambda m: (m.pop("nominal_system"),
+                                                                       m.update(system="pendulum")), "constants"),
+    "unknown system, written before the class was recorded": (lambda m: (m.pop("nominal_system"),
+                                                                         m.update(system="no_such_system")),
+                                                              "unknown system 'no_such_system'"),
     "wrong N": (lambda m: m.update(N=m["N"] + 1), "inconsistent"),
     "observable removed": (lambda m: m["observables"].pop(), "inconsistent"),
     "observable not in the raw lifting": (lambda m: m["observables"][-1].__setitem__(0, 99), "inconsistent"),
