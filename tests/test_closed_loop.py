@@ -1,7 +1,6 @@
 """Closed-loop tracking: metrics against hand-computed values, exact tracking with the true
 model, K-BMPC on a planner-like reference with the identified model, and `kbjax track`."""
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import pytest
 
 from kbjax.cli import main
 from kbjax.closed_loop import draw_params, reference_window, run_closed_loop, tracking_metrics
+from kbjax.io import save_npz
 from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc
 from kbjax.planning import REPORT_KEYS, Reference, resample, save_reference
@@ -36,8 +36,8 @@ def planner_like_reference(system, x0, steps_plan, dt_plan=0.5, dt=0.05):
     x_plan = simulate(system, x0[None], u_plan[None], dt=dt_plan)[0]
     t, x, u, y = resample(system, np.asarray(x_plan), u_plan, dt_plan, dt)
     report = dict.fromkeys(REPORT_KEYS, 0.0) | {"converged": 1.0}
-    return Reference(t, x, y, u, dt, "test", np.zeros((0, 4, 2)), Footprint().extents(system),
-                     np.asarray(x_plan), u_plan, dt_plan, report)
+    return Reference(t, y, dt, x0=x[0], x=x, u=u, scenario="test", footprint=Footprint().extents(system),
+                     x_plan=np.asarray(x_plan), u_plan=u_plan, dt_plan=dt_plan, report=report)
 
 
 def test_metrics_by_hand(tractor):
@@ -234,7 +234,8 @@ def test_cli_track_writes_strict_json_and_fails_when_every_qp_fails(tmp_path, tr
     is standard JSON (the non-finite costs null and listed), and the command exits non-zero with one
     line."""
     ref = planner_like_reference(tractor, X0, 4)
-    save_reference(tmp_path / "ref.npz", dataclasses.replace(ref, y=ref.y + np.r_[np.zeros(6), 1e300, 0.0]))
+    # a file of another planner (y, t, x0): one of kbjax plan's would be refused, its y not being h(x)
+    save_npz(tmp_path / "ref.npz", t=ref.t, y=ref.y + np.r_[np.zeros(6), 1e300, 0.0], x0=ref.x0)
     out = tmp_path / "result.json"
     rc = main(["track", "--reference", str(tmp_path / "ref.npz"), "--controller", "lmpc", "--mu", "0.98",
                "--steps", "5", "--out", str(out)])

@@ -212,7 +212,7 @@ def test_save_load_roundtrip(parking, tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda a: a.pop("y"), r"missing arrays \['y'\]"),
+    (lambda a: a.pop("y"), r"missing y"),
     (lambda a: a.update(dt=np.float64(0.1)), "sampled every 0.1 s, expected dt = 0.05 s"),
     (lambda a: a.update(u=a["u"][:-1]), "u has shape"),
     (lambda a: a.update(walls=a["walls"][:, :3]), "walls has shape"),

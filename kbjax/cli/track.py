@@ -24,7 +24,8 @@ def add_parser(sub):
         "is written as null and listed under non_finite_written_as_null). A run in which every step's QP failed "
         "writes the file and then exits with an error.",
     )
-    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--reference", required=True, help="reference .npz: written by `kbjax plan`, or any with y (T, 8) "
+                   "and t or dt, optionally x0 (see kbjax.planning.load_reference)")
     p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES,
                    help="kbmpc: the identified KBM (needs --model); kbmpc-adaptive: K-BMPC with a parametric "
                    "KBM family over the model's lifting at an online estimate of mu, kappa (needs --model); "
@@ -72,6 +73,7 @@ def run(args):
     from ..io import atomic_path, write_json
     from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
+    from ..planning.reference import initial_state
     from ..provenance import versions
     from ..systems import TractorTrailer
 
@@ -94,7 +96,7 @@ def run(args):
         controller = lmpc(system, ref.dt, config, params=params if args.oracle else None)
     else:
         controller = nmpc(system, ref.dt, nmpc_config(config), params=params if args.oracle else None)
-    result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps,
+    result = run_closed_loop(controller, system, ref.y, initial_state(ref), params, ref.dt, steps=args.steps,
                              progress=not args.quiet)
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,

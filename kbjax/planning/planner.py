@@ -93,5 +93,5 @@ def plan(scenario, system=_TRACTOR_TRAILER, *, dt=0.05, dt_plan=0.5, margin=0.9,
         "plan_time": time.perf_counter() - started,
         "converged": float(solution.converged),
     }
-    return Reference(t, x, y, u, dt, scenario.name, geometry.box_polygons(scenario.walls),
-                     footprint.extents(system), x_plan, u_plan, dt_plan, report)
+    return Reference(t, y, dt, x0=x[0], x=x, u=u, scenario=scenario.name, walls=geometry.box_polygons(scenario.walls),
+                     footprint=footprint.extents(system), x_plan=x_plan, u_plan=u_plan, dt_plan=dt_plan, report=report)

@@ -12,6 +12,9 @@ reference does not satisfy the dynamics at 0.05 s; the *dynamic defect*
 with the nominal model (mu = kappa = 1) and the output `y` (8 components, m and rad mixed)
 measures by how much.
 
+A reference file needs only `y (T, n_y)` and `t (T,)` (or `dt`); `kbjax plan` writes every
+field below, other planners may write the minimum (see `load_reference`).
+
 File (`.npz`, written atomically): `t (T,)`, `x (T, 6)`, `y (T, 8)`, `u (T-1, 2)`, `x0 (6,)`
 (= `x[0]`), `dt`, `scenario`, `walls (n, 4, 2)` (counter-clockwise wall polygons), `footprint
 (5,)` (`Footprint.extents`), the planner's nodes `x_plan (N+1, 6)`, `u_plan (N, 2)`, `dt_plan`,
@@ -41,28 +44,27 @@ REPORT_KEYS = ("defect_max", "defect_mean", "node_defect", "violation", "goal_er
 
 @dataclasses.dataclass(frozen=True)
 class Reference:
-    """A reference sampled every `dt` s: `t (T,)`, states `x (T, 6)`, outputs `y (T, 8)`,
-    inputs `u (T-1, 2)`; the plan it came from (`x_plan (N+1, 6)`, `u_plan (N, 2)` every
-    `dt_plan` s); the scenario's `walls (n, 4, 2)` and vehicle `footprint (5,)`; `report`
-    (`REPORT_KEYS` -> float)."""
+    """A reference sampled every `dt` s: `t (T,)` and outputs `y (T, n_y)`, the rest optional.
+
+    `x0 (n_x,)`: the state the closed loop starts from (`None` if the file does not say);
+    states `x (T, n_x)` and inputs `u (T-1, m)` if known; what `kbjax plan` adds, used only for
+    plots and reports: `scenario` (a name, `"reference"` if none), the walls `(n, 4, 2)` (none:
+    `(0, 4, 2)`) and vehicle `footprint (5,)`, the plan's nodes `x_plan (N+1, 6)`, `u_plan
+    (N, 2)` every `dt_plan` s, and `report` (`REPORT_KEYS` -> float, empty if none)."""
 
     t: np.ndarray
-    x: np.ndarray
     y: np.ndarray
-    u: np.ndarray
     dt: float
-    scenario: str
-    walls: np.ndarray
-    footprint: np.ndarray
-    x_plan: np.ndarray
-    u_plan: np.ndarray
-    dt_plan: float
-    report: dict
-
-    @property
-    def x0(self):
-        """The initial state `(6,)`, the first reference state."""
-        return self.x[0]
+    x0: np.ndarray | None = None
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    scenario: str = "reference"
+    walls: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 2)))
+    footprint: np.ndarray | None = None
+    x_plan: np.ndarray | None = None
+    u_plan: np.ndarray | None = None
+    dt_plan: float | None = None
+    report: dict = dataclasses.field(default_factory=dict)
 
 
 def steps_per_node(dt_plan, dt):
@@ -104,59 +106,101 @@ def dynamic_defect(system, x, u, y, dt):
 
 
 def save_reference(path, ref):
-    """Write `ref` to the `.npz` file `path` atomically (see the module docstring)."""
+    """Write `ref`, a planned reference (every field given), to the `.npz` file `path`
+    atomically (see the module docstring)."""
     save_npz(path, t=ref.t, x=ref.x, y=ref.y, u=ref.u, x0=ref.x0, dt=np.float64(ref.dt),
              scenario=np.array(ref.scenario), walls=ref.walls, footprint=ref.footprint,
              x_plan=ref.x_plan, u_plan=ref.u_plan, dt_plan=np.float64(ref.dt_plan),
              **{k: np.float64(ref.report[k]) for k in REPORT_KEYS})
 
 
-def load_reference(path, dt=0.05):
-    """Read and check a reference written by `save_reference`; it must be sampled every `dt`
-    s. Raises `DataFileError` naming what is wrong."""
+_PLAN_ARRAYS = ("footprint", "x_plan", "u_plan", "dt_plan") + REPORT_KEYS
+
+
+def load_reference(path, dt=0.05, system=None):
+    """Read and check a reference file; it must be sampled every `dt` s.
+
+    The minimum is `y (T, n_y)` with `t (T,)` (uniform: 0, dt, 2 dt, ...) or the scalar `dt`;
+    optional are `x0 (n_x,)`, `x (T, n_x)`, `u (T-1, m)`, `scenario` and `walls (n, 4, 2)`, and
+    the planner's metadata of `save_reference` (`footprint`, `x_plan`, `u_plan`, `dt_plan` and
+    the scalars of `REPORT_KEYS`, all or none). Widths are checked against `system` (the
+    tractor-trailer by default), and `y` against `system.output(x)` when `x` is given. Raises
+    `DataFileError` naming the array that is wrong.
+    """
     dt = check_positive("dt", dt)
+    system = TractorTrailer() if system is None else system
     name = f"reference file {str(path)!r}"
     a = load_npz(path, "reference file")
-    required = ("t", "x", "y", "u", "x0", "dt", "scenario", "walls", "footprint", "x_plan",
-                "u_plan", "dt_plan") + REPORT_KEYS
-    missing = [k for k in required if k not in a]
-    if missing:
-        raise DataFileError(f"{name} is missing arrays {missing}")
-    n_x, n_y, n_u = (len(TractorTrailer.state_names), len(TractorTrailer.output_names),
-                     len(TractorTrailer.input_names))
+    if "y" not in a or ("t" not in a and "dt" not in a):
+        missing = [k for k in ("y",) if k not in a] + ([] if "t" in a or "dt" in a else ["t (or dt)"])
+        raise DataFileError(f"{name} is missing {', '.join(missing)} (a reference needs y and t or dt)")
+    present_plan = [k for k in _PLAN_ARRAYS if k in a]
+    if present_plan and len(present_plan) != len(_PLAN_ARRAYS):
+        raise DataFileError(f"{name} has part of the planner's metadata: missing "
+                            f"{[k for k in _PLAN_ARRAYS if k not in a]}")
+    arrays, scalars = {}, {}
     try:
-        arrays = {k: as_real_array(k, a[k]) for k in ("t", "x", "y", "u", "x0", "walls", "footprint", "x_plan",
-                                                        "u_plan")}
-        scalars = {k: as_real_scalar(k, a[k]) for k in ("dt", "dt_plan") + REPORT_KEYS}
+        for k in ("t", "y", "x0", "x", "u", "walls", "footprint", "x_plan", "u_plan"):
+            if k in a:
+                arrays[k] = as_real_array(k, a[k])
+        for k in ("dt", "dt_plan") + REPORT_KEYS:
+            if k in a:
+                scalars[k] = as_real_scalar(k, a[k])
     except InvalidInputError as err:
         raise DataFileError(f"{name}: {err}") from None
-    if a["scenario"].shape != () or a["scenario"].dtype.kind != "U":
-        raise DataFileError(f"{name}: scenario must be a name (a string), got {a['scenario']!r}")
-    scenario = str(a["scenario"])
-    t = arrays["t"]
-    if t.ndim != 1 or len(t) < 2:
-        raise DataFileError(f"{name}: a reference needs T >= 2 samples, t has shape {t.shape}")
-    big_t = len(t)
-    n_plan = len(arrays["u_plan"]) if arrays["u_plan"].ndim == 2 else -1
-    shapes = {"x": (big_t, n_x), "y": (big_t, n_y), "u": (big_t - 1, n_u),
-              "x0": (n_x,), "footprint": (5,), "x_plan": (n_plan + 1, n_x), "u_plan": (n_plan, n_u)}
-    for key, shape in shapes.items():
-        if arrays[key].shape != shape:
-            raise DataFileError(f"{name}: {key} has shape {arrays[key].shape}, expected {shape} (T = {big_t})")
-    if arrays["walls"].ndim != 3 or arrays["walls"].shape[1:] != (4, 2):
-        raise DataFileError(f"{name}: walls has shape {arrays['walls'].shape}, expected (n, 4, 2)")
     bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
     bad += [k for k, v in scalars.items() if not np.isfinite(v)]
     if bad:
         raise DataFileError(f"{name}: {sorted(bad)} contain NaN/inf")
-    if not np.isclose(scalars["dt"], dt, rtol=1e-9, atol=0.0):
+    scenario = "reference"
+    if "scenario" in a:
+        if a["scenario"].shape != () or a["scenario"].dtype.kind != "U":
+            raise DataFileError(f"{name}: scenario must be a name (a string), got {a['scenario']!r}")
+        scenario = str(a["scenario"])
+    y = arrays["y"]
+    if y.ndim != 2 or len(y) < 2:
+        raise DataFileError(f"{name}: y must be (T, n_y) with T >= 2 samples, got shape {y.shape}")
+    big_t = len(y)
+    if y.shape[1] != system.n_y:
+        raise DataFileError(f"{name}: y has {y.shape[1]} columns, system {system.name!r} has {system.n_y} outputs "
+                            f"{list(system.output_names)}")
+    if "dt" in scalars and not np.isclose(scalars["dt"], dt, rtol=1e-9, atol=0.0):
         raise DataFileError(f"{name} is sampled every {scalars['dt']} s, expected dt = {dt} s")
-    if not np.allclose(t, np.arange(big_t) * dt, rtol=0.0, atol=1e-9 * max(1.0, t[-1])):
-        raise DataFileError(f"{name}: t is not 0, dt, 2 dt, ... with dt = {dt} s")
-    x = arrays["x"]
-    if not np.array_equal(arrays["x0"], x[0]) or not np.array_equal(arrays["y"][:, :n_x], x):
-        raise DataFileError(f"{name}: x0 and y[:, :{n_x}] must equal x[0] and x")
-    report = {k: scalars[k] for k in REPORT_KEYS}
-    return Reference(t, arrays["x"], arrays["y"], arrays["u"], scalars["dt"], scenario,
-                     arrays["walls"], arrays["footprint"], arrays["x_plan"], arrays["u_plan"],
-                     scalars["dt_plan"], report)
+    t = arrays.get("t", np.arange(big_t) * dt)
+    if t.shape != (big_t,):
+        raise DataFileError(f"{name}: t has shape {t.shape}, expected ({big_t},) like y")
+    if not np.allclose(t - t[0], np.arange(big_t) * dt, rtol=0.0, atol=1e-9 * max(1.0, abs(t[-1]))):
+        steps = np.diff(t)
+        raise DataFileError(f"{name}: t is not uniform with step dt = {dt} s (its steps range over "
+                            f"[{steps.min():.6g}, {steps.max():.6g}] s)")
+    n_plan = len(arrays["u_plan"]) if arrays.get("u_plan", np.zeros(0)).ndim == 2 else -1
+    shapes = {"x": (big_t, system.n_x), "u": (big_t - 1, system.n_u), "x0": (system.n_x,), "footprint": (5,),
+              "x_plan": (n_plan + 1, system.n_x), "u_plan": (n_plan, system.n_u)}
+    for key, shape in shapes.items():
+        if key in arrays and arrays[key].shape != shape:
+            raise DataFileError(f"{name}: {key} has shape {arrays[key].shape}, expected {shape} (T = {big_t})")
+    walls = arrays.get("walls", np.zeros((0, 4, 2)))
+    if walls.ndim != 3 or walls.shape[1:] != (4, 2):
+        raise DataFileError(f"{name}: walls has shape {walls.shape}, expected (n, 4, 2)")
+    x, x0 = arrays.get("x"), arrays.get("x0")
+    if x is not None:
+        if x0 is not None and not np.array_equal(x0, x[0]):
+            raise DataFileError(f"{name}: x0 must equal x[0]")
+        x0 = x[0] if x0 is None else x0
+        y_of_x = np.asarray(_output(system, jnp.asarray(x))).T
+        if not np.allclose(y, y_of_x, rtol=1e-9, atol=1e-12):
+            k = int(np.argmax(np.max(np.abs(y - y_of_x), axis=1)))
+            raise DataFileError(f"{name}: y is not the output h(x) of x (first at sample {k})")
+    return Reference(t, y, dt, x0=x0, x=x, u=arrays.get("u"), scenario=scenario, walls=walls,
+                     footprint=arrays.get("footprint"), x_plan=arrays.get("x_plan"), u_plan=arrays.get("u_plan"),
+                     dt_plan=scalars.get("dt_plan"), report={k: scalars[k] for k in REPORT_KEYS if k in scalars})
+
+
+def initial_state(ref, x0=None):
+    """The closed loop's initial state: `x0` if given, else the reference's; `InvalidInputError`
+    if neither says (a minimal reference without `x0` or `x`)."""
+    if x0 is not None:
+        return np.asarray(x0, np.float64)
+    if ref.x0 is None:
+        raise InvalidInputError("the reference has no initial state (neither x0 nor x): give one")
+    return ref.x0
