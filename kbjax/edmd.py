@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .chunks import accumulate, row_blocks
 from .errors import InvalidInputError
 from .validation import check_array, check_positive
 
@@ -59,12 +60,7 @@ class NormalEquations:
             raise InvalidInputError("no samples were accumulated")
         if ridge < 0 or not np.isfinite(ridge):
             raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
-        d = np.sqrt(np.diag(self.G))
-        d = np.where(d > 0, d, 1.0)
-        Gs = self.G / np.outer(d, d)
-        eig = np.linalg.eigvalsh(Gs)
-        Ws = np.linalg.solve(Gs + ridge * np.eye(len(d)), self.R / d[:, None])
-        W = Ws / d[:, None]
+        W, cond = scaled_ridge_solve(self.G, self.R, ridge)
         sse = np.diag(self.T) - 2 * np.sum(W * self.R, axis=0) + np.sum(W * (self.G @ W), axis=0)
         rms = np.sqrt(np.maximum(sse, 0.0) / self.count)
         target_rms = np.sqrt(np.diag(self.T) / self.count)
@@ -73,8 +69,20 @@ class NormalEquations:
         A = K[:, :N]
         H = np.stack([K[:, N + j * N : N + (j + 1) * N] for j in range(m)])
         B = K[:, N + m * N :]
-        cond = float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
         return BilinearFit(A, B, H, rms, rms / np.where(target_rms > 0, target_rms, 1.0), cond, self.count)
+
+
+def scaled_ridge_solve(G, R, ridge=0.0):
+    """`(W, condition_number)`: the solution `W: (D, k)` of the normal equations `G W = R`
+    (`G: (D, D)`, `R: (D, k)`) solved with the columns scaled to unit diagonal (Jacobi) and
+    `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`. Raises
+    `np.linalg.LinAlgError` if the scaled system is singular."""
+    d = np.sqrt(np.diag(G))
+    d = np.where(d > 0, d, 1.0)
+    Gs = G / np.outer(d, d)
+    eig = np.linalg.eigvalsh(Gs)
+    W = np.linalg.solve(Gs + ridge * np.eye(len(d)), R / d[:, None]) / d[:, None]
+    return W, float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,10 +116,8 @@ def fit_bilinear(z, u, z_next, ridge=0.0, chunk=100_000):
     chunk = check_positive("chunk", chunk, integer=True)
     eqs = NormalEquations(z.shape[1], u.shape[1])
     chunk = max(1, min(chunk, z.shape[0]))
-    for s in range(0, z.shape[0], chunk):
-        sl = slice(s, s + chunk)
-        n = z[sl].shape[0]
-        padded = [np.pad(a[sl], ((0, chunk - n), (0, 0))).T for a in (z, u, z_next)]
-        mask = (np.arange(chunk) < n).astype(np.float64)
-        eqs.add(chunk_sums(*padded, mask), n)
+    sums, n = accumulate(lambda z, u, z_next, mask: chunk_sums(z.T, u.T, z_next.T, mask),
+                         row_blocks(z.shape[0], chunk, z, u, z_next), chunk)
+    if sums is not None:
+        eqs.add(sums, n)
     return eqs.solve(ridge)

@@ -47,12 +47,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .chunks import pad_rows, row_blocks
 from .dataset import Dataset, check_dataset
 from .errors import InvalidInputError
 from .models import NM
 from .progress import iterate
 from .simulate import rollout
-from .systems import get_system
 from .validation import as_real_array, check_array, check_positive
 
 MODES = ("global", "per-trajectory")
@@ -186,7 +186,7 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
       added to each Gauss-Newton block (keeps unobservable directions still); `max_step`: the
       largest change of a parameter in one pass (a trust region).
     - `min_information`: threshold below which a trajectory is flagged poorly conditioned.
-    - `system`: the system instance (default: the data set's system, default-constructed).
+    - `system`: the system instance (default: the data set's own, `Dataset.own_system`).
 
     **Returns:** a `ParamFit`.
     """
@@ -194,7 +194,13 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
     if not isinstance(data, Dataset):
         raise InvalidInputError(f"data must be a kbjax.dataset.Dataset, got {type(data).__name__}")
     check_dataset(data)  # again: its arrays may have been changed in place since it was made
-    system = get_system(data.system) if system is None else system
+    if data.valid is not None:
+        raise InvalidInputError("fit_params re-simulates whole trajectories: it needs episodes of one length "
+                                "(the data set's valid marks unused steps)")
+    system = data.own_system() if system is None else system
+    if system is None:
+        raise InvalidInputError(f"the data set's system {data.system!r} is not a registered one and the data set "
+                                f"does not carry it: pass system=")
     if system.name != data.system:
         raise InvalidInputError(f"system {system.name!r} does not match the data set's system {data.system!r}")
     batch = check_positive("batch", batch, integer=True)
@@ -218,16 +224,13 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
     scale = np.sqrt(weights / ((s_plus_1 - 1) * n_x))
     history, converged = [], False
     for _ in iterate(range(max_iter), desc="fit-params", unit="pass", enabled=progress):
-        gram = np.empty((n, len(free) + 1, len(free) + 1))
-        for lo in range(0, n, chunk):
-            hi = min(lo + chunk, n)
-            # Pad the last chunk with copies of its first trajectory, masked out, so that every
-            # chunk has one shape and compiles once.
-            idx = np.concatenate([np.arange(lo, hi), np.full(chunk - (hi - lo), lo)])
-            mask = np.arange(chunk) < hi - lo
-            g = _gram(system, free, jnp.asarray(theta[:, idx]), fixed, jnp.asarray(data.x[idx]),
-                      jnp.asarray(data.u[idx]), float(data.dt), jnp.asarray(scale), jnp.asarray(mask))
-            gram[lo:hi] = np.asarray(g)[: hi - lo]
+        gram = []
+        for block in row_blocks(n, chunk, theta.T, data.x, data.u):
+            (t, x, u), mask = pad_rows(block, chunk)
+            g = _gram(system, free, jnp.asarray(t.T), fixed, jnp.asarray(x), jnp.asarray(u), float(data.dt),
+                      jnp.asarray(scale), jnp.asarray(mask))
+            gram.append(np.asarray(g)[: len(block[0])])
+        gram = np.concatenate(gram)
         history.append(float(gram[:, -1, -1].mean()))
         d_per, d_glob, info = _gauss_newton_step(gram, per, glob, ridge)
         step = np.zeros_like(theta)

@@ -1,8 +1,8 @@
 """Identification of a Koopman bilinear model from a data set: lifting + streamed EDMD.
 
-`identify(data, rho)` builds the pruned derivative lifting of the data's system (deciding
-pruning on states of the data set), lifts every state of the data set chunk by chunk, and
-accumulates the EDMD normal equations for all pairs `(x_k, u_k, x_{k+1})`; each chunk is one
+`identify(data, nominal=system, rho=...)` builds the pruned derivative lifting of the nominal
+system (deciding pruning on states of the data set), lifts every state of the data set chunk by
+chunk, and accumulates the EDMD normal equations for all used pairs `(x_k, u_k, x_{k+1})`; each chunk is one
 jitted call (lift + regressors + Gram), padded to a fixed size so it compiles once. The chunks
 come from the data set's `blocks`: slices of arrays in memory (`Dataset`), or of a chunked store
 read as it goes, the next chunk read in a thread while this one is lifted (`StoredDataset`).
@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .chunks import accumulate, row_blocks
 from .dataset import Dataset, block_rows, check_dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
@@ -25,24 +26,80 @@ from .models import KBM
 from .progress import iterate
 from .resources import check_fits, edmd_bytes
 from .store import StoredDataset
-from .systems import get_system
+from .systems import ControlAffineSystem
 from .validation import check_positive
 
 
 @eqx.filter_jit
-def _chunk_sums(lifting, x, u, mask):
-    """Sums of one chunk of trajectories `x: (C, S+1, n_x)`, `u: (C, S, m)`, `mask: (C,)`."""
+def _chunk_sums(lifting, x, u, valid, mask):
+    """Sums of one chunk of trajectories `x: (C, S+1, n_x)`, `u: (C, S, m)`, with the used steps
+    `valid: (C, S)` and the real trajectories `mask: (C,)` (0/1); the last sum counts the pairs."""
     C, S1, n_x = x.shape
     z = lifting.lift(x.reshape(-1, n_x).T).reshape(-1, C, S1)  # (N, C, S+1)
-    w = jnp.repeat(mask, S1 - 1)
+    w = (valid * mask[:, None]).reshape(-1)
     z_now = z[:, :, :-1].reshape(z.shape[0], -1)
     z_next = z[:, :, 1:].reshape(z.shape[0], -1) * w
     phi = regressors(z_now, jnp.moveaxis(u, 2, 0).reshape(u.shape[2], -1)) * w
-    return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T
+    return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T, jnp.sum(w)
 
 
-def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False):
-    """Identify a `KBM` of order `rho` from a `Dataset`.
+def nominal_system(data, nominal=None) -> ControlAffineSystem:
+    """The system `identify` builds the lifting on: `nominal`, checked against `data` (its sizes,
+    and the state and input names of the data's own system when known; its parameters may
+    differ), or the data's own system (`Dataset.own_system`) at its nominal parameters."""
+    own = data.own_system()
+    if nominal is None:
+        if own is None:
+            raise InvalidInputError(f"the data set's system {data.system!r} is not a registered one and the data set "
+                                    f"does not carry it: pass the nominal system, identify(data, nominal=...)")
+        return own
+    if not isinstance(nominal, ControlAffineSystem):
+        raise InvalidInputError(f"nominal must be a kbjax system (kbjax.systems), got {type(nominal).__name__}")
+    n_x, m = data.x.shape[-1], data.u.shape[-1]
+    if (nominal.n_x, nominal.n_u) != (n_x, m):
+        raise InvalidInputError(f"nominal system {nominal.name!r} has {nominal.n_x} states and {nominal.n_u} inputs, "
+                                f"the data set {n_x} and {m}")
+    if own is not None and (own.state_names, own.input_names) != (nominal.state_names, nominal.input_names):
+        raise InvalidInputError(f"nominal system {nominal.name!r} has states {list(nominal.state_names)} and inputs "
+                                f"{list(nominal.input_names)}, the data set's system {own.name!r} "
+                                f"{list(own.state_names)} and {list(own.input_names)}")
+    return nominal
+
+
+def _step_blocks(data, chunk, part):
+    """`(x, u, valid)` blocks of `data.blocks(chunk, part)`, `valid: (n, S)` the used steps."""
+    valid = data.valid
+    if valid is None:
+        return ((x, u, np.ones(u.shape[:2])) for x, u in data.blocks(chunk, part))
+    rows = block_rows(data.n_trajectories, chunk, part)
+    steps = row_blocks(len(rows), chunk, valid[rows.start : rows.stop].astype(np.float64))
+    return ((x, u, v) for (x, u), (v,) in zip(data.blocks(chunk, part), steps, strict=True))
+
+
+def _pruning_samples(data, n_prune_samples):
+    """Up to `n_prune_samples` states of the used steps of `data`, drawn without replacement."""
+    rng = np.random.default_rng(0)
+    S1 = data.steps + 1
+    valid = data.valid
+    if valid is None:
+        n_states = data.n_trajectories * S1
+        flat = rng.choice(n_states, size=min(n_prune_samples, n_states), replace=False)
+    else:
+        used = np.zeros((data.n_trajectories, S1), bool)
+        used[:, :-1] |= valid
+        used[:, 1:] |= valid
+        candidates = np.flatnonzero(used)
+        flat = candidates[rng.choice(len(candidates), size=min(n_prune_samples, len(candidates)), replace=False)]
+    return data.x[flat // S1, flat % S1]
+
+
+def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False, *, nominal=None):
+    """Identify a `KBM` of order `rho` from a `Dataset` (or a `StoredDataset`).
+
+    `nominal`: the system the derivative lifting is built on, at its nominal parameters (the
+    paper's nominal model); its sizes and state names must be the data's, its parameters need
+    not (default: the data set's own system, `nominal_system`). Only the used steps of the
+    data set enter the fit (`Dataset.valid`).
 
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
@@ -53,20 +110,18 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
                                 f"got {type(data).__name__}")
     if isinstance(data, Dataset):  # a store checks each chunk as it is read
         check_dataset(data)  # again: its arrays may have been changed in place since it was made
-    system = get_system(data.system)
+    system = nominal_system(data, nominal)
     if data.n_trajectories == 0:
         raise InvalidInputError("the data set holds no trajectories")
+    if isinstance(data, Dataset) and data.n_pairs == 0:
+        raise InvalidInputError("the data set holds no step with both of its states measured")
     chunk = check_positive("chunk", chunk, integer=True)
     n_prune_samples = check_positive("n_prune_samples", n_prune_samples, integer=True)
     if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
         # checked here, not only by the solve: that comes after the whole data set is lifted
         raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
     t0 = time.perf_counter()
-    rng = np.random.default_rng(0)
-    n_states = data.n_trajectories * (data.steps + 1)
-    flat = rng.choice(n_states, size=min(n_prune_samples, n_states), replace=False)
-    samples = data.x[flat // (data.steps + 1), flat % (data.steps + 1)]
-    lifting = build_lifting(system, rho, samples=samples)
+    lifting = build_lifting(system, rho, samples=_pruning_samples(data, n_prune_samples))
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
     check_fits(f"identify's EDMD (N = {lifting.N}, chunks of {chunk} trajectories of {data.steps} steps)",
@@ -75,13 +130,11 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     eqs = NormalEquations(lifting.N, system.n_u)
     part = (jax.process_index(), jax.process_count())
     n_blocks = -(-len(block_rows(K, chunk, part)) // chunk)
-    for x, u in iterate(data.blocks(chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks):
-        n = len(x)
-        if n < chunk:  # pad so every chunk has the compiled shape
-            x = np.concatenate([x, np.repeat(x[:1], chunk - n, axis=0)])
-            u = np.concatenate([u, np.repeat(u[:1], chunk - n, axis=0)])
-        mask = (np.arange(chunk) < n).astype(np.float64)
-        eqs.add(_chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u), jnp.asarray(mask)), n * data.steps)
+    blocks = iterate(_step_blocks(data, chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks)
+    sums, _ = accumulate(lambda x, u, valid, mask: _chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u),
+                                                               jnp.asarray(valid), jnp.asarray(mask)), blocks, chunk)
+    if sums is not None:
+        eqs.add(sums[:3], int(sums[3]))
     if part[1] > 1:
         eqs.sum_across_processes()
     t2 = time.perf_counter()

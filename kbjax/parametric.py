@@ -18,6 +18,7 @@ The lifting is fixed (e.g. the offline KBM's), so the lifted states of every mem
 their coordinates and a controller can switch members between steps.
 """
 
+import dataclasses
 import time
 
 import equinox as eqx
@@ -25,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .chunks import accumulate, row_blocks
 from .dataset import Dataset, generate_dataset
-from .edmd import regressors
+from .edmd import regressors, scaled_ridge_solve
 from .errors import InvalidInputError
 from .models import KBM
 from .progress import iterate
@@ -124,21 +126,13 @@ def identify_parametric(data, lifting, box=None, ridge=1e-10, chunk=500, progres
         s[:, j] = (data.params[n] - center[j]) / half[j]
     N, m, P = lifting.N, system.n_u, 2 ** len(names)
     D = P * (N + m * N + m)
-    G, R = np.zeros((D, D)), np.zeros((D, N))
     K = data.n_trajectories
     chunk = max(1, min(chunk, K))
-    for lo in iterate(range(0, K, chunk), desc="identify family", unit="chunk", enabled=progress):
-        idx = np.concatenate([np.arange(lo, min(lo + chunk, K)), np.full(max(0, lo + chunk - K), lo)])
-        mask = (np.arange(chunk) < K - lo).astype(np.float64)
-        g, r = _chunk_sums(lifting, jnp.asarray(data.x[idx]), jnp.asarray(data.u[idx]), jnp.asarray(s[idx]),
-                           jnp.asarray(mask))
-        G += np.asarray(g)
-        R += np.asarray(r)
-    d = np.sqrt(np.diag(G))
-    d = np.where(d > 0, d, 1.0)
-    Gs = G / np.outer(d, d)
-    eig = np.linalg.eigvalsh(Gs)
-    W = np.linalg.solve(Gs + ridge * np.eye(D), R / d[:, None]) / d[:, None]  # (D, N)
+    blocks = iterate(row_blocks(K, chunk, data.x, data.u, s), desc="identify family", unit="chunk",
+                     enabled=progress, total=-(-K // chunk))
+    (G, R), _ = accumulate(lambda x, u, s, mask: _chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u),
+                                                             jnp.asarray(s), jnp.asarray(mask)), blocks, chunk)
+    W, cond = scaled_ridge_solve(G, R, ridge)  # (D, N)
     blocks = W.T.reshape(N, P, N + m * N + m).transpose(1, 0, 2)  # (P, N, N + mN + m): [A, H_1..H_m, B]
     A = blocks[:, :, :N]
     H = np.stack([blocks[:, :, N + j * N : N + (j + 1) * N] for j in range(m)], axis=1)
@@ -147,7 +141,7 @@ def identify_parametric(data, lifting, box=None, ridge=1e-10, chunk=500, progres
                           lifting, float(data.dt), names, tuple((float(box[n][0]), float(box[n][1])) for n in names),
                           fixed)
     report = {"N": N, "P": P, "regressors": D, "n_samples": K * data.steps,
-              "condition_number": float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf"),
+              "condition_number": cond,
               "time_s": time.perf_counter() - start}
     return model, report
 
@@ -170,7 +164,8 @@ def family_dataset(system, n, steps, dt, box=None, input_fraction=DEFAULT_INPUT_
         raise InvalidInputError(f"family_dataset draws tractor-trailer data, got system {system.name!r}")
     sampler = eqx.tree_at(lambda s: (s.omega_max, s.a_max), system,
                           (input_fraction * system.omega_max, input_fraction * system.a_max))
-    return generate_dataset(sampler, n, steps, dt, seed, DEFAULT_BOX if box is None else box)
+    data = generate_dataset(sampler, n, steps, dt, seed, DEFAULT_BOX if box is None else box)
+    return dataclasses.replace(data, plant=system)
 
 
 def build_family(lifting, dt, n=5000, steps=40, box=None, input_fraction=DEFAULT_INPUT_FRACTION, seed=0,

@@ -37,7 +37,9 @@ def rollout(system, x0, us, params, dt):
 
 
 @eqx.filter_jit
-def _simulate(system, x0, us, params, dt):
+def simulate_batch(system, x0, us, params, dt):
+    """`simulate` without its checks: `x0: (K, n_x)`, `us: (K, S, m)`, `params` leaves scalars or
+    `(K,)`, `dt` a float64 scalar; returns `xs: (K, S+1, n_x)`."""
     # The scan runs on (n_x, K) states and emits each step as (K, n_x): transposing one small
     # step at a time is cheaper than transposing the whole (S+1, n_x, K) result at the end.
     def step(x, u):
@@ -78,4 +80,4 @@ def simulate(system, x0, us, params=None, dt=0.05):
     us = check_array("us", us, (k, None, system.n_u))
     params = system.nominal_params() if params is None else params
     params = check_batch_params(system, params, k)
-    return _simulate(system, jnp.asarray(x0), jnp.asarray(us), params, jnp.float64(dt))
+    return simulate_batch(system, jnp.asarray(x0), jnp.asarray(us), params, jnp.float64(dt))

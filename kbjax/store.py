@@ -321,9 +321,15 @@ class StoredDataset:
         for name in ("state_low", "state_high", "input_low", "input_high"):
             setattr(self, name, np.asarray(meta[name]))
 
+    valid = None  # a store holds simulated trajectories: every step is used
+
     @property
     def n_trajectories(self):
         return self.meta["n"]
+
+    def own_system(self):
+        """The registered system the data come from (`Dataset.own_system`)."""
+        return get_system(self.system)
 
     @property
     def steps(self):

@@ -8,8 +8,9 @@ import pytest
 from conftest import SMALL_CHUNK, SMALL_DT, SMALL_N, SMALL_STEPS
 
 import kbjax.io
-from kbjax import DataFileError
-from kbjax.dataset import generate_dataset, load_dataset, save_dataset
+from kbjax import DataFileError, InvalidInputError
+from kbjax.dataset import Dataset, generate_dataset, load_dataset, save_dataset
+from kbjax.systems import TractorTrailer
 
 
 def generate_small(tractor, **change):
@@ -239,3 +240,45 @@ def test_load_rejects_truncated_and_foreign_files(saved, tmp_path):
             load_dataset(tmp_path / name)
     with pytest.raises(DataFileError, match="does not exist"):
         load_dataset(tmp_path / "nothing.npz")
+
+
+# --- measured data -----------------------------------------------------------------------------
+def test_from_arrays_refuses_a_nan_naming_trajectory_and_step(small_dataset):
+    x, u = small_dataset.x[:4].copy(), small_dataset.u[:4].copy()
+    x[2, 3, 1] = np.nan
+    with pytest.raises(InvalidInputError, match="x contains 1 NaN/inf .* trajectory 2, step 3, component 1"):
+        Dataset.from_arrays(x, u, 0.05)
+    mask = np.ones(x.shape[:2], bool)
+    mask[2, 3:] = False  # the NaN lies outside the measured states: ignored
+    d = Dataset.from_arrays(x, u, 0.05, mask=mask)
+    assert d.n_pairs == 4 * u.shape[1] - (u.shape[1] - 2) and np.all(np.isfinite(d.x))
+    us = [u[0], u[1].copy()]
+    us[1][1, 0] = np.inf
+    with pytest.raises(InvalidInputError, match="u contains 1 NaN/inf .* trajectory 1, step 1, component 0"):
+        Dataset.from_arrays([x[0], x[1]], us, 0.05)
+
+
+@pytest.mark.parametrize("args, match", [
+    (lambda x, u: ([x[0]], [u[0], u[1]]), "same number of episodes"),
+    (lambda x, u: ([x[0]], [u[0][:-1]]), r"episode 0: x \(.*\) and u \(.*\) do not fit"),
+    (lambda x, u: (x, u[:, :-1]), "do not fit"),
+    (lambda x, u: (x, u, np.ones(3, bool)), "mask must be a bool array of shape"),
+    (lambda x, u: (x, u, np.zeros(x.shape[:2], bool)), "no measured state"),
+])
+def test_from_arrays_refuses_arrays_that_do_not_fit(small_dataset, args, match):
+    x, u, *mask = args(small_dataset.x[:3], small_dataset.u[:3])
+    with pytest.raises(InvalidInputError, match=match):
+        Dataset.from_arrays(x, u, 0.05, mask=mask[0] if mask else None)
+
+
+def test_measured_data_round_trip_through_npz(small_dataset, tmp_path):
+    lengths = [5, 2, small_dataset.steps]
+    d = Dataset.from_arrays([small_dataset.x[i, : s + 1] for i, s in enumerate(lengths)],
+                            [small_dataset.u[i, :s] for i, s in enumerate(lengths)], 0.05, system="tractor_trailer")
+    assert d.n_pairs == sum(lengths) and d.own_system() == TractorTrailer()
+    save_dataset(tmp_path / "m.npz", d)
+    back = load_dataset(tmp_path / "m.npz")
+    assert_same_data(back, d)
+    np.testing.assert_array_equal(back.valid, d.valid)
+    with pytest.raises(DataFileError, match=r"missing arrays \['dt'\]"):
+        load_dataset(rewrite(tmp_path / "m.npz", tmp_path / "bad.npz", drop=["dt"]))

@@ -2,7 +2,10 @@
 lifting + `fit_bilinear` on the pairs, and the tractor-trailer KBM beats the nominal model."""
 
 import dataclasses
+import json
+from typing import ClassVar
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,12 +13,12 @@ import scipy.linalg
 from conftest import SMALL_CHUNK
 
 from kbjax import InvalidInputError, simulate
-from kbjax.dataset import generate_dataset
+from kbjax.dataset import Dataset, generate_dataset
 from kbjax.edmd import fit_bilinear
 from kbjax.identify import identify
 from kbjax.lifting import Observable, build_lifting
 from kbjax.models import KBM
-from kbjax.systems import LinearSystem
+from kbjax.systems import LinearSystem, Pendulum, TractorTrailer
 
 DT = 0.05
 
@@ -83,9 +86,102 @@ def test_identify_does_not_depend_on_the_chunk_size(pendulum_data, pendulum_iden
         np.testing.assert_allclose(getattr(b, name), ref, rtol=0, atol=1e-10 * np.max(np.abs(ref)))
 
 
-def test_identify_rejects_an_unknown_system(pendulum_data):
-    with pytest.raises(InvalidInputError, match="unknown system"):
-        identify(dataclasses.replace(pendulum_data, system="no_such_system"), rho=1)
+def test_identify_needs_a_nominal_system_for_data_of_an_unknown_one(pendulum_data):
+    data = dataclasses.replace(pendulum_data, system="no_such_system", plant=None)
+    with pytest.raises(InvalidInputError, match="'no_such_system' is not a registered one.*nominal="):
+        identify(data, rho=1)
+    model, _ = identify(data, rho=1, nominal=Pendulum())
+    assert model.lifting.system == Pendulum()
+
+
+class MyPendulum(Pendulum):
+    """A user's system, registered nowhere."""
+
+    name: ClassVar[str] = "my_pendulum"
+
+
+def test_the_nominal_system_is_an_argument_defaulting_to_the_datas_own():
+    """Data of a pendulum of length 2.5: the lifting built on that length predicts better than
+    one built on the default length 1, and is the one used when no nominal is given."""
+    plant = Pendulum(length=2.5)
+    data = generate_dataset(plant, 60, 8, DT, seed=3)
+    test = generate_dataset(plant, 20, 20, DT, seed=9)
+
+    def rms(model):
+        pred = jax.vmap(model.predict)(jnp.asarray(test.x[:, 0]), jnp.asarray(test.u))
+        return float(np.sqrt(np.mean((np.asarray(pred) - test.x) ** 2)))
+
+    right, _ = identify(data, rho=2, nominal=Pendulum(length=2.5))
+    wrong, _ = identify(data, rho=2, nominal=Pendulum())
+    default, _ = identify(data, rho=2)
+    assert default.lifting.system.length == 2.5 and default.lifting == right.lifting
+    np.testing.assert_array_equal(default.A, right.A)
+    assert rms(right) < 0.9 * rms(wrong)
+
+
+def test_an_unregistered_system_goes_through_generate_identify_predict():
+    system = MyPendulum(length=1.5)
+    data = generate_dataset(system, 40, 8, DT, seed=1)
+    model, _ = identify(data, rho=1)
+    assert model.lifting.system == system
+    x0, us = data.x[:3, 0], data.u[:3]
+    pred = np.asarray(jax.vmap(model.predict)(jnp.asarray(x0), jnp.asarray(us)))
+    assert pred.shape == data.x[:3].shape and np.all(np.isfinite(pred))
+    assert np.max(np.abs(pred - data.x[:3])) < 0.1 * np.max(np.abs(data.x[:3]))
+
+
+def test_a_nominal_system_of_other_sizes_or_states_is_refused(pendulum_data):
+    with pytest.raises(InvalidInputError, match="nominal system 'tractor_trailer' has 6 states and 2 inputs, "
+                                                "the data set 2 and 1"):
+        identify(pendulum_data, rho=1, nominal=TractorTrailer())
+
+    class Renamed(Pendulum):
+        name: ClassVar[str] = "renamed"
+        state_names: ClassVar[tuple[str, ...]] = ("angle", "rate")
+
+    with pytest.raises(InvalidInputError, match=r"states \['angle', 'rate'\].*'pendulum' \['theta', 'omega'\]"):
+        identify(pendulum_data, rho=1, nominal=Renamed())
+    with pytest.raises(InvalidInputError, match="nominal must be a kbjax system"):
+        identify(pendulum_data, rho=1, nominal="pendulum")
+
+
+def test_measured_arrays_give_the_simulated_sets_model(pendulum_data, pendulum_identified):
+    measured = Dataset.from_arrays(pendulum_data.x, pendulum_data.u, DT, system="pendulum")
+    assert measured.seed is None and measured.params == {} and measured.valid is None
+    model, report = identify(measured, rho=1, chunk=25)
+    want, want_report = pendulum_identified
+    assert model.lifting == want.lifting and report["n_samples"] == want_report["n_samples"]
+    for name in ("A", "B", "H"):
+        np.testing.assert_allclose(getattr(model, name), getattr(want, name), rtol=0, atol=1e-10)
+
+
+def test_ragged_episodes_use_only_their_measured_pairs(pendulum_data):
+    """Episodes of 3..8 steps, given as lists and as padded arrays with a mask (NaN in the padding),
+    identify the least-squares fit of their (x_k, u_k, x_{k+1}) pairs alone."""
+    lengths = 3 + np.arange(30) % 6
+    xs = [pendulum_data.x[i, : s + 1] for i, s in enumerate(lengths)]
+    us = [pendulum_data.u[i, :s] for i, s in enumerate(lengths)]
+    model, report = identify(Dataset.from_arrays(xs, us, DT, system=Pendulum()), rho=1, chunk=7)
+    assert report["n_samples"] == lengths.sum()
+    z = [np.asarray(model.lifting.lift(jnp.asarray(x.T))).T for x in xs]  # (S_i+1, N)
+    z_now, z_next, u = np.concatenate([a[:-1] for a in z]), np.concatenate([a[1:] for a in z]), np.concatenate(us)
+    phi = np.concatenate([z_now] + [u[:, j : j + 1] * z_now for j in range(u.shape[1])] + [u], axis=1)
+    K = np.linalg.lstsq(phi, z_next, rcond=None)[0].T  # (N, D): [A, H_1, B]
+    N = model.lifting.N
+    scale = np.max(np.abs(K))
+    np.testing.assert_allclose(model.A, K[:, :N], rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(model.H[0], K[:, N : 2 * N], rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(model.B, K[:, 2 * N :], rtol=0, atol=1e-9 * scale)
+
+    S = lengths.max()
+    x = np.full((30, S + 1, 2), np.nan)
+    u_pad = np.full((30, S, 1), np.nan)
+    for i, s in enumerate(lengths):
+        x[i, : s + 1], u_pad[i, :s] = xs[i], us[i]
+    padded, _ = identify(Dataset.from_arrays(x, u_pad, DT, mask=np.isfinite(x[:, :, 0]), system="pendulum"),
+                         rho=1, chunk=7)
+    for name in ("A", "B", "H"):
+        np.testing.assert_array_equal(getattr(padded, name), getattr(model, name))
 
 
 def test_tractor_report(tractor_kbm, small_dataset):
@@ -124,3 +220,18 @@ def test_tractor_kbm_predicts_the_true_plant_better_than_the_nominal_model(
     e_kbm, e_nm = errors(kbm), errors(nm)
     assert np.all(e_kbm < e_nm), (e_kbm, e_nm)
     assert np.all(e_kbm[:2] < 0.6 * e_nm[:2]), (e_kbm, e_nm)  # positions: 0.3x measured
+
+
+@pytest.mark.slow
+def test_cli_identifies_any_npz_of_x_u_dt_given_its_system(pendulum_data, pendulum_identified, tmp_path, capsys):
+    from kbjax.cli import main
+
+    path = tmp_path / "measured.npz"
+    np.savez(path, x=pendulum_data.x, u=pendulum_data.u, dt=DT)
+    args = ["identify", "--data", str(path), "--order", "1", "--out", str(tmp_path / "m"), "--quiet", "--json"]
+    assert main(args) == 1
+    assert "nominal" in capsys.readouterr().err
+    assert main(args + ["--system", "pendulum"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    _, want = pendulum_identified
+    assert (printed["N"], printed["n_samples"]) == (want["N"], want["n_samples"])

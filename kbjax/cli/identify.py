@@ -4,6 +4,7 @@ import time
 
 from ..progress import add_quiet_option
 from ..resources import MAX_ORDER
+from ..systems import SYSTEMS
 from ._output import emit
 from ._types import nonnegative_float, order, positive_int
 
@@ -17,7 +18,12 @@ def add_parser(sub):
         "as an orbax checkpoint directory.",
     )
     p.add_argument("--data", required=True, help="data set written by `kbjax generate`: a .npz file, or a "
-                   ".zarr store (read chunk by chunk: memory bounded by --chunk)")
+                   ".zarr store (read chunk by chunk: memory bounded by --chunk); or any .npz of measured "
+                   "trajectories with arrays x (K, S+1, n_x), u (K, S, m), dt, and optionally mask (K, S+1) "
+                   "marking the measured states of episodes of different lengths")
+    p.add_argument("--system", choices=sorted(SYSTEMS), default=None,
+                   help="the nominal system the lifting is built on, at its nominal parameters (default: the "
+                   "data set's own; measured data that do not name one need it)")
     p.add_argument("--order", type=order, default=2, help=f"derivative order rho (default 2, at most {MAX_ORDER}; "
                    "the raw lifting grows like (m+1)^(rho+1), and a job that needs more memory than is available "
                    "is refused)")
@@ -33,11 +39,14 @@ def run(args):
     from ..dataset import load_dataset
     from ..identify import identify
     from ..provenance import versions
+    from ..systems import get_system
 
     check_checkpoint_path(args.out)
     start = time.perf_counter()
     data = load_dataset(args.data)
-    model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet)
+    nominal = None if args.system is None else get_system(args.system)
+    model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet,
+                             nominal=nominal)
     produced_by = versions()
     info = {"data_seed": data.seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
             "data_param_ranges": data.param_ranges, "report": report, "versions": produced_by}
