@@ -338,12 +338,15 @@ def save_dataset(path, data):
     )
 
 
-def load_dataset(path):
+def load_dataset(path, system=None):
     """Read and check a data set: a `.npz` file written by `save_dataset`, or any `.npz` of
     measured trajectories with arrays `x: (K, S+1, n_x)`, `u: (K, S, m)`, `dt` and optionally
     `mask: (K, S+1)` and `system` (a name) (`Dataset.from_arrays`; a file without `seed` is
     read so), or open a chunked store written by `kbjax.store.write_store` (a `.zarr`
-    directory) lazily; raise `DataFileError` if it is none of these."""
+    directory) lazily; raise `DataFileError` if it is none of these.
+
+    A file names its system; `system`, a system of that name, reads the file of a user's own
+    (unregistered) class; without it the name must be registered (`kbjax.systems.SYSTEMS`)."""
     if str(path).rstrip("/").endswith(".zarr"):
         from .store import open_store
 
@@ -357,12 +360,14 @@ def load_dataset(path):
     if missing:
         raise DataFileError(f"data file {str(path)!r} is missing arrays {missing}")
     try:
-        system = get_system(str(arrays["system"]))
+        name = str(arrays["system"])
+        system = system if system is not None and system.name == name else get_system(name)
         meta = json.loads(str(arrays["meta"]))
         param_ranges = {k: tuple(v) for k, v in meta["param_ranges"].items()}
     except (InvalidInputError, ValueError, KeyError, TypeError, AttributeError) as err:
         raise DataFileError(
-            f"data file {str(path)!r} has an unknown system or unreadable meta ({err})"
+            f"data file {str(path)!r} has an unknown system or unreadable meta ({err}; a system of your own: "
+            "load_dataset(path, system=...), kbjax identify --system package.module:Class)"
         ) from None
     params = {name: arrays[name] for name in system.param_names if name in arrays}
     try:

@@ -40,10 +40,10 @@ def run_store(args) -> dict:
     """Write the store `args.out`; returns what `kbjax generate` reports."""
     from ..errors import DataFileError
     from ..store import StoreSpec, create_store, finish_store, n_chunks, write_chunks
-    from ..systems import get_system
+    from ._systems import resolve_system
 
     start = time.perf_counter()
-    spec = StoreSpec(get_system(args.system), args.n, args.steps, args.dt, args.seed, chunk=args.chunk,
+    spec = StoreSpec(resolve_system(args.system), args.n, args.steps, args.dt, args.seed, chunk=args.chunk,
                      dtype=args.dtype)
     meta = dict(create_store(args.out, spec, args.resume).attrs["kbjax_dataset"])
     try:

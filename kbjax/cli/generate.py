@@ -4,9 +4,9 @@ import time
 
 from ..progress import add_quiet_option
 from ..resources import DT_RANGE
-from ._names import SYSTEM_NAMES
 from ._output import emit
 from ._store import add_store_options, check_npz_options, is_store_path, run_store
+from ._systems import SYSTEM_HELP, resolve_system, system_spec
 from ._types import nonnegative_int, positive_int, sampling_time
 
 
@@ -25,7 +25,8 @@ def add_parser(sub):
     p.add_argument("--dt", type=sampling_time, default=0.05,
                    help=f"sampling time in s (default 0.05; in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}])")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
-    p.add_argument("--system", choices=SYSTEM_NAMES, default="tractor_trailer", help="system to simulate")
+    p.add_argument("--system", type=system_spec, default="tractor_trailer",
+                   help=f"system to simulate: {SYSTEM_HELP} (default tractor_trailer)")
     p.add_argument("--chunk", type=positive_int, default=10_000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output .npz file, or a chunked store NAME.zarr (a directory "
                    "written chunk by chunk as simulated: memory bounded by --chunk, whatever --n)")
@@ -45,11 +46,10 @@ def run(args):
     check_npz_options(args)
     from ..dataset import generate_dataset, save_dataset
     from ..io import check_writable
-    from ..systems import get_system
 
     check_writable(args.out)
     start = time.perf_counter()
-    data = generate_dataset(get_system(args.system), args.n, args.steps, args.dt, args.seed,
+    data = generate_dataset(resolve_system(args.system), args.n, args.steps, args.dt, args.seed,
                             chunk=args.chunk, progress=not args.quiet)
     save_dataset(args.out, data)
     seconds = time.perf_counter() - start

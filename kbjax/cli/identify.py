@@ -4,8 +4,8 @@ import time
 
 from ..progress import add_quiet_option
 from ..resources import MAX_ORDER
-from ..systems import SYSTEMS
 from ._output import emit
+from ._systems import SYSTEM_HELP, resolve_system, system_spec
 from ._types import nonnegative_float, order, positive_int
 
 
@@ -21,9 +21,9 @@ def add_parser(sub):
                    ".zarr store (read chunk by chunk: memory bounded by --chunk); or any .npz of measured "
                    "trajectories with arrays x (K, S+1, n_x), u (K, S, m), dt, and optionally mask (K, S+1) "
                    "marking the measured states of episodes of different lengths")
-    p.add_argument("--system", choices=sorted(SYSTEMS), default=None,
-                   help="the nominal system the lifting is built on, at its nominal parameters (default: the "
-                   "data set's own; measured data that do not name one need it)")
+    p.add_argument("--system", type=system_spec, default=None,
+                   help="the nominal system the lifting is built on, at its nominal parameters: "
+                   f"{SYSTEM_HELP} (default: the data set's own; measured data that do not name one need it)")
     p.add_argument("--order", type=order, default=2, help=f"derivative order rho (default 2, at most {MAX_ORDER}; "
                    "the raw lifting grows like (m+1)^(rho+1), and a job that needs more memory than is available "
                    "is refused)")
@@ -39,12 +39,10 @@ def run(args):
     from ..dataset import load_dataset
     from ..identify import identify
     from ..provenance import versions
-    from ..systems import get_system
-
     check_checkpoint_path(args.out)
     start = time.perf_counter()
-    data = load_dataset(args.data)
-    nominal = None if args.system is None else get_system(args.system)
+    nominal = None if args.system is None else resolve_system(args.system)
+    data = load_dataset(args.data, system=nominal)
     model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet,
                              nominal=nominal)
     produced_by = versions()
