@@ -30,7 +30,7 @@ from .progress import iterate
 from .resources import check_dt, check_fits, dataset_bytes
 from .simulate import _simulate
 from .systems import SYSTEMS, get_system
-from .systems.base import ControlAffineSystem
+from .systems.base import ControlAffineSystem, check_system
 from .validation import as_real_array, as_real_scalar, check_array, check_finite, check_positive, check_seed
 
 
@@ -172,6 +172,7 @@ def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_0
     """
     if not isinstance(system, ControlAffineSystem):
         raise InvalidInputError(f"system must be a kbjax system (kbjax.systems), got {type(system).__name__}")
+    check_system(system)
     n = check_positive("n", n, integer=True)
     steps = check_positive("steps", steps, integer=True)
     dt = check_dt(check_positive("dt", dt))

@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .resources import check_fits, check_order, lifting_bytes, raw_lifting_size
+from .systems.base import check_system
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,6 +231,7 @@ def build_lifting(system, rho=2, samples=None, n_samples=2000, seed=12345, zero_
     that would not fit in memory is refused (`ResourceError`) before it is listed.
     """
     rho = check_order(rho)
+    check_system(system)
     n_prune = n_samples if samples is None else len(samples)
     check_fits(f"the derivative lifting of order {rho} ({raw_lifting_size(system.n_x, system.n_y, system.n_u, rho)} "
                f"raw observables on {n_prune} states)",

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InvalidInputError
+from .systems.base import check_system
 from .validation import check_array, check_positive
 
 
@@ -71,6 +72,7 @@ def simulate(system, x0, us, params=None, dt=0.05):
     **Returns:** `xs: (K, S+1, n_x)` with `xs[:, 0] == x0`.
     """
     dt = check_positive("dt", dt)
+    check_system(system)
     x0 = check_array("x0", x0, (None, system.n_x))
     k = x0.shape[0]
     if k == 0:

@@ -7,11 +7,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from kbjax.dataset import generate_dataset
+from kbjax.errors import InvalidInputError
+from kbjax.lifting import build_lifting
+from kbjax.simulate import simulate
 from kbjax.systems import (
     SYSTEMS,
+    CartPole,
     LinearSystem,
     Pendulum,
+    PlanarQuadrotor,
     TractorTrailer,
+    check_system,
     get_system,
 )
 
@@ -205,14 +212,18 @@ def test_linear_system_rejects_bad_shapes(shapes):
 
 
 def test_get_system():
-    assert sorted(SYSTEMS) == ["pendulum", "tractor_trailer"]
-    assert isinstance(get_system("tractor_trailer"), TractorTrailer)
-    assert isinstance(get_system("pendulum"), Pendulum)
+    assert sorted(SYSTEMS) == ["cart_pole", "pendulum", "planar_quadrotor", "tractor_trailer"]
+    for name, cls in [("tractor_trailer", TractorTrailer), ("pendulum", Pendulum),
+                      ("planar_quadrotor", PlanarQuadrotor), ("cart_pole", CartPole)]:
+        assert isinstance(get_system(name), cls) and get_system(name).name == name
     with pytest.raises(ValueError, match="unknown system 'car'.*pendulum"):
         get_system("car")
 
 
-@pytest.mark.parametrize("system", [TractorTrailer(), Pendulum()], ids=lambda s: s.name)
+ALL_SYSTEMS = [TractorTrailer(), Pendulum(), PlanarQuadrotor(), CartPole()]
+
+
+@pytest.mark.parametrize("system", ALL_SYSTEMS, ids=lambda s: s.name)
 def test_declared_sizes_match_the_model(system):
     x = jnp.asarray(np.mean(system.state_box(), axis=0))
     u = jnp.zeros(system.n_u)
@@ -222,3 +233,89 @@ def test_declared_sizes_match_the_model(system):
     assert len(system.input_bounds[0]) == system.n_u
     assert system.output_constraints.G.shape[1] == system.n_y
     assert set(system.param_names) == set(system.training_param_ranges())
+    assert check_system(system) is system
+
+
+# --- systems that are wrong fail at first use ---------------------------------------------------
+
+
+class DriftTooShort(Pendulum):
+    name = "drift_too_short"
+
+    def drift(self, x, params):
+        return super().drift(x, params)[:1]
+
+
+class InputMatrixFlat(Pendulum):
+    """g as `(n_x, *batch)` instead of `(n_x, m, *batch)`."""
+
+    name = "input_matrix_flat"
+
+    def input_matrix(self, x, params):
+        return super().input_matrix(x, params)[:, 0]
+
+
+class DriftFlattensBatch(Pendulum):
+    """Right for one sample, wrong in the components-first batch layout."""
+
+    name = "drift_flattens_batch"
+
+    def drift(self, x, params):
+        return super().drift(x, params).reshape(-1)
+
+
+class DriftNaN(Pendulum):
+    name = "drift_nan"
+
+    def drift(self, x, params):
+        return super().drift(x, params) / (x[1] - x[1])  # 0/0 on every state
+
+
+class InputMatrixInf(Pendulum):
+    name = "input_matrix_inf"
+
+    def input_matrix(self, x, params):
+        return super().input_matrix(x, params) / 0.0
+
+
+class OutputRaises(Pendulum):
+    name = "output_raises"
+
+    def output(self, x):
+        return x @ np.ones((3, 3))  # a shape error inside the user's function
+
+
+BROKEN = [
+    (DriftTooShort(), r"'drift_too_short' \(DriftTooShort\): drift .*returned shape \(1,\)"),
+    (InputMatrixFlat(), r"'input_matrix_flat' \(InputMatrixFlat\): input_matrix .*returned shape \(2,\) "
+                        r"for x of shape \(2,\), expected \(2, 1\) \("),
+    (DriftFlattensBatch(), r"'drift_flattens_batch' \(DriftFlattensBatch\): drift .*returned shape \(4,\) "
+                           r"for x of shape \(2, 2\), expected \(2, 2\)"),
+    (DriftNaN(), r"'drift_nan' \(DriftNaN\): drift .*NaN/inf"),
+    (InputMatrixInf(), r"'input_matrix_inf' \(InputMatrixInf\): input_matrix .*NaN/inf"),
+    (OutputRaises(), r"'output_raises' \(OutputRaises\): output .*raised"),
+]
+
+
+@pytest.mark.parametrize("system, message", BROKEN, ids=lambda c: getattr(c, "name", "_"))
+def test_broken_system_is_refused_at_first_use(system, message):
+    with pytest.raises(InvalidInputError, match=message):
+        check_system(system)
+    with pytest.raises(InvalidInputError, match=message):
+        simulate(system, np.zeros((1, 2)), np.zeros((1, 3, 1)))
+    with pytest.raises(InvalidInputError, match=message):
+        generate_dataset(system, 4, 3, 0.05)
+    with pytest.raises(InvalidInputError, match=message):
+        build_lifting(system, 1, samples=np.zeros((4, 2)))
+
+
+def test_check_system_remembers_a_system_that_passed(monkeypatch):
+    system = Pendulum(length=1.7)
+    check_system(system)
+    calls = []
+    monkeypatch.setattr(Pendulum, "drift", lambda self, x, p: calls.append(1) or jnp.zeros_like(x))
+    check_system(system)
+    check_system(Pendulum(length=1.7))  # an equal system
+    assert calls == []
+    check_system(Pendulum(length=1.8))  # a different one is checked
+    assert calls

@@ -6,7 +6,7 @@ Each tuple mirrors a registry of the library (`tests/test_packaging.py` checks t
 `ROBUSTNESS_CONTROLLERS` is `kbjax.robustness.CONTROLLERS`.
 """
 
-SYSTEM_NAMES = ("pendulum", "tractor_trailer")
+SYSTEM_NAMES = ("cart_pole", "pendulum", "planar_quadrotor", "tractor_trailer")
 SCENARIO_NAMES = ("lane_change", "parking", "s_curve")
 CONDITION_NAMES = ("nominal", "noise_1cm_0.5deg", "noise_2cm_1deg", "noise_5cm_1deg", "delay_1", "delay_2",
                    "dead_zone", "pose_error", "slip_mu", "slip_kappa", "noise_2cm_1deg_delay_1")

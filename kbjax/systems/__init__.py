@@ -2,14 +2,24 @@
 
 from .base import ControlAffineSystem as ControlAffineSystem
 from .base import LinearConstraints as LinearConstraints
+from .base import check_system as check_system
+from .cart_pole import CartPole as CartPole
+from .cart_pole import CartPoleParams as CartPoleParams
 from .linear import LinearParams as LinearParams
 from .linear import LinearSystem as LinearSystem
 from .pendulum import Pendulum as Pendulum
 from .pendulum import PendulumParams as PendulumParams
+from .planar_quadrotor import PlanarQuadrotor as PlanarQuadrotor
+from .planar_quadrotor import PlanarQuadrotorParams as PlanarQuadrotorParams
 from .tractor_trailer import TractorTrailer as TractorTrailer
 from .tractor_trailer import TractorTrailerParams as TractorTrailerParams
 
-SYSTEMS = {"tractor_trailer": TractorTrailer, "pendulum": Pendulum}
+SYSTEMS = {
+    "tractor_trailer": TractorTrailer,
+    "pendulum": Pendulum,
+    "planar_quadrotor": PlanarQuadrotor,
+    "cart_pole": CartPole,
+}
 
 
 def get_system(name):

@@ -152,3 +152,70 @@ class ControlAffineSystem(eqx.Module):
     @property
     def n_y(self):
         return len(self.output_names)
+
+
+# --- the check at first use ----------------------------------------------------------------
+_PROBE_FRACTIONS = (0.3, 0.7)  # probe states at these fractions of the state box, per component
+_checked: set = set()  # systems that passed `check_system` (hashable ones; others are checked each time)
+
+
+def _probe_states(system):
+    """`(n_x, 2)` states inside `system.state_box()`, none at its centre (often a singular point
+    of nothing, but a zero state hides sign and layout errors)."""
+    low, high = (np.asarray(b, dtype=np.float64) for b in system.state_box())
+    stagger = np.arange(system.n_x) % 2  # alternate components so no two probes are proportional
+    r = np.stack([np.where(stagger, 1 - f, f) for f in _PROBE_FRACTIONS], axis=1)
+    return low[:, None] + (high - low)[:, None] * r
+
+
+def _evaluate(system, what, fn, *args):
+    """`fn(*args)` as a float64 numpy array; an exception becomes an `InvalidInputError` naming
+    the system and the function."""
+    try:
+        return np.asarray(fn(*args), dtype=np.float64)
+    except InvalidInputError:
+        raise
+    except Exception as e:  # a user's model may fail in any way: report it against the system
+        raise InvalidInputError(f"system {_label(system)}: {what} raised {type(e).__name__}: {e}") from e
+
+
+def _label(system):
+    return f"{getattr(system, 'name', '?')!r} ({type(system).__name__})"
+
+
+def check_system(system: ControlAffineSystem) -> ControlAffineSystem:
+    """Evaluate `f`, `g` and `h` of `system` at its nominal parameters on two probe states inside
+    its state box, one at a time and as a batch of 2, eagerly (outside `jit`); raise
+    `InvalidInputError` naming the system and the function if one returns the wrong shape
+    (`f: (n_x, *batch)`, `g: (n_x, m, *batch)` or a constant `(n_x, m)`, `h: (n_y, *batch)`) or a
+    NaN/inf. A system that passed is remembered and not checked again. Returns `system`."""
+    try:
+        if system in _checked:
+            return system
+        remember = True
+    except TypeError:  # an unhashable system (array fields): check it every time, it is cheap
+        remember = False
+    params = system.nominal_params()
+    probes = _probe_states(system)
+    for x in (jnp.asarray(probes[:, 0]), jnp.asarray(probes)):
+        batch = x.shape[1:]
+        where = f"x of shape {x.shape}"
+        outputs = (
+            ("the drift f(x)", "drift", system.drift, (x, params), [(system.n_x, *batch)]),
+            ("the input matrix g(x)", "input_matrix", system.input_matrix, (x, params),
+             list(dict.fromkeys([(system.n_x, system.n_u, *batch), (system.n_x, system.n_u)]))),
+            ("the output h(x)", "output", system.output, (x,), [(system.n_y, *batch)]),
+        )
+        for what, method, fn, args, shapes in outputs:
+            value = _evaluate(system, f"{method} ({what})", fn, *args)
+            if value.shape not in shapes:
+                raise InvalidInputError(
+                    f"system {_label(system)}: {method} ({what}) returned shape {value.shape} for {where}, "
+                    f"expected {' or '.join(map(str, shapes))} (n_x = {system.n_x}, m = {system.n_u}, "
+                    f"n_y = {system.n_y})")
+            if not np.all(np.isfinite(value)):
+                raise InvalidInputError(f"system {_label(system)}: {method} ({what}) returned NaN/inf for {where} "
+                                        f"= {np.asarray(x).tolist()} at the nominal parameters")
+    if remember:
+        _checked.add(system)
+    return system
