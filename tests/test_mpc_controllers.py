@@ -316,6 +316,40 @@ def test_ipopt_nmpc_matches_the_handwritten_nlp_and_nmpc_with_slip(tractor):
         np.testing.assert_allclose(plan.u_hat, sqp_plan.u_hat, atol=1e-3)
 
 
+@pytest.mark.slow
+def test_fatrop_nmpc_matches_ipopt_nmpc(tractor):
+    """CasADi + fatrop (structure detection on the stage-ordered NLP) solves the same problem as
+    CasADi + IPOPT: the same first input on each test problem, and the same closed loop over
+    a few steps of a reversing reference against a slipping plant."""
+    pytest.importorskip("casadi")
+    from kbjax.closed_loop import run_closed_loop
+    from kbjax.mpc.ipopt_nmpc import IpoptNMPC
+
+    ipopt = IpoptNMPC(tractor, 0.05, ipopt_options={"tol": 1e-10})
+    fatrop = IpoptNMPC(tractor, 0.05, solver="fatrop", ipopt_options={"tol": 1e-10})
+    assert (ipopt.name, fatrop.name) == ("ipopt-nmpc", "fatrop-nmpc")
+    for x0, y_ref in tractor_problems(tractor):
+        (plan_i, info_i), (plan_f, info_f) = (c.solve(c.init(x0), x0, y_ref) for c in (ipopt, fatrop))
+        assert info_i.converged and info_f.converged
+        np.testing.assert_allclose(plan_f.u_hat[0], plan_i.u_hat[0], atol=1e-5)
+        assert info_f.cost == pytest.approx(info_i.cost, rel=1e-6)
+    x0, y_ref = tractor_problems(tractor)[2]
+    y_ref = np.concatenate([np.asarray(tractor.output(jnp.asarray(x0)))[None], y_ref])
+    slip = tractor.make_params(mu=0.98, kappa=0.94)
+    runs = [run_closed_loop(c, tractor, y_ref, x0 + [0.0, 0.05, 0.0, 0.0, 0.0, 0.0], slip, 0.05, steps=8)
+            for c in (ipopt, fatrop)]
+    assert all(r.metrics["qp_failures"] == 0 for r in runs)
+    np.testing.assert_allclose(runs[1].u, runs[0].u, atol=1e-5)
+    np.testing.assert_allclose(runs[1].x, runs[0].x, atol=1e-6)
+
+
+def test_ipopt_nmpc_rejects_an_unknown_solver(tractor):
+    from kbjax.mpc.ipopt_nmpc import IpoptNMPC
+
+    with pytest.raises(InvalidInputError, match="'ipopt' or 'fatrop'"):
+        IpoptNMPC(tractor, solver="snopt")
+
+
 def test_ipopt_nmpc_rejects_other_systems(model):
     pytest.importorskip("casadi")
     from kbjax.mpc.ipopt_nmpc import IpoptNMPC

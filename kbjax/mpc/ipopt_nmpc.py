@@ -1,10 +1,17 @@
-"""A reference NMPC for the tractor-trailer: the same problem (eq. 14) solved by CasADi + IPOPT.
+"""A reference NMPC for the tractor-trailer: the same problem (eq. 14) solved by CasADi + IPOPT
+or CasADi + fatrop.
 
 Multiple shooting with the nominal (or given) RK4 model at `dt`: the decision variables are
 the states `X: (N_p+1, n_x)` and inputs `U: (N_p, m)`, with `X_0 = x`,
 `X_{k+1} = RK4(X_k, U_k)`, the input box as variable bounds, the output constraint rows of
 `constraints_from_system` at `k = 1 .. N_p`, and eq. 14's cost. The NLP is built once per
-controller; each step warm-starts IPOPT from the previous solution shifted by one stage.
+controller; each step warm-starts the solver from the previous solution shifted by one stage.
+
+Variables and constraints are in stage order (`X_0, U_0, X_1, ...`; per stage the gap
+`X_{k+1} - RK4(X_k, U_k)` first, then the stage's other rows), which `solver="fatrop"` needs:
+CasADi's fatrop plugin with `structure_detection: "auto"` reads the optimal-control structure
+from that order and the Jacobian's sparsity, and factorizes stage by stage (Riccati), so its
+step grows linearly with the horizon. IPOPT solves the same NLP.
 
 This is the independent solver the tests compare `nmpc` with, and the baseline of
 `experiments/bench_control.py`; it needs the optional `casadi` package (`pip install casadi`,
@@ -16,7 +23,7 @@ import math
 
 import numpy as np
 
-from ..errors import KbjaxError
+from ..errors import InvalidInputError, KbjaxError
 from ..systems import TractorTrailer
 from ..validation import check_array
 from .controllers import MPCState, StepInfo
@@ -24,6 +31,7 @@ from .problem import MPCConfig, constraints_from_system
 
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 DEFAULT_IPOPT_OPTIONS = {"print_level": 0, "sb": "yes", "tol": 1e-8}
+DEFAULT_FATROP_OPTIONS = {"print_level": 0, "tol": 1e-8}
 
 
 def _casadi():
@@ -57,18 +65,24 @@ def _tractor_functions(ca, system, params, dt):
 
 
 class IpoptNMPC:
-    """NMPC of the tractor-trailer by CasADi + IPOPT (module docstring).
+    """NMPC of the tractor-trailer by CasADi + IPOPT or fatrop (module docstring).
 
     **Arguments:** `system` (a `TractorTrailer`), `dt` (s), `config` (`MPCConfig`, the paper's
     weights if omitted; its iteration settings do not apply), `params` (the model's mu and
-    kappa, nominal if omitted), `ipopt_options` overriding `DEFAULT_IPOPT_OPTIONS`.
+    kappa, nominal if omitted), `solver` (`"ipopt"` or `"fatrop"`, CasADi's plugin names),
+    `ipopt_options`: the solver's options, overriding `DEFAULT_IPOPT_OPTIONS` or
+    `DEFAULT_FATROP_OPTIONS`; `name` (default `"<solver>-nmpc"`).
     """
 
-    def __init__(self, system, dt=0.05, config=None, params=None, ipopt_options=None, name="ipopt-nmpc"):
+    def __init__(self, system, dt=0.05, config=None, params=None, ipopt_options=None, name=None, *,
+                 solver="ipopt"):
         if not isinstance(system, TractorTrailer):
             raise NotImplementedError(f"IpoptNMPC models the tractor-trailer only, not {type(system).__name__}")
+        if solver not in ("ipopt", "fatrop"):
+            raise InvalidInputError(f"solver must be 'ipopt' or 'fatrop', got {solver!r}")
         ca = _casadi()
-        self.system, self.name, self.dt = system, name, dt
+        self.system, self.dt = system, dt
+        self.name = f"{solver}-nmpc" if name is None else name
         self.config = MPCConfig() if config is None else config
         self.config.check_sizes(system.n_y, system.n_u)
         params = system.nominal_params() if params is None else params
@@ -83,27 +97,46 @@ class IpoptNMPC:
 
         X, U = ca.SX.sym("X", n_x, N + 1), ca.SX.sym("U", m, N)
         x0, y_ref = ca.SX.sym("x0", n_x), ca.SX.sym("y_ref", n_y, N)
-        cost, g, lbg, ubg = 0, [X[:, 0] - x0], [0.0] * n_x, [0.0] * n_x
-        for i in range(N):
-            g.append(X[:, i + 1] - step(X[:, i], U[:, i]))
-            lbg += [0.0] * n_x
-            ubg += [0.0] * n_x
-            y = output(X[:, i + 1])
-            g.append(ca.mtimes(E_out, y))
-            lbg += list(lo_out)
-            ubg += list(hi_out)
-            e = y - y_ref[:, i]
-            cost += ca.mtimes([e.T, Q_N if i == N - 1 else Q, e]) + ca.mtimes([U[:, i].T, R, U[:, i]])
-        # Variables ordered [vec(X), vec(U)] column-major: stage by stage.
-        nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "p": ca.vertcat(x0, ca.vec(y_ref)), "f": cost,
-               "g": ca.vertcat(*g)}
-        options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
-        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": options})
+        # Stage-wise order, as fatrop's structure detection needs: variables
+        # [X_0, U_0, X_1, U_1, ..., X_N], constraints per stage k the gap X_{k+1} - RK4(X_k, U_k)
+        # first, then the stage's own rows (X_0 = x for k = 0, the output rows at X_k after).
+        cost, g, lbg, ubg, equality = 0, [], [], [], []
+
+        def add(rows, lower, upper):
+            g.append(rows)
+            lbg.extend(lower)
+            ubg.extend(upper)
+            equality.extend(bool(lo == hi) for lo, hi in zip(lower, upper, strict=True))
+
+        for i in range(N + 1):
+            if i < N:
+                add(X[:, i + 1] - step(X[:, i], U[:, i]), [0.0] * n_x, [0.0] * n_x)
+            if i == 0:
+                add(X[:, 0] - x0, [0.0] * n_x, [0.0] * n_x)
+                continue
+            y = output(X[:, i])
+            add(ca.mtimes(E_out, y), list(lo_out), list(hi_out))
+            e = y - y_ref[:, i - 1]
+            cost += ca.mtimes([e.T, Q_N if i == N else Q, e]) + ca.mtimes([U[:, i - 1].T, R, U[:, i - 1]])
+        w = ca.vertcat(*[ca.vertcat(X[:, i], U[:, i]) for i in range(N)], X[:, N])
+        nlp = {"x": w, "p": ca.vertcat(x0, ca.vec(y_ref)), "f": cost, "g": ca.vertcat(*g)}
+        self.solver = solver
+        if solver == "ipopt":
+            options = {"print_time": False, "ipopt": {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}}
+            self._solver = ca.nlpsol("nmpc", "ipopt", nlp, options)
+        else:
+            self._solver = ca.nlpsol("nmpc", "fatrop", nlp, {
+                "print_time": False, "structure_detection": "auto", "equality": equality, "expand": True,
+                "fatrop": {**DEFAULT_FATROP_OPTIONS, **(ipopt_options or {})}})
         u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
         self._u_min, self._u_max = u_min, u_max
-        big = np.full(n_x * (N + 1), np.inf)
-        self._lbx = np.concatenate([-big, np.tile(u_min, N)])
-        self._ubx = np.concatenate([big, np.tile(u_max, N)])
+        # Index of each stage's state and input in `w`.
+        stride = n_x + m
+        self._x_index = (np.arange(N + 1)[:, None] * stride + np.arange(n_x)).ravel()
+        self._u_index = (np.arange(N)[:, None] * stride + n_x + np.arange(m)).ravel()
+        n_w = stride * N + n_x
+        self._lbx, self._ubx = np.full(n_w, -np.inf), np.full(n_w, np.inf)
+        self._lbx[self._u_index], self._ubx[self._u_index] = np.tile(u_min, N), np.tile(u_max, N)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
 
     def init(self, x0, u0=None):
@@ -117,18 +150,19 @@ class IpoptNMPC:
         `(plan, StepInfo)`, the plan's `z_hat` the predicted states `(N_p+1, n_x)`."""
         x = check_array("x", x, (self.system.n_x,))
         y_ref = check_array("y_ref", y_ref, (self.horizon, self.system.n_y))
-        guess = np.concatenate([np.asarray(state.z_hat).ravel(), np.asarray(state.u_hat).ravel()])
+        guess = np.empty(len(self._lbx))
+        guess[self._x_index], guess[self._u_index] = np.ravel(state.z_hat), np.ravel(state.u_hat)
         sol = self._solver(x0=guess, p=np.concatenate([x, y_ref.ravel()]), lbx=self._lbx, ubx=self._ubx,
                            lbg=self._lbg, ubg=self._ubg)
         stats = self._solver.stats()
         w = np.asarray(sol["x"]).ravel()
-        split = self.system.n_x * (self.horizon + 1)
-        X, U = w[:split].reshape(self.horizon + 1, -1), w[split:].reshape(self.horizon, -1)
-        ok = stats["return_status"] in _SUCCESS and np.all(np.isfinite(w))
+        X, U = w[self._x_index].reshape(self.horizon + 1, -1), w[self._u_index].reshape(self.horizon, -1)
+        converged = stats["return_status"] in _SUCCESS if self.solver == "ipopt" else stats["success"]
+        ok = bool(converged) and np.all(np.isfinite(w))
         if not ok:  # keep the guess, as the iterative controllers do
             X, U = np.asarray(state.z_hat), np.asarray(state.u_hat)
         info = StepInfo(int(stats["iter_count"]), int(not ok), 0, bool(ok), math.nan, math.nan,
-                        float(sol["f"]), int(stats["iter_count"]), stats["return_status"])
+                        float(sol["f"]), int(stats["iter_count"]), str(stats["return_status"]))
         return MPCState(X, U, None), info
 
     def step(self, state, x, y_ref):
