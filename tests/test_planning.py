@@ -119,6 +119,20 @@ def test_parking_ends_inside_the_slot_after_reversing(parking):
 
 
 @pytest.mark.slow
+def test_reverse_parking_plan_reverses_into_the_slot(numpy_reference):
+    ref = plan("reverse_parking")
+    scenario = SCENARIOS["reverse_parking"]
+    check_plan(ref, scenario, *numpy_reference)
+    assert len(ref.y) == 801 and ref.dt == 0.05
+    (lo_x, lo_y), (hi_x, hi_y) = scenario.target
+    corners = bodies_np(ref.y[-1]).reshape(-1, 2)
+    assert np.all((corners >= [lo_x, lo_y]) & (corners <= [hi_x, hi_y]))
+    assert ref.x[:, 5].max() <= 1e-6 and ref.x[:, 5].min() < -0.5  # reverses only
+    start_corners = bodies_np(ref.y[0]).reshape(-1, 2)
+    assert start_corners[:, 0].min() > hi_x and start_corners[:, 1].min() > 0  # past the slot, in the lane
+
+
+@pytest.mark.slow
 def test_other_scenarios(numpy_reference):
     from kbjax.planning.augmented_lagrangian import _minimize_subproblem
 

@@ -7,7 +7,7 @@ Each tuple mirrors a registry of the library (`tests/test_packaging.py` checks t
 """
 
 SYSTEM_NAMES = ("pendulum", "tractor_trailer")
-SCENARIO_NAMES = ("lane_change", "parking", "s_curve")
+SCENARIO_NAMES = ("lane_change", "parking", "reverse_parking", "s_curve")
 CONDITION_NAMES = ("nominal", "noise_1cm_0.5deg", "noise_2cm_1deg", "noise_5cm_1deg", "delay_1", "delay_2",
                    "dead_zone", "pose_error", "slip_mu", "slip_kappa", "noise_2cm_1deg_delay_1")
 ROBUSTNESS_CONTROLLERS = ("kbmpc", "lmpc", "nmpc")

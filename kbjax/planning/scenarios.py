@@ -7,6 +7,10 @@ Table I tractor-trailer (tractor 5.6 m x 2.5 m, trailer 6.5 m x 2.5 m, 13.1 m in
   4 m wide, 15 m deep slot `|x| <= 2, -15 <= y <= 0` below it. The vehicle starts at rest in the
   lane heading +x, drives forward past the slot and reverses the trailer into it, ending at rest
   and straight with both bodies inside the slot.
+- `reverse_parking`: the same lane and slot; the vehicle starts at rest in the middle of the
+  lane heading +x, the tractor 22 m past the slot, and reverses into it in 40 s (800 steps of
+  0.05 s, no forward leg), ending as `parking` does. Reversing a trailer into the slot from here needs a look-ahead of several seconds: a
+  1 s MPC horizon misses the slot from a few centimetres of initial offset (issue 21).
 - `lane_change`: forward, from rest in the lower lane of a two-lane road (`-2 <= y <= 6`) to
   rest in the upper lane 40 m on.
 - `s_curve`: reversing along an S-curve: 30 m back and 10 m sideways, in a 22 m wide corridor,
@@ -114,6 +118,18 @@ PARKING = Scenario(
     target=((-_SLOT_HALF, -_SLOT_DEPTH), (_SLOT_HALF, 0.0)),
 )
 
+REVERSE_PARKING = Scenario(
+    name="reverse_parking",
+    start=(22.0, 6.0, 0.0, 0.0, 0.0, 0.0),
+    goal=PARKING.goal,
+    walls=PARKING.walls,
+    duration=40.0,
+    guide=((22.0, 6.0, 0.0), (0.0, -5.2, math.pi / 2)),
+    directions=(-1,),
+    fractions=(1.0,),
+    target=PARKING.target,
+)
+
 LANE_CHANGE = Scenario(
     name="lane_change",
     start=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
@@ -136,4 +152,4 @@ S_CURVE = Scenario(
     fractions=(1.0,),
 )
 
-SCENARIOS = {s.name: s for s in (PARKING, LANE_CHANGE, S_CURVE)}
+SCENARIOS = {s.name: s for s in (PARKING, REVERSE_PARKING, LANE_CHANGE, S_CURVE)}
