@@ -9,8 +9,8 @@ Table I tractor-trailer (tractor 5.6 m x 2.5 m, trailer 6.5 m x 2.5 m, 13.1 m in
   and straight with both bodies inside the slot.
 - `reverse_parking`: the same lane and slot; the vehicle starts at rest in the middle of the
   lane heading +x, the tractor 22 m past the slot, and reverses into it in 40 s (800 steps of
-  0.05 s, no forward leg), ending as `parking` does. Reversing a trailer into the slot from here needs a look-ahead of several seconds: a
-  1 s MPC horizon misses the slot from a few centimetres of initial offset (issue 21).
+  0.05 s, no forward leg), ending as `parking` does. Tracking it needs a look-ahead of several
+  seconds (issue 21; `experiments/reverse_parking_horizon.py`).
 - `lane_change`: forward, from rest in the lower lane of a two-lane road (`-2 <= y <= 6`) to
   rest in the upper lane 40 m on.
 - `s_curve`: reversing along an S-curve: 30 m back and 10 m sideways, in a 22 m wide corridor,
