@@ -1,9 +1,17 @@
-"""Benchmark: per-step time of K-BMPC, LMPC, NMPC and a CasADi + IPOPT NMPC in closed loop.
+"""Benchmark: per-step time of K-BMPC, LMPC, NMPC and CasADi + IPOPT / fatrop NMPCs in closed loop.
 
-    python experiments/bench_control.py [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive]
+    taskset -c 0 python experiments/bench_control.py [--horizons 20 40 80] [--scenario reverse_parking]
+        [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive]
 
-Each controller tracks the reference (the planned parking manoeuvre if none is given) against
-the RK4 plant with mu = 0.98, kappa = 0.94, as `kbjax track` does; the step time is the wall
+Run it pinned to one core (`taskset -c 0`): every controller here is sequential, and pinning
+keeps jax, OSQP and the CasADi solvers from spreading over cores differently.
+
+At each `--horizons` N_p (default 20), each controller tracks the reference (the planned
+`--scenario`, `reverse_parking` by default, or the `--reference` file) against the RK4 plant
+with mu = 0.98, kappa = 0.94, as `kbjax track` does. The controllers: `kbmpc` (the shipped
+model), `kbmpc_float32`, `lmpc`, `nmpc` (ours, SQP), `ipopt_nmpc` and `fatrop_nmpc` (the same
+multiple-shooting NLP by CasADi + IPOPT and by CasADi + fatrop with structure detection,
+`kbjax.mpc.ipopt_nmpc`), all warm-started from the previous step's shifted plan. The step time is the wall
 time of the whole controller step (`closed_loop.run_closed_loop`), compilation excluded, and
 its process CPU time (`step_cpu_ms`, less sensitive to other jobs on a shared machine). For
 K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each step into
@@ -19,8 +27,10 @@ plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its pa
 family built from 5000 trajectories first, as `kbjax track` does) is timed as well.
 K-BMPC runs twice, in float64 and with `precision="float32"` (`kbjax.mpc.precision`);
 `kbmpc_float32_vs_float64` gives the relative differences of the two closed loops' metrics and
-the largest differences of their states and inputs. Prints one JSON object;
-`kbmpc*_speedup_vs_*` are ratios of the medians.
+the largest differences of their states and inputs. Prints one JSON object with one entry
+per horizon under `horizons` (`"20"`, ...); `kbmpc*_speedup_vs_*` are ratios of the medians,
+and `kbmpc_step_ratio_*` (`fatrop_nmpc_step_ratio_*`) the median step at each horizon over
+the first one's.
 """
 
 import argparse
@@ -34,7 +44,7 @@ import numpy as np
 
 from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
-from kbjax.mpc import controllers, kbmpc, lmpc, nmpc
+from kbjax.mpc import MPCConfig, controllers, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.adaptive import kbmpc_adaptive
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import SCENARIOS, load_reference, plan
@@ -119,34 +129,23 @@ def split(controller, system, ref, params, steps):
     return out
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference", help="reference .npz from `kbjax plan` (default: plan parking)")
-    parser.add_argument("--steps", type=int, help="steps of the closed loop (default: the whole reference)")
-    parser.add_argument("--split-steps", type=int, default=400, help="steps of the instrumented runs")
-    parser.add_argument("--adaptive", action="store_true", help="also time the adaptive K-BMPC")
-    args = parser.parse_args()
-    system = TractorTrailer()
-    start = time.perf_counter()
-    ref = load_reference(args.reference) if args.reference else plan(SCENARIOS["parking"])
-    plan_s = time.perf_counter() - start
-    params = system.make_params(mu=0.98, kappa=0.94)
-    kbm, _ = load_model(CHECKPOINT, system)
+def bench_horizon(horizon, system, ref, params, kbm, args):
+    """The JSON entry of one horizon N_p (module docstring)."""
+    config = MPCConfig(horizon=horizon)
     make = {
-        "kbmpc": lambda: kbmpc(kbm),
-        "kbmpc_float32": lambda: kbmpc(kbm, precision="float32"),
-        "lmpc": lambda: lmpc(system, ref.dt),
-        "nmpc": lambda: nmpc(system, ref.dt),
-        "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt),
+        "kbmpc": lambda: kbmpc(kbm, config),
+        "kbmpc_float32": lambda: kbmpc(kbm, config, precision="float32"),
+        "lmpc": lambda: lmpc(system, ref.dt, config),
+        "nmpc": lambda: nmpc(system, ref.dt, nmpc_config(config)),
+        "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt, config),
+        "fatrop_nmpc": lambda: IpoptNMPC(system, ref.dt, config, solver="fatrop"),
     }
     if args.adaptive:
         from kbjax.parametric import build_family
 
         family = build_family(kbm.lifting, ref.dt)[0]
-        make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family)
-    out = {"reference": args.reference or "planned parking", "plan_s": round(plan_s, 2),
-           "steps": args.steps or len(ref.y) - 1, "load_avg_1min_start": os.getloadavg()[0]}
-    results = {}
+        make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family, config)
+    out, results = {"load_avg_1min_start": os.getloadavg()[0]}, {}
     for name, build in make.items():
         controller = build()
         cpu_ms = record_cpu_time(controller)
@@ -163,13 +162,46 @@ def main():
         "max_state_difference": float(np.max(np.abs(ref32.x - ref64.x))),
         "max_input_difference": float(np.max(np.abs(ref32.u - ref64.u))),
         **{key: (ref64.metrics[key], ref32.metrics[key]) for key in ACCURACY[6:]}}
-    for name in ("kbmpc", "kbmpc_float32", "lmpc"):
-        out[name]["split_median_ms"] = split(make[name](), system, ref, params, min(args.split_steps, out["steps"]))
+    if args.split_steps > 0:
+        steps = min(args.split_steps, args.steps or len(ref.y) - 1)
+        for name in ("kbmpc", "kbmpc_float32", "lmpc"):
+            out[name]["split_median_ms"] = split(make[name](), system, ref, params, steps)
     for clock in ("step_ms", "step_cpu_ms"):
         for kb in ("kbmpc", "kbmpc_float32"):
-            for other in ("ipopt_nmpc", "nmpc"):
+            for other in ("fatrop_nmpc", "ipopt_nmpc", "nmpc"):
                 out[f"{kb}_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out[kb][clock]["median"]
     out["load_avg_1min_end"] = os.getloadavg()[0]
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--horizons", type=int, nargs="+", default=[20], help="look-aheads N_p (default 20)")
+    parser.add_argument("--scenario", default="reverse_parking", choices=sorted(SCENARIOS),
+                        help="scenario to plan when no --reference is given (default reverse_parking)")
+    parser.add_argument("--reference", help="reference .npz from `kbjax plan` (default: plan --scenario)")
+    parser.add_argument("--steps", type=int, help="steps of the closed loop (default: the whole reference)")
+    parser.add_argument("--split-steps", type=int, default=400, help="steps of the instrumented runs (0: none)")
+    parser.add_argument("--adaptive", action="store_true", help="also time the adaptive K-BMPC")
+    args = parser.parse_args()
+    if min(args.horizons) < 1:
+        parser.error(f"--horizons must be >= 1, got {args.horizons}")
+    system = TractorTrailer()
+    start = time.perf_counter()
+    ref = load_reference(args.reference) if args.reference else plan(SCENARIOS[args.scenario])
+    plan_s = time.perf_counter() - start
+    params = system.make_params(mu=0.98, kappa=0.94)
+    kbm, _ = load_model(CHECKPOINT, system)
+    out = {"reference": args.reference or f"planned {args.scenario}", "plan_s": round(plan_s, 2),
+           "steps": args.steps or len(ref.y) - 1, "affinity": sorted(os.sched_getaffinity(0)), "horizons": {}}
+    for horizon in args.horizons:
+        out["horizons"][str(horizon)] = bench_horizon(horizon, system, ref, params, kbm, args)
+    first = out["horizons"][str(args.horizons[0])]
+    for horizon in args.horizons[1:]:
+        entry = out["horizons"][str(horizon)]
+        for name in ("kbmpc", "fatrop_nmpc"):
+            out[f"{name}_step_ratio_{horizon}_over_{args.horizons[0]}"] = (
+                entry[name]["step_ms"]["median"] / first[name]["step_ms"]["median"])
     print(json.dumps(out, indent=1))
 
 
