@@ -81,6 +81,8 @@ class IpoptNMPC:
         if solver not in ("ipopt", "fatrop"):
             raise InvalidInputError(f"solver must be 'ipopt' or 'fatrop', got {solver!r}")
         ca = _casadi()
+        if not ca.has_nlpsol(solver):
+            raise KbjaxError(f"casadi {ca.__version__} has no {solver} plugin (fatrop: casadi >= 3.6.7)")
         self.system, self.dt = system, dt
         self.name = f"{solver}-nmpc" if name is None else name
         self.config = MPCConfig() if config is None else config
