@@ -10,8 +10,8 @@ import shutil
 import tempfile
 
 import jax
-import numpy as np
 import pytest
+from helpers import SMALL_CHUNK, SMALL_DT, SMALL_N, SMALL_STEPS, rk4_np, tractor_rhs_np
 
 import kbjax  # noqa: F401  (turns on float64)
 from kbjax.dataset import generate_dataset
@@ -38,10 +38,6 @@ def pytest_configure(config):
     os.environ.setdefault("KBJAX_PROGRESS_INTERVAL", "1e9")
 
 
-# Shapes of the session data set; tests that regenerate it reuse them so nothing recompiles.
-SMALL_N, SMALL_STEPS, SMALL_DT, SMALL_CHUNK = 256, 40, 0.05, 128
-
-
 @pytest.fixture(scope="session", autouse=True)
 def _float64():
     assert jax.config.jax_enable_x64, "importing kbjax must turn on float64"
@@ -55,37 +51,6 @@ def tractor():
 @pytest.fixture(scope="session")
 def pendulum():
     return Pendulum()
-
-
-def tractor_rhs_np(x, u, mu=1.0, kappa=1.0, l0=3.6, lH=1.0, l1=6.0):
-    """Eq. (1) for `x: (..., 6)`, `u: (..., 2)` (samples first), in plain numpy."""
-    x0, y0, th0, th1, tan_phi, v = np.moveaxis(x, -1, 0)
-    tan_kphi = np.tan(kappa * np.arctan(tan_phi))
-    d = th0 - th1
-    return np.stack(
-        [
-            mu * v * np.cos(th0),
-            mu * v * np.sin(th0),
-            mu * v * tan_kphi / l0,
-            mu * v * (np.sin(d) - tan_kphi * np.cos(d) * lH / l0) / l1,
-            u[..., 0],
-            u[..., 1],
-        ],
-        axis=-1,
-    )
-
-
-def rk4_np(rhs, x0, us, dt):
-    """States `(..., S+1, n_x)` of classical RK4 from `x0: (..., n_x)` under `us: (..., S, m)`."""
-    xs = [np.asarray(x0, dtype=np.float64)]
-    for k in range(us.shape[-2]):
-        x, u = xs[-1], us[..., k, :]
-        k1 = rhs(x, u)
-        k2 = rhs(x + 0.5 * dt * k1, u)
-        k3 = rhs(x + 0.5 * dt * k2, u)
-        k4 = rhs(x + dt * k3, u)
-        xs.append(x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
-    return np.stack(xs, axis=-2)
 
 
 @pytest.fixture(scope="session")

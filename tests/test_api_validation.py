@@ -12,7 +12,7 @@ import shutil
 
 import numpy as np
 import pytest
-from test_cli_generate import assert_one_error_line, run_cli
+from helpers import assert_one_error_line, run_cli
 
 from kbjax import CheckpointError, DataFileError, InvalidInputError
 from kbjax.checkpoint import load_model, save_model
@@ -214,7 +214,7 @@ def test_messages_say_what_is_wrong(tmp_path, files):
 
 
 def test_a_one_sample_reference_is_refused_as_too_short(tmp_path, tractor):
-    from test_closed_loop import X0, planner_like_reference
+    from helpers import X0, planner_like_reference
 
     from kbjax.planning import save_reference
 

@@ -7,32 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_one_error_line, run_cli
 
 import kbjax.dataset
 import kbjax.io
-from kbjax.cli import main
 from kbjax.dataset import generate_dataset, load_dataset
 from kbjax.systems import TractorTrailer
 
 SMALL = ["--n", "6", "--steps", "4", "--dt", "0.05", "--seed", "2"]
-
-
-def run_cli(capsys, *argv):
-    """`(exit status, stdout, stderr)` of `kbjax argv` run in this process."""
-    try:
-        status = main(list(argv))
-    except SystemExit as exit_:  # argparse: --help and usage errors
-        status = exit_.code
-    out, err = capsys.readouterr()
-    return status, out, err
-
-
-def assert_one_error_line(err, *words):
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    for word in words:
-        assert word in lines[0], lines[0]
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["generate", "--help"]])

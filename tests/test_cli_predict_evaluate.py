@@ -4,30 +4,12 @@ import json
 
 import numpy as np
 import pytest
+from helpers import assert_one_error_line, run_cli
 
 from kbjax.checkpoint import save_model
-from kbjax.cli import main
 from kbjax.dataset import generate_dataset
 from kbjax.identify import identify
 from kbjax.openloop import FITTED, MODEL_ORDER, predict_batch
-
-
-def run_cli(capsys, *argv):
-    """`(exit status, stdout, stderr)` of `kbjax argv` run in this process."""
-    try:
-        status = main([str(a) for a in argv])
-    except SystemExit as exit_:  # argparse usage errors
-        status = exit_.code
-    out, err = capsys.readouterr()
-    return status, out, err
-
-
-def assert_one_error_line(err, *words):
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    for word in words:
-        assert word in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

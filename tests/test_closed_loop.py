@@ -3,41 +3,20 @@ model, K-BMPC on a planner-like reference with the identified model, and `kbjax 
 
 import dataclasses
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CHECKPOINT, X0, planner_like_reference, smooth_inputs
 
 from kbjax.cli import main
 from kbjax.closed_loop import draw_params, reference_window, run_closed_loop, tracking_metrics
 from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc
-from kbjax.planning import REPORT_KEYS, Reference, resample, save_reference
-from kbjax.planning.geometry import Footprint
+from kbjax.planning import save_reference
 from kbjax.simulate import simulate
 from kbjax.systems import LinearSystem
-
-CHECKPOINT = Path(__file__).parent.parent / "checkpoints" / "tractor_trailer_rho2"
-X0 = np.array([0.0, 0.0, 0.2, 0.15, 0.0, 0.4])
-
-
-def smooth_inputs(steps, dt, scale=1.0):
-    t = dt * np.arange(steps)
-    return scale * np.stack([0.12 * np.sin(0.4 * t), 0.12 * np.cos(0.25 * t)], axis=1)
-
-
-def planner_like_reference(system, x0, steps_plan, dt_plan=0.5, dt=0.05):
-    """A `Reference` made like the planner's: nominal RK4 nodes every 0.5 s, then linearly
-    interpolated to 0.05 s (so it does not satisfy the dynamics at 0.05 s)."""
-    u_plan = smooth_inputs(steps_plan, dt_plan)
-    u_plan[steps_plan // 2:, 1] -= 0.1  # slow down and reverse in the second half
-    x_plan = simulate(system, x0[None], u_plan[None], dt=dt_plan)[0]
-    t, x, u, y = resample(system, np.asarray(x_plan), u_plan, dt_plan, dt)
-    report = dict.fromkeys(REPORT_KEYS, 0.0) | {"converged": 1.0}
-    return Reference(t, x, y, u, dt, "test", np.zeros((0, 4, 2)), Footprint().extents(system),
-                     np.asarray(x_plan), u_plan, dt_plan, report)
 
 
 def test_metrics_by_hand(tractor):
@@ -115,7 +94,7 @@ def linear_kbm(u_max=1.0):
     dt, Ad = 0.05, Ac * 0.05
     A = np.eye(2) + Ad + Ad @ Ad / 2 + Ad @ Ad @ Ad / 6 + Ad @ Ad @ Ad @ Ad / 24
     B = (np.eye(2) + Ad / 2 + Ad @ Ad / 6 + Ad @ Ad @ Ad / 24) @ Bc * dt
-    from test_mpc_linearize import IdentityLifting
+    from helpers import IdentityLifting
 
     model = KBM(jnp.asarray(A), jnp.asarray(B), jnp.zeros((1, 2, 2)), IdentityLifting(system), dt)
     us = 0.5 * np.sin(0.3 * np.arange(75))[:, None]

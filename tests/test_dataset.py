@@ -5,7 +5,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from conftest import SMALL_CHUNK, SMALL_DT, SMALL_N, SMALL_STEPS
+from helpers import SMALL_CHUNK, SMALL_DT, SMALL_N, SMALL_STEPS
 
 import kbjax.io
 from kbjax import DataFileError

@@ -3,24 +3,14 @@ order, streaming / chunk / permutation invariance, the ridge term, and bad input
 
 import numpy as np
 import pytest
+from helpers import EDMD_M as M_IN
+from helpers import EDMD_N as N
+from helpers import bilinear_step, lstsq_reference, random_bilinear
 
 from kbjax import InvalidInputError
 from kbjax.edmd import NormalEquations, chunk_sums, fit_bilinear, regressors
 
-N, M_IN, SAMPLES = 6, 2, 500
-
-
-def random_bilinear(rng, n=N, m=M_IN):
-    A = rng.normal(size=(n, n)) / np.sqrt(n)
-    B = rng.normal(size=(n, m))
-    H = 0.3 * rng.normal(size=(m, n, n)) / np.sqrt(n)
-    return A, B, H
-
-
-def bilinear_step(A, B, H, z, u):
-    """`z+ = A z + B u + sum_j u_j H_j z` for samples `z: (M, N)`, `u: (M, m)`."""
-    return z @ A.T + u @ B.T + np.einsum("mj,jnk,mk->mn", u, H, z)
-
+SAMPLES = 500
 
 @pytest.fixture(scope="module")
 def noisy_data():
@@ -31,29 +21,6 @@ def noisy_data():
     u = rng.uniform(-1, 1, (SAMPLES, M_IN))
     z_next = bilinear_step(A, B, H, z, u) + 0.1 * np.sin(3 * z[:, ::-1]) + 0.01 * rng.normal(size=(SAMPLES, N))
     return z, u, z_next
-
-
-def paper_design(z, u):
-    """`psi(x, u) = [psi_x, u (x) [psi_x, 1]]` row by row (eq. 12's regressors, the paper's order)."""
-    z1 = np.column_stack([z, np.ones(len(z))])
-    return np.column_stack([z, np.einsum("mj,mk->mjk", u, z1).reshape(len(z), -1)])
-
-
-def lstsq_reference(z, u, z_next, weights=None):
-    """`(A, B, H)` from `numpy.linalg.lstsq` on the paper's design, optionally with Tikhonov rows
-    `sqrt(ridge) diag(column norms)` (the ridge on the column-scaled problem)."""
-    Phi = paper_design(z, u)
-    rhs = z_next
-    if weights is not None:
-        Phi = np.vstack([Phi, np.diag(weights)])
-        rhs = np.vstack([z_next, np.zeros((Phi.shape[1], z_next.shape[1]))])
-    K = np.linalg.lstsq(Phi, rhs, rcond=None)[0].T  # (N, N + m (N + 1))
-    n = z.shape[1]
-    A = K[:, :n]
-    blocks = [K[:, n + j * (n + 1) : n + (j + 1) * (n + 1)] for j in range(u.shape[1])]
-    H = np.stack([b[:, :n] for b in blocks])
-    B = np.column_stack([b[:, n] for b in blocks])
-    return A, B, H
 
 
 def assert_fits_equal(fit, ref, rtol):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from conftest import SMALL_CHUNK
+from helpers import SMALL_CHUNK, lifted_pairs
 
 from kbjax import InvalidInputError, simulate
 from kbjax.dataset import generate_dataset
@@ -18,14 +18,6 @@ from kbjax.models import KBM
 from kbjax.systems import LinearSystem
 
 DT = 0.05
-
-
-def lifted_pairs(lifting, xs, us):
-    """`(z_k, u_k, z_{k+1})` of every step of trajectories `xs: (K, S+1, n_x)`, `us: (K, S, m)`."""
-    K, S1, n_x = xs.shape
-    z = np.asarray(lifting.lift(jnp.asarray(xs.reshape(-1, n_x).T))).T.reshape(K, S1, -1)
-    return (z[:, :-1].reshape(-1, z.shape[-1]), us.reshape(-1, us.shape[-1]),
-            z[:, 1:].reshape(-1, z.shape[-1]))
 
 
 def test_closed_lifting_is_identified_to_rounding():

@@ -12,43 +12,17 @@ import numpy as np
 import osqp
 import pytest
 import scipy.sparse as sp
+from helpers import QP_M as M
+from helpers import QP_N as N
+from helpers import QP_N_BOX as N_BOX
+from helpers import QP_TIGHT as TIGHT
+from helpers import osqp_solve, random_qp
 
 from kbjax.errors import InvalidInputError
 from kbjax.mpc import jax_qp
 from kbjax.mpc.jax_qp import JaxQPSettings, solve_qp
 
-N, M, N_BOX = 40, 100, 40
-TIGHT = JaxQPSettings(eps_abs=1e-7, eps_rel=1e-7, max_iter=20000)
 SHORT = JaxQPSettings(max_iter=50)  # default tolerances, a small budget
-
-
-def random_qp(rng):
-    """A feasible QP `(P, q, A, l, u)` shaped like a condensed MPC step: `P` positive definite,
-    input box rows, dense output rows around a feasible point (3 equality rows, ~10% free
-    lower bounds, ~10% free upper bounds, a few free rows), a cost pushing against them."""
-    S = rng.standard_normal((N, N))
-    P = S @ S.T / N + 0.1 * np.eye(N)
-    q = 3.0 * rng.standard_normal(N)
-    A = np.concatenate([np.eye(N_BOX), rng.standard_normal((M - N_BOX, N))])
-    x_feasible = 0.3 * rng.standard_normal(N)
-    Ax = A @ x_feasible
-    l, u = Ax - rng.uniform(0.05, 1.0, M), Ax + rng.uniform(0.05, 1.0, M)
-    draw = rng.uniform(size=M)
-    l[N_BOX:][draw[N_BOX:] < 0.1] = -np.inf
-    u[N_BOX:][draw[N_BOX:] > 0.9] = np.inf
-    l[-3:] = u[-3:] = Ax[-3:]
-    return P, q, A, l, u
-
-
-def osqp_solve(qp, settings, x0=None, y0=None):
-    P, q, A, l, u = qp
-    solver = osqp.OSQP()
-    solver.setup(P=sp.csc_matrix(np.triu(P)), q=q, A=sp.csc_matrix(A), l=l, u=u,
-                 eps_abs=settings.eps_abs, eps_rel=settings.eps_rel,
-                 max_iter=settings.max_iter, polishing=False, verbose=False)
-    if x0 is not None:
-        solver.warm_start(x=x0, y=y0)
-    return solver.solve(raise_error=False)
 
 
 def objective(qp, x):

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import osqp
 import pytest
-from test_closed_loop import CHECKPOINT, X0, planner_like_reference
-from test_jax_qp import TIGHT, osqp_solve, random_qp
+from helpers import CHECKPOINT, X0, osqp_solve, planner_like_reference, random_qp
+from helpers import QP_TIGHT as TIGHT
 
 from kbjax.cli import main
 from kbjax.closed_loop import reference_window

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from test_closed_loop import X0, planner_like_reference
+from helpers import X0, planner_like_reference
 
 from kbjax import progress
 from kbjax.cli import main

@@ -4,7 +4,7 @@ member when the parameters are known, and tracking of an unknown plant like the 
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_closed_loop import X0, planner_like_reference
+from helpers import X0, planner_like_reference
 
 from kbjax.closed_loop import run_closed_loop
 from kbjax.errors import InvalidInputError

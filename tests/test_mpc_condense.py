@@ -5,90 +5,27 @@ stage, the cost and the constraints evaluated term by term, and the stacked (spa
 the dynamics as equality constraints is solved by OSQP to high accuracy.
 """
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import osqp
 import pytest
 import scipy.sparse as sp
+from helpers import CONDENSE_M as M
+from helpers import CONDENSE_N as N
+from helpers import CONDENSE_N_P as N_P
+from helpers import (
+    condense_jit,
+    random_problem,
+    row_offsets,
+    sensitivities_jit,
+    simulate_linear,
+    stacked_cost_and_rows,
+)
 
-from kbjax.mpc.condense import condense, constraint_pattern, state_sensitivities
-from kbjax.mpc.linearize import Linearization
+from kbjax.mpc.condense import constraint_pattern
 from kbjax.mpc.osqp_backend import OSQPBackend
-from kbjax.mpc.problem import Constraints
 
-N_P, N, M, N_Y = 5, 4, 2, 3
-sensitivities_jit, condense_jit = jax.jit(state_sensitivities), jax.jit(condense)
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000, "polishing": True}
-
-
-def random_problem(seed, linear_output=False):
-    rng = np.random.default_rng(seed)
-    lin = Linearization(
-        A=jnp.asarray(np.eye(N) + 0.3 * rng.normal(size=(N_P, N, N))),
-        B=jnp.asarray(rng.normal(size=(N_P, N, M))),
-        c=jnp.asarray(0.1 * rng.normal(size=(N_P, N))),
-        dz0=jnp.asarray(0.1 * rng.normal(size=N)),
-        C=jnp.asarray(rng.normal(size=(N_Y, N)) if linear_output else rng.normal(size=(N_P + 1, N_Y, N))),
-        y_hat=jnp.asarray(rng.normal(size=(N_P + 1, N_Y))),
-    )
-    u_hat = jnp.asarray(0.3 * rng.normal(size=(N_P, M)))
-    y_ref = jnp.asarray(rng.normal(size=(N_P, N_Y)))
-    Lq = rng.normal(size=(N_Y, N_Y))
-    Q = Lq @ Lq.T
-    Q_N = 3.0 * Q
-    R = np.diag(rng.uniform(0.1, 1.0, size=M))
-    # rows: an input box, one mixed row (output and input), two output rows
-    E = np.concatenate([np.zeros((M, N_Y)), rng.normal(size=(1, N_Y)), rng.normal(size=(2, N_Y))])
-    F = np.concatenate([np.eye(M), rng.normal(size=(1, M)), np.zeros((2, M))])
-    # Bounds of the mixed and output rows: just around their values at du = 0 (feasible), so
-    # that some are active at the optimum; one side of two rows unbounded.
-    args = (lin, u_hat, y_ref, jnp.asarray(Q), jnp.asarray(R), jnp.asarray(Q_N))
-    _, rows = stacked_cost_and_rows(*args, Constraints(E, F, -np.ones(5), np.ones(5)),
-                                    np.zeros((N_P, M)))
-    n_in = M + 1
-    per_row = [rows[: N_P * n_in].reshape(N_P, n_in)[:, M], *rows[N_P * n_in:].reshape(N_P, 2).T]
-    lower = np.array([-1.0, -1.0, -np.inf] + [v.min() - 0.1 for v in per_row[1:]])
-    upper = np.array([1.0, 1.0, per_row[0].max() + 0.1, per_row[1].max() + 0.1, np.inf])
-    return (*args, Constraints(E, F, lower, upper))
-
-
-def simulate_linear(lin, du):
-    """`dz: (N_p+1, N)` of eq. (17) by a plain loop."""
-    A, B, c = (np.asarray(a) for a in (lin.A, lin.B, lin.c))
-    dz = [np.asarray(lin.dz0)]
-    for k in range(N_P):
-        dz.append(A[k] @ dz[-1] + B[k] @ du[k] + c[k])
-    return np.array(dz)
-
-
-def outputs(lin, dz):
-    C = np.asarray(lin.C)
-    C = np.broadcast_to(C, (N_P + 1, *C.shape)) if C.ndim == 2 else C
-    return np.asarray(lin.y_hat) + np.einsum("kyn,kn->ky", C, dz)
-
-
-def stacked_cost_and_rows(lin, u_hat, y_ref, Q, R, Q_N, cons, du):
-    """Cost (eq. 14 without the k=0 term) and the values `E y_k + F u_k` in condense's order."""
-    y = outputs(lin, simulate_linear(lin, du))
-    u = np.asarray(u_hat) + du
-    Q, R, Q_N = (np.asarray(a) for a in (Q, R, Q_N))
-    cost = sum((y[k] - y_ref[k - 1]) @ (Q_N if k == N_P else Q) @ (y[k] - y_ref[k - 1])
-               for k in range(1, N_P + 1)) + sum(u[k] @ R @ u[k] for k in range(N_P))
-    n_in = cons.n_input_rows
-    rows = [cons.E[:n_in] @ y[k] + cons.F[:n_in] @ u[k] for k in range(N_P)]
-    rows += [cons.E[n_in:] @ y[k] for k in range(1, N_P + 1)]
-    return cost, np.concatenate(rows)
-
-
-def row_offsets(qp, cons):
-    """`E y_k + F u_k - A du` per row: `lower - l` (or `upper - u` where `lower` is -inf)."""
-    n_in = cons.n_input_rows
-    tile = lambda b: np.concatenate([np.tile(b[:n_in], N_P), np.tile(b[n_in:], N_P)])  # noqa: E731
-    lower, upper = tile(cons.lower), tile(cons.upper)
-    finite = np.isfinite(lower)
-    return np.where(finite, np.where(finite, lower, 0) - np.asarray(qp.l),
-                    np.where(finite, 0, upper) - np.asarray(qp.u))
 
 
 @pytest.mark.parametrize("linear_output", [False, True])

@@ -5,40 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_mpc_linearize import random_kbm
+from helpers import CONTROLLER_HORIZON as HORIZON
+from helpers import CONTROLLER_M as M
+from helpers import CONTROLLER_N as N
+from helpers import bilinear_controller, bilinear_reference, random_kbm, stable_kbm, window
 
 from kbjax.errors import InvalidInputError
 from kbjax.mpc import Constraints, MPCConfig, constraints_from_system, kbmpc, lmpc, nmpc
 from kbjax.mpc import controllers as controllers_module
-
-N, M, HORIZON = 4, 2, 10
-
-
-def stable_kbm(seed=5):
-    kbm = random_kbm(n=N, m=M, seed=seed)
-    rng = np.random.default_rng(seed)
-    A = 0.97 * np.eye(N) + 0.05 * rng.normal(size=(N, N))
-    return type(kbm)(jnp.asarray(A), kbm.B, 0.5 * kbm.H, kbm.lifting, kbm.dt)
-
-
-def bilinear_controller(model, constraints=None, R=1e-6, defect_tol=None):
-    config = MPCConfig(horizon=HORIZON, Q=np.ones(N), R=R * np.ones(M), Q_N=np.ones(N), iter_max=10,
-                       tol=1e-9, defect_tol=defect_tol)
-    settings = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
-    return kbmpc(model, config, constraints, osqp_settings=settings)
-
-
-def bilinear_reference(model, steps, seed=0):
-    rng = np.random.default_rng(seed)
-    us = 0.5 * np.sin(0.2 * np.arange(steps)[:, None] + rng.uniform(0, 6, size=M))
-    z = [np.array([0.3, -0.2, 0.1, 0.4])]
-    for u in us:
-        z.append(np.asarray(model.step(jnp.asarray(z[-1]), jnp.asarray(u))))
-    return np.array(z), us
-
-
-def window(y_ref, t):
-    return y_ref[np.minimum(np.arange(t + 1, t + 1 + HORIZON), len(y_ref) - 1)]
 
 
 @pytest.fixture(scope="module")

@@ -4,39 +4,18 @@ References: the models' own nonlinear `step`/`output` (finite differences: halvi
 perturbation must quarter the linearization error) and `jax.jacfwd` for the KBM's closed form.
 """
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_kbm
 
-from kbjax.models import KBM, NM
+from kbjax.models import NM
 from kbjax.mpc.linearize import linearize, step_jacobians
-from kbjax.systems import LinearSystem
 
 HORIZON = 6
 linearize_jit = jax.jit(linearize)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class IdentityLifting:
-    """A lifting `z = x` (the interface `KBM` needs: `lift` and `system`)."""
-
-    system: object
-
-    def lift(self, x):
-        return x
-
-
-def random_kbm(n=5, m=2, seed=0, dt=0.05):
-    """A bilinear model `z+ = A z + B u + sum_j u_j H_j z` with `z = y = x` (n states)."""
-    rng = np.random.default_rng(seed)
-    A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
-    B = 0.2 * rng.normal(size=(n, m))
-    H = 0.1 * rng.normal(size=(m, n, n))
-    system = LinearSystem(np.zeros((n, n)), np.zeros((n, m)))
-    return KBM(jnp.asarray(A), jnp.asarray(B), jnp.asarray(H), IdentityLifting(system), dt)
 
 
 def tractor_estimate(seed=0):

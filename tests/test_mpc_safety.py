@@ -13,9 +13,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_mpc_condense import condense_jit, random_problem, sensitivities_jit
-from test_mpc_controllers import HORIZON, M, N, bilinear_controller, bilinear_reference, stable_kbm, window
-from test_mpc_linearize import IdentityLifting
+from helpers import CONTROLLER_HORIZON as HORIZON
+from helpers import CONTROLLER_M as M
+from helpers import CONTROLLER_N as N
+from helpers import (
+    IdentityLifting,
+    bilinear_controller,
+    bilinear_reference,
+    condense_jit,
+    random_problem,
+    sensitivities_jit,
+    stable_kbm,
+    window,
+)
 
 from kbjax.closed_loop import run_closed_loop
 from kbjax.lifting import Lifting, build_lifting

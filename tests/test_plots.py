@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from test_closed_loop import X0, planner_like_reference
+from helpers import X0, planner_like_reference
 
 pytest.importorskip("matplotlib")
 

@@ -28,21 +28,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
-from test_closed_loop import X0, planner_like_reference
-from test_edmd import bilinear_step, lstsq_reference, random_bilinear
-from test_identify import lifted_pairs
-from test_mpc_condense import (
-    N_P,
-    M,
+from helpers import CONDENSE_M as M
+from helpers import CONDENSE_N_P as N_P
+from helpers import (
+    X0,
+    bilinear_step,
     condense_jit,
+    lifted_pairs,
+    lstsq_reference,
+    planner_like_reference,
+    random_bilinear,
     random_problem,
     row_offsets,
     sensitivities_jit,
     stacked_cost_and_rows,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 import kbjax.checkpoint
 import kbjax.io

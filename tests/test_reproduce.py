@@ -5,7 +5,7 @@ import json
 import re
 
 import pytest
-from test_closed_loop import X0, planner_like_reference
+from helpers import X0, planner_like_reference
 
 from kbjax.cli import main
 from kbjax.closed_loop import run_closed_loop

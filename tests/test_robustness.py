@@ -13,8 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import rk4_np, tractor_rhs_np
-from test_closed_loop import X0, planner_like_reference
+from helpers import X0, planner_like_reference, rk4_np, tractor_rhs_np
 
 from kbjax.cli import main
 from kbjax.errors import InvalidInputError

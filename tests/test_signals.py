@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_closed_loop import CHECKPOINT, X0, planner_like_reference
+from helpers import CHECKPOINT, X0, planner_like_reference
 
 from kbjax.planning import save_reference
 

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from test_closed_loop import CHECKPOINT, X0, planner_like_reference
+from helpers import CHECKPOINT, X0, planner_like_reference
 
 from kbjax.cli import main
 from kbjax.mpc import MPCConfig

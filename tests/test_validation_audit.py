@@ -12,9 +12,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_cli_generate import assert_one_error_line, run_cli
-from test_closed_loop import X0, planner_like_reference
-from test_mpc_controllers import bilinear_controller, stable_kbm
+from helpers import X0, assert_one_error_line, bilinear_controller, planner_like_reference, run_cli, stable_kbm
 
 import kbjax.checkpoint
 import kbjax.dataset
