@@ -1,6 +1,7 @@
 """The package as a user meets it: start-up without jax, `--version`, the shipped model found
 from any directory, float64 however kbjax and jax are imported, and versions in the outputs."""
 
+import importlib
 import json
 import os
 import subprocess
@@ -59,6 +60,35 @@ def test_float64_when_kbjax_is_imported_before_jax():
     assert _python("import kbjax.simulate; import jax; print(jax.numpy.zeros(1).dtype)").strip() == "float64"
 
 
+def test_float64_is_set_once_and_can_be_turned_off():
+    """What `help(kbjax)` says: with jax imported first, kbjax sets the flag at once (the
+    environment untouched); `jax.config.update("jax_enable_x64", False)` after `import kbjax`
+    turns it off, and importing more of kbjax does not turn it on again."""
+    code = """
+import os, jax, kbjax
+print(jax.numpy.zeros(1).dtype, os.environ.get("JAX_ENABLE_X64"))
+jax.config.update("jax_enable_x64", False)
+import kbjax.identify, kbjax.mpc
+print(jax.numpy.zeros(1).dtype)
+"""
+    assert _python(code).split() == ["float64", "None", "float32"]
+
+
+ENTRY_POINTS = {"simulate": "kbjax.simulate", "generate_dataset": "kbjax.dataset", "identify": "kbjax.identify",
+                "KBM": "kbjax.models", "plan": "kbjax.planning", "kbmpc": "kbjax.mpc",
+                "run_closed_loop": "kbjax.closed_loop"}
+
+
+def test_main_entry_points_are_top_level_names():
+    for name, module in ENTRY_POINTS.items():
+        assert getattr(kbjax, name) is getattr(importlib.import_module(module), name), name
+    assert kbjax.montecarlo is importlib.import_module("kbjax.montecarlo")
+    assert {*ENTRY_POINTS, "montecarlo"} <= set(kbjax.__all__) <= set(dir(kbjax))
+    # the submodules first, in a fresh process: `kbjax.identify` is still the function
+    code = "import kbjax.identify, kbjax.simulate, kbjax; print(kbjax.identify.__name__, kbjax.simulate.__name__)"
+    assert _python(code).split() == ["identify", "simulate"]
+
+
 def test_simulate_stays_the_function_after_its_module_is_imported():
     import kbjax.closed_loop  # noqa: F401  (imports the submodule kbjax.simulate)
 
@@ -91,7 +121,8 @@ def build(command):
 
 def test_shipped_model_is_package_data_of_the_wheel(tmp_path):
     """setup.py's build step (what a wheel holds) puts every file of the top-level checkpoints/
-    in kbjax/checkpoints/; .ci/run checks the wheel end to end (`kbjax reproduce --quick`)."""
+    in kbjax/checkpoints/, and the PEP 561 marker kbjax/py.typed; .ci/run checks the wheel end
+    to end (`kbjax reproduce --quick`)."""
     done = subprocess.run([sys.executable, "setup.py", "-q", "build_py", "-d", str(tmp_path)], cwd=ROOT,
                           capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
@@ -100,6 +131,7 @@ def test_shipped_model_is_package_data_of_the_wheel(tmp_path):
     assert Path(kbjax.SHIPPED_MODEL, "kbjax.json") in files
     for name in files:
         assert (tmp_path / "kbjax" / "checkpoints" / name).read_bytes() == (source / name).read_bytes(), name
+    assert (tmp_path / "kbjax" / "py.typed").is_file()
 
 
 def test_lower_bounds_are_the_versions_ci_installs():

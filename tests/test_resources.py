@@ -2,6 +2,7 @@
 refusal of jobs that do not fit (with the available memory made small, never by allocating), the
 caps on order, horizon and dt, and the strict JSON writer of kbjax.io."""
 
+import importlib
 import json
 import math
 import subprocess
@@ -104,7 +105,7 @@ def test_build_lifting_caps_the_order_and_refuses_what_does_not_fit(tractor, sma
 
 
 def test_identify_refuses_an_edmd_that_does_not_fit(monkeypatch, small_dataset, small_memory):
-    import kbjax.identify as identify_module
+    identify_module = importlib.import_module("kbjax.identify")  # `kbjax.identify` is the function
 
     huge = types.SimpleNamespace(N=10**6)
     monkeypatch.setattr(identify_module, "build_lifting", lambda *args, **kwargs: huge)

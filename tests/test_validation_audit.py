@@ -7,6 +7,7 @@ checks the audit of issue 7 added."""
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -16,7 +17,6 @@ from helpers import X0, assert_one_error_line, bilinear_controller, planner_like
 
 import kbjax.checkpoint
 import kbjax.dataset
-import kbjax.identify
 import kbjax.planning
 from kbjax import CheckpointError, InvalidInputError
 from kbjax.checkpoint import check_checkpoint_path, save_model
@@ -66,7 +66,7 @@ def test_fit_bilinear_rejects_nonfinite_non_numeric_and_bad_chunks(kwargs, match
     ({"n_prune_samples": 0}, "n_prune_samples"),
 ])
 def test_identify_rejects_bad_arguments_before_lifting(monkeypatch, pendulum, kwargs, match):
-    monkeypatch.setattr(kbjax.identify, "build_lifting", refuse("build_lifting"))
+    monkeypatch.setattr(sys.modules["kbjax.identify"], "build_lifting", refuse("build_lifting"))
     data = generate_dataset(pendulum, 4, 3, 0.05)
     with pytest.raises(InvalidInputError, match=match):
         identify(**{"data": data, "rho": 1, **kwargs})
