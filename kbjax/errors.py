@@ -5,6 +5,11 @@ the subclasses also derive from the matching built-in (`ValueError`, `OSError`) 
 `except ValueError` code keeps working.
 """
 
+__all__ = [
+    "KbjaxError", "InvalidInputError", "DataFileError", "CheckpointError", "OutputError", "ResourceError",
+    "RunFailedError",
+]
+
 
 class KbjaxError(Exception):
     """Base class of every kbjax error."""

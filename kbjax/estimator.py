@@ -39,6 +39,8 @@ from .errors import InvalidInputError
 from .simulate import rk4_step
 from .validation import check_array, check_positive
 
+__all__ = ["EstimatorState", "ParamEstimator"]
+
 
 class EstimatorState(NamedTuple):
     """The estimate `theta: (q,)` and its information matrix `information: (q, q)`."""

@@ -14,6 +14,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+__all__ = ["sincos", "arctan", "sin", "cos", "tan"]
+
 # Cephes sin.c coefficients (|r| <= pi/4).
 _SIN = (
     1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,

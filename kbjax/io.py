@@ -26,6 +26,12 @@ import numpy as np
 
 from .errors import InvalidInputError, KbjaxError, OutputError
 
+__all__ = [
+    "check_writable", "check_output_dir", "failed_writes_named", "output_mode", "temporary_prefix",
+    "stale_temporaries", "remove_stale_temporaries", "atomic_path", "save_npz", "write_text", "load_npz",
+    "NON_FINITE_KEY", "strict_json", "write_json",
+]
+
 
 def check_writable(path):
     """Raise `InvalidInputError` unless `path`'s directory exists and is writable."""

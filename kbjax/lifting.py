@@ -31,6 +31,8 @@ import numpy as np
 from .errors import InvalidInputError
 from .resources import check_fits, check_order, lifting_bytes, raw_lifting_size
 
+__all__ = ["Observable", "raw_observables", "evaluate", "Lifting", "select_observables", "build_lifting"]
+
 
 @dataclasses.dataclass(frozen=True)
 class Observable:

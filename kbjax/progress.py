@@ -17,6 +17,8 @@ import os
 import sys
 import time
 
+__all__ = ["DEFAULT_INTERVAL", "INTERVAL_ENV", "default_interval", "Progress", "iterate", "add_quiet_option"]
+
 DEFAULT_INTERVAL = 10.0
 INTERVAL_ENV = "KBJAX_PROGRESS_INTERVAL"
 

@@ -8,6 +8,8 @@ import platform
 
 from . import __version__
 
+__all__ = ["versions", "versions_markdown"]
+
 
 def _device() -> str:
     """`'cpu (2 x cpu)'`: the default backend, then the number and kind of its devices."""

@@ -23,6 +23,12 @@ import resource
 
 from .errors import InvalidInputError, ResourceError
 
+__all__ = [
+    "MAX_ORDER", "MAX_HORIZON", "DT_RANGE", "available_memory", "format_bytes", "check_fits", "check_order",
+    "check_horizon", "check_dt", "dataset_bytes", "raw_lifting_size", "lifting_bytes", "edmd_bytes",
+    "condensed_qp_bytes", "step_program_bytes", "montecarlo_bytes",
+]
+
 MAX_ORDER = 10
 MAX_HORIZON = 1000
 DT_RANGE = (1e-6, 10.0)

@@ -7,6 +7,8 @@ while a source checkout or an editable install reads it where it is, next to `kb
 
 from pathlib import Path
 
+__all__ = ["SHIPPED_MODEL", "shipped_model_path"]
+
 SHIPPED_MODEL = "tractor_trailer_rho2"
 
 

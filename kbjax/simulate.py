@@ -14,6 +14,8 @@ import numpy as np
 from .errors import InvalidInputError
 from .validation import check_array, check_positive
 
+__all__ = ["rk4_step", "rollout", "check_batch_params", "simulate"]
+
 
 def rk4_step(system, x, u, params, dt):
     """One RK4 step from `x: (n_x, *batch)` holding `u: (m, *batch)` for `dt` seconds."""

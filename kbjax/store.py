@@ -38,6 +38,11 @@ from .progress import Progress
 from .systems import get_system
 from .validation import check_positive
 
+__all__ = [
+    "FORMAT", "ATTRIBUTE", "DTYPES", "IDENTITY", "StoreSpec", "n_chunks", "create_store", "atomic_dir",
+    "write_chunks", "finish_store", "write_store", "open_store", "StoredArray", "StoredDataset", "prefetched",
+]
+
 FORMAT = 1
 ATTRIBUTE = "kbjax_dataset"
 DTYPES = ("float64", "float32")

@@ -14,6 +14,11 @@ import numpy as np
 
 from .errors import InvalidInputError
 
+__all__ = [
+    "as_real_array", "as_real_scalar", "first_nonfinite", "check_finite", "check_array", "check_positive",
+    "check_seed", "check_in_range",
+]
+
 _REAL_KINDS = "fiu"  # float, signed and unsigned integer
 
 

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+__all__ = ["ARMIJO", "MEMORY", "Solution", "minimize"]
+
 ARMIJO = 1e-4
 MEMORY = 20
 

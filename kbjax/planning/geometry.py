@@ -14,6 +14,8 @@ import numpy as np
 
 from .. import fastmath
 
+__all__ = ["Footprint", "discs", "disc_centers", "box_signed_distance", "rectangles", "box_polygons"]
+
 
 @dataclasses.dataclass(frozen=True)
 class Footprint:

@@ -14,6 +14,8 @@ from .reference import Reference, dynamic_defect, resample, steps_per_node
 from .scenarios import SCENARIOS, Scenario
 from .shooting import ShootingProblem
 
+__all__ = ["get_scenario", "plan"]
+
 
 @eqx.filter_jit
 def _clearance(system, footprint, y, walls):

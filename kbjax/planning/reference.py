@@ -30,6 +30,10 @@ from ..simulate import rk4_step
 from ..systems import TractorTrailer
 from ..validation import as_real_array, as_real_scalar, check_positive
 
+__all__ = [
+    "REPORT_KEYS", "Reference", "steps_per_node", "resample", "dynamic_defect", "save_reference", "load_reference",
+]
+
 # defect_max, defect_mean: of d_k above; node_defect: max |x_{k+1} - RK4(x_k, u_k, dt_plan)|
 # over the plan's intervals; violation: the plan's largest limit or collision violation at the
 # nodes (m or rad, 0 if none); goal_error: max |x_N - goal|; clearance: the smallest distance

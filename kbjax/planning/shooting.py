@@ -22,6 +22,8 @@ import numpy as np
 from ..simulate import rk4_step
 from . import geometry
 
+__all__ = ["STEER_WEIGHT", "ShootingProblem"]
+
 STEER_WEIGHT = 0.1  # w: keeps tan(phi) near zero where the manoeuvre allows it
 
 
