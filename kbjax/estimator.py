@@ -28,16 +28,21 @@ controller falls back to its offline model until the data have pinned the parame
 transition whose residual or Jacobian is not finite is skipped.
 """
 
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
 from .simulate import rk4_step
 from .validation import check_array, check_positive
+
+if TYPE_CHECKING:
+    from .systems.base import ControlAffineSystem
 
 __all__ = ["EstimatorState", "ParamEstimator"]
 
@@ -76,8 +81,11 @@ class ParamEstimator(eqx.Module):
     forgetting: jax.Array
     min_information: jax.Array
 
-    def __init__(self, system, dt, names=None, prior=None, fixed=None, prior_std=0.05, noise_std=1e-4,
-                 forgetting=0.995, low=None, high=None, max_step=0.02, min_information=None):
+    def __init__(self, system: "ControlAffineSystem", dt: float, names: Sequence[str] | None = None,
+                 prior: ArrayLike | None = None, fixed: Mapping[str, float] | None = None,
+                 prior_std: ArrayLike = 0.05, noise_std: ArrayLike = 1e-4, forgetting: float = 0.995,
+                 low: ArrayLike | None = None, high: ArrayLike | None = None, max_step: ArrayLike = 0.02,
+                 min_information: ArrayLike | None = None) -> None:
         names = tuple(system.param_names if names is None else names)
         unknown = sorted(set(names) - set(system.param_names))
         if unknown or not names or len(set(names)) != len(names):
@@ -114,15 +122,15 @@ class ParamEstimator(eqx.Module):
         self.min_information = jnp.asarray(float(np.max(prior_std**-2.0)) if min_information is None
                                            else check_positive("min_information", min_information))
 
-    def init(self):
+    def init(self) -> EstimatorState:
         """The state before any data: the prior and its information."""
         return EstimatorState(self.prior, self.prior_information)
 
-    def params(self, theta):
+    def params(self, theta: ArrayLike) -> Any:
         """The system's parameter pytree for `theta: (q,)` and the fixed values."""
         return self.system.make_params(**dict(self.fixed), **dict(zip(self.names, theta, strict=True)))
 
-    def update(self, state, x, u, x_next):
+    def update(self, state: EstimatorState, x: ArrayLike, u: ArrayLike, x_next: ArrayLike) -> EstimatorState:
         """The state after the transition `x: (n_x,)` -> `x_next: (n_x,)` under `u: (m,)`."""
         step = lambda theta: rk4_step(self.system, x, u, self.params(theta), self.dt)  # noqa: E731
         jac, pred = jax.jacfwd(lambda theta: (step(theta),) * 2, has_aux=True)(state.theta)  # (n_x, q)
@@ -135,17 +143,17 @@ class ParamEstimator(eqx.Module):
         ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(info))
         return EstimatorState(jnp.where(ok, theta, state.theta), jnp.where(ok, info, state.information))
 
-    def data_information(self, state):
+    def data_information(self, state: EstimatorState) -> jax.Array:
         """`(*batch, q)`: each parameter's marginal information from the data (module docstring);
         `state` one estimate or a batch (e.g. from `run`)."""
         inverse = jnp.linalg.inv(state.information)
         return 1.0 / jnp.diagonal(inverse, axis1=-2, axis2=-1) - jnp.diag(self.prior_information)
 
-    def model_params(self, state):
+    def model_params(self, state: EstimatorState) -> jax.Array:
         """`(*batch, q)`: the estimate where `data_information >= min_information`, else the prior."""
         return jnp.where(self.data_information(state) >= self.min_information, state.theta, self.prior)
 
-    def run(self, x, u, state=None):
+    def run(self, x: ArrayLike, u: ArrayLike, state: EstimatorState | None = None) -> EstimatorState:
         """Estimates along a recorded trajectory `x: (T, n_x)`, `u: (T-1, m)`: the states after
         each transition, `EstimatorState` with leaves `(T-1, ...)` (one `lax.scan`)."""
         x = check_array("x", x, (None, self.system.n_x))

@@ -13,6 +13,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 __all__ = ["sincos", "arctan", "sin", "cos", "tan"]
 
@@ -48,7 +49,7 @@ def _horner(z, coeffs, leading_one=False):
 
 
 @jax.custom_jvp
-def sincos(x):
+def sincos(x: ArrayLike) -> tuple[jax.Array, jax.Array]:
     """`(sin(x), cos(x))` of a float64 array, for |x| up to about 1e8."""
     x = jnp.asarray(x, jnp.float64)
     quadrant = jnp.round(x * (2.0 / math.pi))
@@ -70,7 +71,7 @@ def _sincos_jvp(primals, tangents):
 
 
 @jax.custom_jvp
-def arctan(x):
+def arctan(x: ArrayLike) -> jax.Array:
     """`arctan(x)` of a float64 array."""
     x = jnp.asarray(x, jnp.float64)
     # A sign that is never 0 (unlike jnp.sign), so the derivative at x = 0 is 1, not 0.
@@ -94,16 +95,16 @@ def _arctan_jvp(primals, tangents):
     return arctan(x), t / (1.0 + x * x)
 
 
-def sin(x):
+def sin(x: ArrayLike) -> jax.Array:
     return sincos(x)[0]
 
 
-def cos(x):
+def cos(x: ArrayLike) -> jax.Array:
     return sincos(x)[1]
 
 
 @jax.custom_jvp
-def tan(x):
+def tan(x: ArrayLike) -> jax.Array:
     """`tan(x)` as sin/cos; infinite where cos(x) is zero, like `jnp.tan`."""
     s, c = sincos(x)
     return s / c

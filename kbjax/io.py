@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 
-def check_writable(path):
+def check_writable(path: str | os.PathLike) -> Path:
     """Raise `InvalidInputError` unless `path`'s directory exists and is writable."""
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
@@ -46,7 +46,7 @@ def check_writable(path):
     return path
 
 
-def check_output_dir(path):
+def check_output_dir(path: str | os.PathLike) -> Path:
     """Raise `InvalidInputError` unless `path` is a writable directory or can be created as one
     (not a file; its nearest existing ancestor a writable directory). Returns `path`."""
     path = Path(path)
@@ -153,7 +153,7 @@ def remove_stale_temporaries(path: str | os.PathLike) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path):
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds.
     Stale temporaries of `path` left by killed writers are removed first; a full disk (or
     another failed write) raises `OutputError` naming `path`, and leaves no temporary."""
@@ -173,19 +173,19 @@ def atomic_path(path):
         raise
 
 
-def save_npz(path, **arrays):
+def save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     """Write `arrays` to the `.npz` file `path` atomically."""
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
 
 
-def write_text(path, text):
+def write_text(path: str | os.PathLike, text: str) -> None:
     """Write `text` to `path` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
 
 
-def load_npz(path, what):
+def load_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
     """All arrays of the `.npz` file `path` as a dict; `DataFileError` naming `what` (e.g.
     "data file") if it is missing or not a readable `.npz` file."""
     from .errors import DataFileError
@@ -205,7 +205,7 @@ def load_npz(path, what):
 NON_FINITE_KEY = "non_finite_written_as_null"
 
 
-def strict_json(obj, indent: int | None = None) -> str:
+def strict_json(obj: object, indent: int | None = None) -> str:
     """`obj` as standard JSON text (RFC 8259: no `NaN`, `Infinity`), for every output file.
 
     numpy and jax scalars and arrays become numbers and lists, paths strings. A non-finite float is written
@@ -235,6 +235,6 @@ def strict_json(obj, indent: int | None = None) -> str:
     return json.dumps(data, indent=indent, allow_nan=False)
 
 
-def write_json(path: str | os.PathLike, obj, indent: int = 1) -> None:
+def write_json(path: str | os.PathLike, obj: object, indent: int = 1) -> None:
     """Write `strict_json(obj, indent)` and a final newline to `path` atomically."""
     write_text(path, strict_json(obj, indent) + "\n")

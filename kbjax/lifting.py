@@ -23,13 +23,19 @@ below `dependence_tol` (relative). Only the kept observables are evaluated after
 
 import dataclasses
 import itertools
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
 from .resources import check_fits, check_order, lifting_bytes, raw_lifting_size
+
+if TYPE_CHECKING:
+    from .systems.base import ControlAffineSystem
 
 __all__ = ["Observable", "raw_observables", "evaluate", "Lifting", "select_observables", "build_lifting"]
 
@@ -42,13 +48,13 @@ class Observable:
     base: int
     word: tuple[int, ...]
 
-    def name(self, system):
+    def name(self, system: "ControlAffineSystem") -> str:
         bases = [f"h_{n}" for n in system.output_names] + list(system.state_names)
         fields = ["f"] + [f"g_{n}" for n in system.input_names]
         return "".join(f"L_{fields[i]} " for i in reversed(self.word)) + bases[self.base]
 
 
-def raw_observables(system, rho):
+def raw_observables(system: "ControlAffineSystem", rho: int) -> list[Observable]:
     """The raw lifting's observables in order: outputs, then each base's tower of order rho."""
     rho = int(rho)
     if rho < 0:
@@ -108,7 +114,8 @@ def _level_functions(system, nodes_per_level, params):
     return fns
 
 
-def evaluate(system, observables, x, params=None):
+def evaluate(system: "ControlAffineSystem", observables: Sequence[Observable], x: ArrayLike,
+             params: Any = None) -> jax.Array:
     """Observables at states `x: (n_x, *batch)` -> `(len(observables), *batch)`."""
     params = system.nominal_params() if params is None else params
     wanted = set(observables)
@@ -146,16 +153,16 @@ class Lifting:
     n_raw: int
 
     @property
-    def N(self):
+    def N(self) -> int:
         return len(self.observables)
 
-    def lift(self, x):
+    def lift(self, x: ArrayLike) -> jax.Array:
         """`z = psi_x(x)`: `x: (n_x, *batch)` -> `(N, *batch)`."""
         return evaluate(self.system, self.observables, x)
 
     __call__ = lift
 
-    def names(self):
+    def names(self) -> list[str]:
         return [o.name(self.system) for o in self.observables]
 
     def __hash__(self):
@@ -166,7 +173,8 @@ class Lifting:
                 and self.observables == other.observables)
 
 
-def select_observables(values, n_keep_first, zero_tol=1e-10, dependence_tol=1e-7):
+def select_observables(values: np.ndarray, n_keep_first: int, zero_tol: float = 1e-10,
+                       dependence_tol: float = 1e-7) -> list[int]:
     """Indices of the columns of `values: (M, R)` to keep (see the module docstring).
 
     The first `n_keep_first` columns (the outputs) are kept unconditionally.
@@ -223,8 +231,9 @@ def _live_values(system, rho, samples, zero_tol):
     return values
 
 
-def build_lifting(system, rho=2, samples=None, n_samples=2000, seed=12345, zero_tol=1e-10,
-                  dependence_tol=1e-7):
+def build_lifting(system: "ControlAffineSystem", rho: int = 2, samples: ArrayLike | None = None,
+                  n_samples: int = 2000, seed: int = 12345, zero_tol: float = 1e-10,
+                  dependence_tol: float = 1e-7) -> Lifting:
     """Build the pruned derivative lifting of order `rho` for `system` (nominal parameters).
 
     `samples: (M, n_x)` are states to decide pruning on; if omitted, `n_samples` states are

@@ -16,9 +16,12 @@ commands' `--quiet`) shows nothing at all.
 import os
 import sys
 import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import TextIO, TypeVar
 
 __all__ = ["DEFAULT_INTERVAL", "INTERVAL_ENV", "default_interval", "Progress", "iterate", "add_quiet_option"]
 
+_T = TypeVar("_T")
 DEFAULT_INTERVAL = 10.0
 INTERVAL_ENV = "KBJAX_PROGRESS_INTERVAL"
 
@@ -51,8 +54,9 @@ class Progress:
     when `stream` is a TTY).
     """
 
-    def __init__(self, total, desc="", unit="it", enabled=True, interval=None, stream=None, clock=None,
-                 terminal=None):
+    def __init__(self, total: int | None, desc: str = "", unit: str = "it", enabled: bool = True,
+                 interval: float | None = None, stream: TextIO | None = None,
+                 clock: Callable[[], float] | None = None, terminal: bool | None = None) -> None:
         self.total, self.desc, self.unit, self.done = total, desc, unit, 0
         self.enabled = enabled
         self._stream = sys.stderr if stream is None else stream
@@ -122,7 +126,8 @@ class Progress:
         self.close()
 
 
-def iterate(iterable, desc: str = "", unit: str = "it", enabled: bool = True, total: int | None = None):
+def iterate(iterable: Iterable[_T], desc: str = "", unit: str = "it", enabled: bool = True,
+            total: int | None = None) -> Iterator[_T]:
     """Yield the items of `iterable`, counting each in a `Progress` (`total`: `len(iterable)` if
     it has one)."""
     if total is None and hasattr(iterable, "__len__"):

@@ -6,18 +6,24 @@ checked, jit-compiled batch entry point in the data layout `(K, S+1, n_x)`: it r
 as `(n_x, K)` arrays inside one `lax.scan` over time, each trajectory with its own parameters.
 """
 
+from typing import TYPE_CHECKING, Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
 from .validation import check_array, check_positive
 
+if TYPE_CHECKING:
+    from .systems.base import ControlAffineSystem
+
 __all__ = ["rk4_step", "rollout", "check_batch_params", "simulate"]
 
 
-def rk4_step(system, x, u, params, dt):
+def rk4_step(system: "ControlAffineSystem", x: ArrayLike, u: ArrayLike, params: Any, dt: ArrayLike) -> jax.Array:
     """One RK4 step from `x: (n_x, *batch)` holding `u: (m, *batch)` for `dt` seconds."""
     f = lambda x: system.dynamics(x, u, params)  # noqa: E731
     k1 = f(x)
@@ -27,7 +33,7 @@ def rk4_step(system, x, u, params, dt):
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rollout(system, x0, us, params, dt):
+def rollout(system: "ControlAffineSystem", x0: ArrayLike, us: ArrayLike, params: Any, dt: ArrayLike) -> jax.Array:
     """States `(S+1, n_x, *batch)` from `x0: (n_x, *batch)` under `us: (S, m, *batch)`."""
 
     def step(x, u):
@@ -50,7 +56,7 @@ def _simulate(system, x0, us, params, dt):
     return jnp.swapaxes(jnp.concatenate([x0[None], xs]), 0, 1)
 
 
-def check_batch_params(system, params, batch):
+def check_batch_params(system: "ControlAffineSystem", params: Any, batch: int) -> Any:
     """Validate a parameter pytree for a batch: each leaf a scalar or `(batch,)`; in range."""
     system.check_params(params)
     for name in system.param_names:
@@ -60,7 +66,8 @@ def check_batch_params(system, params, batch):
     return jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), params)
 
 
-def simulate(system, x0, us, params=None, dt=0.05):
+def simulate(system: "ControlAffineSystem", x0: ArrayLike, us: ArrayLike, params: Any = None,
+             dt: float = 0.05) -> jax.Array:
     """Simulate a batch of trajectories with RK4 (jit-compiled, float64).
 
     **Arguments:**

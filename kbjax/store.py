@@ -27,6 +27,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,11 @@ from .io import check_output_dir
 from .progress import Progress
 from .systems import get_system
 from .validation import check_positive
+
+if TYPE_CHECKING:
+    import zarr
+
+    from .systems.base import ControlAffineSystem
 
 __all__ = [
     "FORMAT", "ATTRIBUTE", "DTYPES", "IDENTITY", "StoreSpec", "n_chunks", "create_store", "atomic_dir",
@@ -106,7 +112,7 @@ def _codecs():
     return [ZstdCodec(level=1), Crc32cCodec()]
 
 
-def create_store(path, spec: StoreSpec, resume: bool = False):
+def create_store(path: str | os.PathLike, spec: StoreSpec, resume: bool = False) -> "zarr.Group":
     """Create the empty store `path` for `spec` (its arrays, no chunk written), or with `resume`
     open the existing one, refusing one whose run differs (naming each field that differs).
     Returns the zarr group. A path that exists is refused without `resume` (nothing deleted)."""
@@ -146,7 +152,7 @@ def _create_arrays(path, meta):
 
 
 @contextlib.contextmanager
-def atomic_dir(path):
+def atomic_dir(path: Path) -> Iterator[Path]:
     """Yield a temporary directory path beside `path`; rename it onto `path` (which must not
     exist) only if the block succeeds, else remove it."""
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
@@ -161,7 +167,7 @@ def atomic_dir(path):
         raise
 
 
-def write_chunks(path, chunk_ids: Iterable[int] | None = None, progress: bool = False,
+def write_chunks(path: str | os.PathLike, chunk_ids: Iterable[int] | None = None, progress: bool = False,
                  on_chunk: Callable[[int], None] | None = None) -> int:
     """Simulate and write the chunks `chunk_ids` (all by default) of the store `path` that are
     not marked done; call `on_chunk(i)` after chunk `i` is written and marked. Memory is bounded
@@ -204,7 +210,7 @@ def _write_chunk(path, group, meta, i):
         ) from None
 
 
-def finish_store(path) -> list[int]:
+def finish_store(path: str | os.PathLike) -> list[int]:
     """Mark the store `path` complete if every chunk is written; return the missing chunks."""
     group = _open_group(Path(path), "r+")
     meta = _metadata(path, group)
@@ -214,7 +220,7 @@ def finish_store(path) -> list[int]:
     return missing
 
 
-def write_store(path, spec: StoreSpec, resume: bool = False, progress: bool = False,
+def write_store(path: str | os.PathLike, spec: StoreSpec, resume: bool = False, progress: bool = False,
                 on_chunk: Callable[[int], None] | None = None) -> "StoredDataset":
     """Generate the data set `spec` into the store `path` chunk by chunk (see the module
     docstring); with `resume`, continue an interrupted run of the same spec, writing only the
@@ -249,7 +255,7 @@ def _describe(ids, limit=10):
     return f"{len(ids)} chunks ({shown}{', ...' if len(ids) > limit else ''})"
 
 
-def open_store(path, allow_incomplete: bool = False) -> "StoredDataset":
+def open_store(path: str | os.PathLike, allow_incomplete: bool = False) -> "StoredDataset":
     """Open the store `path` for lazy reading. Refuses (`DataFileError`) a directory that is no
     kbjax store, a store of an unknown system or whose arrays do not fit its system, and, unless
     `allow_incomplete`, a store not marked complete, naming its missing chunks."""
@@ -281,7 +287,7 @@ class StoredArray:
     """A read-only float64 view of a stored array: `a[rows]` reads only the chunks it covers
     and refuses a damaged or unwritten one (`DataFileError` naming it)."""
 
-    def __init__(self, path, name, array):
+    def __init__(self, path: str | os.PathLike, name: str, array: "zarr.Array") -> None:
         self._path, self._name, self._array = path, name, array
         self.shape, self.ndim, self.dtype = array.shape, array.ndim, np.dtype(np.float64)
 
@@ -315,7 +321,7 @@ class StoredDataset:
     `StoredArray`s), plus `chunk`, `dtype` and `path`; `blocks(size)` streams it and `load()`
     reads it whole into a `Dataset`."""
 
-    def __init__(self, path, group, meta, system):
+    def __init__(self, path: Path, group: "zarr.Group", meta: dict, system: "ControlAffineSystem") -> None:
         self.path, self.meta = path, meta
         self.x = StoredArray(path, "x", group["x"])
         self.u = StoredArray(path, "u", group["u"])
@@ -327,11 +333,11 @@ class StoredDataset:
             setattr(self, name, np.asarray(meta[name]))
 
     @property
-    def n_trajectories(self):
+    def n_trajectories(self) -> int:
         return self.meta["n"]
 
     @property
-    def steps(self):
+    def steps(self) -> int:
         return self.meta["steps"]
 
     def blocks(self, size: int, part: tuple[int, int] = (0, 1)) -> Iterator[tuple[np.ndarray, np.ndarray]]:

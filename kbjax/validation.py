@@ -22,7 +22,7 @@ __all__ = [
 _REAL_KINDS = "fiu"  # float, signed and unsigned integer
 
 
-def as_real_array(name: str, value) -> np.ndarray:
+def as_real_array(name: str, value: object) -> np.ndarray:
     """`value` as a float64 numpy array (any shape); `InvalidInputError` unless it holds real
     numbers (floats or integers; module docstring)."""
     try:
@@ -37,7 +37,7 @@ def as_real_array(name: str, value) -> np.ndarray:
     return arr.astype(np.float64, copy=False)
 
 
-def as_real_scalar(name: str, value) -> float:
+def as_real_scalar(name: str, value: object) -> float:
     """`value` as a Python float; `InvalidInputError` unless it is one real number (a 0-d array
     or a scalar; not checked for finiteness)."""
     arr = as_real_array(name, value)
@@ -68,7 +68,8 @@ def check_finite(name: str, arr: np.ndarray, axes: tuple[str, ...] | None = None
     raise InvalidInputError(f"{name} contains {bad} NaN/inf value(s), the first at {at} ({arr[where]})")
 
 
-def check_array(name, value, shape, *, finite=True, axes=None):
+def check_array(name: str, value: object, shape: tuple[int | None, ...], *, finite: bool = True,
+                axes: tuple[str, ...] | None = None) -> np.ndarray:
     """Return `value` as a float64 numpy array after checking its dtype (module docstring),
     shape and finiteness (`axes` names the axes in the NaN/inf message, see `check_finite`).
 
@@ -83,7 +84,7 @@ def check_array(name, value, shape, *, finite=True, axes=None):
     return arr
 
 
-def check_positive(name, value, *, integer=False):
+def check_positive(name: str, value: object, *, integer: bool = False) -> float | int:
     """Return `value` after checking that it is a finite number > 0 (an int if `integer`)."""
     if integer:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
@@ -100,14 +101,14 @@ def check_positive(name, value, *, integer=False):
     return v
 
 
-def check_seed(name: str, value) -> int:
+def check_seed(name: str, value: object) -> int:
     """Return `value` as an int after checking that it is an integer in [0, 2^63) (a PRNG seed)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value < 2**63:
         raise InvalidInputError(f"{name} must be a non-negative integer, got {value!r} (at most 2**63 - 1)")
     return int(value)
 
 
-def check_in_range(name, value, low, high, *, low_open=False):
+def check_in_range(name: str, value: object, low: float, high: float, *, low_open: bool = False) -> np.ndarray:
     """Check low <= value <= high elementwise (low < value if `low_open`); return float64 array."""
     arr = as_real_array(name, value)
     if not np.all(np.isfinite(arr)):

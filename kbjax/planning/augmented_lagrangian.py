@@ -16,12 +16,14 @@ curvature or the direction is not a descent direction.
 """
 
 import typing
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.typing import ArrayLike
 
 __all__ = ["ARMIJO", "MEMORY", "Solution", "minimize"]
 
@@ -106,8 +108,9 @@ def _minimize_subproblem(problem, z0, lam, nu, rho, max_iter, gtol):
     return jax.lax.while_loop(cond, body, init)
 
 
-def minimize(problem, z0, *, tol=1e-7, gtol=1e-6, rho0=10.0, rho_max=1e8, max_outer=30,
-             max_inner=400):
+def minimize(problem: Callable[[jax.Array], tuple[jax.Array, jax.Array, jax.Array]], z0: ArrayLike, *,
+             tol: float = 1e-7, gtol: float = 1e-6, rho0: float = 10.0, rho_max: float = 1e8,
+             max_outer: int = 30, max_inner: int = 400) -> Solution:
     """Solve `min f s.t. h = 0, g <= 0` where `problem(z) -> (f, h (n_h,), g (n_g,))`.
 
     `problem` is a pytree (an `eqx.Module`) so that solving another instance of the same shape

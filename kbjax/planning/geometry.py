@@ -8,11 +8,17 @@ smooth distance `signed_distance(center, box) >= radius`.
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .. import fastmath
+
+if TYPE_CHECKING:
+    from ..systems import TractorTrailer
 
 __all__ = ["Footprint", "discs", "disc_centers", "box_signed_distance", "rectangles", "box_polygons"]
 
@@ -34,7 +40,7 @@ class Footprint:
     tractor_discs: int = 4
     trailer_discs: int = 5
 
-    def extents(self, system):
+    def extents(self, system: "TractorTrailer") -> np.ndarray:
         """`[tractor_rear, tractor_front, trailer_rear, trailer_front, width]` (m), `(5,)`."""
         return np.array([-system.lH, system.l0 + self.front_overhang, -self.rear_overhang,
                          system.l1 - self.hitch_gap, self.width])
@@ -46,7 +52,7 @@ def _disc_row(rear, front, width, n):
     return rear + length * (np.arange(n) + 0.5) / n, math.hypot(length / (2 * n), width / 2)
 
 
-def discs(system, footprint):
+def discs(system: "TractorTrailer", footprint: Footprint) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`(offsets, radii, on_trailer)`, each `(n_d,)`: the covering discs in the body frames."""
     tr_rear, tr_front, tl_rear, tl_front, width = footprint.extents(system)
     off0, r0 = _disc_row(tr_rear, tr_front, width, footprint.tractor_discs)
@@ -55,7 +61,7 @@ def discs(system, footprint):
     return np.r_[off0, off1], np.r_[np.full(len(off0), r0), np.full(len(off1), r1)], on_trailer
 
 
-def disc_centers(system, footprint, y):
+def disc_centers(system: "TractorTrailer", footprint: Footprint, y: ArrayLike) -> jax.Array:
     """Disc centers `(n_d, 2, *batch)` of outputs `y: (8, *batch)` (components first)."""
     offsets, _, on_trailer = discs(system, footprint)
     s0, c0 = fastmath.sincos(y[2])
@@ -68,7 +74,7 @@ def disc_centers(system, footprint, y):
     return jnp.stack([cx, cy], axis=1)
 
 
-def box_signed_distance(p, boxes):
+def box_signed_distance(p: ArrayLike, boxes: ArrayLike) -> jax.Array:
     """Signed distance `(n_b, *batch)` from points `p: (2, *batch)` to `boxes: (n_b, 2, 2)`.
 
     Positive outside a box (Euclidean distance), negative inside (depth to the nearest side).
@@ -84,7 +90,7 @@ def box_signed_distance(p, boxes):
     return outside + jnp.minimum(jnp.max(q, axis=1), 0.0)
 
 
-def rectangles(extents, y):
+def rectangles(extents: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Corners `(2, 4, 2)` (tractor, trailer; counter-clockwise; x, y) of the bodies with
     `extents` (`Footprint.extents`, `(5,)`) at one output `y: (8,)`."""
     tr_rear, tr_front, tl_rear, tl_front, width = extents
@@ -100,7 +106,7 @@ def rectangles(extents, y):
                      corners(y[6], y[7], y[3], tl_rear, tl_front)])
 
 
-def box_polygons(boxes):
+def box_polygons(boxes: np.ndarray) -> np.ndarray:
     """Counter-clockwise corners `(n, 4, 2)` of boxes `(n, 2, 2)`."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 2, 2)
     lo, hi = boxes[:, 0], boxes[:, 1]

@@ -26,7 +26,7 @@ def _clearance(system, footprint, y, walls):
     return jnp.min(distance - radii[None, :, None], initial=jnp.inf)
 
 
-def get_scenario(scenario):
+def get_scenario(scenario: str | Scenario) -> Scenario:
     """A `Scenario`, or the one of `SCENARIOS` called `scenario`."""
     if isinstance(scenario, Scenario):
         return scenario
@@ -40,8 +40,10 @@ def get_scenario(scenario):
 _TRACTOR_TRAILER, _FOOTPRINT = TractorTrailer(), geometry.Footprint()
 
 
-def plan(scenario, system=_TRACTOR_TRAILER, *, dt=0.05, dt_plan=0.5, margin=0.9, buffer=0.1,
-         footprint=_FOOTPRINT, tol=1e-7, max_outer=30, max_inner=400):
+def plan(scenario: str | Scenario, system: TractorTrailer = _TRACTOR_TRAILER, *, dt: float = 0.05,
+         dt_plan: float = 0.5, margin: float = 0.9, buffer: float = 0.1,
+         footprint: geometry.Footprint = _FOOTPRINT, tol: float = 1e-7, max_outer: int = 30,
+         max_inner: int = 400) -> Reference:
     """Plan the reference of `scenario` (a name of `SCENARIOS` or a `Scenario`).
 
     **Arguments:**

@@ -19,6 +19,8 @@ and the scalars of `REPORT_KEYS`.
 """
 
 import dataclasses
+import os
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -29,6 +31,9 @@ from ..io import load_npz, save_npz
 from ..simulate import rk4_step
 from ..systems import TractorTrailer
 from ..validation import as_real_array, as_real_scalar, check_positive
+
+if TYPE_CHECKING:
+    from ..systems.base import ControlAffineSystem
 
 __all__ = [
     "REPORT_KEYS", "Reference", "steps_per_node", "resample", "dynamic_defect", "save_reference", "load_reference",
@@ -64,12 +69,12 @@ class Reference:
     report: dict
 
     @property
-    def x0(self):
+    def x0(self) -> np.ndarray:
         """The initial state `(6,)`, the first reference state."""
         return self.x[0]
 
 
-def steps_per_node(dt_plan, dt):
+def steps_per_node(dt_plan: float, dt: float) -> int:
     """`dt_plan / dt` as an int; raises `InvalidInputError` unless it is a positive integer."""
     r = int(round(dt_plan / dt))
     if r < 1 or abs(r * dt - dt_plan) > 1e-9 * dt_plan:
@@ -77,7 +82,8 @@ def steps_per_node(dt_plan, dt):
     return r
 
 
-def resample(system, x_plan, u_plan, dt_plan, dt):
+def resample(system: "ControlAffineSystem", x_plan: np.ndarray, u_plan: np.ndarray, dt_plan: float,
+             dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Interpolate nodes `x_plan (N+1, 6)` every `dt_plan` s, inputs `u_plan (N, 2)` held, to
     every `dt` s (`dt_plan / dt` must be an integer `r`). Returns `t (rN+1,)`, `x (rN+1, 6)`,
     `u (rN, 2)` and `y = h(x) (rN+1, 8)`."""
@@ -101,13 +107,14 @@ def _one_step(system, x, u, dt):
     return system.output(rk4_step(system, x.T, u.T, system.nominal_params(), dt)).T
 
 
-def dynamic_defect(system, x, u, y, dt):
+def dynamic_defect(system: "ControlAffineSystem", x: np.ndarray, u: np.ndarray, y: np.ndarray,
+                   dt: float) -> np.ndarray:
     """`d_k = |y_{k+1} - h(RK4(x_k, u_k, dt))|_2`, `(T-1,)`, with the nominal model."""
     y_next = _one_step(system, jnp.asarray(x[:-1]), jnp.asarray(u), jnp.float64(dt))
     return np.linalg.norm(y[1:] - np.asarray(y_next), axis=1)
 
 
-def save_reference(path, ref):
+def save_reference(path: str | os.PathLike, ref: Reference) -> None:
     """Write `ref` to the `.npz` file `path` atomically (see the module docstring)."""
     save_npz(path, t=ref.t, x=ref.x, y=ref.y, u=ref.u, x0=ref.x0, dt=np.float64(ref.dt),
              scenario=np.array(ref.scenario), walls=ref.walls, footprint=ref.footprint,
@@ -115,7 +122,7 @@ def save_reference(path, ref):
              **{k: np.float64(ref.report[k]) for k in REPORT_KEYS})
 
 
-def load_reference(path, dt=0.05):
+def load_reference(path: str | os.PathLike, dt: float = 0.05) -> Reference:
     """Read and check a reference written by `save_reference`; it must be sampled every `dt`
     s. Raises `DataFileError` naming what is wrong."""
     dt = check_positive("dt", dt)

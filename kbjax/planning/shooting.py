@@ -16,8 +16,10 @@ flattened, `(8 N,)`. With `lim` the limits of the system times `margin`:
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..simulate import rk4_step
 from . import geometry
@@ -41,38 +43,38 @@ class ShootingProblem(eqx.Module):
     buffer: float = eqx.field(static=True)
 
     @property
-    def state_limits(self):
+    def state_limits(self) -> np.ndarray:
         """`(3,)` bounds on tan(phi), v and the jack-knife angle."""
         s = self.system
         return self.margin * np.array([math.tan(s.phi_max), s.v_max, s.jackknife_max])
 
     @property
-    def input_limits(self):
+    def input_limits(self) -> np.ndarray:
         return self.margin * np.asarray(self.system.input_bounds[1])
 
-    def unpack(self, z):
+    def unpack(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
         """`z (8 N,)` -> node states `(N+1, 6)` (with the start) and inputs `(N, 2)`."""
         n = self.n_intervals
         x = jnp.concatenate([self.start[None], z[: 6 * n].reshape(n, 6)])
         return x, z[6 * n:].reshape(n, 2)
 
-    def pack(self, x, u):
+    def pack(self, x: ArrayLike, u: ArrayLike) -> jax.Array:
         """Inverse of `unpack` (drops `x[0]`)."""
         return jnp.concatenate([jnp.asarray(x)[1:].ravel(), jnp.asarray(u).ravel()])
 
-    def defects(self, x, u):
+    def defects(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """`(N, 6)`: RK4 of each interval from its start node minus its end node."""
         params = self.system.nominal_params()
         return (rk4_step(self.system, x[:-1].T, u.T, params, self.dt_plan) - x[1:].T).T
 
-    def limit_constraints(self, x, u):
+    def limit_constraints(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """`(N, 10)` values `<= 0` when the limits hold at nodes 1..N and on the inputs."""
         xn = x[1:]
         s = jnp.stack([xn[:, 4], xn[:, 5], xn[:, 2] - xn[:, 3]], axis=1)
         return jnp.concatenate([s - self.state_limits, -s - self.state_limits,
                                 u - self.input_limits, -u - self.input_limits], axis=1)
 
-    def collision_constraints(self, x):
+    def collision_constraints(self, x: jax.Array) -> jax.Array:
         """`(n_d, n_w, N)` values `<= 0` when every disc clears every wall by the buffer."""
         _, radii, _ = geometry.discs(self.system, self.footprint)
         centers = geometry.disc_centers(self.system, self.footprint, self.system.output(x[1:].T))
@@ -80,7 +82,7 @@ class ShootingProblem(eqx.Module):
         distance = geometry.box_signed_distance(jnp.moveaxis(centers, 0, 1), self.walls)
         return jnp.moveaxis(radii[None, :, None] + self.buffer - distance, 0, 1)
 
-    def __call__(self, z):
+    def __call__(self, z: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         x, u = self.unpack(z)
         effort = jnp.sum((u / self.input_limits) ** 2) + STEER_WEIGHT * jnp.sum(x[1:, 4] ** 2)
         h = jnp.concatenate([self.defects(x, u).ravel(), x[-1] - self.goal])
