@@ -38,10 +38,11 @@ import numpy as np
 
 import kbjax
 from kbjax.dataset import generate_dataset, load_dataset, save_dataset
-from kbjax.fit_params import fit_params, summarize
+from kbjax.fit_params import GaussNewtonSettings, fit_params, summarize
 from kbjax.systems import TractorTrailer
 
 N, STEPS, DT, SEED, BATCH, NOISE, N_NOISY = 50_000, 40, 0.05, 0, 5000, 0.01, 5000
+SETTINGS = GaussNewtonSettings(batch=BATCH)
 DATA = Path(__file__).resolve().parents[1] / "data" / "train.npz"
 
 
@@ -61,8 +62,8 @@ def per_trajectory_entry(report, name="mu"):
 
 
 def run_fits(data, kappa_mode="global"):
-    glob = fit_params(data, batch=BATCH)
-    per = fit_params(data, {"mu": "per-trajectory", "kappa": kappa_mode}, init=glob.params, batch=BATCH)
+    glob = fit_params(data, settings=SETTINGS)
+    per = fit_params(data, {"mu": "per-trajectory", "kappa": kappa_mode}, init=glob.params, settings=SETTINGS)
     g, p = summarize(glob, data.params), summarize(per, data.params)
     out = {
         "global": {"estimates": {n: e["estimate"] for n, e in g["params"].items()},
@@ -111,7 +112,7 @@ def main():
         noise = np.zeros(sub.x.shape)
         noise[:, first:, :4] = NOISE * rng.standard_normal((N_NOISY, STEPS + 1 - first, 4))
         fit = fit_params(dataclasses.replace(sub, x=sub.x + noise), {"mu": "per-trajectory"},
-                         init={"mu": 1.0, "kappa": 0.94}, batch=BATCH)
+                         init={"mu": 1.0, "kappa": 0.94}, settings=SETTINGS)
         report = summarize(fit, sub.params)
         # Standard error predicted from the information: sigma / sqrt(S n_x information).
         se = NOISE / np.sqrt(STEPS * 6 * fit.information["mu"])

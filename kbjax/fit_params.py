@@ -171,8 +171,30 @@ def _check_modes(system, modes):
     return out
 
 
-def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_iter=20, tol=1e-10,
-               ridge=1e-12, max_step=0.1, min_information=1e-6, system=None, progress=False):
+@dataclasses.dataclass(frozen=True)
+class GaussNewtonSettings:
+    """The iteration of `fit_params`: `batch` trajectories per chunk (bounds memory); at most
+    `max_iter` passes over the data, stopping when no parameter moves by more than `tol` in a
+    pass; `ridge`, the Levenberg term added to each Gauss-Newton block (keeps unobservable
+    directions still); `max_step`, the largest change of a parameter in one pass (a trust
+    region); `min_information`, the threshold below which a trajectory is flagged poorly
+    conditioned."""
+
+    batch: int = 5000
+    max_iter: int = 20
+    tol: float = 1e-10
+    ridge: float = 1e-12
+    max_step: float = 0.1
+    min_information: float = 1e-6
+
+    def __post_init__(self):
+        for name in ("batch", "max_iter"):
+            check_positive(name, getattr(self, name), integer=True)
+        for name in ("tol", "ridge", "max_step", "min_information"):
+            check_positive(name, getattr(self, name))
+
+
+def fit_params(data, modes=None, *, init=None, weights=None, settings=None, system=None, progress=False):
     """Fit the physical parameters of `data`'s system by Gauss-Newton on the prediction error.
 
     **Arguments:**
@@ -181,11 +203,8 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
       parameters not named are global.
     - `init`: `{name: float or (K,)}` starting values (default: the system's nominal values).
     - `weights: (n_x,)` state weights of the loss (default ones).
-    - `batch`: trajectories per chunk (bounds memory); `max_iter`: passes over the data; the
-      fit stops when no parameter moves by more than `tol` in a pass. `ridge`: Levenberg term
-      added to each Gauss-Newton block (keeps unobservable directions still); `max_step`: the
-      largest change of a parameter in one pass (a trust region).
-    - `min_information`: threshold below which a trajectory is flagged poorly conditioned.
+    - `settings`: a `GaussNewtonSettings` (chunk size, passes, tolerance, damping, trust
+      region, conditioning threshold; its defaults if None).
     - `system`: the system instance (default: the data set's own, `Dataset.own_system`).
 
     **Returns:** a `ParamFit`.
@@ -203,10 +222,11 @@ def fit_params(data, modes=None, *, init=None, weights=None, batch=5000, max_ite
                                 f"does not carry it: pass system=")
     if system.name != data.system:
         raise InvalidInputError(f"system {system.name!r} does not match the data set's system {data.system!r}")
-    batch = check_positive("batch", batch, integer=True)
-    max_iter = check_positive("max_iter", max_iter, integer=True)
-    tol, max_step = check_positive("tol", tol), check_positive("max_step", max_step)
-    ridge, min_information = check_positive("ridge", ridge), check_positive("min_information", min_information)
+    settings = GaussNewtonSettings() if settings is None else settings
+    if not isinstance(settings, GaussNewtonSettings):
+        raise InvalidInputError(f"settings must be a GaussNewtonSettings, got {type(settings).__name__}")
+    batch, max_iter, tol = settings.batch, settings.max_iter, settings.tol
+    ridge, max_step, min_information = settings.ridge, settings.max_step, settings.min_information
     modes = _check_modes(system, modes)
     n, s_plus_1, n_x = data.x.shape
     weights = np.ones(n_x) if weights is None else check_array("weights", weights, (n_x,))

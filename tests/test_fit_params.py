@@ -19,11 +19,20 @@ import scipy.optimize
 from kbjax.cli import main
 from kbjax.dataset import save_dataset
 from kbjax.errors import InvalidInputError
-from kbjax.fit_params import ParamFit, _gram, fit_params, fitted_nominal, prediction_loss, summarize
+from kbjax.fit_params import (
+    GaussNewtonSettings,
+    ParamFit,
+    _gram,
+    fit_params,
+    fitted_nominal,
+    prediction_loss,
+    summarize,
+)
 from kbjax.models import NM
 from kbjax.systems import Pendulum
 
 BATCH = 100
+SETTINGS = GaussNewtonSettings(batch=BATCH)
 DT = 0.05
 K, STEPS = 4, 10  # the gradient checks' batch; loss_jit compiles once for it
 loss_jit = eqx.filter_jit(prediction_loss)
@@ -104,7 +113,7 @@ def test_gradients_match_finite_differences_and_vmap(tractor, small_dataset):
 
 def test_fit_recovers_per_trajectory_parameters(small_dataset):
     data = small_dataset  # 256 trajectories: three chunks of 100, the last one padded
-    fit = fit_params(data, {"mu": "per-trajectory", "kappa": "global"}, batch=BATCH)
+    fit = fit_params(data, {"mu": "per-trajectory", "kappa": "global"}, settings=SETTINGS)
     assert fit.converged and fit.iterations <= 8
     assert fit.well_conditioned.all()
     mu_err = np.abs(fit.params["mu"] - data.params["mu"])
@@ -120,10 +129,10 @@ def test_fit_recovers_per_trajectory_parameters(small_dataset):
     assert entry["std"] == pytest.approx(np.std(data.params["mu"]), rel=1e-6)
     assert report["params"]["kappa"]["estimate"] == pytest.approx(0.94, abs=1e-9)
 
-    fit = fit_params(data, {"mu": "per-trajectory", "kappa": "per-trajectory"}, batch=BATCH)
+    fit = fit_params(data, {"mu": "per-trajectory", "kappa": "per-trajectory"}, settings=SETTINGS)
     assert np.abs(fit.params["mu"] - data.params["mu"]).max() < 1e-8
     assert np.abs(fit.params["kappa"] - 0.94).max() < 1e-8
-    fit = fit_params(data, {"mu": "per-trajectory", "kappa": 0.94}, batch=BATCH)
+    fit = fit_params(data, {"mu": "per-trajectory", "kappa": 0.94}, settings=SETTINGS)
     assert fit.modes == {"mu": "per-trajectory", "kappa": "fixed"} and fit.params["kappa"] == 0.94
     assert np.abs(fit.params["mu"] - data.params["mu"]).max() < 1e-8
 
@@ -133,7 +142,7 @@ def test_global_fit_matches_scipy_on_numpy_rk4(tractor, small_dataset, numpy_ref
     the independent numpy model and integrator."""
     rhs, rk4 = numpy_reference
     data = small_dataset
-    fit = fit_params(data, batch=BATCH)
+    fit = fit_params(data, settings=SETTINGS)
 
     def residual(theta):
         pred = rk4(lambda x, u: rhs(x, u, theta[0], theta[1]), data.x[:, 0], data.u, DT)
@@ -164,7 +173,7 @@ def test_standstill_trajectory_is_flagged(small_dataset):
     x[0, 1:, 4] += np.cumsum(u[0, :, 0]) * DT
     params = {name: values[:BATCH] for name, values in data.params.items()}
     still = dataclasses.replace(data, x=x, u=u, params=params)
-    fit = fit_params(still, {"mu": "per-trajectory"}, batch=BATCH, init={"mu": 1.0, "kappa": 0.94})
+    fit = fit_params(still, {"mu": "per-trajectory"}, settings=SETTINGS, init={"mu": 1.0, "kappa": 0.94})
     assert fit.information["mu"][0] < 2e-12 and fit.information["mu"][1:].min() > 1e-6
     assert list(np.flatnonzero(~fit.well_conditioned)) == [0]
     assert fit.params["mu"][0] == pytest.approx(1.0, abs=1e-9)
@@ -207,6 +216,12 @@ def test_cli_fit_params(tmp_path, small_dataset, capsys):
         main(["fit-params", "--data", str(path), "--out", str(out), "--mode", "kappa"])
 
 
+@pytest.mark.parametrize("field", ["batch", "max_iter", "tol", "ridge", "max_step", "min_information"])
+def test_bad_settings(field):
+    with pytest.raises(InvalidInputError, match=field):
+        GaussNewtonSettings(**{field: 0})
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -219,7 +234,7 @@ def test_cli_fit_params(tmp_path, small_dataset, capsys):
         ({"init": {"mu": 1.0}, "modes": {"mu": 1.0}}, "not fitted"),
         ({"weights": -np.ones(6)}, "weights"),
         ({"weights": np.ones(5)}, "weights"),
-        ({"batch": 0}, "batch"),
+        ({"settings": {"batch": 10}}, "settings must be a GaussNewtonSettings"),
         ({"system": Pendulum()}, "does not match"),
     ],
 )

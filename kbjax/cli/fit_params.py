@@ -48,7 +48,7 @@ def add_parser(sub):
 
 def run(args):
     from ..dataset import load_dataset
-    from ..fit_params import MODES, fit_params, summarize
+    from ..fit_params import MODES, GaussNewtonSettings, fit_params, summarize
     from ..io import check_writable, save_npz, write_json
     from ..provenance import versions
 
@@ -72,12 +72,13 @@ def run(args):
     global_modes = {name: mode if not isinstance(mode, str) else "global" for name, mode in per_modes.items()}
 
     progress = not args.quiet
-    fit = fit_params(data, global_modes, batch=args.batch, max_iter=args.max_iter, progress=progress)
+    settings = GaussNewtonSettings(batch=args.batch, max_iter=args.max_iter)
+    fit = fit_params(data, global_modes, settings=settings, progress=progress)
     report = {"data": str(args.data), "data_seed": data.seed, "n_trajectories": data.n_trajectories,
               "steps": data.steps, "dt": data.dt, "global": summarize(fit, data.params)}
     if args.per_trajectory:
         init = {n: v for n, v in fit.params.items() if isinstance(per_modes[n], str)}
-        fit = fit_params(data, per_modes, init=init, batch=args.batch, max_iter=args.max_iter, progress=progress)
+        fit = fit_params(data, per_modes, init=init, settings=settings, progress=progress)
         report["per_trajectory"] = summarize(fit, data.params)
     report["time_s"] = time.perf_counter() - start
     report["versions"] = versions()

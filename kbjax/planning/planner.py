@@ -1,5 +1,6 @@
 """`plan`: solve a scenario's multiple-shooting problem and resample it to the controllers' step."""
 
+import dataclasses
 import time
 
 import equinox as eqx
@@ -14,7 +15,7 @@ from .reference import Reference, dynamic_defect, resample, steps_per_node
 from .scenarios import SCENARIOS, Scenario
 from .shooting import ShootingProblem
 
-__all__ = ["get_scenario", "plan"]
+__all__ = ["PlannerBudget", "get_scenario", "plan"]
 
 
 @eqx.filter_jit
@@ -40,10 +41,20 @@ def get_scenario(scenario: str | Scenario) -> Scenario:
 _TRACTOR_TRAILER, _FOOTPRINT = TractorTrailer(), geometry.Footprint()
 
 
+@dataclasses.dataclass(frozen=True)
+class PlannerBudget:
+    """The optimizer's acceptance and budgets: `tol`, the largest constraint violation
+    (dynamics, goal, limits, walls) to accept; `max_outer`, `max_inner`: the iteration budgets
+    of `augmented_lagrangian.minimize`."""
+
+    tol: float = 1e-7
+    max_outer: int = 30
+    max_inner: int = 400
+
+
 def plan(scenario: str | Scenario, system: TractorTrailer = _TRACTOR_TRAILER, *, dt: float = 0.05,
          dt_plan: float = 0.5, margin: float = 0.9, buffer: float = 0.1,
-         footprint: geometry.Footprint = _FOOTPRINT, tol: float = 1e-7, max_outer: int = 30,
-         max_inner: int = 400) -> Reference:
+         footprint: geometry.Footprint = _FOOTPRINT, budget: PlannerBudget = PlannerBudget()) -> Reference:
     """Plan the reference of `scenario` (a name of `SCENARIOS` or a `Scenario`).
 
     **Arguments:**
@@ -56,8 +67,7 @@ def plan(scenario: str | Scenario, system: TractorTrailer = _TRACTOR_TRAILER, *,
       atan(0.9 tan 0.6) / kappa = 0.587 < 0.6 rad that the plan's curvature needs.
     - `buffer`: extra clearance (m) of the footprint discs from the walls at the nodes, which
       covers the motion between nodes.
-    - `tol`: the largest constraint violation (dynamics, goal, limits, walls) to accept;
-      `max_outer`, `max_inner`: iteration budgets of `augmented_lagrangian.minimize`.
+    - `budget`: a `PlannerBudget` (tolerance and iteration budgets of the optimizer).
 
     **Returns:** a `Reference`; `report["converged"]` is 0.0 if the budget ran out first.
     """
@@ -81,8 +91,8 @@ def plan(scenario: str | Scenario, system: TractorTrailer = _TRACTOR_TRAILER, *,
                               np.array(scenario.walls, float).reshape(-1, 2, 2),
                               n, dt_plan, margin, buffer)
     z0 = problem.pack(*scenario.initial_guess(n, dt_plan))
-    solution = augmented_lagrangian.minimize(problem, z0, tol=tol, max_outer=max_outer,
-                                             max_inner=max_inner)
+    solution = augmented_lagrangian.minimize(problem, z0, tol=budget.tol, max_outer=budget.max_outer,
+                                             max_inner=budget.max_inner)
     x_plan, u_plan = (np.asarray(a) for a in problem.unpack(solution.z))
     h, g = solution.h, solution.g
     t, x, u, y = resample(system, x_plan, u_plan, dt_plan, dt)
