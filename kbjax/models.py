@@ -1,4 +1,11 @@
-"""Predictive models with one interface: `lift`, `step`, `output`, `rollout`, `predict`.
+"""Predictive models, declared by two abstract interfaces.
+
+- `AbstractPredictionModel`: predicts outputs from a state and an input sequence (`predict`);
+  LKBM and LLNM are only this (their linearization point depends on the whole prediction).
+- `AbstractLiftedModel`: lifted, stepped and read out (`lift`, `step`, `output`, `rollout`), the
+  kind a controller iterates on; KBM, NM and AffineModel. What the controllers do differently by
+  model (a closed-form linearization, float32 arithmetic, a cheaper product per stage) is a
+  method of the model, with a generic default here.
 
 - `KBM`: the identified Koopman bilinear model `z+ = A z + B u + sum_j u_j H_j z`, `y = C z`
   with `C = [I, 0]` (eq. 8).
@@ -11,8 +18,8 @@
 
 Choice of `u_0`. LKBM linearizes at `u_0 = 0` by default, Bruder et al.'s form
 `z+ = A z + (B + [H_j z_0]) u`: with inputs that change every step, the first input predicts
-the later ones worse than 0 does (open-loop study, 1000 random sequences: e_x0y0 17.1e-4 m
-at `u_0 = 0` against 33.7e-4 m at `u_0 = us[0]`); `LKBM(kbm, u0="first")` uses `us[0]`.
+the later ones worse than 0 does (the open-loop study measures both); `LKBM(kbm, u0="first")`
+uses `us[0]`.
 LLNM linearizes at `u_0 = us[0]`; for a system with a constant input matrix g (the
 tractor-trailer) the result does not depend on `u_0`, since the dynamics are affine in u.
 
@@ -27,6 +34,7 @@ and a prediction that is not finite is an `InvalidInputError`. Traced, `predict`
 computation.
 """
 
+import abc
 import warnings
 
 import equinox as eqx
@@ -40,26 +48,81 @@ from .simulate import rk4_step
 from .systems.base import LinearConstraints
 from .validation import as_real_array, check_finite, check_positive, first_nonfinite
 
+__all__ = ["AbstractPredictionModel", "AbstractLiftedModel", "KBM", "AffineModel", "LKBM", "NM", "LLNM",
+           "step_jacobians", "check_prediction_inputs", "check_predictions"]
 
-class PredictionModel(eqx.Module):
-    """Interface: `lift(x) -> z`, `step(z, u) -> z+`, `output(z) -> y`; `rollout`, `predict`;
-    `system` (the system it predicts) and `identified_model()`."""
 
-    def identified_model(self):
+class AbstractPredictionModel(eqx.Module):
+    """A model that predicts: `predict(x0: (n_x,), us: (S, m)) -> (S+1, n_y)`.
+
+    **Subclasses provide:** `system` (the `ControlAffineSystem` it predicts) and
+    `predict_unchecked(x0, us)` (the traceable computation). `identified_model()` is the
+    identified `KBM` the predictions rest on (None for a nominal model); `supports_float32`
+    whether a controller may run its arithmetic in float32 (`kbjax.mpc.precision`).
+    """
+
+    system: eqx.AbstractVar[object]
+
+    @abc.abstractmethod
+    def predict_unchecked(self, x0: jax.Array, us: jax.Array) -> jax.Array:
+        """`predict` without the checks (traceable): outputs `(S+1, n_y)`."""
+
+    def identified_model(self) -> "KBM | None":
         """The identified `KBM` the predictions rest on (its training domain applies), or None
         for a nominal model."""
         return None
 
-    def lift(self, x):
-        raise NotImplementedError
+    @property
+    def supports_float32(self) -> bool:
+        return False
 
-    def step(self, z, u):
-        raise NotImplementedError
+    def predict(self, x0: jax.Array, us: jax.Array) -> jax.Array:
+        """Predicted outputs `(S+1, n_y)` from the state `x0: (n_x,)` under `us: (S, m)`, checked
+        unless traced (module docstring)."""
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((self, x0, us))):
+            return self.predict_unchecked(x0, us)
+        x0, us = as_real_array("x0", x0), as_real_array("us", us)
+        if x0.ndim != 1 or us.ndim != 2:
+            raise InvalidInputError(f"x0 must be (n_x,) and us (S, m), got {x0.shape} and {us.shape}")
+        x0, us = check_prediction_inputs(self, x0[None], us[None])
+        y = self.predict_unchecked(jnp.asarray(x0[0]), jnp.asarray(us[0]))
+        check_predictions(np.asarray(y)[None])
+        return y
 
-    def output(self, z):
-        raise NotImplementedError
 
-    def rollout(self, z0, us):
+def step_jacobians(model: "AbstractLiftedModel", z: jax.Array, u: jax.Array):
+    """`((df/dz: (N, N), df/du: (N, m)), f: (N,))`: the Jacobians of `model.step` at one
+    `(z: (N,), u: (m,))` by `jax.jacfwd`, and the step itself from the same pass."""
+    return jax.jacfwd(lambda z, u: _twice(model.step(z, u)), argnums=(0, 1), has_aux=True)(z, u)
+
+
+def _twice(y):
+    return y, y
+
+
+class AbstractLiftedModel(AbstractPredictionModel):
+    """A model with a lifted state: `lift(x: (n_x,)) -> z: (N,)`, `step(z, u: (m,)) -> z+`,
+    `output(z) -> y: (n_y,)`; `rollout` and `predict` follow from them.
+
+    The methods a controller calls along an estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)`
+    (`kbjax.mpc.linearize`) have generic defaults (`jax.jacfwd`, `lax.scan`) that a model with
+    structure overrides: `linearize_dynamics`, `linearize_output`, `stage_product`,
+    `states_after`.
+    """
+
+    @abc.abstractmethod
+    def lift(self, x: jax.Array) -> jax.Array:
+        """The lifted state `z: (N,)` of `x: (n_x,)`."""
+
+    @abc.abstractmethod
+    def step(self, z: jax.Array, u: jax.Array) -> jax.Array:
+        """The lifted state after one sample from `z: (N,)` under `u: (m,)`."""
+
+    @abc.abstractmethod
+    def output(self, z: jax.Array) -> jax.Array:
+        """The output `y: (n_y,)` of `z: (N,)`."""
+
+    def rollout(self, z0: jax.Array, us: jax.Array) -> jax.Array:
         """Lifted states `(S+1, N)` from `z0: (N,)` under `us: (S, m)`, one `lax.scan`."""
 
         def body(z, u):
@@ -69,25 +132,36 @@ class PredictionModel(eqx.Module):
         _, zs = jax.lax.scan(body, z0, us)
         return jnp.concatenate([z0[None], zs])
 
-    def predict(self, x0, us):
-        """Predicted outputs `(S+1, n_y)` from the state `x0: (n_x,)` under `us: (S, m)`, checked
-        unless traced (module docstring)."""
-        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((self, x0, us))):
-            return self._predict(x0, us)
-        x0, us = as_real_array("x0", x0), as_real_array("us", us)
-        if x0.ndim != 1 or us.ndim != 2:
-            raise InvalidInputError(f"x0 must be (n_x,) and us (S, m), got {x0.shape} and {us.shape}")
-        x0, us = check_prediction_inputs(self, x0[None], us[None])
-        y = self._predict(jnp.asarray(x0[0]), jnp.asarray(us[0]))
-        check_predictions(np.asarray(y)[None])
-        return y
-
-    def _predict(self, x0, us):
-        """`predict` without the checks (traceable)."""
+    def predict_unchecked(self, x0: jax.Array, us: jax.Array) -> jax.Array:
         return jax.vmap(self.output)(self.rollout(self.lift(x0), us))
 
+    def linearize_dynamics(self, z_hat: jax.Array, u_hat: jax.Array):
+        """The stage Jacobians and defects along the estimate: `(A: (N_p, N, N), B: (N_p, N, m),
+        c: (N_p, N))` with `c_k = step(z_hat_k, u_hat_k) - z_hat_{k+1}` (eq. 15)."""
+        (A, B), f = jax.vmap(lambda z, u: step_jacobians(self, z, u))(z_hat[:-1], u_hat)
+        return A, B, f - z_hat[1:]
 
-class KBM(PredictionModel):
+    def linearize_output(self, z_hat: jax.Array):
+        """`(C, y_hat: (N_p+1, n_y), leading_output)`: the output Jacobians `C: (N_p+1, n_y, N)`
+        at the estimate (or `(n_y, N)` for a linear output map), its outputs, and whether
+        `C = [I, 0]` (the output is the first `n_y` lifted coordinates)."""
+        C, y_hat = jax.vmap(jax.jacfwd(lambda z: _twice(self.output(z)), has_aux=True))(z_hat)
+        return C, y_hat, False
+
+    def stage_product(self, lin, u_hat: jax.Array):
+        """`f(k, M) = A_k M` for the stage `k` of the linearization `lin` (`kbjax.mpc.linearize.
+        Linearization`) along `u_hat: (N_p, m)` and `M: (N, w)`."""
+        return lambda k, M: lin.A[k] @ M
+
+    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
+        """The lifted states `(S, N)` after each step from `z0: (N,)` under `us: (S, m)` (a
+        controller's defect test). Rolled (`lax.scan`): unrolled, a nonlinear step's program
+        per stage makes compilation long."""
+        _, zs = jax.lax.scan(lambda z, u: (self.step(z, u),) * 2, z0, us)
+        return zs
+
+
+class KBM(AbstractLiftedModel):
     """Koopman bilinear model. `A: (N, N)`, `B: (N, m)`, `H: (m, N, N)`; `lifting` maps x to z."""
 
     A: jax.Array
@@ -107,6 +181,10 @@ class KBM(PredictionModel):
     def identified_model(self):
         return self
 
+    @property
+    def supports_float32(self) -> bool:
+        return True
+
     def lift(self, x):
         return self.lifting.lift(x)
 
@@ -116,6 +194,47 @@ class KBM(PredictionModel):
     def output(self, z):
         return z[: self.n_y]
 
+    def linearize_dynamics(self, z_hat, u_hat):
+        """Eq. (16) for every stage at once: `jacfwd` would push N basis tangents through `A @ z`
+        (N^3 work per stage). `A_k` is a multiply-add over the few inputs (one fused loop, not a
+        product with an inner dimension of m)."""
+        m = u_hat.shape[1]
+        z = z_hat[:-1]
+        A = self.A + sum(u_hat[:, j, None, None] * self.H[j] for j in range(m))
+        Hz = jnp.einsum("jnk,tk->tnj", self.H, z)  # [H_1 z_k, ..., H_m z_k]
+        c = (jnp.einsum("nk,tk->tn", self.A, z) + u_hat @ self.B.T + jnp.einsum("tj,tnj->tn", u_hat, Hz)
+             - z_hat[1:])
+        return A, self.B + Hz, c
+
+    def linearize_output(self, z_hat):
+        return jnp.eye(self.n_y, z_hat.shape[1]), z_hat[:, : self.n_y], True
+
+    def stage_product(self, lin, u_hat):
+        """`A_k M = A M + sum_j u_hat[k, j] H_j M` without forming `A_k`: one product with the
+        stacked `[A; H_1; ..; H_m]`, the same for every sample of a batch (under `vmap`, one
+        product for the whole batch), and `m` scalings (not an `einsum` over `j`: its batched
+        contraction of length `m` is slow)."""
+        G = jnp.concatenate([self.A[None], self.H])
+        m = self.H.shape[0]
+
+        def product(k, M):
+            GM = jnp.einsum("jnk,kw->jnw", G, M)
+            return GM[0] + sum(u_hat[k, j] * GM[1 + j] for j in range(m))
+
+        return product
+
+    def states_after(self, z0, us):
+        """Unrolled (a step's few small products cost less than a `lax.scan` iteration on CPU),
+        each step one product `[A | H_1 | .. | H_m] [z; u_1 z; ..; u_m z]`, the `B u` terms of all
+        steps in one product beforehand: about half the operations of `step`'s three products."""
+        G = jnp.concatenate([self.A, *self.H], axis=1)
+        Bu = us @ self.B.T
+        z, zs = z0, []
+        for k in range(us.shape[0]):
+            z = G @ jnp.concatenate([z, *(us[k, j] * z for j in range(us.shape[1]))]) + Bu[k]
+            zs.append(z)
+        return jnp.stack(zs)
+
     def linearize_at(self, z0, u0):
         """The LKBM of this model at `(z0, u0)`."""
         A_hat = self.A + jnp.einsum("j,jnk->nk", u0, self.H)
@@ -124,13 +243,13 @@ class KBM(PredictionModel):
         return AffineModel(A_hat, B_hat, c, self)
 
 
-class AffineModel(PredictionModel):
+class AffineModel(AbstractLiftedModel):
     """`z+ = A z + B u + c` with the lifting and output of `base` (a linearized model)."""
 
     A: jax.Array
     B: jax.Array
     c: jax.Array
-    base: PredictionModel
+    base: AbstractLiftedModel
 
     @property
     def system(self):
@@ -149,7 +268,7 @@ class AffineModel(PredictionModel):
         return self.base.output(z)
 
 
-class LKBM(PredictionModel):
+class LKBM(AbstractPredictionModel):
     """KBM linearized once at `(lift(x0), u0)` of each prediction; `u0` is `"zero"` (default)
     or `"first"` (the first input of the sequence)."""
 
@@ -167,14 +286,14 @@ class LKBM(PredictionModel):
     def identified_model(self):
         return self.kbm
 
-    def _predict(self, x0, us):
+    def predict_unchecked(self, x0, us):
         z0 = self.kbm.lift(x0)
         u0 = jnp.zeros_like(us[0]) if self.u0 == "zero" else us[0]
         model = self.kbm.linearize_at(z0, u0)
-        return jax.vmap(model.output)(model.rollout(z0, us))  # `model._predict` would lift x0 again
+        return jax.vmap(model.output)(model.rollout(z0, us))  # `model.predict_unchecked` would lift x0 again
 
 
-class NM(PredictionModel):
+class NM(AbstractLiftedModel):
     """Nominal nonlinear model: RK4 of `system` with parameters `params` (nominal if None)."""
 
     system: object = eqx.field(static=True)
@@ -199,7 +318,7 @@ class NM(PredictionModel):
         return self.system.output(z)
 
 
-class LLNM(PredictionModel):
+class LLNM(AbstractPredictionModel):
     """The nominal model linearized at `(x0, us[0])` and discretized exactly over `dt`."""
 
     nm: NM
@@ -208,7 +327,7 @@ class LLNM(PredictionModel):
     def system(self):
         return self.nm.system
 
-    def _predict(self, x0, us):
+    def predict_unchecked(self, x0, us):
         system, params, dt = self.nm.system, self.nm.params, self.nm.dt
         u0 = us[0]
         F = lambda x, u: system.dynamics(x, u, params)  # noqa: E731
@@ -220,12 +339,12 @@ class LLNM(PredictionModel):
         M = M.at[:n, -1].set(F(x0, u0) - Ac @ x0 - Bc @ u0)
         E = jsl.expm(M * dt)
         lin = AffineModel(E[:n, :n], E[:n, n : n + m], E[:n, -1], self.nm)
-        return lin._predict(x0, us)
+        return lin.predict_unchecked(x0, us)
 
 
 def check_prediction_inputs(model, x0, us):
     """`x0: (M, n_x)` and `us: (M, S, m)` as float64 arrays, checked for `model` (a
-    `PredictionModel`; module docstring): `InvalidInputError` if they are not real, finite or
+    `AbstractPredictionModel`; module docstring): `InvalidInputError` if they are not real, finite or
     of its sizes (M, S >= 1), an `OutOfDomainWarning` if an initial state or an input is
     outside the training domain of its identified model."""
     x0, us = as_real_array("x0", x0), as_real_array("us", us)

@@ -11,7 +11,7 @@ import scipy.linalg
 
 from kbjax import simulate
 from kbjax.lifting import build_lifting
-from kbjax.models import KBM, LKBM, LLNM, NM
+from kbjax.models import KBM, LKBM, LLNM, NM, AbstractLiftedModel, AbstractPredictionModel
 from kbjax.systems import LinearSystem
 
 DT = 0.05
@@ -165,3 +165,32 @@ def test_lkbm_default_linearizes_at_zero_input(pendulum, pendulum_kbm):
     np.testing.assert_allclose(LKBM(pendulum_kbm).predict(x, u), expected, rtol=0, atol=1e-13)
     with pytest.raises(ValueError, match="u0"):
         LKBM(pendulum_kbm, u0="last")
+
+
+def test_a_model_missing_part_of_its_interface_fails_at_construction_naming_it():
+    class NoOutput(AbstractLiftedModel):
+        system: object = None
+
+        def lift(self, x):
+            return x
+
+        def step(self, z, u):
+            return z
+
+    class NoSystem(AbstractPredictionModel):
+        def predict_unchecked(self, x0, us):
+            return x0
+
+    with pytest.raises(TypeError, match="abstract method output"):
+        NoOutput()
+    with pytest.raises(TypeError, match="system"):
+        NoSystem()
+
+
+def test_only_the_lifted_models_can_be_lifted_and_only_a_kbm_runs_in_float32(pendulum, pendulum_kbm):
+    nm = NM(pendulum, DT)
+    lifted = [pendulum_kbm, nm, pendulum_kbm.linearize_at(jnp.zeros(pendulum_kbm.A.shape[0]), jnp.zeros(1))]
+    predicting = [LKBM(pendulum_kbm), LLNM(nm)]
+    assert all(isinstance(m, AbstractLiftedModel) for m in lifted)
+    assert not any(isinstance(m, AbstractLiftedModel) or hasattr(m, "lift") for m in predicting)
+    assert [m.supports_float32 for m in lifted + predicting] == [True, False, False, False, False]

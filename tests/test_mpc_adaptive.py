@@ -47,11 +47,16 @@ def test_a_step_uses_and_returns_the_updated_estimate(tractor, family, reference
     tight = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000}  # plans equal to 1e-8, not OSQP's 1e-5
     adaptive = kbmpc_adaptive(family, osqp_settings=tight, min_information=1e-12)  # any data moves the model
     window = reference.y[1:21]
+    attributes = dict(vars(adaptive))
     s0 = adaptive.init(reference.x0)
     u0, s1, _ = adaptive.step(s0, reference.x0, window)
     x1 = np.asarray(reference.x0) + np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])  # a transition the prior misses
     plan, _ = adaptive.solve(s1, x1, reference.y[2:22])
-    _, s2, _ = adaptive.step(s1, x1, reference.y[2:22])
+    u1, s2, _ = adaptive.step(s1, x1, reference.y[2:22])
+    # the estimate lives in the state: no attribute is replaced by a step, and the same state
+    # gives the same step again
+    assert all(vars(adaptive)[k] is v for k, v in attributes.items() if k != "_warned")
+    np.testing.assert_allclose(adaptive.step(s1, x1, reference.y[2:22])[0], u1, rtol=0, atol=1e-8)
     expected = adaptive.estimator.update(s1.estimate, reference.x0, u0, x1)
     np.testing.assert_allclose(s2.estimate.theta, expected.theta, rtol=0, atol=1e-12)
     assert np.max(np.abs(np.asarray(expected.theta) - np.asarray(s1.estimate.theta))) > 1e-6

@@ -16,6 +16,7 @@ from kbjax.mpc.condense import condense, constraint_pattern, state_sensitivities
 from kbjax.mpc.linearize import Linearization
 from kbjax.mpc.osqp_backend import OSQPBackend
 from kbjax.mpc.problem import Constraints
+from kbjax.mpc.qp import QPStatus
 
 N_P, N, M, N_Y = 5, 4, 2, 3
 sensitivities_jit, condense_jit = jax.jit(state_sensitivities), jax.jit(condense)
@@ -165,8 +166,8 @@ def test_condensed_qp_solution_equals_stacked(seed):
     sens = sensitivities_jit(lin)
     qp, J0 = condense_jit(lin, sens, *args[1:])
     backend = OSQPBackend(N_P * M, constraint_pattern(cons, N_P), **TIGHT)
-    sol = backend.solve(qp, np.zeros(backend.n_c))
-    assert sol.status == "solved"
+    sol = backend.solve_qp(qp, np.zeros(backend.n_c))
+    assert sol.status == QPStatus.SOLVED
     du_ref, n_active = solve_stacked(*args)
     assert n_active > 0  # the test exercises active constraints
     np.testing.assert_allclose(sol.x, du_ref, atol=1e-6)

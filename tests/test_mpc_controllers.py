@@ -94,13 +94,14 @@ def numpy_rollout(model, x, us):
 
 
 def test_kbm_rollout_matches_numpy():
-    """The defect's rollout (one stacked product a step) against `KBM.step`'s equation in numpy,
-    for three inputs, jitted and not."""
+    """The defect's rollout (`KBM.states_after`: one stacked product a step) against
+    `KBM.step`'s equation in numpy, for three inputs, jitted and not."""
     kbm = random_kbm(n=5, m=3, seed=2)
     rng = np.random.default_rng(2)
     z0, us = rng.normal(size=5), 0.3 * rng.normal(size=(7, 3))
     expected = numpy_rollout(kbm, z0, us)[1:]
-    for rollout in (controllers_module._kbm_rollout, jax.jit(controllers_module._kbm_rollout)):
+    states_after = type(kbm).states_after
+    for rollout in (states_after, jax.jit(states_after)):
         np.testing.assert_allclose(rollout(kbm, jnp.asarray(z0), jnp.asarray(us)), expected, rtol=1e-12, atol=1e-12)
 
 
@@ -322,3 +323,20 @@ def test_ipopt_nmpc_rejects_other_systems(model):
 
     with pytest.raises(NotImplementedError, match="tractor-trailer"):
         IpoptNMPC(model.lifting.system)
+
+
+def test_with_timings_reports_every_stage_of_a_step(model, controller):
+    """The benchmark hook: the stages of each jitted call and QP solve, in order, from a copy
+    of the controller; the controller itself reports nothing and steps the same."""
+    z_ref, _ = bilinear_reference(model, 20)
+    stages = []
+    timed = controller.with_timings(lambda stage, seconds: stages.append((stage, seconds)))
+    state = controller.init(z_ref[0])
+    u, _, info = timed.step(state, z_ref[0], window(z_ref, 0))
+    names = [name for name, _ in stages]
+    assert names[0] == "qp_build" and names.count("solve") == info.iterations + info.qp_failures >= 1
+    assert names.count("update") == info.iterations and names.count("qp_build") == names.count("solve")
+    assert all(seconds >= 0 for _, seconds in stages)
+    u_plain, _, _ = controller.step(state, z_ref[0], window(z_ref, 0))
+    assert len(stages) == len(names)
+    np.testing.assert_allclose(u_plain, u, rtol=0, atol=1e-4)

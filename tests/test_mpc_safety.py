@@ -23,7 +23,8 @@ from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, MPCState, constraints_from_system, controllers, kbmpc, nmpc_config
 from kbjax.mpc.condense import constraint_pattern, dual_shift_order, hessian_pattern, n_slacks, soften
 from kbjax.mpc.domain import MARGIN, OutOfDomainWarning, outside, training_domain
-from kbjax.mpc.osqp_backend import FAILED, SOLVED, OSQPBackend
+from kbjax.mpc.osqp_backend import OSQPBackend
+from kbjax.mpc.qp import QPStatus
 from kbjax.systems import LinearSystem, Pendulum, TractorTrailer
 from kbjax.systems.base import LinearConstraints
 
@@ -39,7 +40,7 @@ def first_qp(ctrl, x, y_ref):
     solution of it."""
     state = ctrl.init(x)
     qp, _, sens = _build_qp(ctrl.problem, x, y_ref, state.z_hat, state.u_hat)
-    return qp, sens, state, ctrl.backend.solve(qp, state.y_dual)
+    return qp, sens, state, ctrl.backend.solve_qp(qp, state.y_dual)
 
 
 @functools.cache
@@ -88,7 +89,7 @@ def test_soft_constraints_solve_a_state_beyond_the_speed_limit_with_the_least_vi
     # The slacks themselves: one per stage, equal to the violation of the QP's predicted outputs.
     _, sens, state, sol = first_qp(soft, x, y_ref)
     n, n_s = 8, n_slacks(soft.problem.constraints, 8)
-    assert sol.status == SOLVED and len(sol.x) == n + 2 * n_s and n_s == 8
+    assert sol.status == QPStatus.SOLVED and len(sol.x) == n + 2 * n_s and n_s == 8
     e = sol.x[n : n + n_s] - sol.x[n + n_s :]
     v = np.asarray(state.z_hat + sens.dz(jnp.asarray(sol.x[:n])))[1:, 1]
     np.testing.assert_allclose(-e, np.maximum(v - V_MAX, 0.0), atol=1e-7)
@@ -126,12 +127,12 @@ def test_soft_constraints_are_an_exact_penalty():
     """With the penalty above the hard QP's largest output-row dual, the soft QP's increment is
     the hard one and every slack is zero; below it, the soft QP trades violation for cost."""
     (hard, h), _ = hard_and_soft(1.0)
-    assert h.status == SOLVED
+    assert h.status == QPStatus.SOLVED
     n, n_in = HORIZON * M, hard.problem.constraints.n_input_rows * HORIZON
     dual = np.max(np.abs(h.y[n_in:]))
     assert dual > 1e-2  # the output row is active
     (_, _), (_, s) = hard_and_soft(1.5 * dual)
-    assert s.status == SOLVED
+    assert s.status == QPStatus.SOLVED
     np.testing.assert_allclose(s.x[:n], h.x, atol=1e-6)
     assert np.max(np.abs(s.x[n:])) < 1e-7
     (_, _), (_, s_low) = hard_and_soft(0.5 * dual)
@@ -301,6 +302,7 @@ def test_hard_default_is_unchanged_by_the_safety_settings():
     assert ctrl.backend.n == 8 and ctrl.backend.n_c == 8 * 2 and ctrl.problem.soft_weight is None
     state = ctrl.init(np.zeros(2))
     _, _, info = ctrl.step(state, np.zeros(2), np.zeros((8, 2)))
-    assert info.slack == 0.0 and not info.time_limited and not info.out_of_domain and info.status != FAILED
+    assert info.slack == 0.0 and not info.time_limited and not info.out_of_domain
+    assert info.status in ("solved", "solved inaccurate")
     with pytest.raises(ValueError, match="P_pattern"):
         OSQPBackend(2, np.ones((1, 2), bool), np.zeros((2, 2), bool))

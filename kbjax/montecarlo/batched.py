@@ -16,27 +16,28 @@ iterations are those of `IterativeMPC._run`, vectorized:
 4. repeat from 1 while any episode goes on (`lax.while_loop`: the batch takes as many
    iterations as its slowest episode; the others are frozen);
 5. apply `u_hat_0` clipped to the input limits (0 where it is not finite), shift the estimate
-   (eq. 19) and the duals; after a failed QP, a non-finite estimate restarts from the measured
-   state and non-finite duals from zero (as `IterativeMPC` does).
+   (eq. 19) and the duals; after a failed QP, `controllers.restart_if_broken` (the fallback
+   policy `IterativeMPC` applies): a non-finite estimate restarts from the measured state and
+   non-finite duals from zero.
 
 Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
 them) and the wall-time bound `max_step_time`.
 
 Precision (`BatchedMPC.precision`, `kbjax.mpc.precision`): `"float64"` (default) or, for a
 KBM, `"float32"`: the QPs' building and ADMM, the estimate and its defect in float32, the
-measured state lifted and the plant's input in float64. On a CPU core the loop runs about twice
-as fast; its agreement with the float64 loop and with the OSQP controller is measured by
-`experiments/bench_montecarlo.py --precision float64 float32 --agreement K`. The predicted
-outputs then meet their constraints to the ADMM's tolerance in float32 (on the plant, up to
-7e-6 over 1000 parking episodes; 4e-8 in float64).
+measured state lifted and the plant's input in float64. Its agreement with the float64 loop
+and with the OSQP controller (time and the constraints met on the plant) is measured by
+`experiments/bench_montecarlo.py --precision float64 float32 --agreement K`; the predicted
+outputs meet their constraints to the ADMM's tolerance in that precision.
 
-The increments of the KBM's linearization are condensed by one shared product per stage:
-`A_k M = A M + sum_j u_hat_kj H_j M` with `[A; H_1; ..; H_m]` the same for every episode, so
-under `vmap` the recursion of `condense.state_sensitivities` becomes one matrix product over
-the whole batch per stage, and only the output rows of the sensitivities (all that `condense`
-reads for a model with `C = [I, 0]`) are kept; the new estimate comes from a rollout of the
-linear model (eq. 17) instead of the full `(N_p+1, N, N_p m)` sensitivities. The QP and the
-estimate are those of `build_qp` and `apply_increment` (to rounding; `tests/test_montecarlo.py`).
+The sensitivities are `condense.state_sensitivities` with the model's own product per stage
+(`AbstractLiftedModel.stage_product`: for the KBM `A_k M = A M + sum_j u_hat_kj H_j M` with
+`[A; H_1; ..; H_m]` the same for every episode, so under `vmap` one matrix product over the
+whole batch per stage), keeping only the output rows (all that `condense` reads for a model
+with `C = [I, 0]`); the new estimate comes from a rollout of the linear model
+(`condense.linear_rollout`, eq. 17) instead of the full `(N_p+1, N, N_p m)` sensitivities. The
+QP and the estimate are those of `build_qp` and `apply_increment` (to rounding;
+`tests/test_montecarlo.py`).
 
 Arrays are batch-first here: `x: (B, n_x)`, `z_hat: (B, N_p+1, N)`, ...
 """
@@ -48,19 +49,22 @@ import jax
 import jax.numpy as jnp
 
 from ..errors import InvalidInputError
-from ..models import KBM
-from ..mpc.condense import Sensitivities, condense, dual_shift_order
-from ..mpc.controllers import estimate_defect, objective, shift_estimate
-from ..mpc.jax_qp import SOLVED, SOLVED_INACCURATE, JaxQPSettings, solve_qp_batch
+from ..mpc.condense import condense, dual_shift_order, linear_rollout, state_sensitivities
+from ..mpc.controllers import estimate_defect, objective, restart_if_broken, shift_estimate
+from ..mpc.jax_qp import JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
 from ..mpc.precision import check_precision, clipped_float64, in_precision, to_float32, to_float64
+from ..mpc.qp import QPStatus, accepted
 from ..simulate import rk4_step
 from .disturbances import plant_input
 
+__all__ = ["DEFAULT_QP_SETTINGS", "BatchedMPC", "ControllerState", "StepRecord", "controller_step",
+           "init_controller", "Episodes", "measurement_noise"]
+
 # ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5), check
-# interval (5) and Ruiz rounds (2; ten rounds took a third of a batch's QP time); a budget of
-# 500 iterations (warm-started QPs of the closed loop take 5 to 30, so the budget only stops a
-# QP that would not converge, and a batch is never held up longer).
+# interval (5) and Ruiz rounds (2, as `osqp_backend.DEFAULT_OSQP_SETTINGS`); a budget of 500
+# iterations: warm-started QPs of the closed loop take far fewer, so the budget only stops a
+# QP that would not converge, and a batch is never held up longer.
 DEFAULT_QP_SETTINGS = JaxQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=500, check_every=5,
                                     adaptive_rho_interval=25, scaling=2)
 
@@ -82,7 +86,8 @@ class BatchedMPC(eqx.Module):
     precision: str = eqx.field(static=True, default="float64")
 
     @classmethod
-    def from_controller(cls, controller, qp_settings=DEFAULT_QP_SETTINGS, precision="float64"):
+    def from_controller(cls, controller, qp_settings: JaxQPSettings = DEFAULT_QP_SETTINGS,
+                        precision: str = "float64") -> "BatchedMPC":
         """The batched form of `controller` (an `IterativeMPC`: `kbmpc(model)`, `lmpc(...)`)
         with hard output constraints (soft ones, `MPCConfig.soft_output_weight`, are not
         batched), in `precision` (`"float64"`, or `"float32"` for a KBM: module docstring)."""
@@ -120,64 +125,19 @@ class StepRecord(NamedTuple):
     qp_iterations: jax.Array
 
 
-def _stage_product(model, lin, u_hat):
-    """`f(k, M) = A_k M` for the linearization's stage `k` and `M: (N, w)`. For a KBM without
-    forming `A_k`: `A M + sum_j u_hat[k, j] H_j M`, one product with the stacked
-    `[A; H_1; ..; H_m]` (under `vmap`, one product for the whole batch) and `m` scalings
-    (not an `einsum` over `j`: its batched contraction of length `m` is slow)."""
-    if not isinstance(model, KBM):
-        return lambda k, M: lin.A[k] @ M
-    G = jnp.concatenate([model.A[None], model.H])
-    m = model.H.shape[0]
-
-    def product(k, M):
-        GM = jnp.einsum("jnk,kw->jnw", G, M)
-        return GM[0] + sum(u_hat[k, j] * GM[1 + j] for j in range(m))
-
-    return product
-
-
-def output_sensitivities(model, lin, u_hat):
-    """`condense.state_sensitivities(lin)` with the products of `_times_A`; for a model with
-    `C = [I, 0]` only the `n_y` output rows of `Z` and `w` (all that `condense` reads)."""
-    horizon, m = u_hat.shape
-    n, N = horizon * m, lin.dz0.shape[0]
-    rows = lin.C.shape[0] if lin.leading_output else N
-    times_A = _stage_product(model, lin, u_hat)
-    Zw = lin.dz0[:, None]  # the nonzero columns du_0 .. du_{k-1}, then w_k
-    Z, w = [jnp.zeros((rows, n))], [lin.dz0[:rows]]
-    for k in range(horizon):
-        p = times_A(k, Zw)
-        Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
-        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - (k + 1) * m))))
-        w.append(Zw[:rows, -1])
-    return Sensitivities(jnp.stack(Z), jnp.stack(w))
-
-
-def increment(model, lin, u_hat, du):
-    """The lifted increments `dz: (N_p+1, N)` of the linear model (eq. 17) under the stacked
-    input increment `du: (N_p m,)`: what `Sensitivities.dz(du)` gives, by a rollout."""
-    horizon, m = u_hat.shape
-    du = du.reshape(horizon, m)
-    times_A = _stage_product(model, lin, u_hat)
-    dz = [lin.dz0]
-    for k in range(horizon):
-        dz.append(times_A(k, dz[-1][:, None])[:, 0] + lin.B[k] @ du[k] + lin.c[k])
-    return jnp.stack(dz)
-
-
 def _qp_at(problem, x, z0, y_ref, z_hat, u_hat):
     """`build_qp`'s QP at the estimate (one episode; `z0` the lifted `x`) and the linearization
     it came from."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
-    sens = output_sensitivities(problem.model, lin, u_hat)
+    sens = state_sensitivities(lin, problem.model.stage_product(lin, u_hat), output_rows=True)
     qp, _ = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
     return qp, lin
 
 
 def _apply(problem, lin, z_hat, u_hat, du):
     """Eq. (18) for one episode: `(z_hat + dz, u_hat + du)`."""
-    return z_hat + increment(problem.model, lin, u_hat, du), u_hat + du.reshape(u_hat.shape)
+    dz = linear_rollout(lin, du, problem.model.stage_product(lin, u_hat))
+    return z_hat + dz, u_hat + du.reshape(u_hat.shape)
 
 
 def _bcast(mask, a):
@@ -196,7 +156,8 @@ class _Iteration(NamedTuple):
     qp_iterations: jax.Array
 
 
-def controller_step(mpc, state, x, y_ref):
+def controller_step(mpc: BatchedMPC, state: ControllerState, x: jax.Array,
+                    y_ref: jax.Array) -> tuple[jax.Array, ControllerState, StepRecord]:
     """One step of every episode's controller (module docstring) from the measured states
     `x: (B, n_x)` and the reference window `y_ref: (N_p, n_y)`. Returns `(u: (B, m), next
     ControllerState, StepRecord)`: `u` and the record in float64, the state in
@@ -219,7 +180,7 @@ def _iterate(mpc, state, x, z0, y_ref):
         qp, lin = qp_at(problem, x, z0, y_ref, c.z_hat, c.u_hat)
         sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, jnp.zeros_like(qp.q), c.y_dual, c.rho, s)
         finite = jnp.all(jnp.isfinite(sol.x), axis=1) & jnp.all(jnp.isfinite(sol.y), axis=1)
-        ok = c.active & ((sol.status == SOLVED) | (sol.status == SOLVED_INACCURATE)) & finite
+        ok = c.active & accepted(sol.status) & finite
         du = jnp.where(ok[:, None], sol.x, 0.0)
         z_new, u_new = apply(problem, lin, c.z_hat, c.u_hat, du)
         iterations = c.iterations + ok
@@ -230,7 +191,7 @@ def _iterate(mpc, state, x, z0, y_ref):
             jnp.where(_bcast(ok, z_new), z_new, c.z_hat), jnp.where(_bcast(ok, u_new), u_new, c.u_hat),
             jnp.where(ok[:, None], sol.y, c.y_dual), jnp.where(c.active, sol.rho, c.rho),
             ok & ~converged & (iterations < mpc.iter_max), iterations, c.failures + (c.active & ~ok),
-            c.inaccurate + (ok & (sol.status == SOLVED_INACCURATE)),
+            c.inaccurate + (ok & (sol.status == QPStatus.SOLVED_INACCURATE)),
             c.qp_iterations + jnp.where(c.active, sol.iterations, 0))
 
     zeros = jnp.zeros(batch, int)
@@ -241,18 +202,12 @@ def _iterate(mpc, state, x, z0, y_ref):
     u0 = c.u_hat[:, 0]
     u = jnp.clip(jnp.where(jnp.isfinite(u0), u0, 0.0), problem.u_min, problem.u_max)
     z_hat, u_hat = jax.vmap(shift_estimate)(c.z_hat, c.u_hat)
-    # As `IterativeMPC._restart_if_broken`: after a failure, a non-finite estimate restarts
-    # from the measured state (if finite), non-finite duals from zero.
-    finite = lambda a: jnp.all(jnp.isfinite(a.reshape(batch, -1)), axis=1)  # noqa: E731
-    restart = (c.failures > 0) & ~(finite(z_hat) & finite(u_hat)) & finite(x)
-    z_hat = jnp.where(_bcast(restart, z_hat), z0[:, None], z_hat)
-    u_hat = jnp.where(_bcast(restart, u_hat), 0.0, u_hat)
-    y_dual = jnp.where(finite(c.y_dual)[:, None], c.y_dual, 0.0)
+    z_hat, u_hat, y_dual = jax.vmap(restart_if_broken)(c.failures > 0, x, z0, z_hat, u_hat, c.y_dual)
     state = ControllerState(z_hat, u_hat, y_dual[:, mpc.dual_order], c.rho)
     return u, state, StepRecord(u, cost, c.iterations, c.failures, c.inaccurate, c.qp_iterations)
 
 
-def init_controller(mpc, x0):
+def init_controller(mpc: BatchedMPC, x0: jax.Array) -> ControllerState:
     """Algorithm 1's initial estimate for every episode (as `IterativeMPC.init` with `u0 = 0`):
     `z_hat = lift(x0)` at every stage, zero inputs and duals, `rho` OSQP's initial one."""
     batch, model, settings = x0.shape[0], mpc.problem.model, mpc.qp_settings
@@ -278,7 +233,7 @@ class Episodes(NamedTuple):
     dead_zone: jax.Array
 
 
-def measurement_noise(key, t, noise_std):
+def measurement_noise(key: jax.Array, t, noise_std: jax.Array) -> jax.Array:
     """The noise added to the plant state at sample `t` (`(n_x,)`): a function of the
     episode's key and `t` only, so every backend, batch size and device sees the same."""
     return noise_std * jax.random.normal(jax.random.fold_in(key, t), noise_std.shape)

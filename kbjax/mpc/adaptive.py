@@ -15,9 +15,10 @@ from one model to the next. The adaptation (the estimator's Gauss-Newton update 
 step, and `P` weighted sums of the KBM's matrices) runs in the jitted call that builds the
 step's first QP.
 
-The controller state `AdaptiveState` holds the MPC state, the estimator state and the last
-transition's start; the step's model is a function of that state alone. Only the sequential
-OSQP driver runs it: the batched loop of `kbjax.montecarlo` takes a fixed `MPCProblem`.
+The controller state `AdaptiveState` holds the MPC state, the estimator state (the parameter
+estimate) and the last transition's start; the step's model is a function of that state alone
+and lives only in the step's local variables. Only the sequential OSQP driver runs it: the
+batched loop of `kbjax.montecarlo` takes a fixed `MPCProblem`.
 """
 
 import functools
@@ -29,7 +30,9 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..estimator import EstimatorState, ParamEstimator
 from ..parametric import ParametricKBM
-from .controllers import IterativeMPC, MPCState, step_qp
+from .controllers import IterativeMPC, MPCState, StepInfo, step_qp
+
+__all__ = ["AdaptiveState", "AdaptiveKBMPC", "kbmpc_adaptive"]
 
 
 class AdaptiveState(NamedTuple):
@@ -50,7 +53,7 @@ def _check_family(family):
 def _adapt_qp(adapt_treedef, adapt_leaves, treedef, matrix_index, leaves, estimate, x_prev, u_prev, x, y_ref,
               z_hat, u_hat):
     """The estimate after the transition, the matrices `(A, B, H)` of its KBM, and `step_qp`
-    with that KBM: one call (two made the step about 0.1 ms slower)."""
+    with that KBM, in one call (a jitted call's overhead is a sizeable part of a step)."""
     family, estimator = jax.tree.unflatten(adapt_treedef, adapt_leaves)
     estimate = estimator.update(estimate, x_prev, u_prev, x)
     model = family.at(estimator.model_params(estimate))
@@ -85,63 +88,52 @@ class AdaptiveKBMPC(IterativeMPC):
         self.family, self.estimator = family, estimator
         self.offline = family.at(estimator.prior)
         super().__init__(self.offline, family.system, config, constraints, osqp_settings, name)
-        # `IterativeMPC`'s jitted calls take the problem as its flat leaves: a step swaps in the
-        # member's A, B, H there (same shapes and treedef, so nothing recompiles); `problem`
-        # keeps the offline model.
+        # `IterativeMPC`'s jitted calls take the problem as its flat leaves: a step's leaves are
+        # the offline ones with the member's A, B, H (same shapes and treedef, so nothing
+        # recompiles); `problem` keeps the offline model.
         model = self.problem.model
-        self._offline_leaves = list(self._leaves)
         self._matrix_index = tuple(next(i for i, leaf in enumerate(self._leaves) if leaf is m)
                                    for m in (model.A, model.B, model.H))
         self._adapt_leaves, self._adapt_tree = jax.tree.flatten((family, estimator))
-        # `_first_qp` reads the step's transition `(estimate, x_prev, u_prev)` (None before the
-        # first) and leaves the updated estimate.
-        self._transition = self._estimate = None
 
-    def init(self, x0, u0=None):
+    def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> AdaptiveState:
         """`IterativeMPC.init`'s estimate and the estimator's prior."""
         return AdaptiveState(super().init(x0, u0), self.estimator.init(), None)
 
-    def _first_qp(self, x, y_ref, z_hat, u_hat):
-        """`IterativeMPC._first_qp` with the model of the estimate updated by the pending
-        transition (`_adapt_qp`), which the step's later calls then use; the offline model
-        before the first transition."""
-        self._leaves = self._offline_leaves
-        if self._transition is None:
-            return super()._first_qp(x, y_ref, z_hat, u_hat)
-        self._estimate, matrices, out = _adapt_qp(
-            self._adapt_tree, self._adapt_leaves, self._treedef, self._matrix_index, self._offline_leaves,
-            *self._transition, x, y_ref, z_hat, u_hat)
-        self._leaves = _with_matrices(self._offline_leaves, self._matrix_index, matrices)
-        return out
+    def _first_qp(self, model_state, x, y_ref, z_hat, u_hat):
+        """`IterativeMPC._first_qp` with the model of the parameter estimate updated by the
+        transition of `model_state = (estimate, last)` (`_adapt_qp`): the step's problem leaves
+        carry that model's matrices, and the updated estimate is the model state after; the
+        offline model and the estimate as it is before the first transition."""
+        estimate, last = model_state
+        if last is None:
+            out, leaves, _ = super()._first_qp(None, x, y_ref, z_hat, u_hat)
+            return out, leaves, estimate
+        estimate, matrices, out = self._timed(
+            "qp_build", _adapt_qp, self._adapt_tree, self._adapt_leaves, self._treedef, self._matrix_index,
+            self._leaves, estimate, *last, x, y_ref, z_hat, u_hat)
+        return out, _with_matrices(self._leaves, self._matrix_index, matrices), estimate
 
-    def _adaptive_run(self, state, x, y_ref, shift):
-        """`_run` with the estimate of `state` updated by `x`: `(u, MPC state, info, estimate)`."""
-        self._transition = None if state.last is None else (state.estimate, *state.last)
-        self._estimate = state.estimate
-        try:
-            u, mpc, info = self._run(state.mpc, x, y_ref, shift)
-            return u, mpc, info, self._estimate
-        finally:
-            self._transition = self._estimate = None
-
-    def step(self, state, x, y_ref):
+    def step(self, state: AdaptiveState, x: np.ndarray, y_ref: np.ndarray) -> tuple[np.ndarray, AdaptiveState,
+                                                                                  StepInfo]:
         """One step from the measured `x: (n_x,)` (see `IterativeMPC.step`); the state carries
         the updated estimate and `(x, u)` for the next step's update."""
-        u, mpc, info, estimate = self._adaptive_run(state, x, y_ref, shift=True)
+        u, mpc, info, estimate = self._run(state.mpc, x, y_ref, True, (state.estimate, state.last))
         return u, AdaptiveState(mpc, estimate, (np.asarray(x, np.float64), u)), info
 
-    def solve(self, state, x, y_ref):
+    def solve(self, state: AdaptiveState, x: np.ndarray, y_ref: np.ndarray) -> tuple[MPCState, StepInfo]:
         """`IterativeMPC.solve` with the model of the estimate updated by `x`: `(MPCState, StepInfo)`."""
-        _, plan, info, _ = self._adaptive_run(state, x, y_ref, shift=False)
+        _, plan, info, _ = self._run(state.mpc, x, y_ref, False, (state.estimate, state.last))
         return plan, info
 
-    def model_params(self, state):
+    def model_params(self, state: AdaptiveState) -> dict[str, float]:
         """`{name: value}` of the parameters of the model the next step starts from."""
         theta = np.asarray(self.estimator.model_params(state.estimate))
         return dict(zip(self.estimator.names, theta.tolist(), strict=True))
 
 
-def kbmpc_adaptive(family, config=None, constraints=None, osqp_settings=None, **estimator_options):
+def kbmpc_adaptive(family: ParametricKBM, config=None, constraints=None, osqp_settings=None,
+                   **estimator_options) -> AdaptiveKBMPC:
     """Adaptive K-BMPC with `family` (a `ParametricKBM`) and a `ParamEstimator` of its
     parameters, bounded by its identification box, with `estimator_options` (`prior`,
     `prior_std`, `noise_std`, `forgetting`, `max_step`, `min_information`)."""

@@ -23,10 +23,19 @@ n_output_rows N_p` of them, in the output rows' order) is split as `e = s_plus -
 rows, whose layout is unchanged. The first `N_p m` entries of a solution are the increment.
 """
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .linearize import Linearization
+
+__all__ = ["QP", "Sensitivities", "StageProduct", "state_sensitivities", "linear_rollout", "condense", "n_slacks",
+           "soften", "hessian_pattern", "dual_shift_order", "constraint_pattern"]
+
+StageProduct = Callable[[int, jax.Array], jax.Array]
 
 
 class QP(eqx.Module):
@@ -64,8 +73,18 @@ class Sensitivities(eqx.Module):
         return self.Z @ du + self.w
 
 
-def state_sensitivities(lin):
+def _stage_product(lin, stage_product):
+    return (lambda k, M: lin.A[k] @ M) if stage_product is None else stage_product
+
+
+def state_sensitivities(lin: Linearization, stage_product: StageProduct | None = None,
+                        output_rows: bool = False) -> Sensitivities:
     """`Sensitivities` of the linearization `lin` by forward recursion.
+
+    `stage_product(k, M)` is `A_k M` (`lin.A[k] @ M` if omitted; a model's own product,
+    `AbstractLiftedModel.stage_product`, avoids forming `A_k`). With `output_rows` and
+    `lin.leading_output` (`C = [I, 0]`) only the `n_y` output rows of `Z` and `w` are kept, all
+    that `condense` reads.
 
     The recursion is unrolled over the horizon; the free response `w_k` rides along as the
     last column of `[Z_k | w_k]`, which is only as wide as its nonzero columns (`k m + 1`):
@@ -73,16 +92,34 @@ def state_sensitivities(lin):
     """
     horizon, N, m = lin.B.shape
     n = horizon * m
+    rows = lin.C.shape[0] if output_rows and lin.leading_output else N
+    times_A = _stage_product(lin, stage_product)
     Zw = lin.dz0[:, None]  # columns du_0 .. du_{k-1}, then w_k
-    out = jnp.zeros((horizon + 1, N, n + 1)).at[0, :, n].set(lin.dz0)
+    Z, w = [jnp.zeros((rows, n), lin.dz0.dtype)], [lin.dz0[:rows]]
     for k in range(horizon):
-        p = lin.A[k] @ Zw
+        p = times_A(k, Zw)
         Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
-        out = out.at[k + 1, :, : (k + 1) * m].set(Zw[:, :-1]).at[k + 1, :, n].set(Zw[:, -1])
-    return Sensitivities(out[:, :, :n], out[:, :, n])
+        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - (k + 1) * m))))
+        w.append(Zw[:rows, -1])
+    return Sensitivities(jnp.stack(Z), jnp.stack(w))
 
 
-def condense(lin, sens, u_hat, y_ref, Q, R, Q_N, constraints):
+def linear_rollout(lin: Linearization, du: jax.Array, stage_product: StageProduct | None = None) -> jax.Array:
+    """The lifted increments `dz: (N_p+1, N)` of the linear model (eq. 17) under the stacked
+    input increment `du: (N_p m,)`: what `Sensitivities.dz(du)` gives, by a rollout (for when
+    only the output rows of the sensitivities were kept); `stage_product` as for
+    `state_sensitivities`."""
+    horizon, _, m = lin.B.shape
+    du = du.reshape(horizon, m)
+    times_A = _stage_product(lin, stage_product)
+    dz = [lin.dz0]
+    for k in range(horizon):
+        dz.append(times_A(k, dz[-1][:, None])[:, 0] + lin.B[k] @ du[k] + lin.c[k])
+    return jnp.stack(dz)
+
+
+def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: jax.Array, Q: jax.Array,
+             R: jax.Array, Q_N: jax.Array, constraints) -> tuple[QP, jax.Array]:
     """The dense QP of the increment `du` (module docstring) and its constant `J_0`.
 
     **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`), `u_hat: (N_p, m)`,
@@ -132,12 +169,12 @@ def condense(lin, sens, u_hat, y_ref, Q, R, Q_N, constraints):
     return QP(0.5 * (P + P.T), q, A, lower - offset, upper - offset), J0
 
 
-def n_slacks(constraints, horizon):
+def n_slacks(constraints, horizon: int) -> int:
     """`n_s`, the number of free slacks of `soften` (one per output row and stage)."""
     return constraints.n_output_rows * horizon
 
 
-def soften(qp, constraints, horizon, weight, quadratic):
+def soften(qp: QP, constraints, horizon: int, weight, quadratic) -> QP:
     """`condense`'s `qp` with soft output rows (module docstring): the cost gains
     `weight (s_plus + s_minus) + quadratic (s_plus^2 + s_minus^2)` summed over the slacks, i.e.
     `rho |e| + sigma e^2` per row and stage (`s_plus s_minus = 0` at a solution)."""
@@ -156,7 +193,7 @@ def soften(qp, constraints, horizon, weight, quadratic):
     return QP(P, q, A, l, u)
 
 
-def hessian_pattern(constraints, horizon, m, soft=False):
+def hessian_pattern(constraints, horizon: int, m: int, soft: bool = False) -> np.ndarray:
     """Boolean `(n, n)`: the entries of the QP's `P` that can be nonzero (the increment's block
     is dense; a slack only has its diagonal entry)."""
     n = horizon * m
@@ -168,7 +205,7 @@ def hessian_pattern(constraints, horizon, m, soft=False):
     return pattern
 
 
-def dual_shift_order(constraints, horizon, soft=False):
+def dual_shift_order(constraints, horizon: int, soft: bool = False) -> np.ndarray:
     """`(n_c,)` indices that move the duals of `condense`'s rows (`soften`'s, if `soft`) one
     stage earlier within each block of rows (input, output and, if `soft`, the two slack
     blocks), the last stage repeated: `y[order]` is the warm start matching the shifted
@@ -183,7 +220,7 @@ def dual_shift_order(constraints, horizon, soft=False):
     return np.concatenate(order)
 
 
-def constraint_pattern(constraints, horizon, soft=False):
+def constraint_pattern(constraints, horizon: int, soft: bool = False) -> np.ndarray:
     """Boolean `(n_c, n)`: the entries of `condense`'s `A` (`soften`'s, if `soft`) that can
     be nonzero.
 

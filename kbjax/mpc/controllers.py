@@ -21,12 +21,14 @@ The three controllers differ only in the prediction model and the iteration limi
   `max |du| < 1e-6`, no defect test, at most 50 QPs, OSQP tolerances 1e-9); its fixed points are
   KKT points of the nonlinear problem (eq. 14).
 
-The controller state `MPCState` (estimate and the QP's dual warm start) is an explicit value:
-`init(x0, u0) -> state`, `step(state, x, y_ref) -> (u, state, info)`. The OSQP workspace is
-the one stateful part. A QP that OSQP does not solve (infeasible, iteration limit, non-finite
+Every controller is an `AbstractController`: its state (for `IterativeMPC` the `MPCState`,
+estimate and the QP's dual warm start) is an explicit value, `init(x0, u0) -> state`,
+`step(state, x, y_ref) -> (u, state, info)`. The OSQP workspace (`AbstractQPBackend`) is the
+one stateful part. A QP that OSQP does not solve (infeasible, iteration limit, non-finite
 data) ends the step's iterations: the controller keeps the estimate it had (at the first
 iteration, the shifted previous plan), applies its first input clipped to the bounds, and
-counts the failure in `info`.
+counts the failure in `info`; `restart_if_broken` is what then happens to a broken estimate
+(the fallback policy the batched loop of `kbjax.montecarlo` shares).
 
 Safety (`MPCConfig`, `IterativeMPC`): with `soft_output_weight` the output rows are soft
 (`condense.soften`), so a plant pushed outside the constraint set leaves the QP feasible; the
@@ -38,13 +40,18 @@ measured state against its model's training domain (`domain`): leaving it is war
 controller (`OutOfDomainWarning`) and counted (`info.out_of_domain`), and the controller goes on.
 
 The pure pieces of a step (`build_qp`, `apply_increment`, `estimate_defect`, `objective`,
-`shift_estimate`) work on one sample under `jit`, so a JAX QP solver can run the same iteration
-inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around OSQP.
+`shift_estimate`, `restart_if_broken`) work on one sample under `jit`, so a JAX QP solver can
+run the same iteration inside `lax.scan` and `vmap`; `IterativeMPC` is the Python driver around
+OSQP. `IterativeMPC.with_timings(callback)` reports the wall time of each stage of a step
+(`qp_build`, `solve`, `update`) to a benchmark.
 """
 
+import abc
+import copy
 import functools
 import time
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -52,11 +59,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..models import KBM, NM, PredictionModel
+from ..models import NM, AbstractLiftedModel
 from ..resources import check_fits, condensed_qp_bytes, step_program_bytes
 from ..systems.base import LinearConstraints
 from ..validation import check_array
 from .condense import (
+    QP,
     Sensitivities,
     condense,
     constraint_pattern,
@@ -68,9 +76,33 @@ from .condense import (
 )
 from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
-from .osqp_backend import FAILED, INACCURATE, OSQPBackend
+from .osqp_backend import OSQPBackend, OSQPSettings
 from .precision import check_precision, clipped_float64, in_precision, to_float32
 from .problem import Constraints, MPCConfig, constraints_from_system
+from .qp import QPStatus, accepted
+
+__all__ = ["AbstractController", "MPCProblem", "MPCState", "StepInfo", "IterativeMPC", "build_qp", "objective",
+           "apply_increment", "estimate_defect", "shift_estimate", "restart_if_broken", "step_qp", "kbmpc",
+           "lmpc", "nmpc", "nmpc_config", "NMPC_OSQP_SETTINGS", "NMPC_ITERATIONS", "CONTROLLERS"]
+
+
+class AbstractController(abc.ABC):
+    """A controller as a pure function of an explicit state.
+
+    **Subclasses provide:** `init(x0: (n_x,), u0: (m,) | None) -> state` and
+    `step(state, x: (n_x,), y_ref: (N_p, n_y)) -> (u: (m,), next state, info)`. A step reads
+    its state from the argument and returns the next one; the next input depends on nothing
+    else (an `IterativeMPC` remembers only that it has warned, and its OSQP workspace the
+    adapted step size).
+    """
+
+    @abc.abstractmethod
+    def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> Any:
+        """The state before the first step from the initial state `x0`."""
+
+    @abc.abstractmethod
+    def step(self, state: Any, x: np.ndarray, y_ref: np.ndarray) -> tuple[np.ndarray, Any, Any]:
+        """One step from the measured `x` and the reference window `y_ref`."""
 
 
 class MPCProblem(eqx.Module):
@@ -79,7 +111,7 @@ class MPCProblem(eqx.Module):
     `soft_quadratic` (`MPCConfig.soft_output_weight`, `soft_output_quadratic`) if the output
     rows are soft, else `None`."""
 
-    model: PredictionModel
+    model: AbstractLiftedModel
     Q: jax.Array
     R: jax.Array
     Q_N: jax.Array
@@ -92,8 +124,8 @@ class MPCProblem(eqx.Module):
 
 class MPCState(NamedTuple):
     """Controller state: estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` (in the controller's
-    `precision`); the QP duals `y_dual: (n_c,)` (warm start). (A `NamedTuple`, not an equinox
-    module: building one of those every step cost about 0.1 ms, a twentieth of a step.)"""
+    `precision`); the QP duals `y_dual: (n_c,)` (warm start). A `NamedTuple`: cheaper to build
+    every step than an equinox module."""
 
     z_hat: jax.Array
     u_hat: jax.Array
@@ -105,7 +137,8 @@ class StepInfo(NamedTuple):
     `qp_inaccurate` (QPs OSQP solved only to its inaccurate tolerance, accepted), `converged`
     (`MPCConfig`'s `tol` or `defect_tol` test passed), `step_norm` (the last `max |du|`),
     `defect` (`estimate_defect` of the final estimate), `cost` (eq. 14 at the final estimate),
-    `qp_iterations` (ADMM iterations, summed), `status` (the last OSQP status);
+    `qp_iterations` (ADMM iterations, summed), `status` (the last QP's status in words,
+    `QPSolution.status_name`);
     `time_limited` (`MPCConfig.max_step_time` stopped the iterations), `out_of_domain` (the
     measured state is outside the model's training domain), `slack` (the largest output slack
     of the last solved QP: its predicted constraint violation; 0 with hard constraints)."""
@@ -124,7 +157,8 @@ class StepInfo(NamedTuple):
     slack: float = 0.0
 
 
-def build_qp(problem, x, y_ref, z_hat, u_hat, z0=None):
+def build_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
+             z0: jax.Array | None = None) -> tuple[QP, jax.Array, Sensitivities]:
     """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`;
     with soft output rows, `soften`'s QP, whose variables are `[du, s_plus, s_minus]`); `z0` is
     the lifted `x` if already computed."""
@@ -136,58 +170,60 @@ def build_qp(problem, x, y_ref, z_hat, u_hat, z0=None):
     return qp, J0, sens
 
 
-def objective(problem, z_hat, u_hat, y_ref):
+def objective(problem: MPCProblem, z_hat: jax.Array, u_hat: jax.Array, y_ref: jax.Array) -> jax.Array:
     """The cost of eq. (14) (module docstring of `problem`) of the estimate `(z_hat, u_hat)`."""
     e = jax.vmap(problem.model.output)(z_hat[1:]) - y_ref
     track = jnp.einsum("ka,ab,kb->", e[:-1], problem.Q, e[:-1]) + e[-1] @ problem.Q_N @ e[-1]
     return track + jnp.einsum("ka,ab,kb->", u_hat, problem.R, u_hat)
 
 
-def apply_increment(sens, z_hat, u_hat, du):
+def apply_increment(sens: Sensitivities, z_hat: jax.Array, u_hat: jax.Array,
+                    du: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Eq. (18): `(z_hat + dz, u_hat + du)` with `dz` from the condensed linear model; `du` the
     QP's solution, of which the first `N_p m` entries are the increment (the rest, slacks)."""
     du = du[: u_hat.size]
     return z_hat + sens.dz(du), u_hat + du.reshape(u_hat.shape)
 
 
-def estimate_defect(problem, z0, z_hat, u_hat):
+def estimate_defect(problem: MPCProblem, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array) -> jax.Array:
     """How far the estimate is from a trajectory of the model: the largest absolute difference
     between the outputs of `z_hat: (N_p+1, N)` and of the model's rollout of `u_hat: (N_p, m)`
     from the lifted measured state `z0: (N,)` (`MPCConfig.defect_tol`)."""
     model = problem.model
-    if isinstance(model, KBM):
-        zs = _kbm_rollout(model, z0, u_hat)
-    else:  # a large program per step: rolled, or compilation takes long
-        _, zs = jax.lax.scan(lambda z, u: (model.step(z, u),) * 2, z0, u_hat)
+    zs = model.states_after(z0, u_hat)
     output = jax.vmap(model.output)
     return jnp.max(jnp.abs(output(z_hat) - output(jnp.concatenate([z0[None], zs]))))
 
 
-def _kbm_rollout(model, z0, u):
-    """`KBM.step` from `z0: (N,)` under `u: (N_p, m)`: the states `(N_p, N)` after each step.
-    Unrolled (a step's few small products cost less than a `lax.scan` iteration on CPU), each
-    step one product `[A | H_1 | .. | H_m] [z; u_1 z; ..; u_m z]`, the `B u` terms of all steps
-    in one product beforehand: about half the operations of `KBM.step`'s three products."""
-    G = jnp.concatenate([model.A, *model.H], axis=1)
-    Bu = u @ model.B.T
-    z, zs = z0, []
-    for k in range(u.shape[0]):
-        z = G @ jnp.concatenate([z, *(u[k, j] * z for j in range(u.shape[1]))]) + Bu[k]
-        zs.append(z)
-    return jnp.stack(zs)
-
-
-def shift_estimate(z_hat, u_hat):
+def shift_estimate(z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Eq. (19): the estimate one step later, its last stage repeated."""
     return (jnp.concatenate([z_hat[1:], z_hat[-1:]]), jnp.concatenate([u_hat[1:], u_hat[-1:]]))
 
 
+def restart_if_broken(failed, x: jax.Array, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
+                      y_dual: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The fallback policy after a step whose QP failed (`failed`, a boolean): a non-finite
+    estimate `(z_hat: (N_p+1, N), u_hat: (N_p, m))` (e.g. a state given from outside) would fail
+    every later QP, so it restarts as `init(x)` does, from the lifted measured state `z0: (N,)`
+    and zero inputs, while `x: (n_x,)` is finite; non-finite duals `y_dual: (n_c,)` restart
+    from zero. Returns `(z_hat, u_hat, y_dual)` in their dtypes; traceable, one sample."""
+    finite = lambda a: jnp.all(jnp.isfinite(a))  # noqa: E731
+    restart = failed & ~(finite(z_hat) & finite(u_hat)) & finite(x)
+    z_hat = jnp.where(restart, jnp.broadcast_to(z0.astype(z_hat.dtype), z_hat.shape), z_hat)
+    u_hat = jnp.where(restart, jnp.zeros_like(u_hat), u_hat)
+    return z_hat, u_hat, jnp.where(finite(y_dual), y_dual, jnp.zeros_like(y_dual))
+
+
+_restart_if_broken = jax.jit(restart_if_broken)
+
+
 # The jitted parts of a step take the `MPCProblem` as its flat leaves and a static treedef:
 # flattening the equinox modules of the model on every call would cost more than the linear
-# algebra of a QP (about 70 us per call).
+# algebra of a QP.
 
 
-def step_qp(problem, x, y_ref, z_hat, u_hat, precision="float64"):
+def step_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
+            precision: str = "float64") -> tuple[jax.Array, Sensitivities, jax.Array]:
     """What a step's QP call returns: `(QP.packed data, Sensitivities, lifted x)` (`build_qp`),
     `x` lifted in float64 and the rest in `precision` (`kbjax.mpc.precision`)."""
     z0 = problem.model.lift(x)
@@ -197,8 +233,8 @@ def step_qp(problem, x, y_ref, z_hat, u_hat, precision="float64"):
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _qp(treedef, precision, leaves, x, y_ref, z_hat, u_hat):
-    """`step_qp` of the problem with these leaves. (Gathering the QP into OSQP's CSC order here
-    instead of in numpy made the call slower than the copy and gather it saved.)"""
+    """`step_qp` of the problem with these leaves (the QP dense: OSQP's CSC gather is done in
+    numpy, `OSQPBackend`)."""
     return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
 
 
@@ -216,7 +252,7 @@ def _update(treedef, precision, leaves, z0, y_ref, z_hat, u_hat, sens, du):
     """Apply the increment (eq. 18): the new estimate, the estimate shifted for the next step
     (eq. 19), and `[u, cost, defect]: (m + 2,)` float64, its first input (clipped to the
     physical limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array
-    (each array read on the host costs a transfer, about 20 us); the estimates in `precision`."""
+    (each array read on the host costs a transfer); the estimates in `precision`."""
     problem = jax.tree.unflatten(treedef, leaves)
     estimate, shifted, u, scalars = in_precision(precision, _increment_step, problem, z0, y_ref, z_hat, u_hat,
                                                  sens, du)
@@ -231,8 +267,8 @@ def _init(treedef, precision, leaves, x0, u0, horizon):
     return estimate if precision == "float64" else to_float32(estimate)
 
 
-class IterativeMPC:
-    """Iterative-QP MPC with a `PredictionModel` (module docstring); `dt` is the model's
+class IterativeMPC(AbstractController):
+    """Iterative-QP MPC with an `AbstractLiftedModel` (module docstring); `dt` is the model's
     sampling time (s), if it has one.
 
     **Arguments:**
@@ -240,7 +276,7 @@ class IterativeMPC:
     - `system`: the plant's `ControlAffineSystem` (sizes, input limits, default constraints).
     - `config`: `MPCConfig` (the paper's tuning if omitted).
     - `constraints`: `Constraints` (from `system` if omitted).
-    - `osqp_settings`: OSQP settings overriding `osqp_backend.DEFAULT_SETTINGS`.
+    - `osqp_settings`: `OSQPSettings` overriding `osqp_backend.DEFAULT_OSQP_SETTINGS`.
     - `name`: a label.
     - `domain`: the states the model is trusted on, `LinearConstraints` on the state; `"model"`
       (default) the model's training domain (`domain.training_domain`: a KBM's; none for the
@@ -249,8 +285,9 @@ class IterativeMPC:
       condensing and update in float32 (`kbjax.mpc.precision`); OSQP solves in float64.
     """
 
-    def __init__(self, model, system, config=None, constraints=None, osqp_settings=None, name="mpc",
-                 domain="model", precision="float64"):
+    def __init__(self, model: AbstractLiftedModel, system, config: MPCConfig | None = None,
+                 constraints: Constraints | None = None, osqp_settings: OSQPSettings | None = None,
+                 name: str = "mpc", domain="model", precision: str = "float64"):
         config = MPCConfig() if config is None else config
         constraints = constraints_from_system(system) if constraints is None else constraints
         if not isinstance(config, MPCConfig):
@@ -283,6 +320,7 @@ class IterativeMPC:
                                         or np.shape(self.domain.G)[1:] != (system.n_x,)):
             raise InvalidInputError(f"domain must be 'model', None or LinearConstraints with G (n_d, {system.n_x})")
         self._outside, self._warned = outside_test(self.domain), False
+        self._timings = None
         # Read once: an equinox module's attribute costs microseconds, and a step reads these.
         self._sizes = (system.n_x, system.n_y)
         self._stop = (config.tol, config.defect_tol, config.iter_max, config.max_step_time)
@@ -290,7 +328,25 @@ class IterativeMPC:
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
 
-    def init(self, x0, u0=None):
+    def with_timings(self, timings: Callable[[str, float], None]) -> "IterativeMPC":
+        """This controller (sharing its OSQP workspace) reporting each stage of a step to
+        `timings(stage, seconds)`: `"qp_build"` (a jitted linearization and condensing, the
+        first of a step with the lifting), `"solve"` (a QP solve), `"update"` (a jitted update
+        of the estimate); each waits for its results (`jax.block_until_ready`), so the stages add
+        up to the step's time less its Python."""
+        timed = copy.copy(self)
+        timed._timings = timings
+        return timed
+
+    def _timed(self, stage, fn, *args):
+        if self._timings is None:
+            return fn(*args)
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        self._timings(stage, time.perf_counter() - start)
+        return out
+
+    def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> MPCState:
         """Algorithm 1's initial estimate: `z_hat = lift(x0)` and `u_hat = u0` (zeros if
         omitted) at every stage; zero duals."""
         x0 = check_array("x0", x0, (self.system.n_x,))
@@ -299,22 +355,25 @@ class IterativeMPC:
                              self.horizon)
         return MPCState(z_hat, u_hat, np.zeros(self.backend.n_c))
 
-    def step(self, state, x, y_ref):
+    def step(self, state: MPCState, x: np.ndarray, y_ref: np.ndarray) -> tuple[np.ndarray, MPCState, StepInfo]:
         """One MPC step from the measured state `x: (n_x,)` with `y_ref: (N_p, n_y)` (the
         reference at the next `N_p` samples). Returns `(u: (m,) numpy, next state, StepInfo)`:
         the first input of the plan, clipped to the input limits, and the shifted estimate."""
-        return self._run(state, x, y_ref, shift=True)
+        u, state, info, _ = self._run(state, x, y_ref, shift=True)
+        return u, state, info
 
-    def solve(self, state, x, y_ref):
+    def solve(self, state: MPCState, x: np.ndarray, y_ref: np.ndarray) -> tuple[MPCState, StepInfo]:
         """The iterations of one step without applying or shifting: `(plan, StepInfo)` with
         `plan` the final estimate (`MPCState`, `u_hat` its inputs) and duals."""
-        _, plan, info = self._run(state, x, y_ref, shift=False)
+        _, plan, info, _ = self._run(state, x, y_ref, shift=False)
         return plan, info
 
-    def _run(self, state, x, y_ref, shift):
+    def _run(self, state, x, y_ref, shift, model_state=None):
+        """The step (`shift`) or its iterations: `(u, MPCState, StepInfo, model state after)`;
+        `model_state` is what `_first_qp` builds the step's model from (None here)."""
         start = time.perf_counter()
         # numpy arrays go to the jitted calls as they are: `jnp.asarray` would cost a
-        # `device_put` (about 0.1 ms) each. A non-finite measured state is a failed QP
+        # `device_put` each. A non-finite measured state is a failed QP
         # (the fallback input), not an error: it comes from the plant, not from the caller.
         n_x, n_y = self._sizes
         x = check_array("x", x, (n_x,), finite=False)
@@ -326,26 +385,26 @@ class IterativeMPC:
             warn_outside(self.name, self.domain, x)
             self._warned = True
         z_hat, u_hat, y = state.z_hat, state.u_hat, state.y_dual
-        qp, sens, z0 = self._first_qp(x, y_ref, z_hat, u_hat)
-        tree, leaves = self._treedef, self._leaves  # after `_first_qp`: it may change the model
-        precision = self.precision
+        (qp, sens, z0), leaves, model_state = self._first_qp(model_state, x, y_ref, z_hat, u_hat)
+        tree, precision = self._treedef, self.precision
         iterations = failures = inaccurate = qp_iters = 0
         step_norm = defect = np.inf
         converged = time_limited = False
         updated, slack = None, 0.0
         while True:
-            sol = self.backend.solve_packed(np.asarray(qp), y)
+            sol = self._timed("solve", self.backend.solve_packed, np.asarray(qp), y)
             qp_iters += sol.iterations
-            if sol.status == FAILED:  # keep the estimate as it is (see the module docstring)
+            if not accepted(sol.status):  # keep the estimate as it is (see the module docstring)
                 failures = 1
                 break
             iterations += 1
-            inaccurate += sol.status == INACCURATE
+            inaccurate += sol.status == QPStatus.SOLVED_INACCURATE
             y = sol.y
             step_norm = float(np.max(np.abs(sol.x[:n])))
             if self._n_s:
                 slack = float(np.max(sol.x[n : n + self._n_s] + sol.x[n + self._n_s :], initial=0.0))
-            updated = _update(tree, precision, leaves, z0, y_ref, z_hat, u_hat, sens, sol.x)
+            updated = self._timed("update", _update, tree, precision, leaves, z0, y_ref, z_hat, u_hat, sens,
+                                  sol.x)
             (z_hat, u_hat), scalars = updated[0], np.asarray(updated[2])
             defect = float(scalars[-1])
             converged = step_norm < tol or (defect_tol is not None and defect < defect_tol)
@@ -354,25 +413,30 @@ class IterativeMPC:
             if max_step_time is not None and time.perf_counter() - start > max_step_time:
                 time_limited = True
                 break
-            qp, sens, _ = _qp(tree, precision, leaves, x, y_ref, z_hat, u_hat)
+            qp, sens, _ = self._timed("qp_build", _qp, tree, precision, leaves, x, y_ref, z_hat, u_hat)
         if updated is None:  # the first QP failed: the shifted previous plan, unchanged
-            updated = _update(tree, precision, leaves, z0, y_ref, z_hat, u_hat, *self._no_increment)
+            updated = self._timed("update", _update, tree, precision, leaves, z0, y_ref, z_hat, u_hat,
+                                  *self._no_increment)
             scalars = np.asarray(updated[2])
             defect = float(scalars[-1])
         estimate, shifted, _ = updated
         u, cost = scalars[: self.m], scalars[self.m]
         z_hat, u_hat = shifted if shift else estimate
         if failures:
-            z_hat, u_hat, y = self._restart_if_broken(x, z_hat, u_hat, y)
+            z_hat, u_hat, y = _restart_if_broken(True, x, z0, z_hat, u_hat, y)
+            y = np.asarray(y)
         if shift:
             y = self._shift_duals(y)
         info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
-                        qp_iters, sol.detail, time_limited, out_of_domain, slack)
-        return u, MPCState(z_hat, u_hat, y), info
+                        qp_iters, sol.status_name, time_limited, out_of_domain, slack)
+        return u, MPCState(z_hat, u_hat, y), info, model_state
 
-    def _first_qp(self, x, y_ref, z_hat, u_hat):
-        """The step's first `_qp` call: `(packed QP, Sensitivities, lifted x)` (`step_qp`)."""
-        return _qp(self._treedef, self.precision, self._leaves, x, y_ref, z_hat, u_hat)
+    def _first_qp(self, model_state, x, y_ref, z_hat, u_hat):
+        """The step's first `_qp` call, `(packed QP, Sensitivities, lifted x)` (`step_qp`), with
+        the problem leaves the step's later calls use and the model state after it (the model
+        is fixed here: `self._leaves`, `None`)."""
+        return self._timed("qp_build", _qp, self._treedef, self.precision, self._leaves, x, y_ref, z_hat,
+                           u_hat), self._leaves, None
 
     def _check_state(self, state):
         shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)
@@ -383,29 +447,23 @@ class IterativeMPC:
             raise InvalidInputError(f"state must be an MPCState of this controller (from its init or step) with "
                                     f"z_hat, u_hat, y_dual of shapes {shapes}, got {got}")
 
-    def _restart_if_broken(self, x, z_hat, u_hat, y):
-        """A non-finite estimate or warm start (e.g. a state given from outside) would fail
-        every later QP: replace it by `init(x)`'s (while `x` is finite) and zero duals."""
-        broken = not (np.all(np.isfinite(np.asarray(z_hat))) and np.all(np.isfinite(np.asarray(u_hat))))
-        if broken and np.all(np.isfinite(x)):
-            z_hat, u_hat = _init(self._treedef, self.precision, self._leaves, x, np.zeros(self.m), self.horizon)
-        return z_hat, u_hat, (y if np.all(np.isfinite(y)) else np.zeros_like(y))
-
     def _shift_duals(self, y):
         """The duals one stage earlier, matching the shifted estimate (`dual_shift_order`)."""
         return y[self._dual_order]
 
 
-def kbmpc(model, config=None, constraints=None, osqp_settings=None, domain="model", precision="float64"):
+def kbmpc(model, config: MPCConfig | None = None, constraints: Constraints | None = None,
+          osqp_settings: OSQPSettings | None = None, domain="model", precision: str = "float64") -> IterativeMPC:
     """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default;
     `domain` (the model's training domain) and `precision` as in `IterativeMPC`."""
-    if not isinstance(model, KBM):
+    if not (isinstance(model, AbstractLiftedModel) and model.identified_model() is model):
         raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
     return IterativeMPC(model, model.lifting.system, config, constraints, osqp_settings, name="kbmpc",
                         domain=domain, precision=precision)
 
 
-def lmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):
+def lmpc(system, dt: float = 0.05, config: MPCConfig | None = None, constraints: Constraints | None = None,
+         params=None, osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """LMPC: the nominal RK4 model (or `params`) iteratively linearized like K-BMPC."""
     return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, osqp_settings,
                         name="lmpc")
@@ -427,7 +485,7 @@ NMPC_OSQP_SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}
 NMPC_ITERATIONS = {"iter_max": 50, "tol": 1e-6, "defect_tol": None}
 
 
-def nmpc_config(config=None):
+def nmpc_config(config: MPCConfig | None = None) -> MPCConfig:
     """`config`'s horizon, weights and safety settings (the paper's if omitted) with
     `NMPC_ITERATIONS`."""
     config = MPCConfig() if config is None else config
@@ -436,7 +494,8 @@ def nmpc_config(config=None):
                      soft_output_quadratic=config.soft_output_quadratic, max_step_time=config.max_step_time)
 
 
-def nmpc(system, dt=0.05, config=None, constraints=None, params=None, osqp_settings=None):
+def nmpc(system, dt: float = 0.05, config: MPCConfig | None = None, constraints: Constraints | None = None,
+         params=None, osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """NMPC: the nominal model (or `params`, e.g. the plant's true ones for an oracle) solved to
     convergence by SQP; `config` defaults to `nmpc_config()` (the paper's weights, iterated to
     convergence); a given `config` is used as it is."""

@@ -28,6 +28,8 @@ import numpy as np
 from ..lifting import Lifting
 from ..systems.base import LinearConstraints
 
+__all__ = ["MARGIN", "OutOfDomainWarning", "training_domain", "outside_test", "outside", "warn_outside"]
+
 
 class OutOfDomainWarning(UserWarning):
     """A controller's measured state left its model's training domain."""
@@ -62,7 +64,7 @@ def _row_name(g, names):
     return out
 
 
-def training_domain(model):
+def training_domain(model) -> LinearConstraints | None:
     """The training domain of `model` (module docstring) as `LinearConstraints` on the state
     (`G: (n_d, n_x)`, each row scaled to a largest entry of 1, named after its combination of
     states); `None` for a model without a derivative `Lifting` (its lifting has no data set's
@@ -114,7 +116,7 @@ def _domain(system, n_samples=32, seed=0):
 MARGIN = 0.01
 
 
-def outside_test(domain):
+def outside_test(domain: LinearConstraints | None):
     """The function `x: (n_x,) numpy -> bool`: whether `x` is outside `domain` by more than
     `MARGIN` times a row's width (`False` for `domain = None` or a non-finite `x`). The bounds
     are widened once here: a controller runs the test every step."""
@@ -131,12 +133,12 @@ def outside_test(domain):
     return test
 
 
-def outside(domain, x):
+def outside(domain: LinearConstraints | None, x: np.ndarray) -> bool:
     """`outside_test(domain)(x)`."""
     return outside_test(domain)(x)
 
 
-def warn_outside(name, domain, x):
+def warn_outside(name: str, domain: LinearConstraints, x: np.ndarray) -> None:
     """Warn (`OutOfDomainWarning`) that controller `name`'s state `x` left `domain`."""
     g = domain.G @ x
     worst = int(np.argmax(np.maximum(domain.lower - g, g - domain.upper)))

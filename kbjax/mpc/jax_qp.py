@@ -71,28 +71,21 @@ from jax.scipy.linalg import cho_solve
 
 from ..errors import InvalidInputError
 from ..validation import check_positive
+from .qp import STATUS_NAMES, QPSolution, QPStatus
 
-# Status codes, equal to OSQP 1.x's `osqp.SolverStatus` values.
-SOLVED = 1
-SOLVED_INACCURATE = 2
-PRIMAL_INFEASIBLE = 3
-PRIMAL_INFEASIBLE_INACCURATE = 4
-DUAL_INFEASIBLE = 5
-DUAL_INFEASIBLE_INACCURATE = 6
-MAX_ITER_REACHED = 7
-NON_CVX = 9
-UNSOLVED = 11
-STATUS_NAMES = {
-    SOLVED: "solved",
-    SOLVED_INACCURATE: "solved inaccurate",
-    PRIMAL_INFEASIBLE: "primal infeasible",
-    PRIMAL_INFEASIBLE_INACCURATE: "primal infeasible inaccurate",
-    DUAL_INFEASIBLE: "dual infeasible",
-    DUAL_INFEASIBLE_INACCURATE: "dual infeasible inaccurate",
-    MAX_ITER_REACHED: "maximum iterations reached",
-    NON_CVX: "problem non convex",
-    UNSOLVED: "unsolved",
-}
+__all__ = ["JaxQPSettings", "DEFAULT_JAX_QP_SETTINGS", "solve_qp", "solve_qp_batch", "QPSolution", "QPStatus",
+           "STATUS_NAMES"]
+
+# The shared status codes (`kbjax.mpc.qp.QPStatus`) as plain ints, the form the loop's arrays hold.
+SOLVED = int(QPStatus.SOLVED)
+SOLVED_INACCURATE = int(QPStatus.SOLVED_INACCURATE)
+PRIMAL_INFEASIBLE = int(QPStatus.PRIMAL_INFEASIBLE)
+PRIMAL_INFEASIBLE_INACCURATE = int(QPStatus.PRIMAL_INFEASIBLE_INACCURATE)
+DUAL_INFEASIBLE = int(QPStatus.DUAL_INFEASIBLE)
+DUAL_INFEASIBLE_INACCURATE = int(QPStatus.DUAL_INFEASIBLE_INACCURATE)
+MAX_ITER_REACHED = int(QPStatus.MAX_ITER_REACHED)
+NON_CVX = int(QPStatus.NON_CVX)
+UNSOLVED = int(QPStatus.UNSOLVED)
 
 # OSQP's constants (osqp_api_constants.h).
 OSQP_INFTY = 1e30
@@ -151,23 +144,7 @@ class JaxQPSettings(eqx.Module):
                                         f"{self.check_every}, got {getattr(self, name)}")
 
 
-DEFAULT_SETTINGS = JaxQPSettings()
-
-
-class QPSolution(NamedTuple):
-    """`x: (n,)` primal, `y: (m,)` dual (OSQP's sign convention: `Px + q + A'y = 0`), `status`
-    (int, one of the module's codes), `iterations` (ADMM iterations), `primal_residual`
-    `||Ax - z||_inf`, `dual_residual` `||Px + q + A'y||_inf` (unscaled, at the returned
-    iterate; NaN for a problem whose first factorization failed), `rho` (the step size at the
-    end, for the next solve's `rho0`)."""
-
-    x: jax.Array
-    y: jax.Array
-    status: jax.Array
-    iterations: jax.Array
-    primal_residual: jax.Array
-    dual_residual: jax.Array
-    rho: jax.Array
+DEFAULT_JAX_QP_SETTINGS = JaxQPSettings()
 
 
 class _Scaled(NamedTuple):
@@ -396,7 +373,7 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
     return QPSolution(d.D * it.x, d.E * it.y / d.c[:, None], status, loop.k, prim_res, dual_res, loop.rho)
 
 
-def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTINGS):
+def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_JAX_QP_SETTINGS):
     """Solve `min 1/2 x'Px + q'x  s.t.  l <= Ax <= u` with OSQP's ADMM (module docstring).
 
     **Arguments:** `P: (n, n)` symmetric PSD (its upper triangle is read), `q: (n,)`,
@@ -415,7 +392,7 @@ def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTIN
     return jax.tree.map(lambda a: a[0], _solve(*(a[None] for a in args), settings))
 
 
-def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_SETTINGS):
+def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_JAX_QP_SETTINGS):
     """`solve_qp` for a batch of `B` problems in one call: `P: (B, n, n)`, `q: (B, n)`,
     `A: (B, m, n)`, `l, u: (B, m)`, `x0: (B, n)`, `y0: (B, m)`, `rho0: (B,)`; returns a
     `QPSolution` of `(B, ...)` arrays, each problem's as `solve_qp` would give it.

@@ -9,14 +9,16 @@ With the estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` and `z = z_hat + dz`, `
 The defects `c_k` vanish once the estimate is a trajectory of the model. For the KBM
 `A_k = A + sum_j u_hat_{j,k} H_j` and `B_k = B + [H_1 z_hat_k, ..., H_m z_hat_k]` (eq. 16) and
 `C_k = C = [I, 0]`, all in closed form over the whole horizon at once; for any other model
-the Jacobians come from `jax.jacfwd` (`step_jacobians`).
+the Jacobians come from `jax.jacfwd`: each is a method of the model
+(`AbstractLiftedModel.linearize_dynamics`, `linearize_output`).
 """
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 
-from ..models import KBM
+from ..models import AbstractLiftedModel, step_jacobians
+
+__all__ = ["Linearization", "linearize", "step_jacobians"]
 
 
 class Linearization(eqx.Module):
@@ -36,37 +38,12 @@ class Linearization(eqx.Module):
     leading_output: bool = eqx.field(static=True, default=False)
 
 
-def step_jacobians(model, z, u):
-    """`((df/dz: (N, N), df/du: (N, m)), f: (N,))`: the Jacobians of `model.step` at one
-    `(z: (N,), u: (m,))` by `jax.jacfwd`, and the step itself from the same pass."""
-    return jax.jacfwd(lambda z, u: _twice(model.step(z, u)), argnums=(0, 1), has_aux=True)(z, u)
-
-
-def _twice(y):
-    return y, y
-
-
-def linearize(model, x0, z_hat, u_hat, z0=None):
-    """Linearize `model` (a `PredictionModel`) along `(z_hat: (N_p+1, N), u_hat: (N_p, m))`
-    from the measured state `x0: (n_x,)`, or its lifted state `z0 = model.lift(x0)` if given
-    (a step's later iterations reuse it). Returns a `Linearization`."""
+def linearize(model: AbstractLiftedModel, x0: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
+              z0: jax.Array | None = None) -> Linearization:
+    """Linearize `model` along `(z_hat: (N_p+1, N), u_hat: (N_p, m))` from the measured state
+    `x0: (n_x,)`, or its lifted state `z0 = model.lift(x0)` if given (a step's later iterations
+    reuse it)."""
     dz0 = (model.lift(x0) if z0 is None else z0) - z_hat[0]
-    if isinstance(model, KBM):
-        return _linearize_bilinear(model, dz0, z_hat, u_hat)
-    (A, B), f = jax.vmap(lambda z, u: step_jacobians(model, z, u))(z_hat[:-1], u_hat)
-    C, y_hat = jax.vmap(jax.jacfwd(lambda z: _twice(model.output(z)), has_aux=True))(z_hat)
-    return Linearization(A, B, f - z_hat[1:], dz0, C, y_hat)
-
-
-def _linearize_bilinear(model, dz0, z_hat, u_hat):
-    """Eq. (16) for every stage at once: `jacfwd` would push N basis tangents through `A @ z`
-    (N^3 work per stage). `A_k` is a multiply-add over the few inputs (one fused loop, not a
-    product with an inner dimension of m)."""
-    m, n_y = u_hat.shape[1], model.n_y
-    z = z_hat[:-1]
-    A = model.A + sum(u_hat[:, j, None, None] * model.H[j] for j in range(m))
-    Hz = jnp.einsum("jnk,tk->tnj", model.H, z)  # [H_1 z_k, ..., H_m z_k]
-    c = (jnp.einsum("nk,tk->tn", model.A, z) + u_hat @ model.B.T + jnp.einsum("tj,tnj->tn", u_hat, Hz)
-         - z_hat[1:])
-    N = z.shape[1]
-    return Linearization(A, model.B + Hz, c, dz0, jnp.eye(n_y, N), z_hat[:, :n_y], leading_output=True)
+    A, B, c = model.linearize_dynamics(z_hat, u_hat)
+    C, y_hat, leading_output = model.linearize_output(z_hat)
+    return Linearization(A, B, c, dz0, C, y_hat, leading_output=leading_output)

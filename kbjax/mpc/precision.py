@@ -8,24 +8,27 @@ the estimate, which stays float32 from step to step. What leaves the step is flo
 the QP for OSQP, the input for the plant (clipped to the float64 limits), the records. On a CPU
 core the small products of a step are partly bound by flops, which float32 halves; its
 agreement with float64 is measured by `experiments/bench_control.py` (sequential) and
-`experiments/bench_montecarlo.py --precision float64 float32` (batched).
+`experiments/bench_montecarlo.py --precision float64 float32` (batched). Which models allow it
+is the model's `supports_float32`.
 """
 
 import jax
 import jax.numpy as jnp
 
 from ..errors import InvalidInputError
-from ..models import KBM
+from ..models import AbstractPredictionModel
+
+__all__ = ["PRECISIONS", "check_precision", "cast", "to_float32", "to_float64", "in_precision", "clipped_float64"]
 
 PRECISIONS = ("float64", "float32")
 
 
-def check_precision(precision, model, name):
+def check_precision(precision: str, model: AbstractPredictionModel, name: str) -> str:
     """Raise `InvalidInputError` unless `precision` is one of `PRECISIONS`, and float32 only for
-    a `KBM` `model` (controller `name`); return `precision`."""
+    a `model` that `supports_float32` (a `KBM`; controller `name`); return `precision`."""
     if precision not in PRECISIONS:
         raise InvalidInputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision == "float32" and not isinstance(model, KBM):
+    if precision == "float32" and not model.supports_float32:
         raise InvalidInputError(f"precision 'float32' is for a KBM controller (K-BMPC); {name!r} "
                                 "predicts with a nonlinear model and runs in float64")
     return precision
@@ -54,7 +57,7 @@ def to_float64(tree):
     return cast(tree, jnp.float64, jnp.int64)
 
 
-def in_precision(precision, fn, *args):
+def in_precision(precision: str, fn, *args):
     """`fn(*args)` as it is for `"float64"`; for `"float32"` traced with 64-bit types off
     (`jax.enable_x64(False)`) on `to_float32(args)`, its results float32."""
     if precision == "float64":
@@ -63,7 +66,7 @@ def in_precision(precision, fn, *args):
         return fn(*to_float32(args))
 
 
-def clipped_float64(u, lower, upper):
+def clipped_float64(u: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
     """`u` as float64, clipped to the float64 limits `lower, upper`: a limit rounded to float32
     can lie beyond its own (float32(1e-3) > 1e-3)."""
     return jnp.clip(u.astype(jnp.float64), lower, upper)

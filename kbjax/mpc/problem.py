@@ -30,6 +30,8 @@ from ..errors import InvalidInputError
 from ..resources import check_horizon
 from ..validation import check_positive
 
+__all__ = ["PAPER_Q", "PAPER_R", "MPCConfig", "Constraints", "constraints_from_system"]
+
 # The paper's tuning (section V-B) for the tractor-trailer's output
 # [x0, y0, theta0, theta1, tan_phi, v, x1, y1] and input [omega, a].
 PAPER_Q = (10.0, 10.0, 1.0, 1.0, 0.0, 0.0, 10.0, 10.0)
@@ -74,9 +76,8 @@ class MPCConfig(eqx.Module):
     - `soft_output_weight` rho: the output rows become soft with the exact L1 penalty
       `rho |e|` (cost units per unit of violation); `soft_output_quadratic` sigma (> 0;
       `100 rho` if omitted) adds `sigma e^2`, which makes the slack unique and keeps OSQP's
-      iterations few: with sigma <= rho the slacks of active rows are close to an LP, and
-      K-BMPC's QPs took up to thousands of ADMM iterations (tractor-trailer, rho = 1e3) where
-      `sigma = 100 rho` took tens. The penalty is exact either way (`e^2` has no slope at 0);
+      iterations few: with sigma <= rho the slacks of active rows are close to an LP, on
+      which ADMM needs many more iterations. The penalty is exact either way (`e^2` has no slope at 0);
       above a violation of `rho / sigma` the quadratic term dominates;
     - `max_step_time` (s): no further QP is started once a step has taken this long (the
       estimate of the last solved QP is kept); a QP's own run time is bounded by the backend's
@@ -177,7 +178,7 @@ class Constraints(eqx.Module):
         return float(worst)
 
 
-def constraints_from_system(system, input_bounds=None, output_constraints=None):
+def constraints_from_system(system, input_bounds=None, output_constraints=None) -> "Constraints":
     """The input box and the output constraints of `system` as `Constraints`.
 
     `input_bounds = (u_min, u_max)` and `output_constraints` (a `LinearConstraints`) override the
