@@ -24,6 +24,7 @@ from helpers import (
 
 from kbjax.mpc.condense import constraint_pattern
 from kbjax.mpc.osqp_backend import OSQPBackend
+from kbjax.mpc.qp import QPStatus
 
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000, "polishing": True}
 
@@ -102,8 +103,8 @@ def test_condensed_qp_solution_equals_stacked(seed):
     sens = sensitivities_jit(lin)
     qp, J0 = condense_jit(lin, sens, *args[1:])
     backend = OSQPBackend(N_P * M, constraint_pattern(cons, N_P), **TIGHT)
-    sol = backend.solve(qp, np.zeros(backend.n_c))
-    assert sol.status == "solved"
+    sol = backend.solve_qp(qp, np.zeros(backend.n_c))
+    assert sol.status == QPStatus.SOLVED
     du_ref, n_active = solve_stacked(*args)
     assert n_active > 0  # the test exercises active constraints
     np.testing.assert_allclose(sol.x, du_ref, atol=1e-6)
