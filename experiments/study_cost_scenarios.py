@@ -3,7 +3,7 @@
     python experiments/study_cost_scenarios.py [--reference NAME=REF.npz ...] [--parts 5]
 
 The paper reports LMPC's average MPC cost 59.5 % above K-BMPC's on its parking manoeuvre. This
-runs the tracking study (`kbjax.tracking_study`: K-BMPC with the shipped model, NMPC, LMPC and
+runs the tracking study (`kbjax.studies.tracking`: K-BMPC with the shipped model, NMPC, LMPC and
 the oracle NMPC that knows the plant; mu = 0.98, kappa = 0.94) on every scenario of
 `kbjax.planning.SCENARIOS` (planned here unless given with `--reference`) and prints one JSON
 object: per scenario and controller the mean cost of its own plans (`mean_cost`, each under its
@@ -22,8 +22,8 @@ import numpy as np
 from kbjax.checkpoint import load_model
 from kbjax.mpc.problem import MPCConfig
 from kbjax.planning import SCENARIOS, load_reference, plan
+from kbjax.studies.tracking import realized_stage_costs, run_tracking_study
 from kbjax.systems import TractorTrailer
-from kbjax.tracking_study import realized_stage_costs, run_tracking_study
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
 

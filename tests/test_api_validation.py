@@ -18,12 +18,12 @@ from kbjax import CheckpointError, DataFileError, InvalidInputError
 from kbjax.checkpoint import load_model, save_model
 from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import Dataset, generate_dataset, load_dataset, save_dataset
+from kbjax.evaluation import predict_batch
 from kbjax.fit_params import fit_params
 from kbjax.identify import identify
 from kbjax.io import save_npz
 from kbjax.models import LKBM, LLNM, NM
 from kbjax.mpc import MPCConfig, OutOfDomainWarning, lmpc
-from kbjax.openloop import predict_batch
 from kbjax.planning import load_reference
 
 DT = 0.05

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kbjax.cli import build_parser, main
+from kbjax.cli._names import DEPRECATED_COMMANDS
 from kbjax.cli._types import split_comma_ranges
 from kbjax.io import NON_FINITE_KEY, strict_json
 
@@ -18,6 +19,30 @@ def test_every_command_takes_json():
     assert len(sub.choices) >= 12
     for name, parser in sub.choices.items():
         assert any(a.option_strings == ["--json"] for a in parser._actions), name
+
+
+def _run(capsys, argv):
+    try:
+        status = main(argv)
+    except SystemExit as exit_:  # --help
+        status = exit_.code
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+@pytest.mark.parametrize("old", sorted(DEPRECATED_COMMANDS))
+@pytest.mark.parametrize("tail", [["--help"], ["--reference", "{tmp}/missing.npz", "--model", "{tmp}/missing",
+                                               "--out", "{tmp}/o"]], ids=["help", "bad-input"])
+def test_a_deprecated_command_says_so_once_and_runs_the_new_one(old, tail, tmp_path, capsys):
+    new = DEPRECATED_COMMANDS[old]
+    tail = [a.format(tmp=tmp_path) for a in tail]
+    if old == "evaluate":  # the open-loop study reads no reference
+        tail = [a for a in tail if a not in ("--reference", f"{tmp_path}/missing.npz")]
+    expected = _run(capsys, [new, *tail])
+    status, out, err = _run(capsys, [old, *tail])
+    assert expected[0] in (0, 1) and "is deprecated, use" not in expected[2]
+    assert (status, out) == expected[:2]
+    assert err == f"kbjax: {old!r} is deprecated, use {new!r}\n" + expected[2]
 
 
 def test_strict_json():
@@ -30,7 +55,7 @@ def test_strict_json():
 
 def test_ranges_low_high_and_the_old_comma_form(capsys):
     parser = build_parser()
-    base = ["adapt-study", "--reference", "r.npz", "--model", "m", "--out", "o"]
+    base = ["adaptation-study", "--reference", "r.npz", "--model", "m", "--out", "o"]
     new = parser.parse_args(base + ["--mu-range", "0.9", "1.0", "--kappa-range", "0.8", "0.95"])
     assert capsys.readouterr().err == ""
     old = parser.parse_args(split_comma_ranges(base + ["--mu-range", "0.9,1.0", "--kappa-range=0.8,0.95"]))

@@ -1,4 +1,4 @@
-"""`kbjax predict` and `kbjax evaluate`: outputs against the library, files written, bad inputs."""
+"""`kbjax predict` and `kbjax openloop-study`: outputs against the library, files written, bad inputs."""
 
 import json
 
@@ -8,8 +8,9 @@ import pytest
 from kbjax.checkpoint import save_model
 from kbjax.cli import main
 from kbjax.dataset import generate_dataset
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
-from kbjax.openloop import FITTED, MODEL_ORDER, predict_batch
+from kbjax.studies.openloop import FITTED, MODEL_ORDER
 
 
 def run_cli(capsys, *argv):
@@ -118,7 +119,7 @@ def test_predict_rejects_unreadable_files_and_options(capsys, tmp_path, checkpoi
 
 def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
     out = tmp_path / "results" / "openloop"
-    status, stdout, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--n", 6, "--steps", 4,
+    status, stdout, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--n", 6, "--steps", 4,
                                   "--seed", 1, "--orders", 0, "--train-n", 16, "--fit-n", 16, "--out", out)
     assert status == 0, err
     files = {"table.md", "openloop.json", "error_propagation.png", "order_sweep.md", "order_sweep.png"}
@@ -145,10 +146,10 @@ def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
 
 def test_evaluate_rejects_the_training_seed_and_bad_orders(capsys, tmp_path, checkpoint):
     out = tmp_path / "r"
-    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--seed", 0, "--out", out)
+    status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--seed", 0, "--out", out)
     assert status == 1
     assert_one_error_line(err, "training data's seed")
-    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--orders", "1,x", "--out", out)
+    status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--orders", "1,x", "--out", out)
     assert status == 2
     assert_one_error_line(err, "--orders")
     assert not out.exists()
@@ -160,7 +161,7 @@ def test_evaluate_takes_the_fitted_parameters_from_a_fit_params_report(capsys, t
     fitted.write_text(json.dumps({"global": {"params": {"mu": {"estimate": 0.9},
                                                         "kappa": {"estimate": 0.8}}}}))
     out = tmp_path / "r"
-    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--n", 6, "--steps", 4,
+    status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--n", 6, "--steps", 4,
                              "--fitted", fitted, "--out", out)
     assert status == 0, err
     report = json.loads((out / "openloop.json").read_text())
@@ -169,6 +170,6 @@ def test_evaluate_takes_the_fitted_parameters_from_a_fit_params_report(capsys, t
     # mu = 0.9 is far from every test plant's (0.97..0.99): worse than the calibrated model.
     assert report["mean"][FITTED]["e_x0y0"] > 2 * report["mean"]["calibrated nominal"]["e_x0y0"]
     fitted.write_text(json.dumps({"global": {"params": {"mu": {"estimate": 0.9}}}}))
-    status, _, err = run_cli(capsys, "evaluate", "--model", checkpoint[0], "--fitted", fitted, "--out", out)
+    status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--fitted", fitted, "--out", out)
     assert status == 1
     assert_one_error_line(err, "--fitted", "kappa")

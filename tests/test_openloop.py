@@ -7,25 +7,24 @@ import numpy as np
 import pytest
 
 from kbjax.dataset import generate_dataset
+from kbjax.evaluation import compare, predict_batch
 from kbjax.fit_params import fit_params
 from kbjax.identify import identify
 from kbjax.models import NM
-from kbjax.openloop import (
+from kbjax.simulate import rollout
+from kbjax.studies.openloop import (
     FITTED,
     MODEL_ORDER,
-    compare,
     default_models,
     derivative_maxima,
     openloop_json,
     openloop_table,
     order_sweep,
     output_derivatives,
-    predict_batch,
     sweep_table,
     target_checks,
     truncation_bounds,
 )
-from kbjax.simulate import rollout
 
 DT = 0.05
 

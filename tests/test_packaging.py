@@ -70,15 +70,15 @@ def test_simulate_stays_the_function_after_its_module_is_imported():
 
 def test_shipped_model_from_another_directory(tmp_path, monkeypatch):
     from kbjax.checkpoint import load_model
-    from kbjax.reproduce import DEFAULT_MODEL
+    from kbjax.studies.reproduce import DEFAULT_MODEL
 
     path = kbjax.shipped_model_path()
     assert path == ROOT / "checkpoints" / kbjax.SHIPPED_MODEL == DEFAULT_MODEL
     monkeypatch.chdir(tmp_path)
     model, _ = load_model(kbjax.shipped_model_path())
     assert model.lifting.rho == 2
-    defaults = {cmd: build(cmd).get_default("model") for cmd in ("compare", "robustness")}
-    assert defaults == {"compare": str(path), "robustness": str(path)}
+    defaults = {cmd: build(cmd).get_default("model") for cmd in ("tracking-study", "robustness")}
+    assert defaults == {"tracking-study": str(path), "robustness": str(path)}
 
 
 def build(command):
@@ -113,7 +113,7 @@ def test_lower_bounds_are_the_versions_ci_installs():
 def test_parser_names_match_the_library():
     from kbjax.cli import _names
     from kbjax.planning import SCENARIOS
-    from kbjax.robustness import CONDITIONS, CONTROLLERS
+    from kbjax.studies.robustness import CONDITIONS, CONTROLLERS
     from kbjax.systems import SYSTEMS
 
     assert _names.SYSTEM_NAMES == tuple(sorted(SYSTEMS))

@@ -8,7 +8,7 @@ import pytest
 
 from kbjax.edmd import fit_bilinear
 from kbjax.errors import InvalidInputError
-from kbjax.openloop import compare
+from kbjax.evaluation import compare
 from kbjax.parametric import DEFAULT_BOX, family_dataset, identify_parametric
 
 DT = 0.05

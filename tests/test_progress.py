@@ -91,8 +91,9 @@ def test_iterate_yields_everything_and_reports_off_a_terminal(monkeypatch, capsy
     assert capsys.readouterr().err == ""
 
 
-@pytest.mark.parametrize("command", ["generate", "identify", "track", "compare", "reproduce", "fit-params",
-                                     "evaluate", "montecarlo", "robustness", "adapt-study"])
+@pytest.mark.parametrize("command", ["generate", "identify", "track", "tracking-study", "reproduce",
+                                     "fit-params", "openloop-study", "montecarlo", "robustness",
+                                     "adaptation-study"])
 def test_every_command_with_progress_takes_quiet(command):
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert "--quiet" in sub.choices[command]._option_string_actions

@@ -11,9 +11,9 @@ from kbjax.cli import main
 from kbjax.closed_loop import run_closed_loop
 from kbjax.errors import InvalidInputError
 from kbjax.mpc import MPCConfig, lmpc
-from kbjax.openloop import MODEL_ORDER, PAPER_TABLE_II
-from kbjax.reproduce import DEFAULT_MODEL, LMPC_IS_NMPC, reproduce, summary_tables
-from kbjax.tracking_study import PAPER_TABLE_III, ROWS
+from kbjax.studies.openloop import MODEL_ORDER, PAPER_TABLE_II
+from kbjax.studies.reproduce import DEFAULT_MODEL, LMPC_IS_NMPC, reproduce, summary_tables
+from kbjax.studies.tracking import PAPER_TABLE_III, ROWS
 
 TINY = {"n_train": 256, "train_steps": 40, "n_test": 16, "test_steps": 10, "track_steps": 12}
 FILES = ["summary.md", "reproduce.json", "model/kbjax.json", "openloop/table.md", "openloop/openloop.json",
@@ -159,7 +159,7 @@ def test_cli(tmp_path, capsys, monkeypatch):
         return {"tables": "TABLES", "timing": "TIMING", "files": ["f"], "openloop": {}, "stage_s": {"load": 1.0},
                 "sizes": {}, "config": {}, "tracking": {"K-BMPC": {"e_x0y0": 0.00123}, "NMPC": {"e_x0y0": 0.5}}}
 
-    monkeypatch.setattr("kbjax.reproduce.reproduce", fake)
+    monkeypatch.setattr("kbjax.studies.reproduce.reproduce", fake)
     assert main(["reproduce", "--quick", "--seed", "2", "--out", str(tmp_path / "q")]) == 0
     assert calls == [(str(tmp_path / "q"), {"seed": 2, "quick": True, "progress": True, "model": None})]
     out = capsys.readouterr().out

@@ -31,7 +31,7 @@ from kbjax.montecarlo.disturbances import dead_zone, delay_buffer, plant_input
 from kbjax.mpc import MPCConfig, lmpc
 from kbjax.mpc.controllers import StepInfo
 from kbjax.planning import save_reference
-from kbjax.robustness import input_checks, run_robustness
+from kbjax.studies.robustness import RobustnessConfig, input_checks, run_robustness
 
 HORIZON, STEPS = 2, 24
 
@@ -145,11 +145,11 @@ def test_input_checks_by_hand(tractor):
 
 def test_study_arguments_are_validated(reference):
     with pytest.raises(InvalidInputError, match="conditions"):
-        run_robustness(reference, None, ["windy"], ("lmpc",))
+        run_robustness(reference, None, RobustnessConfig(("windy",), ("lmpc",)))
     with pytest.raises(InvalidInputError, match="model"):
-        run_robustness(reference, None, ["nominal"], ("kbmpc",))
+        run_robustness(reference, None, RobustnessConfig(("nominal",), ("kbmpc",)))
     with pytest.raises(InvalidInputError, match="nmpc_episodes"):
-        run_robustness(reference, None, ["nominal"], ("lmpc",), nmpc_episodes=0)
+        run_robustness(reference, None, RobustnessConfig(("nominal",), ("lmpc",), nmpc_episodes=0))
 
 
 def test_cli_writes_the_study_and_fails_cleanly(tmp_path, reference, capsys):

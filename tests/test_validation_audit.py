@@ -25,12 +25,12 @@ from kbjax.checkpoint import check_checkpoint_path, save_model
 from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import generate_dataset, save_dataset
 from kbjax.edmd import fit_bilinear
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
 from kbjax.io import check_output_dir, save_npz
 from kbjax.lifting import Lifting
 from kbjax.models import KBM, NM
 from kbjax.mpc import IterativeMPC, MPCConfig, MPCState, constraints_from_system, kbmpc, lmpc
-from kbjax.openloop import predict_batch
 from kbjax.planning import save_reference
 from kbjax.systems import Pendulum
 from kbjax.systems.base import LinearConstraints
@@ -181,8 +181,8 @@ def test_cli_identify_checks_its_output_before_reading_the_data(capsys, tmp_path
 
 
 @pytest.mark.parametrize("command, extra, patched", [
-    ("compare", ["--reference", "ref.npz"], (kbjax.planning, "load_reference")),
-    ("evaluate", ["--model", str(SHIPPED)], (kbjax.checkpoint, "load_model")),
+    ("tracking-study", ["--reference", "ref.npz"], (kbjax.planning, "load_reference")),
+    ("openloop-study", ["--model", str(SHIPPED)], (kbjax.checkpoint, "load_model")),
 ])
 def test_cli_studies_check_their_output_directory_first(capsys, tmp_path, monkeypatch, command, extra, patched):
     monkeypatch.setattr(*patched, refuse(patched[1]))

@@ -8,7 +8,8 @@ command prints one human-readable line on stdout, or with `--json` one JSON obje
 error (argparse, or `_types.UsageError`) exits with status 2; errors from kbjax (bad input, unreadable files)
 print one line `kbjax: error: ...` and exit with status 1; SIGINT exits with 130 and SIGTERM with 143
 after one line (`_interrupts`). Outputs are written atomically, so none of these leaves a
-half-written file.
+half-written file. A deprecated command name (`_names.DEPRECATED_COMMANDS`) prints one line
+`kbjax: 'OLD' is deprecated, use 'NEW'` to stderr and runs NEW.
 """
 
 import argparse
@@ -21,26 +22,27 @@ import traceback
 from .. import __version__
 from ..errors import KbjaxError
 from . import (
-    adapt_study,
-    compare,
-    evaluate,
+    adaptation_study,
     fit_params,
     generate,
     identify,
     montecarlo,
+    openloop_study,
     plan,
     predict,
     reproduce,
     robustness,
     track,
+    tracking_study,
 )
 from ._interrupts import begin_exit, exit_now, handle_interrupts, message_of, status_of
+from ._names import DEPRECATED_COMMANDS
 from ._output import add_json_option
 from ._types import UsageError, split_comma_ranges
 from ._workers import exit_with_parent
 
-COMMANDS = [generate, identify, predict, evaluate, plan, compare, fit_params, track, reproduce, montecarlo,
-            adapt_study, robustness]
+COMMANDS = [generate, identify, predict, openloop_study, plan, tracking_study, fit_params, track, reproduce,
+            montecarlo, adaptation_study, robustness]
 
 
 EXIT_STATUSES = """exit status:
@@ -77,6 +79,19 @@ def build_parser():
     return parser
 
 
+def _replace_deprecated_command(argv):
+    """`argv` with a deprecated command name (its first argument that is not an option) replaced by
+    the new one, after one line on stderr saying so."""
+    for i, arg in enumerate(argv):
+        if not arg.startswith("-"):
+            if arg in DEPRECATED_COMMANDS:
+                new = DEPRECATED_COMMANDS[arg]
+                print(f"kbjax: {arg!r} is deprecated, use {new!r}", file=sys.stderr)
+                return [*argv[:i], new, *argv[i + 1:]]
+            break
+    return argv
+
+
 def _enable_compilation_cache():
     """Keep XLA's compiled programs across runs (`$KBJAX_CACHE_DIR`, default
     `~/.cache/kbjax/xla`; set it empty to disable): a second `kbjax identify` or `kbjax track`
@@ -102,7 +117,7 @@ def main(argv=None):
     `KeyboardInterrupt` returns 130."""
     program = argv is None and threading.current_thread() is threading.main_thread()
     parser = build_parser()
-    argv = split_comma_ranges(sys.argv[1:] if argv is None else argv)
+    argv = _replace_deprecated_command(split_comma_ranges(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     args.argv = list(argv)  # for commands that start workers
     with handle_interrupts() if program else contextlib.nullcontext():

@@ -38,7 +38,7 @@ def run(args):
                          f"{max(r['node_defect'], r['violation'], r['goal_error']):.2g}")
     save_reference(args.out, ref)
     if args.plot is not None:
-        from ..planning.plot import plot_reference
+        from ..studies.figures import plot_reference
 
         fig = plot_reference(ref)
         with atomic_path(args.plot) as tmp:

@@ -57,8 +57,8 @@ def build_predictor(name, kbm):
 
 def run(args):
     from ..checkpoint import load_model
+    from ..evaluation import predict_batch
     from ..io import check_writable, save_npz
-    from ..openloop import predict_batch
 
     check_writable(args.out)
     kbm, _ = load_model(args.model)

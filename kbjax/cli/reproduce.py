@@ -1,4 +1,4 @@
-"""`kbjax reproduce`: the whole study, data to Tables II and III and the figures (`kbjax.reproduce`)."""
+"""`kbjax reproduce`: the whole study, data to Tables II and III and the figures (`kbjax.studies.reproduce`)."""
 
 import time
 
@@ -27,7 +27,7 @@ def add_parser(sub):
 
 
 def run(args):
-    from ..reproduce import reproduce
+    from ..studies.reproduce import reproduce
 
     if args.model is not None and not args.quick:
         raise UsageError("--model applies to --quick only (the full run identifies its own model)")

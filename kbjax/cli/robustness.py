@@ -58,7 +58,7 @@ def run(args):
     from ..montecarlo.partial import PartialRun, file_digest
     from ..mpc import MPCConfig
     from ..planning import load_reference
-    from ..robustness import CONDITIONS, run_robustness, write_robustness
+    from ..studies.robustness import CONDITIONS, RobustnessConfig, run_robustness, write_robustness
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
@@ -83,8 +83,9 @@ def run(args):
     partial = PartialRun(Path(out) / "partial", description, args.resume)
     bar = Progress(len(conditions) * per_condition * steps, "robustness", "step", not args.quiet)
     try:
-        study = run_robustness(ref, model, conditions, controllers, args.episodes, args.nmpc_episodes, args.seed,
-                               args.backend, steps, MPCConfig(horizon=args.horizon), progress=bar.update,
+        settings = RobustnessConfig(tuple(conditions), tuple(controllers), args.episodes, args.nmpc_episodes,
+                                    args.seed, args.backend, steps)
+        study = run_robustness(ref, model, settings, MPCConfig(horizon=args.horizon), progress=bar.update,
                                on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"), partial=partial)
     except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()

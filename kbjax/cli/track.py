@@ -111,7 +111,7 @@ def run(args):
         raise RunFailedError(f"every one of the {m['steps']} steps ended in a failed QP (the controller applied "
                              f"its fallback input throughout); wrote {args.out} with the failures recorded")
     if args.plot is not None:
-        from ..closed_loop import plot_closed_loop
+        from ..studies.figures import plot_closed_loop
 
         fig = plot_closed_loop(result, walls=ref.walls)
         with atomic_path(args.plot) as tmp:

@@ -1,17 +1,20 @@
-"""Figures of the studies, written atomically as PNG.
+"""Every figure of kbjax: the studies' (Fig. 2-4, the order sweep), a closed-loop run's, a
+reference's; PNG files are written atomically (`save_figure`).
 
 Matplotlib (the `plot` extra) is imported only when a figure is drawn, and only its
 object-oriented API is used (`Figure` + the Agg canvas, no `pyplot`), so drawing touches no
-global backend state.
+global backend state. `spread_poses` picks the times at which a vehicle is drawn so that no two
+drawings overlap; `draw_pose` draws one, labelled with its time.
 """
 
 import io
 
 import numpy as np
 
-from .closed_loop import wrap_angle
-from .io import atomic_path
-from .openloop import ERRORS
+from kbjax.closed_loop import wrap_angle
+from kbjax.evaluation import ERRORS
+from kbjax.io import atomic_path
+from kbjax.planning import geometry
 
 
 def _figure():
@@ -81,8 +84,6 @@ def plot_order_sweep(sweep, dt, path, floor=None):
 def draw_vehicle(ax, footprint, y, color, alpha=1.0, label=None):
     """Draw the tractor (solid) and trailer (dashed) bodies of `footprint` (`(5,)`,
     `Footprint.extents`) at the output `y: (8,)` to scale on `ax`; `label` names the pair."""
-    from .planning.plot import draw_pose
-
     labels = (None, None) if label is None else (f"{label} tractor body", f"{label} trailer body")
     draw_pose(ax, footprint, y, None, color, alpha, labels)
 
@@ -108,8 +109,6 @@ def plot_paths(results, walls=None, footprint=None, poses=5):
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch, Polygon
-
-    from .planning.plot import draw_pose, spread_poses
 
     names = list(results)
     first = results[names[0]]
@@ -241,3 +240,132 @@ def bar_chart(ax, names, values, spread=None):
            error_kw={"elinewidth": 1.0, "ecolor": "0.2"})
     ax.set_xticks(x, names, rotation=20, fontsize=8)
     ax.grid(True, axis="y", alpha=0.3)
+
+
+# --- references and single closed-loop runs ---------------------------------------------------
+
+
+def _overlap(a, b):
+    """Whether the polygons `a`, `b` (`(k, 2)`) intersect or one holds the other."""
+    from matplotlib.path import Path
+
+    return Path(a, closed=False).intersects_path(Path(b, closed=False), filled=True)
+
+
+def spread_poses(extents, y, count, candidates=None):
+    """Sorted indices of at most `count` samples of `y: (T, 8)` whose tractor and trailer bodies
+    (`extents`, `Footprint.extents`) overlap nowhere. The last sample comes first, then, of the
+    `candidates` (default `3 * count` evenly spaced samples), the one farthest in time from those
+    taken whose bodies touch none of theirs, and so on."""
+    T = len(y)
+    if candidates is None:
+        candidates = np.linspace(0, T - 1, 3 * count)
+    remaining = sorted(set(np.asarray(candidates).round().astype(int).tolist()) | {T - 1})
+    bodies = {k: geometry.rectangles(extents, y[k]) for k in remaining}
+    kept = [T - 1]
+    while len(kept) < count:
+        free = [k for k in remaining if k not in kept
+                and not any(_overlap(a, b) for j in kept for a in bodies[k] for b in bodies[j])]
+        if not free:
+            break
+        kept.append(max(free, key=lambda k: min(abs(k - j) for j in kept)))
+    return sorted(kept)
+
+
+def draw_pose(ax, extents, y, t, color, alpha=1.0, labels=(None, None)):
+    """Draw the tractor (solid) and trailer (dashed) bodies of `extents` at the output `y: (8,)`
+    on `ax`, to scale, and, unless `t` is None, write the time `t` (s) at the tractor body's
+    centre; `labels` are the legend labels of the two bodies. Returns the time's `Text` (or None)."""
+    from matplotlib.patches import Polygon
+
+    tractor, trailer = geometry.rectangles(extents, y)
+    ax.add_patch(Polygon(tractor, closed=True, fill=False, edgecolor=color, lw=0.9, alpha=alpha, label=labels[0]))
+    ax.add_patch(Polygon(trailer, closed=True, fill=False, edgecolor=color, lw=0.9, ls="--", alpha=alpha,
+                         label=labels[1]))
+    if t is None:
+        return None
+    text = ax.text(*tractor.mean(0), f"{t:.0f} s", fontsize=7, color=color, ha="center", va="center",
+                   bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.0})
+    text.set_in_layout(False)
+    return text
+
+
+def plot_reference(ref, poses=8):
+    """A matplotlib `Figure` of `ref` (a `Reference`: `t (T,)`, `y (T, 8)`, `walls (n, 4, 2)`,
+    `footprint (5,)`): the walls, the tractor's and the trailer's axle paths, and both bodies
+    drawn to scale at up to `poses` times that do not overlap (`spread_poses`); axes in m, equal
+    aspect. Built without pyplot, so it touches no global figure state; save it with
+    `fig.savefig` or `save_figure`."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon
+
+    fig = Figure(figsize=(8, 6), layout="constrained")
+    ax = fig.subplots()
+    for i, wall in enumerate(ref.walls):
+        ax.add_patch(Polygon(wall, closed=True, facecolor="0.75", edgecolor="0.4", label="walls" if i == 0 else None))
+    ax.plot(ref.y[:, 0], ref.y[:, 1], color="C0", lw=1.2, label="tractor rear axle")
+    ax.plot(ref.y[:, 6], ref.y[:, 7], color="C3", lw=1.2, label="trailer axle")
+    ks = spread_poses(ref.footprint, ref.y, poses)
+    for i, k in enumerate(ks):
+        draw_pose(ax, ref.footprint, ref.y[k], ref.t[k], "C0", alpha=0.35 + 0.65 * i / max(len(ks) - 1, 1),
+                  labels=("tractor body", "trailer body") if k == ks[-1] else (None, None))
+    points = np.concatenate([ref.y[:, [0, 1]], ref.y[:, [6, 7]]])
+    low, high = points.min(0) - 6.0, points.max(0) + 6.0
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    r = ref.report
+    ax.set_title(f"{ref.scenario}: {ref.t[-1]:.0f} s, defect at {ref.dt} s: "
+                 f"max {r['defect_max']:.2g}, mean {r['defect_mean']:.2g}", fontsize=9)
+    fig.legend(loc="outside lower center", ncol=5, fontsize=8)
+    return fig
+
+
+def plot_closed_loop(result, walls=None):
+    """A matplotlib `Figure` of a tractor-trailer `ClosedLoopResult`: the tractor and trailer
+    paths against the reference (and `walls: (n, k, 2)` polygons, if given), the position and
+    heading errors, the inputs, and the per-step cost and solve time. Built without pyplot, so it
+    touches no global figure state."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon
+
+    r, y, ref = result, result.y, result.y_ref
+    fig = Figure(figsize=(11, 8), layout="constrained")
+    axes = fig.subplots(2, 2)
+    ax = axes[0, 0]
+    for wall in [] if walls is None else walls:
+        ax.add_patch(Polygon(wall, closed=True, facecolor="0.8", edgecolor="0.5"))
+    ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+    ax.plot(ref[:, 6], ref[:, 7], "k:", lw=1)
+    ax.plot(y[:, 0], y[:, 1], color="C0", label="tractor")
+    ax.plot(y[:, 6], y[:, 7], color="C3", label="trailer")
+    ax.set_aspect("equal")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{r.controller}: path")
+    ax.legend(fontsize=8)
+    err = y - ref
+    ax = axes[0, 1]
+    ax.plot(r.t, np.hypot(err[:, 0], err[:, 1]), label="tractor position (m)")
+    ax.plot(r.t, np.hypot(err[:, 6], err[:, 7]), label="trailer position (m)")
+    ax.plot(r.t, np.abs(wrap_angle(err[:, 2])), label="theta0 (rad)")
+    ax.plot(r.t, np.abs(wrap_angle(err[:, 3])), label="theta1 (rad)")
+    ax.set(xlabel="t (s)", title="tracking errors")
+    ax.legend(fontsize=8)
+    ax = axes[1, 0]
+    ax.step(r.t[:-1], r.u[:, 0], where="post", label="omega (rad/s)")
+    ax.step(r.t[:-1], r.u[:, 1], where="post", label="a (m/s^2)")
+    ax.set(xlabel="t (s)", title="inputs")
+    ax.legend(fontsize=8)
+    ax = axes[1, 1]
+    ax.plot(r.t[:-1], r.cost, color="C0")
+    ax.set(xlabel="t (s)", ylabel="MPC cost", title="cost and solve time",
+           yscale="log" if np.all(r.cost > 0) else "linear")
+    twin = ax.twinx()
+    twin.plot(r.t[:-1], r.solve_ms, color="C1", lw=0.6)
+    twin.set_ylabel("solve time (ms)", color="C1")
+    m = r.metrics
+    fig.suptitle(f"{r.controller}, plant {r.params}: e_x0y0 {m.get('e_x0y0', np.nan):.3f} m, "
+                 f"e_x1y1 {m.get('e_x1y1', np.nan):.3f} m, solve {m['solve_ms_median']:.2f} ms median",
+                 fontsize=9)
+    return fig

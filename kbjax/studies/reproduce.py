@@ -5,10 +5,10 @@ Stages, each timed:
 1. `generate`: the identification data set (`kbjax.dataset`, 50000 trajectories x 40 steps of
    0.05 s from `seed`), kept in memory, not written;
 2. `identify`: the KBM of order rho = 2 (`kbjax.identify`), saved to `out_dir/model`;
-3. `openloop`: the open-loop study (Table II, Fig. 2; `kbjax.openloop`) on 1000 fresh
+3. `openloop`: the open-loop study (Table II, Fig. 2; `kbjax.studies.openloop`) on 1000 fresh
    trajectories x 20 steps from the seed `seed + 1`;
 4. `plan`: the perpendicular-parking reference (80 s, `kbjax.planning`);
-5. `tracking`: the tracking study (Table III, Fig. 3-4; `kbjax.tracking_study`): K-BMPC, NMPC,
+5. `tracking`: the tracking study (Table III, Fig. 3-4; `kbjax.studies.tracking`): K-BMPC, NMPC,
    LMPC and the oracle NMPC against the plant with mu = 0.98, kappa = 0.94.
 
 With `quick`, stages 1-2 become `load` (the shipped checkpoint), the open-loop set is 200
@@ -34,12 +34,21 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import InvalidInputError
-from .io import write_json, write_text
-from .openloop import ERRORS, MODEL_ORDER, PAPER_TABLE_II
-from .provenance import versions, versions_markdown
-from .shipped import shipped_model_path
-from .validation import check_positive
+from kbjax.checkpoint import load_model, save_model
+from kbjax.dataset import generate_dataset
+from kbjax.errors import InvalidInputError, KbjaxError
+from kbjax.evaluation import ERRORS
+from kbjax.identify import identify
+from kbjax.io import write_text
+from kbjax.planning import plan, save_reference
+from kbjax.shipped import shipped_model_path
+from kbjax.systems import TractorTrailer
+from kbjax.validation import check_positive
+
+from .figures import plot_error_propagation, plot_reference, save_figure
+from .openloop import MODEL_ORDER, PAPER_TABLE_II, calibrated_params, openloop_json, openloop_table, run_openloop
+from .report import cell, error_columns, table_head, table_row, with_versions, write_json_report, write_markdown
+from .tracking import PAPER_TABLE_III, run_tracking_study, write_study
 
 DEFAULT_MODEL = shipped_model_path()
 FULL_SIZES = {"n_train": 50_000, "train_steps": 40, "n_test": 1000, "test_steps": 20, "track_steps": None}
@@ -107,8 +116,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     (`{stage: s}`), `openloop` (`{model: {error: mean, 1e-4 m or rad}}`), `tracking`
     (`{controller: metrics}`), `files` (the paths written), `sizes`, `config`.
     """
-    from .systems import TractorTrailer
-
     if model is not None and not quick:
         raise InvalidInputError("model applies to quick=True only (the full run identifies its own)")
     seed = int(seed)
@@ -124,8 +131,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     files = []
 
     if quick:
-        from .checkpoint import load_model
-
         model_path = Path(DEFAULT_MODEL if model is None else model)
         with stage("load", f"the checkpoint {model_path}"):
             kbm, meta = load_model(model_path, system)
@@ -134,10 +139,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
         train_seed, model_name = info.get("data_seed"), model_path.name
         out.mkdir(parents=True, exist_ok=True)
     else:
-        from .checkpoint import save_model
-        from .dataset import generate_dataset
-        from .identify import identify
-
         out.mkdir(parents=True, exist_ok=True)
         with stage("generate", f"{sizes['n_train']} trajectories x {sizes['train_steps']} steps, seed {seed}"):
             data = generate_dataset(system, sizes["n_train"], sizes["train_steps"], DT, seed, progress=progress)
@@ -162,8 +163,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
     full_steps = len(reference.t) - 1
     steps = min(full_steps, sizes["track_steps"] or full_steps)
 
-    from .tracking_study import PAPER_TABLE_III, run_tracking_study, write_study
-
     with stage("tracking", f"4 controllers x {steps} steps of {reference.scenario}"):
         results = run_tracking_study(reference, kbm, system, progress=progress, steps=steps)
         write_study(results, out / "tracking", walls=reference.walls, footprint=reference.footprint)
@@ -178,12 +177,12 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
         "plant": next(iter(results.values())).params, "plan_report": reference.report}}
     tracking = {row: r.metrics for row, r in results.items()}
     tables = summary_tables(openloop, tracking, config, scope)
-    timing = _timing(tracking, stage.seconds) + "\n" + versions_markdown()
+    timing = with_versions(_timing(tracking, stage.seconds))
     write_text(out / "summary.md", tables + "\n" + timing)
     payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
                "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II},
-               "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}, "versions": versions()}
-    write_json(out / "reproduce.json", payload)
+               "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}}
+    write_json_report(out / "reproduce.json", payload)
     files += [out / "summary.md", out / "reproduce.json"]
     return {"tables": tables, "timing": timing, "stage_s": stage.seconds, "openloop": openloop,
             "tracking": tracking, "files": [str(f) for f in files], "sizes": sizes, "config": config}
@@ -191,9 +190,6 @@ def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, refere
 
 def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
     """The open-loop stage: its files in `out`; returns the means and the study's config."""
-    from .openloop import calibrated_params, openloop_json, openloop_table, run_openloop
-    from .plots import plot_error_propagation
-
     system = kbm.lifting.system
     out.mkdir(parents=True, exist_ok=True)
     result = run_openloop(kbm, sizes["n_test"], sizes["test_steps"], test_seed, ranges)
@@ -201,19 +197,14 @@ def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
     config = {"model": model_name, "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
               "n": sizes["n_test"], "steps": sizes["test_steps"], "seed": test_seed, "train_seed": train_seed,
               "param_ranges": ranges, "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
-    write_text(out / "table.md", openloop_table(result, config) + "\n" + versions_markdown())
-    write_json(out / "openloop.json", {**openloop_json(result, config), "versions": versions()})
+    write_markdown(out / "table.md", openloop_table(result, config))
+    write_json_report(out / "openloop.json", openloop_json(result, config))
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     return result.mean, config
 
 
 def _plan(out):
     """Plan the parking reference; write it and its drawing to `out`."""
-    from .errors import KbjaxError
-    from .planning import plan, save_reference
-    from .planning.plot import plot_reference
-    from .plots import save_figure
-
     reference = plan(SCENARIO)
     r = reference.report
     if not r["converged"]:
@@ -224,14 +215,8 @@ def _plan(out):
     return reference
 
 
-def _cell(ours, paper, digits):
-    return f"{ours:.{digits}f}" + (f" ({paper:.{digits}f})" if paper is not None else " (-)")
-
-
 def summary_tables(openloop, tracking, config, scope):
     """Markdown of Tables II and III (ours, the paper's in parentheses): no timings."""
-    from .tracking_study import PAPER_TABLE_III
-
     keys = [k for k, *_ in ERRORS]
     lines = [f"# kbjax reproduce ({config['mode']})", "",
              f"Model `{config['model']}`: KBM of order rho = {config['rho']}, N = {config['N']} lifted states, "
@@ -239,11 +224,10 @@ def summary_tables(openloop, tracking, config, scope):
              "## Table II: open-loop prediction errors", "",
              f"{config['n']} test trajectories x {config['steps']} steps (seed {config['seed']}); mean over "
              "trajectories and steps, in 1e-4 m / 1e-4 rad; ours (paper).", "",
-             "| model | " + " | ".join(f"{key} (1e-4 {unit})" for key, _, _, unit in ERRORS) + " |",
-             "|---" * (len(keys) + 1) + "|"]
+             table_head(["model", *error_columns()])]
     for name in MODEL_ORDER:
         paper = PAPER_TABLE_II.get(name, {})
-        lines.append(f"| {name} | " + " | ".join(_cell(openloop[name][k], paper.get(k), 2) for k in keys) + " |")
+        lines.append(table_row([name, *(cell(openloop[name][k], paper.get(k), 2) for k in keys)]))
     cal = ", ".join(f"{k} = {v:g}" for k, v in config["calibrated_params"].items())
     lines += ["", f"Calibrated nominal: RK4 with {cal}, the floor of a model that cannot know each "
               "trajectory's mu (not in the paper).", ""]
@@ -256,12 +240,12 @@ def summary_tables(openloop, tracking, config, scope):
               f"The {track['scenario']} reference, {scope}, against the RK4 plant with {plant}; mean errors "
               "over the samples in m / rad; ours (paper). Costs: eq. 14's stage cost, of each controller's "
               "own plans under its own model, and realized on the plant.", "",
-              "| controller | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+              table_head(["controller", *columns])]
     for row, m in tracking.items():
         paper = PAPER_TABLE_III.get(row, {})
-        cells = [_cell(m[k], paper.get(k), 4) for k, _ in TRACKING_COLUMNS]
+        cells = [cell(m[k], paper.get(k), 4) for k, _ in TRACKING_COLUMNS]
         cells += [f"{m[k]:.4f}" for k, _ in costs] + [str(m["qp_failures"])]
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        lines.append(table_row([row, *cells]))
     if _agree(tracking, ("LMPC", "NMPC"), [k for k, _ in TRACKING_COLUMNS]):
         lines += ["", LMPC_IS_NMPC]
     return "\n".join(lines) + "\n"

@@ -9,7 +9,7 @@ from test_closed_loop import CHECKPOINT, X0, planner_like_reference
 from kbjax.cli import main
 from kbjax.mpc import MPCConfig
 from kbjax.planning import save_reference
-from kbjax.tracking_study import ROWS, realized_cost, run_tracking_study, target_checks, write_study
+from kbjax.studies.tracking import ROWS, realized_cost, run_tracking_study, target_checks, write_study
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +53,9 @@ def test_write_study_files(study, tmp_path):
 def test_cli_compare_rejects_bad_input(tmp_path, tractor, capsys):
     ref = planner_like_reference(tractor, X0, 2)
     save_reference(tmp_path / "ref.npz", ref)
-    assert main(["compare", "--reference", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o")]) == 1
+    assert main(["tracking-study", "--reference", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o")]) == 1
     assert "error" in capsys.readouterr().err
-    assert main(["compare", "--reference", str(tmp_path / "ref.npz"), "--model", str(tmp_path / "nope"),
+    assert main(["tracking-study", "--reference", str(tmp_path / "ref.npz"), "--model", str(tmp_path / "nope"),
                  "--out", str(tmp_path / "o")]) == 1
     assert "checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -1,4 +1,4 @@
-"""`kbjax adapt-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
+"""`kbjax adaptation-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
 
 import time
 from pathlib import Path
@@ -11,7 +11,7 @@ from ._types import UsageError, nonnegative_int, positive_float, positive_int
 
 def add_parser(sub):
     p = sub.add_parser(
-        "adapt-study",
+        "adaptation-study",
         help="adaptive K-BMPC against K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants",
         description="Identify the parametric KBM family of the adaptive K-BMPC over the model's lifting "
         "(--family-n trajectories with mu, kappa spread over the family's box), then run every "
@@ -36,11 +36,11 @@ def add_parser(sub):
 
 
 def run(args):
-    from ..adapt_study import run_adapt_study, write_adapt_study
     from ..errors import InvalidInputError
     from ..mpc import MPCConfig
     from ..parametric import build_family
     from ..planning import load_reference
+    from ..studies.adaptation import AdaptationConfig, run_adaptation_study, write_adaptation_study
 
     start = time.perf_counter()
     if Path(args.out).exists() and not Path(args.out).is_dir():
@@ -54,11 +54,12 @@ def run(args):
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
     family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=not args.quiet)
-    study = run_adapt_study(ref, kbm, family, args.episodes, args.seed, tuple(args.mu_range), tuple(args.kappa_range),
-                            MPCConfig(horizon=args.horizon), steps=args.steps, progress=not args.quiet)
+    settings = AdaptationConfig(args.episodes, args.seed, tuple(args.mu_range), tuple(args.kappa_range),
+                                steps=args.steps)
+    study = run_adaptation_study(ref, kbm, family, settings, MPCConfig(horizon=args.horizon), progress=not args.quiet)
     study["config"].update(reference=str(args.reference), model=str(args.model), family_n=args.family_n,
                            family_report=report, time_s=time.perf_counter() - start)
-    write_adapt_study(study, args.out)
+    write_adaptation_study(study, args.out)
     seconds = time.perf_counter() - start
     errors = ", ".join(f"{row} {m['e_x0y0']['mean']:.4f}" for row, m in study["summary"].items())
     emit(args, f"wrote {args.out}/ (adapt_study.md, adapt_study.json): {args.episodes} episodes, mean e_x0y0 (m) "

@@ -1,4 +1,4 @@
-"""The adaptation study and the CLI of adaptive K-BMPC: `kbjax adapt-study` and `kbjax track
+"""The adaptation study and the CLI of adaptive K-BMPC: `kbjax adaptation-study` and `kbjax track
 --controller kbmpc-adaptive` write what they report; the targets by hand; bad options."""
 
 import json
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from test_closed_loop import X0, planner_like_reference
 
-from kbjax.adapt_study import ROWS, episode_params, target_checks
 from kbjax.checkpoint import save_model
 from kbjax.cli import main
+from kbjax.studies.adaptation import ROWS, episode_params, target_checks
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def test_cli_track_kbmpc_adaptive_writes_its_json(files, capsys):
 @pytest.mark.slow
 def test_cli_adapt_study_writes_table_and_json(files, capsys):
     out = files / "study"
-    rc = main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+    rc = main(["adaptation-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
                "--episodes", "2", "--seed", "3", "--steps", "15", "--family-n", "300", "--out", str(out), "--json"])
     stdout, err = capsys.readouterr()
     assert rc == 0, err
@@ -87,14 +87,14 @@ def test_target_checks_by_hand():
 
 def test_cli_adapt_study_rejects_bad_ranges(files, capsys):
     for bad in (["1.0", "0.9"], ["1.0,0.9"]):  # LOW HIGH, or the deprecated LOW,HIGH
-        assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+        assert main(["adaptation-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
                      "--mu-range", *bad, "--out", str(files / "x")]) == 2
         assert "--mu-range: LOW must not exceed HIGH" in capsys.readouterr().err and not (files / "x").exists()
     with pytest.raises(SystemExit) as exit_:  # an argparse usage error
-        main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+        main(["adaptation-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
               "--mu-range", "0.9", "--out", str(files / "x")])
     assert exit_.value.code == 2 and "--mu-range" in capsys.readouterr().err
     (files / "taken").write_text("")
-    assert main(["adapt-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
+    assert main(["adaptation-study", "--reference", str(files / "ref.npz"), "--model", str(files / "kbm"),
                  "--out", str(files / "taken")]) == 1
     assert "not a directory" in capsys.readouterr().err

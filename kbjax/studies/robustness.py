@@ -23,15 +23,19 @@ applied, computed from the arrays (not trusting the controller's clipping).
 import dataclasses
 import math
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
-from .errors import InvalidInputError
-from .io import write_json, write_text
-from .montecarlo.episodes import Randomization
-from .montecarlo.study import BACKENDS, run_montecarlo
-from .provenance import versions, versions_markdown
+from kbjax.errors import InvalidInputError
+from kbjax.montecarlo.episodes import Randomization
+from kbjax.montecarlo.study import BACKENDS, run_montecarlo
+from kbjax.mpc import kbmpc, lmpc, nmpc, nmpc_config
+from kbjax.mpc.problem import MPCConfig
+from kbjax.systems import TractorTrailer
+
+from .report import write_json_report, write_markdown
 
 _DEG = math.pi / 180.0
 
@@ -107,47 +111,66 @@ def condition_row(condition, controller, mc, system):
 
 
 def _controllers(names, model, system, dt, config):
-    from .mpc import kbmpc, lmpc, nmpc, nmpc_config
-
     make = {"kbmpc": lambda: kbmpc(model, config), "lmpc": lambda: lmpc(system, dt, config),
             "nmpc": lambda: nmpc(system, dt, nmpc_config(config))}
     return {name: make[name]() for name in names}
 
 
-def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, episodes=20, nmpc_episodes=2,
-                   seed=0, backend="jax", steps=None, config=None, chunk=64, segment=100, progress=None,
-                   on_run=None, partial=None):
-    """Run the `conditions` (names of `CONDITIONS`, all if omitted) with each of `controllers`
-    (of `CONTROLLERS`) on `reference` (a `planning.Reference`): K-BMPC with the `KBM` `model`
-    and LMPC on the `backend` (`"jax"`: batched, `chunk`, `segment`; `"osqp"`: sequential) for
-    `episodes` episodes, NMPC on the sequential OSQP backend for `nmpc_episodes`, the first
-    `steps` samples (all if omitted), episodes seeded by `seed`; `config` (`MPCConfig`, the
-    paper's if omitted; NMPC iterates it to convergence, `nmpc_config`); `chunk` is capped at
-    the episodes per device (a chunk is padded to its size). `progress(n)` is called with
-    the episode-steps done, `on_run(condition, controller)` before each run. `partial`
+@dataclasses.dataclass(frozen=True)
+class RobustnessConfig:
+    """What the study runs: the `conditions` (names of `CONDITIONS`, all if None) with each of
+    `controllers` (of `CONTROLLERS`); K-BMPC and LMPC on the `backend` (`"jax"`: batched, with
+    `chunk` and `segment` as in `montecarlo.run_montecarlo`; `"osqp"`: sequential) for `episodes`
+    episodes, NMPC on the sequential OSQP backend for `nmpc_episodes`; the first `steps` samples
+    of the reference (all if None); episodes seeded by `seed`. Checked at construction
+    (`InvalidInputError`)."""
+
+    conditions: tuple[str, ...] | None = None
+    controllers: tuple[str, ...] = CONTROLLERS
+    episodes: int = 20
+    nmpc_episodes: int = 2
+    seed: int = 0
+    backend: str = "jax"
+    steps: int | None = None
+    chunk: int = 64
+    segment: int = 100
+
+    def __post_init__(self):
+        for name in [] if self.conditions is None else self.conditions:
+            if name not in CONDITIONS:
+                raise InvalidInputError(f"conditions: unknown condition {name!r}; choose from {list(CONDITIONS)}")
+        for name in self.controllers:
+            if name not in CONTROLLERS:
+                raise InvalidInputError(f"controllers: unknown controller {name!r}; choose from {list(CONTROLLERS)}")
+        if self.backend not in BACKENDS:
+            raise InvalidInputError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        for name in ("episodes", "nmpc_episodes"):
+            k = getattr(self, name)
+            if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+                raise InvalidInputError(f"{name} must be a positive integer, got {k!r}")
+
+
+def run_robustness(reference, model, settings: RobustnessConfig = RobustnessConfig(),
+                   config: MPCConfig | None = None, progress=None, on_run=None, partial=None) -> dict:
+    """Run the study `settings` (a `RobustnessConfig`) on `reference` (a `planning.Reference`),
+    K-BMPC with the `KBM` `model` (None if K-BMPC does not run); `config` (`MPCConfig`, the
+    paper's if omitted; NMPC iterates it to convergence, `nmpc_config`); the chunk is capped at
+    the episodes per device (a chunk is padded to its size). `progress(n)` is called with the
+    episode-steps done, `on_run(condition, controller)` before each run. `partial`
     (`montecarlo.partial.PartialRun`): each run keeps its finished chunks in its `child`
     `"CONDITION.CONTROLLER"` and takes those an interrupted study left. Returns the study
     as a JSON-ready dict: `rows` (`condition_row`s), `conditions`, `checks` (the figures the
     study must reach), `info`."""
-    names = list(CONDITIONS) if conditions is None else list(conditions)
-    for name in names:
-        if name not in CONDITIONS:
-            raise InvalidInputError(f"conditions: unknown condition {name!r}; choose from {list(CONDITIONS)}")
-    for name in controllers:
-        if name not in CONTROLLERS:
-            raise InvalidInputError(f"controllers: unknown controller {name!r}; choose from {list(CONTROLLERS)}")
-    if backend not in BACKENDS:
-        raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    for name, k in (("episodes", episodes), ("nmpc_episodes", nmpc_episodes)):
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise InvalidInputError(f"{name} must be a positive integer, got {k!r}")
+    names = list(CONDITIONS) if settings.conditions is None else list(settings.conditions)
+    controllers, episodes, nmpc_episodes = settings.controllers, settings.episodes, settings.nmpc_episodes
+    seed, backend, steps = settings.seed, settings.backend, settings.steps
     if "kbmpc" in controllers and model is None:
         raise InvalidInputError("model: K-BMPC needs the identified KBM")
     if model is not None and abs(model.dt - reference.dt) > 1e-12:
         raise InvalidInputError(f"model: its dt {model.dt} s differs from the reference's {reference.dt} s")
-    system = model.lifting.system if model is not None else _tractor()
+    system = model.lifting.system if model is not None else TractorTrailer()
     made = _controllers(controllers, model, system, reference.dt, config)
-    chunk = max(1, min(int(chunk), -(-int(episodes) // len(jax.devices()))))
+    chunk = max(1, min(int(settings.chunk), -(-int(episodes) // len(jax.devices()))))
     start = time.perf_counter()
     rows = []
     for cond in names:
@@ -157,7 +180,7 @@ def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, e
             nmpc = name == "nmpc"
             mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt,
                                 nmpc_episodes if nmpc else episodes, seed, CONDITIONS[cond].randomization,
-                                "osqp" if nmpc else backend, steps, chunk, segment, progress=progress,
+                                "osqp" if nmpc else backend, steps, chunk, settings.segment, progress=progress,
                                 partial=None if partial is None else partial.child(f"{cond}.{name}"))
             rows.append(condition_row(cond, name, mc, system))
     return {"rows": rows, "checks": checks(rows),
@@ -166,12 +189,6 @@ def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, e
             "info": {"scenario": reference.scenario, "steps": int(len(reference.y) - 1 if steps is None else steps),
                      "dt": float(reference.dt), "seed": int(seed), "backend": backend, "episodes": int(episodes),
                      "nmpc_episodes": int(nmpc_episodes), "wall_s": time.perf_counter() - start}}
-
-
-def _tractor():
-    from .systems import TractorTrailer
-
-    return TractorTrailer()
 
 
 def checks(rows):
@@ -220,9 +237,7 @@ def robustness_markdown(study):
 
 def write_robustness(study, out_dir):
     """Write `robustness.json` and `robustness.md` into `out_dir` (created), atomically."""
-    from pathlib import Path
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "robustness.json", {**study, "versions": versions()}, indent=2)
-    write_text(out / "robustness.md", robustness_markdown(study) + "\n" + versions_markdown())
+    write_json_report(out / "robustness.json", study, indent=2)
+    write_markdown(out / "robustness.md", robustness_markdown(study))

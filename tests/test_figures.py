@@ -14,8 +14,14 @@ from matplotlib.patches import Polygon  # noqa: E402
 
 from kbjax.closed_loop import ClosedLoopResult  # noqa: E402
 from kbjax.planning import Footprint  # noqa: E402
-from kbjax.planning.plot import plot_reference, spread_poses  # noqa: E402
-from kbjax.plots import bar_chart, draw_vehicle, plot_paths, plot_tracking  # noqa: E402
+from kbjax.studies.figures import (  # noqa: E402
+    bar_chart,
+    draw_vehicle,
+    plot_paths,
+    plot_reference,
+    plot_tracking,
+    spread_poses,
+)
 
 CONTROLLERS = ("K-BMPC", "NMPC", "LMPC", "oracle NMPC")
 

@@ -1,4 +1,4 @@
-"""`kbjax evaluate`: the open-loop prediction study (paper Table II, Fig. 2) of a checkpoint."""
+"""`kbjax openloop-study`: the open-loop prediction study (paper Table II, Fig. 2) of a checkpoint."""
 
 import argparse
 import json
@@ -24,7 +24,7 @@ def _orders(text):
 
 def add_parser(sub):
     p = sub.add_parser(
-        "evaluate",
+        "openloop-study",
         help="open-loop prediction study of a model (paper Table II and Fig. 2)",
         description="Predict N fresh random trajectories of STEPS steps (the training distribution, "
         "another seed) with KBM, LKBM, NM, LLNM, the calibrated nominal model and the fitted nominal "
@@ -74,10 +74,17 @@ def _fitted_params(args, system, train):
 def run(args):
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
-    from ..io import check_output_dir, write_json, write_text
-    from ..openloop import calibrated_params, openloop_json, openloop_table, order_sweep, run_openloop, sweep_table
-    from ..plots import plot_error_propagation, plot_order_sweep
-    from ..provenance import versions, versions_markdown
+    from ..io import check_output_dir
+    from ..studies.figures import plot_error_propagation, plot_order_sweep
+    from ..studies.openloop import (
+        calibrated_params,
+        openloop_json,
+        openloop_table,
+        order_sweep,
+        run_openloop,
+        sweep_table,
+    )
+    from ..studies.report import write_json_report, write_markdown
 
     check_output_dir(args.out)
     start = time.perf_counter()
@@ -112,13 +119,11 @@ def run(args):
         sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=not args.quiet)
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
-        write_text(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]) + "\n"
-                   + versions_markdown())
+        write_markdown(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
         plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
         written += ["order_sweep.md", "order_sweep.png"]
-    table += "\n" + versions_markdown()
-    write_text(out / "table.md", table)
-    write_json(out / "openloop.json", {**report, "versions": versions()})
+    write_markdown(out / "table.md", table)
+    write_json_report(out / "openloop.json", report)
     seconds = time.perf_counter() - start
     means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
     emit(args, f"wrote {out}/ ({', '.join(written)}): {args.n} trajectories x {args.steps} steps, mean e_x0y0 "

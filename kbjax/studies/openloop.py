@@ -5,7 +5,7 @@ set's own distribution (random state and input sequence; true plant with its own
 trajectory, kappa = 0.94 for the tractor-trailer) but from another seed. Each model predicts the
 outputs from the first state and the whole input sequence, never seeing the plant again.
 
-Errors, on steps k = 1..S, in units of 1e-4 (m or rad): `e_x0y0`, `e_x1y1` are Euclidean
+Errors (`kbjax.evaluation`), on steps k = 1..S, in units of 1e-4 (m or rad): `e_x0y0`, `e_x1y1` are Euclidean
 distances of the tractor and trailer positions, `e_theta0`, `e_theta1` absolute heading errors.
 Table II's numbers are their means over all trajectories and steps; Fig. 2 shows the mean over
 trajectories at each step.
@@ -29,7 +29,6 @@ is the remainder of a model one order shorter. The maxima are taken over the tes
 and inputs along the true plant, the derivatives by nested `jax.jvp` with the input held.
 """
 
-import dataclasses
 import math
 import time
 
@@ -38,22 +37,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dataset import generate_dataset
-from .errors import InvalidInputError
-from .fit_params import fitted_nominal
-from .identify import identify
-from .models import LKBM, LLNM, NM, check_prediction_inputs, check_predictions
-from .systems import get_system
+from kbjax.dataset import generate_dataset
+from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, compare, error_indices
+from kbjax.fit_params import fitted_nominal
+from kbjax.identify import identify
+from kbjax.models import LKBM, LLNM, NM
+from kbjax.systems import get_system
 
-# (key, output names combined, description, unit); values are reported in units of 1e-4.
-ERRORS = (
-    ("e_x0y0", ("x0", "y0"), "tractor position", "m"),
-    ("e_x1y1", ("x1", "y1"), "trailer position", "m"),
-    ("e_theta0", ("theta0",), "tractor heading", "rad"),
-    ("e_theta1", ("theta1",), "trailer heading", "rad"),
-)
-SCALE = 1e4
-POSITION_ERRORS = ("e_x0y0", "e_x1y1")
+from .report import cell, error_columns, table_head, table_row
+
 MODEL_ORDER = ("KBM", "LKBM", "NM", "LLNM", "calibrated nominal")
 FITTED = "fitted nominal"
 PAPER_TABLE_II = {
@@ -62,71 +54,6 @@ PAPER_TABLE_II = {
     "NM": {"e_x0y0": 50.44, "e_x1y1": 42.45, "e_theta0": 21.31, "e_theta1": 4.90},
     "LLNM": {"e_x0y0": 53.90, "e_x1y1": 47.63, "e_theta0": 29.57, "e_theta1": 6.33},
 }
-
-
-@eqx.filter_jit
-def _predict_batch(model, x0, us):
-    return jax.vmap(model.predict)(x0, us)
-
-
-def predict_batch(model, x0, us):
-    """Predictions `(M, S+1, n_y)` of `model` from `x0: (M, n_x)` under `us: (M, S, m)`, checked
-    (`kbjax.models.check_prediction_inputs`, `check_predictions`): `InvalidInputError` for bad
-    inputs or non-finite predictions, `OutOfDomainWarning` outside the training domain."""
-    x0, us = check_prediction_inputs(model, x0, us)
-    y = np.asarray(_predict_batch(model, jnp.asarray(x0), jnp.asarray(us)))
-    check_predictions(y)
-    return y
-
-
-def _error_indices(system):
-    names = list(system.output_names)
-    try:
-        return {key: [names.index(c) for c in comps] for key, comps, _, _ in ERRORS}
-    except ValueError:
-        raise InvalidInputError(f"the open-loop errors need outputs {[c for _, cs, _, _ in ERRORS for c in cs]}, "
-                                f"system {system.name!r} has {names}") from None
-
-
-def prediction_errors(system, y_true, y_pred):
-    """Errors `{key: (M, S)}` in units of 1e-4 on steps 1..S of `y: (M, S+1, n_y)`."""
-    diff = np.asarray(y_pred)[:, 1:] - np.asarray(y_true)[:, 1:]
-    return {key: SCALE * np.linalg.norm(diff[..., idx], axis=-1) for key, idx in _error_indices(system).items()}
-
-
-@dataclasses.dataclass(frozen=True)
-class OpenLoopResult:
-    """The test set `data` (a `Dataset`), its true outputs `y_true: (M, S+1, n_y)`, predictions
-    `y_pred: {model: (M, S+1, n_y)}`, errors `{model: {key: (M, S)}}` (1e-4 units, steps 1..S) and
-    `predict_s`, the seconds each model took (compilation included)."""
-
-    data: object
-    y_true: np.ndarray
-    y_pred: dict
-    errors: dict
-    predict_s: dict
-
-    @property
-    def per_step(self):
-        """Mean over trajectories at each step: `{model: {key: (S,)}}` (Fig. 2)."""
-        return {m: {k: e.mean(axis=0) for k, e in errs.items()} for m, errs in self.errors.items()}
-
-    @property
-    def mean(self):
-        """Mean over trajectories and steps: `{model: {key: float}}` (Table II)."""
-        return {m: {k: float(e.mean()) for k, e in errs.items()} for m, errs in self.errors.items()}
-
-
-def compare(system, models, data):
-    """Predict the test trajectories `data` (a `Dataset`) with each of `models` (`{name: model}`)."""
-    y_true = np.asarray(system.output(data.x.reshape(-1, system.n_x).T)).T.reshape(*data.x.shape[:2], -1)
-    y_pred, errors, seconds = {}, {}, {}
-    for name, model in models.items():
-        start = time.perf_counter()
-        y_pred[name] = predict_batch(model, data.x[:, 0], data.u)
-        seconds[name] = time.perf_counter() - start
-        errors[name] = prediction_errors(system, y_true, y_pred[name])
-    return OpenLoopResult(data, y_true, y_pred, errors, seconds)
 
 
 def calibrated_params(system, param_ranges=None):
@@ -201,7 +128,7 @@ def derivative_maxima(system, data, order):
     u = jnp.asarray(data.u.reshape(-1, system.n_u).T)
     params = system.make_params(**{k: jnp.asarray(np.repeat(v, S)) for k, v in data.params.items()})
     d = np.asarray(output_derivatives(system, x, u, params, order))  # (order+1, n_y, K*S)
-    return {key: np.linalg.norm(d[:, idx], axis=1).max(axis=-1) for key, idx in _error_indices(system).items()}
+    return {key: np.linalg.norm(d[:, idx], axis=1).max(axis=-1) for key, idx in error_indices(system).items()}
 
 
 def truncation_bounds(maxima, rho, steps, dt):
@@ -244,11 +171,6 @@ def order_sweep(train, test, orders=(0, 1, 2, 3), progress=False):
 # --- reports -----------------------------------------------------------------------------------
 
 
-def _header(label_first, units=True):
-    cols = [f"{key} (1e-4 {unit})" if units else key for key, _, _, unit in ERRORS]
-    return f"| {label_first} | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 1) + "\n"
-
-
 def openloop_table(result, config):
     """Markdown report: Table II layout, ours beside the paper's, and the targets."""
     mean, checks = result.mean, target_checks(result.mean)
@@ -257,16 +179,11 @@ def openloop_table(result, config):
         f"{config['n']} trajectories x {config['steps']} steps of {result.data.dt} s, test seed {config['seed']}; "
         f"model `{config['model']}` (rho = {config['rho']}, N = {config['N']}). Mean over all trajectories and "
         "steps 1..S; each cell: ours (paper).\n\n",
-        _header("model"),
+        table_head(["model", *error_columns()]) + "\n",
     ]
-    table = ""
     for name in mean:
-        cells = []
-        for key, *_ in ERRORS:
-            paper = PAPER_TABLE_II.get(name, {}).get(key)
-            cells.append(f"{mean[name][key]:.2f}" + (f" ({paper:.2f})" if paper is not None else " (-)"))
-        table += f"| {name} | " + " | ".join(cells) + " |\n"
-    lines.append(table)
+        paper = PAPER_TABLE_II.get(name, {})
+        lines.append(table_row([name, *(cell(mean[name][key], paper.get(key), 2) for key, *_ in ERRORS)]) + "\n")
     cal = config["calibrated_params"]
     lines.append(f"\nCalibrated nominal: RK4 with {', '.join(f'{k} = {v:g}' for k, v in cal.items())} "
                  "(training distribution's midpoint): the floor of a model that does not know each "
@@ -309,7 +226,7 @@ def sweep_table(sweep, floor=None):
         "trajectories if it was generated by this kbjax version), evaluated on the "
         f"{sweep['test_trajectories']} x {sweep['test_steps']}-step test set. Mean errors over steps, "
         "measured / Taylor truncation bound / bound as printed in the paper.\n\n",
-        _header("rho (N)"),
+        table_head(["rho (N)", *error_columns()]) + "\n",
     ]
     for rho, r in sweep["orders"].items():
         cells = [f"{r['mean'][k]:.2f} / {r['bound_mean']['taylor'][k]:.3g} / {r['bound_mean']['printed'][k]:.3g}"
@@ -318,7 +235,7 @@ def sweep_table(sweep, floor=None):
     if floor is not None:
         lines.append("| calibrated nominal | " + " | ".join(f"{floor[k]:.2f}" for k in keys) + " |\n")
     lines.append("\nSteps (of the test set's S) on which the measured mean error exceeds the Taylor bound:\n\n")
-    lines.append(_header("rho", units=False))
+    lines.append(table_head(["rho", *error_columns(units=False)]) + "\n")
     for rho, r in sweep["orders"].items():
         above = [int(np.sum(np.asarray(r["per_step"][k]) > np.asarray(r["bound_per_step"]["taylor"][k])))
                  for k in keys]

@@ -20,23 +20,43 @@ the same run, since other load on the machine moves both alike. The adaptive row
 the estimate at the end of each episode and how many steps each parameter spent on the prior.
 """
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import run_closed_loop
-from .errors import InvalidInputError
-from .io import write_json, write_text
-from .mpc.adaptive import kbmpc_adaptive
-from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
-from .mpc.problem import MPCConfig
-from .provenance import versions, versions_markdown
-from .validation import check_positive
+from kbjax.closed_loop import run_closed_loop
+from kbjax.errors import InvalidInputError
+from kbjax.mpc.adaptive import kbmpc_adaptive
+from kbjax.mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
+from kbjax.mpc.problem import MPCConfig
+from kbjax.validation import check_positive
+
+from .report import table_head, table_row, write_json_report, write_markdown
 
 ROWS = ("K-BMPC", "K-BMPC (family at prior)", "adaptive K-BMPC", "NMPC", "LMPC", "oracle NMPC")
 METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_stage_cost", "solve_ms_median", "solve_ms_p95",
            "qp_failures", "max_constraint_violation")
 RATIO_TARGET, STEP_MS_TARGET = 1.2, 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationConfig:
+    """What the study runs: `episodes` seeded plants (`seed`) with `mu ~ U[mu_range]`, `kappa ~
+    U[kappa_range]`, the `rows` (a non-empty subset of `ROWS`), each episode the first `steps`
+    steps of the reference (all if None). Checked at construction (`InvalidInputError`)."""
+
+    episodes: int = 5
+    seed: int = 0
+    mu_range: tuple[float, float] = (0.95, 1.0)
+    kappa_range: tuple[float, float] = (0.9, 0.98)
+    rows: tuple[str, ...] = ROWS
+    steps: int | None = None
+
+    def __post_init__(self):
+        unknown = [r for r in self.rows if r not in ROWS]
+        if unknown or not self.rows:
+            raise InvalidInputError(f"rows must be a non-empty subset of {list(ROWS)}, got {list(self.rows)}")
 
 
 def episode_params(episodes, seed=0, mu_range=(0.95, 1.0), kappa_range=(0.9, 0.98)):
@@ -75,17 +95,16 @@ def _estimate_record(controller, result):
             "steps_on_prior": dict(zip(estimator.names, on_prior.tolist(), strict=True))}
 
 
-def run_adapt_study(reference, kbm, family, episodes=5, seed=0, mu_range=(0.95, 1.0), kappa_range=(0.9, 0.98),
-                    config=None, rows=ROWS, steps=None, progress=False):
-    """Run `rows` (a subset of `ROWS`) on `reference` (a `kbjax.planning.Reference`) over
-    `episodes` seeded plants; `kbm` the offline KBM, `family` the `ParametricKBM` of the adaptive
-    controller, `config` the `MPCConfig` (the paper's if omitted; the NMPCs iterate it to
-    convergence, `nmpc_config`), `steps` the steps of each episode (the whole reference if
-    omitted). Returns a JSON-ready dict: `config`, `episodes` (plant, metrics per row, the
-    adaptive row's estimate), `summary` (`{row: {metric: {mean, std}}}`) and `targets`."""
-    unknown = [r for r in rows if r not in ROWS]
-    if unknown or not rows:
-        raise InvalidInputError(f"rows must be a non-empty subset of {list(ROWS)}, got {list(rows)}")
+def run_adaptation_study(reference, kbm, family, settings: AdaptationConfig = AdaptationConfig(),
+                         config: MPCConfig | None = None, progress: bool = False) -> dict:
+    """Run the rows of `settings` (an `AdaptationConfig`) on `reference` (a
+    `kbjax.planning.Reference`) over its seeded plants; `kbm` the offline KBM, `family` the
+    `ParametricKBM` of the adaptive controller, `config` the `MPCConfig` (the paper's if omitted;
+    the NMPCs iterate it to convergence, `nmpc_config`). Returns a JSON-ready dict: `config`,
+    `episodes` (plant, metrics per row, the adaptive row's estimate), `summary` (`{row: {metric:
+    {mean, std}}}`) and `targets`."""
+    episodes, seed, mu_range, kappa_range, rows, steps = (settings.episodes, settings.seed, settings.mu_range,
+                                                          settings.kappa_range, settings.rows, settings.steps)
     config = MPCConfig() if config is None else config
     system = kbm.lifting.system
     plants = episode_params(episodes, seed, mu_range, kappa_range)
@@ -131,21 +150,20 @@ def target_checks(study):
     return out
 
 
-def adapt_table(study):
+def adaptation_table(study):
     """Markdown: the summary table, the episodes, the targets."""
     cfg, s = study["config"], study["summary"]
     lines = [f"# Adaptation study: {cfg['scenario']}", "",
              f"{cfg['episodes']} episodes (seed {cfg['seed']}) of {cfg['steps']} steps, horizon {cfg['horizon']}; "
              f"plants mu ~ U{cfg['mu_range']}, kappa ~ U{cfg['kappa_range']}. Mean (std) over episodes.", "",
-             "| controller | e_x0y0 (m) | e_x1y1 (m) | e_theta0 (rad) | e_theta1 (rad) | realized cost "
-             "| step ms median | step ms p95 | QP failures | max violation |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             table_head(["controller", "e_x0y0 (m)", "e_x1y1 (m)", "e_theta0 (rad)", "e_theta1 (rad)",
+                         "realized cost", "step ms median", "step ms p95", "QP failures", "max violation"])]
     for row, m in s.items():
         cells = [f"{m[k]['mean']:.4f} ({m[k]['std']:.4f})" for k in ("e_x0y0", "e_x1y1", "e_th0", "e_th1")]
         cells += [f"{m['mean_stage_cost']['mean']:.4g}", f"{m['solve_ms_median']['mean']:.2f}",
                   f"{m['solve_ms_p95']['mean']:.2f}", f"{m['qp_failures']['mean']:.1f}",
                   f"{m['max_constraint_violation']['mean']:.2g}"]
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        lines.append(table_row([row, *cells]))
     lines += ["", "## Episodes", ""]
     rows = list(s)
     lines.append("| mu | kappa | " + " | ".join(f"{r} e_x0y0 / e_x1y1" for r in rows) + " | estimate |")
@@ -159,13 +177,12 @@ def adapt_table(study):
     return "\n".join(lines) + "\n"
 
 
-def write_adapt_study(study, out_dir):
+def write_adaptation_study(study, out_dir):
     """Write `adapt_study.md` and `adapt_study.json` into `out_dir` (created); returns the table."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"out_dir {str(out)!r} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    text = adapt_table(study) + "\n" + versions_markdown()
-    write_text(out / "adapt_study.md", text)
-    write_json(out / "adapt_study.json", {**study, "versions": versions()})
+    text = write_markdown(out / "adapt_study.md", adaptation_table(study))
+    write_json_report(out / "adapt_study.json", study)
     return text

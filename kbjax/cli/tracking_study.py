@@ -1,4 +1,4 @@
-"""`kbjax compare`: the closed-loop tracking study (paper Table III, Fig. 3-4)."""
+"""`kbjax tracking-study`: the closed-loop tracking study (paper Table III, Fig. 3-4)."""
 
 import time
 
@@ -10,7 +10,7 @@ from ._types import positive_float, positive_int
 
 def add_parser(sub):
     p = sub.add_parser(
-        "compare",
+        "tracking-study",
         help="closed-loop tracking study: K-BMPC, NMPC, LMPC and the oracle NMPC on one reference",
         description="Track a reference with K-BMPC (the identified model), nominal NMPC, LMPC and an "
         "oracle NMPC that knows the plant's mu and kappa; write table.md, tracking.json and figures.",
@@ -32,8 +32,8 @@ def run(args):
     from ..io import check_output_dir
     from ..mpc import MPCConfig
     from ..planning import load_reference
+    from ..studies.tracking import run_tracking_study, write_study
     from ..systems import TractorTrailer
-    from ..tracking_study import run_tracking_study, write_study
 
     check_output_dir(args.out)
     start = time.perf_counter()

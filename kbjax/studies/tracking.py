@@ -9,14 +9,16 @@ cost, eq. 14's stage cost evaluated on the plant's actual outputs and inputs,
 with its own model (a nominal model believes it tracks perfectly), the realized one is not.
 """
 
+from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import run_closed_loop
-from .io import write_json, write_text
-from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
-from .mpc.problem import MPCConfig
-from .provenance import versions, versions_markdown
+from kbjax.closed_loop import run_closed_loop
+from kbjax.mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
+from kbjax.mpc.problem import MPCConfig
+
+from .figures import plot_tracking
+from .report import cell, table_head, table_row, write_json_report, write_markdown
 
 PAPER_TABLE_III = {
     "K-BMPC": {"e_x0y0": 0.0861, "e_x1y1": 0.1783, "e_th0": 0.0347, "e_th1": 0.0213},
@@ -67,17 +69,16 @@ def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None,
 def tracking_table(results, title="Closed-loop tracking (paper Table III)"):
     """Markdown: Table III's columns (ours, paper's in parentheses), then cost and solve time."""
     lines = [f"# {title}", "",
-             "| controller | e_x0y0 (m) | e_x1y1 (m) | e_theta0 (rad) | e_theta1 (rad) | MPC cost (plans) "
-             "| realized cost | solve ms median / p95 / max | QP failures |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             table_head(["controller", "e_x0y0 (m)", "e_x1y1 (m)", "e_theta0 (rad)", "e_theta1 (rad)",
+                         "MPC cost (plans)", "realized cost", "solve ms median / p95 / max", "QP failures"])]
     for row in ROWS:
         m = results[row].metrics
         paper = PAPER_TABLE_III.get(row, {})
-        cells = [f"{m[c]:.4f} ({paper[c]:.4f})" if c in paper else f"{m[c]:.4f} (-)" for c in COLUMNS]
+        cells = [cell(m[c], paper.get(c), 4) for c in COLUMNS]
         cells += [f"{m['mean_cost']:.4f}", f"{m['realized_cost']:.4f}",
                   f"{m['solve_ms_median']:.2f} / {m['solve_ms_p95']:.2f} / {m['solve_ms_max']:.2f}",
                   str(m["qp_failures"])]
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        lines.append(table_row([row, *cells]))
     return "\n".join(lines) + "\n"
 
 
@@ -97,20 +98,14 @@ def target_checks(results):
 def write_study(results, out_dir, walls=None, footprint=None):
     """Write `table.md`, `tracking.json` and the figures `path.png`, `errors.png`, `inputs.png`,
     `cost_time.png` into `out_dir` (each atomically)."""
-    from pathlib import Path
-
-    from .plots import plot_tracking
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     checks = target_checks(results)
     text = tracking_table(results) + "\n## Targets\n\n" + "\n".join(f"- {k}: {v}" for k, v in checks.items()) + "\n"
-    text += "\n" + versions_markdown()
-    write_text(out / "table.md", text)
+    text = write_markdown(out / "table.md", text)
     payload = {row: {"params": r.params, "metrics": r.metrics} for row, r in results.items()}
     payload["paper"] = PAPER_TABLE_III
     payload["targets"] = checks
-    payload["versions"] = versions()
-    write_json(out / "tracking.json", payload)
+    write_json_report(out / "tracking.json", payload)
     plot_tracking(results, out, walls=walls, footprint=footprint)
     return text
