@@ -1,5 +1,5 @@
 """`kbjax robustness`: K-BMPC, LMPC and NMPC under pose noise, input delay, dead zone, initial-pose
-error and slip outside the training range (`kbjax.robustness`)."""
+error and slip outside the training range (`kbjax.studies.robustness`)."""
 
 from pathlib import Path
 

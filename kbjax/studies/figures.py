@@ -59,7 +59,7 @@ def plot_error_propagation(per_step, dt, path, title="Open-loop prediction error
 
 def plot_order_sweep(sweep, dt, path, floor=None):
     """KBM error per step for each derivative order (solid) against its Taylor truncation bound
-    (dashed), one panel per error, log scale. `sweep` from `kbjax.openloop.order_sweep`;
+    (dashed), one panel per error, log scale. `sweep` from `kbjax.studies.openloop.order_sweep`;
     `floor`: `{key: (S,)}`, the calibrated nominal model's errors, drawn in black."""
     fig, axes = _figure()
     for ax, (key, _, label, unit) in zip(axes, ERRORS):
