@@ -65,7 +65,7 @@ def bench(args, distributed):
 
     import kbjax  # noqa: F401  (float64)
     from kbjax.checkpoint import load_model
-    from kbjax.montecarlo import BatchedMPC, draw_episodes, run_batched, run_sequential
+    from kbjax.montecarlo import Batched, BatchedMPC, draw_episodes, run_batched, run_sequential
     from kbjax.mpc import kbmpc
     from kbjax.planning import load_reference
     from kbjax.systems import TractorTrailer
@@ -84,8 +84,8 @@ def bench(args, distributed):
         for batch in args.batches:
             table = draw_episodes(system, ref.x0, batch, seed=0)
             tic = time.perf_counter()
-            r = run_batched(mpc, system, ref.y, ref.dt, table, args.steps, chunk=max(batch // n_dev, 1),
-                            segment=args.segment)
+            r = run_batched(mpc, system, ref.y, ref.dt, table, args.steps,
+                            Batched(chunk=max(batch // n_dev, 1), segment=args.segment))
             wall = time.perf_counter() - tic
             result[key][str(batch)] = {
                 "episode_steps_per_second": batch * args.steps / (r.wall_s - r.compile_s),
@@ -115,8 +115,7 @@ def agreement(args, controller, system, ref, n_dev):
     precision (module docstring)."""
     import numpy as np
 
-    from kbjax.montecarlo import BatchedMPC, draw_episodes, run_batched, run_sequential
-    from kbjax.montecarlo.study import episode_metrics
+    from kbjax.montecarlo import Batched, BatchedMPC, draw_episodes, episode_metrics, run_batched, run_sequential
 
     table = draw_episodes(system, ref.x0, args.agreement, seed=0)
     y_ref, Q, R = ref.y[: args.steps + 1], controller.config.Q, controller.config.R
@@ -124,7 +123,7 @@ def agreement(args, controller, system, ref, n_dev):
     for precision in dict.fromkeys(["float64", *args.precision]):
         mpc = BatchedMPC.from_controller(controller, precision=precision)
         runs[precision] = run_batched(mpc, system, ref.y, ref.dt, table, args.steps,
-                                      chunk=-(-args.agreement // n_dev), segment=args.segment)
+                                      Batched(chunk=-(-args.agreement // n_dev), segment=args.segment))
     metrics = {k: episode_metrics(system, r, y_ref, Q, R)[1:] for k, r in runs.items()}
     out = {"episodes": args.agreement, "steps": args.steps}
     for precision in args.precision:

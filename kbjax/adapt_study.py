@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import run_closed_loop
+from .closed_loop import LoopOptions, run_closed_loop
 from .errors import InvalidInputError
 from .io import write_json, write_text
 from .mpc.adaptive import kbmpc_adaptive
@@ -97,7 +97,7 @@ def run_adapt_study(reference, kbm, family, episodes=5, seed=0, mu_range=(0.95, 
         for row in rows:
             controller = _controller(row, kbm, family, offline, system, reference.dt, config, true)
             result = run_closed_loop(controller, system, reference.y, reference.x0, true, reference.dt,
-                                     steps=steps, progress=progress)
+                                     steps=steps, options=LoopOptions(progress=progress))
             record["rows"][row] = {k: result.metrics[k] for k in METRICS}
             if row == "adaptive K-BMPC":
                 record.update(_estimate_record(controller, result))

@@ -5,6 +5,9 @@ window `y_ref[t+1 .. t+N_p]` (padded with the last sample past the end), returns
 plant (RK4 of the system with the true parameters, `dt` s, zero-order hold) moves to `x_{t+1}`.
 The solve time of a step is the wall time of the whole controller step (lifting, linearization,
 QPs, shift); the controller is called once before the loop so compilation is not counted.
+`LoopOptions` adds measurement noise to the state the controller sees and an actuator
+(`AbstractActuator`: a delay, a dead zone) between its command and the plant; the sequential
+Monte Carlo engine (`montecarlo.sequential`) runs each episode through this loop.
 
 Metrics (`tracking_metrics`), over the samples `t = 0 .. T-1` of the closed-loop trajectory:
 `e_x0y0`, `e_x1y1` the mean Euclidean tractor and trailer position errors (m); `e_th0`, `e_th1`
@@ -19,8 +22,11 @@ realized stage cost `e_{t+1}' Q e_{t+1} + u_t' R u_t` on the plant (the controll
 the controller's model's training domain, `StepInfo.out_of_domain`); `steps`.
 """
 
+import abc
 import dataclasses
 import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -35,6 +41,9 @@ from .validation import as_real_array, check_array, check_positive
 _plant_step = eqx.filter_jit(rk4_step)
 _output = eqx.filter_jit(lambda system, x: system.output(x.T).T)
 
+__all__ = ["AbstractActuator", "ClosedLoopResult", "LoopOptions", "StepStats", "draw_params", "reference_window",
+           "run_closed_loop", "tracking_metrics", "wrap_angle"]
+
 _POSITION_ERRORS = {"e_x0y0": ("x0", "y0"), "e_x1y1": ("x1", "y1")}
 _ANGLE_ERRORS = {"e_th0": "theta0", "e_th1": "theta1"}
 
@@ -44,7 +53,9 @@ class ClosedLoopResult:
     """A closed-loop run: `t (T,)`, plant states `x (T, n_x)` and outputs `y (T, n_y)`, inputs
     `u (T-1, m)`, the reference `y_ref (T, n_y)`; per step `cost`, `solve_ms`, `iterations`,
     `failures` (each `(T-1,)`); the plant's `params` (`{name: value}`), the `controller`'s name,
-    and `metrics` (module docstring)."""
+    and `metrics` (module docstring); per step the QPs solved only inaccurately `inaccurate`,
+    the ADMM iterations `qp_iterations`, and the inputs the plant applied `u_plant (T-1, m)`
+    (`u` itself without a `LoopOptions.actuator`)."""
 
     t: np.ndarray
     x: np.ndarray
@@ -58,6 +69,54 @@ class ClosedLoopResult:
     params: dict
     controller: str
     metrics: dict
+    inaccurate: np.ndarray | None = None
+    qp_iterations: np.ndarray | None = None
+    u_plant: np.ndarray | None = None
+
+
+class StepStats(NamedTuple):
+    """A run's per-step records, each `(T-1,)`: the MPC `cost`, `solve_ms`, `iterations` (QPs
+    per step), `failures` (steps on the fallback input), `inaccurate` (QPs solved only
+    inaccurately) and, if known, `out_of_domain` (steps outside the model's training domain)."""
+
+    cost: np.ndarray
+    solve_ms: np.ndarray
+    iterations: np.ndarray
+    failures: np.ndarray
+    inaccurate: np.ndarray
+    out_of_domain: np.ndarray | None = None
+
+
+class AbstractActuator(eqx.Module):
+    """What stands between the controller's command and the plant (a delay, a dead zone...):
+    `init()` the actuator's initial memory, `apply(memory, u: (m,)) -> (applied: (m,), memory)`
+    the input the plant applies when `u` is commanded."""
+
+    @abc.abstractmethod
+    def init(self) -> Any:
+        """The actuator's memory before the first command."""
+
+    @abc.abstractmethod
+    def apply(self, memory: Any, u: jnp.ndarray) -> tuple[jnp.ndarray, Any]:
+        """`(applied input (m,), new memory)` when the controller commands `u: (m,)`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopOptions:
+    """The options of `run_closed_loop` beyond the plant and the reference.
+
+    `u0: (m,)`: the controller's initial input guess (zeros if omitted); `progress`: `True`
+    for a progress bar, or a callable called with 1 after each step; `noise: (steps, n_x)`:
+    added to the plant state the controller measures at each sample (none if omitted);
+    `actuator` (`AbstractActuator`): the plant applies its output instead of the command;
+    `warmup`: call the controller once before the loop, so the step times leave its
+    compilation out (a caller that compiled it already passes `False`)."""
+
+    u0: np.ndarray | None = None
+    progress: bool | Callable[[int], None] = False
+    noise: np.ndarray | None = None
+    actuator: AbstractActuator | None = None
+    warmup: bool = True
 
 
 def reference_window(y_ref, t, horizon):
@@ -91,11 +150,12 @@ def wrap_angle(angle):
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations, Q, R,
-                     out_of_domain=None):
+def tracking_metrics(system: ControlAffineSystem, y: np.ndarray, y_ref: np.ndarray, u: np.ndarray,
+                     stats: StepStats, Q: np.ndarray, R: np.ndarray) -> dict:
     """The metrics of the module docstring from a run's arrays (`y, y_ref: (T, n_y)`,
-    `u: (T-1, m)`, per-step `cost, solve_ms, failures, inaccurate, iterations` and, if known,
-    `out_of_domain: (T-1,)`) and the weights `Q: (n_y, n_y)`, `R: (m, m)` of the stage cost."""
+    `u: (T-1, m)`, its per-step `stats` (`StepStats`)) and the weights `Q: (n_y, n_y)`,
+    `R: (m, m)` of the stage cost."""
+    cost, solve_ms, iterations, failures, inaccurate, out_of_domain = stats
     names = list(system.output_names)
     err = y - y_ref
     metrics = {}
@@ -125,14 +185,16 @@ def tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, 
     return metrics
 
 
-def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None, steps=None,
-                    progress=False):
+def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndarray, x0: np.ndarray,
+                    params: Any = None, dt: float = 0.05, steps: int | None = None,
+                    options: LoopOptions | None = None) -> ClosedLoopResult:
     """Track `y_ref: (T, n_y)` from the plant state `x0: (n_x,)` with `controller` (an
     `IterativeMPC` or anything with its `init`, `step`, `horizon`, `config` and `name`).
 
     `params`: the plant's true parameters (nominal if omitted); `dt`: the sampling time (s);
-    `u0: (m,)` the controller's initial input guess (zeros if omitted); `steps`: run only the
-    first `steps` steps (all `T-1` if omitted; the windows still see the reference beyond).
+    `steps`: run only the first `steps` steps (all `T-1` if omitted; the windows still see the
+    reference beyond); `options` (`LoopOptions`): the initial input guess, a progress display,
+    measurement noise, an actuator between the controller and the plant, the warm-up call.
     Returns a `ClosedLoopResult` whose arrays cover the steps run.
     """
     if not isinstance(system, ControlAffineSystem):
@@ -141,6 +203,9 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
     if missing:
         raise InvalidInputError(f"controller must be a kbjax controller (kbjax.mpc), got "
                                 f"{type(controller).__name__} without {missing}")
+    options = LoopOptions() if options is None else options
+    if not isinstance(options, LoopOptions):
+        raise InvalidInputError(f"options must be a closed_loop.LoopOptions, got {type(options).__name__}")
     y_ref = check_array("y_ref", y_ref, (None, system.n_y), axes=("sample", "output"))
     if len(y_ref) < 2:
         raise InvalidInputError(f"y_ref must hold at least 2 samples, got {len(y_ref)}")
@@ -159,30 +224,47 @@ def run_closed_loop(controller, system, y_ref, x0, params=None, dt=0.05, u0=None
     steps = total if steps is None else check_positive("steps", steps, integer=True)
     if steps > total:
         raise InvalidInputError(f"steps must be at most len(y_ref) - 1 = {total}, got {steps}")
-    state = controller.init(x0, u0)
-    controller.step(state, x0, reference_window(y_ref, 0, horizon))  # compile outside the timing
+    noise = options.noise
+    if noise is not None:
+        noise = check_array("noise", noise, (steps, system.n_x))
+    state = controller.init(x0, options.u0)
+    if options.warmup:
+        controller.step(state, x0, reference_window(y_ref, 0, horizon))  # compile outside the timing
 
     x = np.empty((steps + 1, system.n_x))
     u = np.empty((steps, system.n_u))
-    per_step = np.zeros((6, steps))  # cost, solve_ms, iterations, failures, inaccurate, out_of_domain
+    u_plant = u if options.actuator is None else np.empty((steps, system.n_u))
+    # cost, solve_ms, iterations, failures, inaccurate, out_of_domain, qp_iterations
+    per_step = np.zeros((7, steps))
     x[0] = x0
     dt_j = jnp.float64(dt)
-    for t in iterate(range(steps), desc=controller.name, unit="step", enabled=progress):
+    memory = None if options.actuator is None else options.actuator.init()
+    count = options.progress if callable(options.progress) else None
+    bar = bool(options.progress) and count is None
+    for t in iterate(range(steps), desc=controller.name, unit="step", enabled=bar):
         window = reference_window(y_ref, t, horizon)
+        measured = x[t] if noise is None else x[t] + noise[t]
         start = time.perf_counter()
-        u[t], state, info = controller.step(state, x[t], window)
+        u[t], state, info = controller.step(state, measured, window)
         per_step[:, t] = (info.cost, 1e3 * (time.perf_counter() - start), info.iterations,
-                          info.qp_failures, info.qp_inaccurate, info.out_of_domain)
-        x[t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[t]), jnp.asarray(u[t]), params, dt_j))
+                          info.qp_failures, info.qp_inaccurate, info.out_of_domain, info.qp_iterations)
+        if options.actuator is None:
+            applied = jnp.asarray(u[t])
+        else:
+            applied, memory = options.actuator.apply(memory, jnp.asarray(u[t]))
+            u_plant[t] = applied
+        x[t + 1] = np.asarray(_plant_step(system, jnp.asarray(x[t]), applied, params, dt_j))
+        if count is not None:
+            count(1)
     y = np.asarray(_output(system, jnp.asarray(x)))
-    cost, solve_ms, iterations, failures, inaccurate, out_of_domain = per_step
+    cost, solve_ms, iterations, failures, inaccurate, out_of_domain, qp_iterations = per_step
     y_ref = y_ref[: steps + 1]
-    metrics = tracking_metrics(system, y, y_ref, u, cost, solve_ms, failures, inaccurate, iterations,
-                               controller.config.Q, controller.config.R, out_of_domain)
+    stats = StepStats(cost, solve_ms, iterations, failures, inaccurate, out_of_domain)
+    metrics = tracking_metrics(system, y, y_ref, u, stats, controller.config.Q, controller.config.R)
     values = {name: float(np.asarray(getattr(params, name))) for name in system.param_names}
     return ClosedLoopResult(np.arange(steps + 1) * dt, x, y, u, y_ref, cost, solve_ms,
                             iterations.astype(int), failures.astype(int), values, controller.name,
-                            metrics)
+                            metrics, inaccurate.astype(int), qp_iterations.astype(int), u_plant)
 
 
 def plot_closed_loop(result, walls=None):

@@ -14,7 +14,7 @@ corrections of the feedback are lost.
 
 Every controller of a condition runs the same episodes (same seed: the same draws, scaled to
 the condition's ranges); NMPC runs the first `nmpc_episodes` of them. Success is the Monte
-Carlo's (`montecarlo.study`: the final tractor and trailer poses within 0.3 m and 0.1 rad of
+Carlo's (`montecarlo.runner`: the final tractor and trailer poses within 0.3 m and 0.1 rad of
 the reference's end). Besides the errors, each row counts the non-finite inputs and the largest
 violation of `system.input_bounds` over both the controller's inputs and the inputs the plant
 applied, computed from the arrays (not trusting the controller's clipping).
@@ -29,9 +29,11 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .io import write_json, write_text
+from .montecarlo import Batched, Sequential, Track, run
 from .montecarlo.episodes import Randomization
-from .montecarlo.study import BACKENDS, run_montecarlo
 from .provenance import versions, versions_markdown
+
+BACKENDS = ("jax", "osqp")
 
 _DEG = math.pi / 180.0
 
@@ -155,10 +157,10 @@ def run_robustness(reference, model, conditions=None, controllers=CONTROLLERS, e
             if on_run is not None:
                 on_run(cond, name)
             nmpc = name == "nmpc"
-            mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt,
-                                nmpc_episodes if nmpc else episodes, seed, CONDITIONS[cond].randomization,
-                                "osqp" if nmpc else backend, steps, chunk, segment, progress=progress,
-                                partial=None if partial is None else partial.child(f"{cond}.{name}"))
+            engine = Batched(chunk, segment) if backend == "jax" and not nmpc else Sequential(chunk)
+            mc = run(controller, Track.of(reference, steps), nmpc_episodes if nmpc else episodes, seed,
+                     CONDITIONS[cond].randomization, engine, progress,
+                     None if partial is None else partial.child(f"{cond}.{name}"))
             rows.append(condition_row(cond, name, mc, system))
     return {"rows": rows, "checks": checks(rows),
             "conditions": {n: {"description": CONDITIONS[n].description,

@@ -12,7 +12,7 @@ with its own model (a nominal model believes it tracks perfectly), the realized 
 
 import numpy as np
 
-from .closed_loop import run_closed_loop
+from .closed_loop import LoopOptions, run_closed_loop
 from .io import write_json, write_text
 from .mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from .mpc.problem import MPCConfig
@@ -58,7 +58,7 @@ def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None,
     results = {}
     for name, controller in controllers.items():
         result = run_closed_loop(controller, system, reference.y, reference.x0, params=true, dt=reference.dt,
-                                 steps=steps, progress=progress)
+                                 steps=steps, options=LoopOptions(progress=progress))
         result.metrics["realized_cost"] = realized_cost(result, config)
         results[name] = result
     return results

@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from kbjax.cli import main
-from kbjax.closed_loop import draw_params, reference_window, run_closed_loop, tracking_metrics
+from kbjax.closed_loop import (
+    AbstractActuator,
+    LoopOptions,
+    StepStats,
+    draw_params,
+    reference_window,
+    run_closed_loop,
+    tracking_metrics,
+)
 from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc
 from kbjax.planning import REPORT_KEYS, Reference, resample, save_reference
@@ -52,9 +60,9 @@ def test_metrics_by_hand(tractor):
     u = np.zeros((T - 1, 2))
     u[1, 0] = 2.5  # 0.5 above omega_max
     Q, R = np.diag([1.0, 0, 0, 0, 0, 0, 0, 0]), np.diag([1.0, 0.0])
-    m = tracking_metrics(tractor, y, y_ref, u, cost=np.arange(4.0), solve_ms=np.array([1.0, 2, 3, 10]),
-                         failures=np.array([0, 1, 0, 1]), inaccurate=np.zeros(4), iterations=np.full(4, 3),
-                         Q=Q, R=R)
+    stats = StepStats(cost=np.arange(4.0), solve_ms=np.array([1.0, 2, 3, 10]), iterations=np.full(4, 3),
+                      failures=np.array([0, 1, 0, 1]), inaccurate=np.zeros(4))
+    m = tracking_metrics(tractor, y, y_ref, u, stats, Q=Q, R=R)
     assert m["e_x0y0"] == pytest.approx(5.0)
     assert m["e_x1y1"] == pytest.approx(2.0)
     assert m["e_th0"] == pytest.approx(0.1)
@@ -133,6 +141,37 @@ def test_kbm_of_a_linear_system_tracks_exactly():
     r = run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=60)
     assert r.metrics["e_max"] < 1e-6 and r.metrics["qp_failures"] == 0
     np.testing.assert_allclose(r.u[:, 0], us[:60, 0], atol=1e-3)
+
+
+class _TwoStepDelay(AbstractActuator):
+    """The plant applies the command of two samples ago (zero before)."""
+
+    def init(self):
+        return jnp.zeros((2, 1))
+
+    def apply(self, memory, u):
+        return memory[0], jnp.concatenate([memory[1:], u[None]])
+
+
+def test_options_put_noise_and_an_actuator_between_controller_and_plant():
+    """`LoopOptions`: the plant applies the actuator's output (`u_plant`, the command delayed by
+    two samples) and the states are the plant's under it; the controller sees the noisy state
+    (its commands differ from the noiseless run's); a callable `progress` counts the steps."""
+    system, model, x0, xs, _ = linear_kbm()
+    ctrl = kbmpc(model, LINEAR_CONFIG)
+    steps, counted = 10, []
+    noise = 0.05 * np.random.default_rng(0).standard_normal((steps, 2))
+    options = LoopOptions(progress=counted.append, noise=noise, actuator=_TwoStepDelay())
+    r = run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=steps, options=options)
+    assert counted == [1] * steps
+    np.testing.assert_array_equal(r.u_plant[:2], 0.0)
+    np.testing.assert_array_equal(r.u_plant[2:], r.u[:-2])
+    np.testing.assert_allclose(r.x, simulate(system, x0[None], r.u_plant[None], dt=model.dt)[0], atol=1e-12)
+    plain = run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=steps, options=LoopOptions(warmup=False))
+    np.testing.assert_array_equal(plain.u_plant, plain.u)
+    assert np.abs(plain.u[0] - r.u[0]).max() > 1e-6
+    with pytest.raises(ValueError, match="noise"):
+        run_closed_loop(ctrl, system, xs, x0, dt=model.dt, steps=steps, options=LoopOptions(noise=noise[:3]))
 
 
 def test_float32_kbmpc_keeps_the_float64_input_limits():

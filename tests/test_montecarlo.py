@@ -27,12 +27,15 @@ from kbjax.cli import main
 from kbjax.closed_loop import reference_window
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import (
+    Batched,
     BatchedMPC,
     Randomization,
+    Sequential,
+    Track,
     batched,
     draw_episodes,
+    run,
     run_batched,
-    run_montecarlo,
     run_sequential,
 )
 from kbjax.mpc import MPCConfig, jax_qp, kbmpc, lmpc
@@ -72,7 +75,7 @@ def table(tractor, reference):
 def batch_run(controller, tractor, reference, table):
     """The 4 episodes in one batch (chunk 4, two segments of 10 samples)."""
     mpc = BatchedMPC.from_controller(controller)
-    return run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, chunk=4, segment=SEGMENT)
+    return run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, Batched(chunk=4, segment=SEGMENT))
 
 
 def test_episodes_are_drawn_per_episode(tractor):
@@ -166,8 +169,8 @@ def test_batch_equals_one_episode_at_a_time(controller, tractor, reference, tabl
     stop when it is done, as if it ran alone): the same program, another composition."""
     mpc = BatchedMPC.from_controller(controller)
     for k in range(len(table)):
-        alone = run_batched(mpc, tractor, reference.y, reference.dt, table.take([k] * 4), STEPS, chunk=4,
-                            segment=SEGMENT)
+        alone = run_batched(mpc, tractor, reference.y, reference.dt, table.take([k] * 4), STEPS,
+                            Batched(chunk=4, segment=SEGMENT))
         np.testing.assert_allclose(alone.x[0], batch_run.x[k], rtol=0, atol=1e-9)
         np.testing.assert_allclose(alone.u[0], batch_run.u[k], rtol=0, atol=1e-9)
         np.testing.assert_array_equal(alone.iterations[0], batch_run.iterations[k])
@@ -188,7 +191,7 @@ def test_jax_backend_agrees_with_the_osqp_backend(controller, tractor, reference
 def assert_same_metrics(controller, tractor, reference, result, expected, rtol):
     """The per-episode errors and costs (`episode_metrics`) of two runs agree to `rtol`, and so
     do their success flags."""
-    from kbjax.montecarlo.study import episode_metrics
+    from kbjax.montecarlo import episode_metrics
 
     y_ref, Q, R = reference.y[: STEPS + 1], controller.config.Q, controller.config.R
     _, m, ok = episode_metrics(tractor, result, y_ref, Q, R)
@@ -215,7 +218,7 @@ def test_float32_controller_agrees_with_float64(controller, tractor, reference, 
     tight = eqx.tree_at(lambda m: m.problem.u_max, mpc, jnp.full(2, 1e-3))
     u_tight = np.asarray(step_of(tight)(batched.init_controller(tight, x0), x0)[0])
     assert float(np.float32(1e-3)) > 1e-3 and np.max(u_tight) == 1e-3
-    run = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, chunk=4, segment=SEGMENT)
+    run = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, Batched(chunk=4, segment=SEGMENT))
     assert 0 < np.max(np.abs(run.x - batch_run.x)) < 1e-5
     np.testing.assert_array_equal(run.failures, batch_run.failures)
     assert_same_metrics(controller, tractor, reference, run, batch_run, rtol=1e-3)
@@ -235,7 +238,7 @@ def test_infeasible_qps_are_failures_in_both_backends(controller, tractor, refer
     x0[1, 5] = 1.5
     fast = dataclasses.replace(table, x0=x0)
     mpc = BatchedMPC.from_controller(controller)
-    ours = run_batched(mpc, tractor, reference.y, reference.dt, fast, STEPS, chunk=4, segment=SEGMENT)
+    ours = run_batched(mpc, tractor, reference.y, reference.dt, fast, STEPS, Batched(chunk=4, segment=SEGMENT))
     from kbjax.mpc.domain import OutOfDomainWarning
 
     with pytest.warns(OutOfDomainWarning):  # v = 1.5 is outside the data the model was fitted on
@@ -257,7 +260,7 @@ _TWO_PROCESS_SCRIPT = textwrap.dedent("""
         init_distributed(coordinator, 2, me)
         import jax
         from kbjax.checkpoint import load_model
-        from kbjax.montecarlo import BatchedMPC, Randomization, draw_episodes, run_batched
+        from kbjax.montecarlo import Batched, BatchedMPC, Randomization, draw_episodes, run_batched
         from kbjax.mpc import MPCConfig, kbmpc
         from kbjax.planning import load_reference
         model, _ = load_model(checkpoint)
@@ -265,7 +268,8 @@ _TWO_PROCESS_SCRIPT = textwrap.dedent("""
         random = Randomization(position_offset=0.05, heading_offset=0.01, noise_std={noise})
         table = draw_episodes(model.lifting.system, ref.x0, 4, seed=3, randomization=random)
         mpc = BatchedMPC.from_controller(kbmpc(model, MPCConfig(horizon={horizon})))
-        r = run_batched(mpc, model.lifting.system, ref.y, ref.dt, table, {steps}, chunk=2, segment={segment})
+        r = run_batched(mpc, model.lifting.system, ref.y, ref.dt, table, {steps},
+                        Batched(chunk=2, segment={segment}))
         assert len(jax.devices()) == 2 and jax.process_count() == 2
         if me == 0:
             np.savez(out, x=r.x, u=r.u, iterations=r.iterations)
@@ -315,10 +319,9 @@ def test_local_workers_report_a_failed_worker(tmp_path):
 
 
 def test_run_montecarlo_summary_and_files(tmp_path, controller, reference):
-    from kbjax.montecarlo import write_study
+    from kbjax.studies.montecarlo_study import write_study
 
-    mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt, 3, seed=3, randomization=RANDOM,
-                        backend="osqp", steps=STEPS)
+    mc = run(controller, Track.of(reference, STEPS), 3, seed=3, randomization=RANDOM, engine=Sequential())
     s = write_study(mc, tmp_path / "out", walls=reference.walls)
     for key in ("episodes", "success_rate", "qp_failures", "wall_s", "compile_s", "episode_steps_per_second"):
         assert key in s, key
@@ -337,14 +340,36 @@ def test_run_montecarlo_summary_and_files(tmp_path, controller, reference):
     np.testing.assert_array_equal(mc.success, expected)
 
 
+def test_engines_are_declared_and_checked(controller, reference):
+    """An engine that leaves a method of `AbstractEngine` out fails at construction naming it;
+    `run` refuses a string for an engine and arrays for a track; engine options are checked."""
+    from kbjax.montecarlo import AbstractEngine
+
+    class Half(AbstractEngine):
+        def chunk_episodes(self):
+            return 1
+
+    with pytest.raises(TypeError, match="chunks"):
+        Half()
+    track = Track.of(reference, STEPS)
+    with pytest.raises(InvalidInputError, match="engine must be"):
+        run(controller, track, 2, engine="jax")
+    with pytest.raises(InvalidInputError, match="track must be"):
+        run(controller, reference.y, 2, engine=Sequential())
+    with pytest.raises(InvalidInputError, match="chunk"):
+        Batched(chunk=0)
+    assert Batched().chunk_episodes() == 64 * len(jax.devices()) and Sequential().chunk_episodes() == 8
+
+
 def test_cli_montecarlo(tmp_path, tractor, capsys):
     ref = planner_like_reference(tractor, X0, 2)
     save_reference(tmp_path / "ref.npz", ref)
     args = ["montecarlo", "--reference", str(tmp_path / "ref.npz"), "--out", str(tmp_path / "mc")]
     assert main([*args, "--controller", "lmpc", "--backend", "osqp", "--episodes", "2", "--steps", "3",
-                 "--no-plots"]) == 0
+                 "--horizon", "4", "--no-plots"]) == 0
     s = json.loads((tmp_path / "mc" / "summary.json").read_text())
     assert s["episodes"] == 2 and s["steps"] == 3 and s["backend"] == "osqp" and s["controller"] == "lmpc"
+    assert s["horizon"] == 4
     assert not (tmp_path / "mc" / "histograms.png").exists()
     assert "wrote" in capsys.readouterr().out
     assert main([*args, "--controller", "kbmpc"]) == 2
@@ -355,5 +380,7 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert "--local-processes needs" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 2
     assert "LOW" in capsys.readouterr().err
+    assert main([*args, "--controller", "lmpc", "--horizon", "0"]) == 2
+    assert "horizon" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err

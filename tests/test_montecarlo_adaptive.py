@@ -16,7 +16,7 @@ from kbjax.checkpoint import save_model
 from kbjax.cli import main
 from kbjax.closed_loop import run_closed_loop
 from kbjax.errors import InvalidInputError
-from kbjax.montecarlo import Randomization, run_montecarlo
+from kbjax.montecarlo import Batched, Randomization, Sequential, Track, run
 from kbjax.mpc import kbmpc
 from kbjax.mpc.adaptive import kbmpc_adaptive
 from kbjax.planning import save_reference
@@ -37,8 +37,7 @@ def controller(tractor_family):
 
 
 def test_each_episode_is_the_closed_loop_alone(tractor, tractor_family, controller, reference):
-    mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt, 2, seed=5, randomization=FAR,
-                        backend="osqp", steps=STEPS)
+    mc = run(controller, Track.of(reference, STEPS), 2, seed=5, randomization=FAR, engine=Sequential())
     assert mc.info["controller"] == "kbmpc-adaptive" and mc.result.x.shape == (2, STEPS + 1, tractor.n_x)
     offline = kbmpc(tractor_family.at(jnp.array([0.98, 0.94])), controller.config)
     for k in range(2):
@@ -60,7 +59,7 @@ def test_each_episode_is_the_closed_loop_alone(tractor, tractor_family, controll
 
 def test_the_batched_backend_refuses_it(controller, reference):
     with pytest.raises(InvalidInputError, match="osqp"):
-        run_montecarlo(controller, reference.y, reference.x0, reference.dt, 2, backend="jax", steps=STEPS)
+        run(controller, Track.of(reference, STEPS), 2, engine=Batched())
 
 
 def test_cli(tmp_path, tractor, tractor_family, reference, capsys):

@@ -15,7 +15,7 @@ from test_closed_loop import X0, planner_like_reference
 from kbjax import progress
 from kbjax.cli import main
 from kbjax.errors import InvalidInputError
-from kbjax.montecarlo import Randomization, run_montecarlo
+from kbjax.montecarlo import Batched, Randomization, Sequential, Track, run
 from kbjax.montecarlo.partial import PartialRun
 from kbjax.mpc import MPCConfig, lmpc
 from kbjax.planning import save_reference
@@ -47,8 +47,8 @@ class Interrupt:
 
 
 def _run(controller, reference, backend, partial=None, progress=None, seed=0):
-    return run_montecarlo(controller, reference.y, reference.x0, reference.dt, EPISODES, seed, RANDOM, backend,
-                          STEPS, CHUNK, segment=2, partial=partial, progress=progress)
+    engine = Batched(CHUNK, segment=2) if backend == "jax" else Sequential(CHUNK)
+    return run(controller, Track.of(reference, STEPS), EPISODES, seed, RANDOM, engine, progress, partial)
 
 
 def _same_results(a, b):

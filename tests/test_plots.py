@@ -148,7 +148,7 @@ def test_montecarlo_metrics_show_the_spread():
 
     from matplotlib.container import ErrorbarContainer
 
-    from kbjax.montecarlo.study import plot_metrics
+    from kbjax.studies.montecarlo_study import plot_metrics
 
     rng = np.random.default_rng(1)
     keys = ("e_x0y0", "e_x1y1", "final_e_x0y0", "final_e_x1y1", "e_th0", "e_th1", "final_e_th0", "final_e_th1")

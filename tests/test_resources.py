@@ -133,14 +133,14 @@ def test_controllers_cap_the_horizon_and_refuse_a_qp_that_does_not_fit(tractor, 
 
 
 def test_montecarlo_refuses_a_study_that_does_not_fit(tractor, small_memory):
-    from kbjax.montecarlo import run_montecarlo
+    from kbjax.montecarlo import Sequential, Track, run
 
     small_memory.limit = 10**9
     controller = lmpc(tractor, config=MPCConfig(horizon=3))
     small_memory.limit = resources.montecarlo_bytes(10, 5, tractor.n_x, tractor.n_y, tractor.n_u) - 1
     y_ref, x0 = np.zeros((41, tractor.n_y)), np.zeros(tractor.n_x)
     with pytest.raises(ResourceError, match=r"Monte Carlo study of 10 episodes x 5 steps needs about"):
-        run_montecarlo(controller, y_ref, x0, 0.05, 10, backend="osqp", steps=5)
+        run(controller, Track(y_ref, x0, 0.05, steps=5), 10, engine=Sequential())
 
 
 @pytest.mark.parametrize(("argv", "words"), [

@@ -19,6 +19,7 @@ from test_closed_loop import X0, planner_like_reference
 from kbjax.cli import main
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import (
+    Batched,
     BatchedMPC,
     Randomization,
     batched,
@@ -76,9 +77,10 @@ class _Proportional:
     """A stand-in for the controller in both backends: `u = y_ref[0, 4:6] - x[4:6]` (the next
     reference steering and speed minus the measured ones), as cheap to compile as the plant."""
 
-    horizon = HORIZON
+    horizon, name = HORIZON, "proportional"
+    config = MPCConfig(horizon=HORIZON)
 
-    def init(self, x0):
+    def init(self, x0, u0=None):
         return None
 
     def step(self, state, x, y_ref):
@@ -106,7 +108,7 @@ def test_both_backends_apply_the_same_plant_inputs(tractor, reference, monkeypat
     monkeypatch.setattr(batched, "controller_step", _Proportional.batched_step)
     distributed._programs.cache_clear()  # trace the segment anew, with the stand-in
     try:
-        ours = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, chunk=2, segment=10)
+        ours = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, Batched(chunk=2, segment=10))
     finally:
         distributed._programs.cache_clear()
     seq = run_sequential(_Proportional(), tractor, reference.y, reference.dt, table, STEPS)

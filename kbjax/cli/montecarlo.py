@@ -6,10 +6,11 @@ from pathlib import Path
 
 from ..errors import InvalidInputError, RunFailedError
 from ..progress import Progress, add_quiet_option
+from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
-from ._types import UsageError, nonnegative_float, nonnegative_int, positive_float, positive_int
+from ._types import UsageError, horizon, nonnegative_float, nonnegative_int, positive_float, positive_int
 
 
 def add_parser(sub):
@@ -37,6 +38,9 @@ def add_parser(sub):
                    help="number of episodes (default 1000; a study whose results would not fit in the available "
                    "memory is refused)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
+    p.add_argument("--horizon", type=horizon, default=20,
+                   help=f"prediction horizon N_p of the controller in steps (default 20, the paper's; at most "
+                   f"{MAX_HORIZON}; past the reference's end its windows repeat its last sample)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
@@ -132,25 +136,27 @@ def _run(args):
         init_distributed(args.coordinator, args.num_processes, args.process_id)
     import jax
 
-    from ..montecarlo import Randomization, run_montecarlo, write_study
+    from ..montecarlo import Randomization, Track, run
     from ..montecarlo.partial import PartialRun
-    from ..mpc import kbmpc, lmpc
+    from ..mpc import MPCConfig, kbmpc, lmpc
     from ..planning import load_reference
+    from ..studies.montecarlo_study import write_study
     from ..systems import TractorTrailer
 
     ref = load_reference(args.reference)
     if args.controller in KBM_CONTROLLERS:
         model = load_tractor_kbm(args.model, ref.dt)
+    config = MPCConfig(horizon=args.horizon)
     if args.controller == "kbmpc":
-        controller = kbmpc(model)
+        controller = kbmpc(model, config)
     elif args.controller == "kbmpc-adaptive":
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
 
         family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=not args.quiet)
-        controller = kbmpc_adaptive(family)
+        controller = kbmpc_adaptive(family, config)
     else:
-        controller = lmpc(TractorTrailer(), ref.dt)
+        controller = lmpc(TractorTrailer(), ref.dt, config)
     randomization = Randomization(tuple(args.mu_range), tuple(args.kappa_range), args.position_offset,
                                   args.heading_offset, None if args.noise_std is None else tuple(args.noise_std))
     steps = len(ref.y) - 1 if args.steps is None else args.steps
@@ -161,10 +167,8 @@ def _run(args):
                          writer=main)
     bar = Progress(args.episodes * steps, f"{args.controller} ({args.backend})", "step", main and not args.quiet)
     try:
-        mc = run_montecarlo(controller, ref.y, ref.x0, ref.dt, args.episodes, args.seed, randomization,
-                            args.backend, steps, args.chunk, args.segment, precision=args.precision,
-                            position_tol=args.position_tol, heading_tol=args.heading_tol, progress=bar.update,
-                            partial=partial)
+        mc = run(controller, Track.of(ref, steps, args.position_tol, args.heading_tol), args.episodes, args.seed,
+                 randomization, _engine(args), bar.update, partial)
     except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()
         if main:
@@ -174,7 +178,7 @@ def _run(args):
     bar.close()
     if not main:
         return
-    mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model)
+    mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon)
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
@@ -190,17 +194,25 @@ def _run(args):
          f"episode-steps/s", {"out": args.out, **s})
 
 
+def _engine(args):
+    """The engine of `--backend` with the options that apply to it."""
+    from ..montecarlo import Batched, Sequential
+
+    if args.backend == "jax":
+        return Batched(args.chunk or Batched.chunk, args.segment, precision=args.precision)
+    return Sequential(args.chunk or Sequential.chunk)
+
+
 def _description(args, steps, randomization):
     """What the run is, for `partial/run.json`: every option its episodes' results depend on."""
     import jax
 
     from ..montecarlo.partial import file_digest
-    from ..montecarlo.study import BATCHED_CHUNK, SEQUENTIAL_CHUNK
 
     model = None if args.model is None else json.loads((Path(args.model) / "kbjax.json").read_text()).get("sha256")
     return {"command": "montecarlo", "reference": file_digest(args.reference), "model": model,
             "controller": args.controller, "backend": args.backend, "seed": args.seed,
             "randomization": randomization.as_dict(), "episodes": args.episodes, "steps": steps,
-            "chunk": args.chunk or (BATCHED_CHUNK if args.backend == "jax" else SEQUENTIAL_CHUNK),
-            "segment": args.segment, "precision": args.precision,
+            "chunk": _engine(args).chunk, "segment": args.segment, "precision": args.precision,
+            "horizon": args.horizon,
             "devices": jax.device_count(), "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None}

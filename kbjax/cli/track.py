@@ -68,7 +68,7 @@ def _check_args(args):
 
 def run(args):
     _check_args(args)
-    from ..closed_loop import draw_params, run_closed_loop
+    from ..closed_loop import LoopOptions, draw_params, run_closed_loop
     from ..io import atomic_path, write_json
     from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
@@ -95,7 +95,7 @@ def run(args):
     else:
         controller = nmpc(system, ref.dt, nmpc_config(config), params=params if args.oracle else None)
     result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps,
-                             progress=not args.quiet)
+                             options=LoopOptions(progress=not args.quiet))
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,

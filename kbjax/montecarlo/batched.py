@@ -284,7 +284,7 @@ def measurement_noise(key, t, noise_std):
     return noise_std * jax.random.normal(jax.random.fold_in(key, t), noise_std.shape)
 
 
-def _segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
+def segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
     """`length` samples `t0, t0+1, ..` of the closed loop of the batch (one `lax.scan`);
     samples from `steps` on leave the state as it is. `y_pad: (T + N_p, n_y)` is the reference
     padded with its last sample. The carry is `(x, ControllerState, delay buffer: (B, d, m))`

@@ -32,8 +32,10 @@ run one process per core on localhost instead (`kbjax montecarlo --local-process
 
 import functools
 import time
-from typing import NamedTuple
+from collections.abc import Callable, Collection, Iterator
+from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,13 +43,22 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ..errors import InvalidInputError
-from .batched import Episodes, _segment, init_controller
+from ..mpc.jax_qp import JaxQPSettings
+from ..resources import condensed_qp_bytes, step_program_bytes
+from ..systems.base import ControlAffineSystem
+from ..validation import check_positive
+from .batched import DEFAULT_QP_SETTINGS, BatchedMPC, Episodes, init_controller
+from .batched import segment as batched_segment
 from .disturbances import delay_buffer
+from .engine import AbstractEngine, Track
+from .episodes import EpisodeTable
+
+__all__ = ["AXIS", "BatchResult", "Batched", "episode_mesh", "init_distributed", "run_batched"]
 
 AXIS = "episodes"
 
 
-def init_distributed(coordinator_address, num_processes, process_id):
+def init_distributed(coordinator_address: str, num_processes: int, process_id: int) -> None:
     """Join a multi-process run (`jax.distributed.initialize`), with gloo collectives for the
     CPU devices' final gather (the setting only concerns the CPU backend) and without jax's
     preemption service, whose own SIGTERM handler would replace the program's and ignore the
@@ -58,7 +69,7 @@ def init_distributed(coordinator_address, num_processes, process_id):
                                process_id=process_id)
 
 
-def episode_mesh(devices=None):
+def episode_mesh(devices: Any = None) -> Mesh:
     """The 1-D mesh `("episodes",)` over `devices` (all of `jax.devices()` if omitted)."""
     return Mesh(np.asarray(jax.devices() if devices is None else devices), (AXIS,))
 
@@ -101,7 +112,7 @@ def _programs(system, length, mesh, delay):
 
     def segment(mpc, dt, y_pad, episodes, carry, t0, steps):
         episodes = episodes._replace(keys=jax.random.wrap_key_data(episodes.keys))
-        return _segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length)
+        return batched_segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length)
 
     init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(rep, row), out_specs=row, check_vma=False))
     segment = jax.jit(jax.shard_map(segment, mesh=mesh, in_specs=(rep, rep, rep, ep_specs, row, rep, rep),
@@ -130,70 +141,123 @@ def _gather(tree):
     return jax.tree.map(lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)), tree)
 
 
-def run_batched(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100, mesh=None, progress=None):
+class Batched(AbstractEngine):
+    """The batched engine (module docstring): `chunk` episodes per device per compiled call,
+    `segment` samples per compiled scan, over `mesh` (`episode_mesh()` if `None`), the QPs
+    solved by `mpc.jax_qp` with `qp_settings`, the controller's arithmetic in `precision`
+    (`batched.BatchedMPC.precision`: `"float64"`, or `"float32"` for a KBM). For a controller
+    with a fixed model (`kbmpc`, `lmpc`)."""
+
+    chunk: int = eqx.field(static=True, default=64)
+    segment: int = eqx.field(static=True, default=100)
+    mesh: Mesh | None = eqx.field(static=True, default=None)
+    qp_settings: JaxQPSettings = eqx.field(static=True, default=DEFAULT_QP_SETTINGS)
+    precision: str = eqx.field(static=True, default="float64")
+
+    def __check_init__(self):
+        check_positive("chunk", self.chunk, integer=True)
+        check_positive("segment", self.segment, integer=True)
+
+    def _mesh(self) -> Mesh:
+        return episode_mesh() if self.mesh is None else self.mesh
+
+    def chunk_episodes(self) -> int:
+        return self.chunk * self._mesh().size
+
+    def check(self, controller: Any) -> None:
+        # A controller with a model family adapts its model from step to step (adaptive
+        # K-BMPC); `BatchedMPC.from_controller` would take its offline model and never adapt it.
+        if getattr(controller, "family", None) is not None:
+            raise InvalidInputError(f"controller {controller.name!r} (adaptive K-BMPC) runs with the Sequential "
+                                    "engine (backend 'osqp') only: the batched jax loop takes a fixed model")
+
+    def memory_bytes(self, controller: Any, episodes: int) -> int:
+        """The `chunk` condensed QPs each local device holds at a time and the compiled program."""
+        system, c = controller.system, controller.problem.constraints
+        N = jax.eval_shape(controller.problem.model.lift, jnp.zeros(system.n_x)).shape[0]
+        qp = condensed_qp_bytes(controller.horizon, N, system.n_u, c.n_input_rows, c.n_output_rows)
+        batch = min(self.chunk, episodes) * jax.local_device_count()
+        return batch * qp + step_program_bytes(controller.horizon, N, system.n_u)
+
+    def chunks(self, controller: Any, track: Track, table: EpisodeTable,
+               progress: Callable[[int], None] | None = None,
+               skip: Collection[int] = ()) -> Iterator[tuple[int, BatchResult]]:
+        mpc = BatchedMPC.from_controller(controller, self.qp_settings, self.precision)
+        return self.batched_chunks(mpc, controller.system, track, table, progress, skip)
+
+    def info(self) -> dict:
+        return {"backend": "jax", "devices": [str(d) for d in self._mesh().devices.flat], "chunk": self.chunk,
+                "segment": self.segment, "precision": self.precision,
+                "qp_settings": {k: getattr(self.qp_settings, k)
+                                for k in ("eps_abs", "eps_rel", "max_iter", "check_every", "scaling")}}
+
+    def batched_chunks(self, mpc: BatchedMPC, system: ControlAffineSystem, track: Track, table: EpisodeTable,
+                       progress: Callable[[int], None] | None = None,
+                       skip: Collection[int] = ()) -> Iterator[tuple[int, BatchResult]]:
+        """`chunks` with the batched controller `mpc` (`BatchedMPC`) against `system`'s RK4
+        plant (`track.x0` unused: the table holds the initial states). A chunk's `wall_s` and
+        `compile_s` are its own (the compilation is in the first chunk run). Every process
+        must pass the same `skip`: a chunk is one collective call."""
+        start = time.perf_counter()
+        mesh, chunk = self._mesh(), self.chunk
+        own = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+        if len(own) > 1 and own[0].platform == "cpu":
+            raise InvalidInputError(
+                f"{len(own)} CPU devices in one process: XLA's CPU runtime can deadlock running this loop on "
+                "several of them at once (jax 0.10); use one process per core instead (`kbjax montecarlo "
+                "--local-processes N`, or jax.distributed)")
+        y_ref = np.asarray(track.y, np.float64)
+        steps = track.n_steps
+        length = min(int(self.segment), steps)
+        init, run_segment = _programs(system, length, mesh, int(table.input_delay))
+        y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
+        keys = np.asarray(jax.random.key_data(table.noise_keys()))
+        per_call, positions = chunk * mesh.size, _local_positions(mesh)
+        local_rows = np.concatenate([np.arange(p * chunk, (p + 1) * chunk) for p in positions])
+        dt = jnp.float64(track.dt)
+        programs = None
+        for first in range(0, len(table), per_call):
+            if first in skip:
+                continue
+            compile_s = 0.0
+            rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
+            ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
+            params = system.make_params(mu=ep[0], kappa=ep[1])
+            episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std), jnp.asarray(table.dead_zone))
+            if programs is None:  # compiled ahead of the first call, to time the compilation
+                tic = time.perf_counter()
+                init_c = init.lower(mpc, ep[2]).compile()
+                carry = init_c(mpc, ep[2])
+                programs = (init_c, run_segment.lower(mpc, dt, y_pad, episodes, carry, 0, steps).compile())
+                compile_s = time.perf_counter() - tic
+            else:
+                carry = programs[0](mpc, ep[2])
+            xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
+            for t0 in range(0, steps, length):
+                carry, out = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)
+                x_next, record, u_plant = _gather(out)
+                xs.append(np.swapaxes(x_next, 0, 1))
+                records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), (record, u_plant)))
+                if progress is not None:
+                    progress(min(len(table) - first, per_call) * min(length, steps - t0))
+            n = min(len(table) - first, per_call)
+            x = np.concatenate([xs[0][:, None]] + xs[1:], axis=1)[:n, : steps + 1]
+            rec, u_plant = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
+            now = time.perf_counter()
+            yield first, BatchResult(x, rec.u, u_plant, rec.cost, rec.iterations, rec.failures, rec.inaccurate,
+                                     rec.qp_iterations, now - start, compile_s)
+            start = time.perf_counter()
+
+
+def run_batched(mpc: BatchedMPC, system: ControlAffineSystem, y_ref: np.ndarray, dt: float, table: EpisodeTable,
+                steps: int | None = None, engine: Batched | None = None,
+                progress: Callable[[int], None] | None = None) -> BatchResult:
     """Run the episodes of `table` (`EpisodeTable`) with the batched controller `mpc`
     (`BatchedMPC`) against `system`'s RK4 plant along `y_ref: (T, n_y)` every `dt` s, for
-    `steps` samples (all `T - 1` if omitted). `chunk`: episodes per device per compiled call;
-    `segment`: samples per compiled scan; `mesh`: `episode_mesh()` if omitted; `progress`:
-    called with the number of episode-steps after each segment. Returns a `BatchResult`
-    (every process gets all of it)."""
-    parts = batched_chunks(mpc, system, y_ref, dt, table, steps, chunk, segment, mesh, progress)
+    `steps` samples (all `T - 1` if omitted), with the chunks, segments and mesh of `engine`
+    (`Batched()` if omitted); `progress`: called with the number of episode-steps after each
+    segment. Returns a `BatchResult` (every process gets all of it)."""
+    engine = Batched() if engine is None else engine
+    track = Track(y_ref, table.x0[0] if len(table) else None, dt, steps)
+    parts = engine.batched_chunks(mpc, system, track, table, progress)
     return BatchResult.concatenate([part for _, part in parts])
-
-
-def batched_chunks(mpc, system, y_ref, dt, table, steps=None, chunk=64, segment=100, mesh=None, progress=None,
-                   skip=()):
-    """`run_batched` one chunk at a time: yield `(first, BatchResult)` for the chunk of the
-    `chunk * mesh.size` episodes of `table` from row `first` on (the last chunk shorter), in
-    order, except the chunks whose `first` is in `skip` (already done). A chunk's `wall_s`
-    and `compile_s` are its own (the compilation is in the first chunk run). Every process
-    must pass the same `skip`: a chunk is one collective call."""
-    start = time.perf_counter()
-    mesh = episode_mesh() if mesh is None else mesh
-    own = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
-    if len(own) > 1 and own[0].platform == "cpu":
-        raise InvalidInputError(
-            f"{len(own)} CPU devices in one process: XLA's CPU runtime can deadlock running this loop on "
-            "several of them at once (jax 0.10); use one process per core instead (`kbjax montecarlo "
-            "--local-processes N`, or jax.distributed)")
-    y_ref = np.asarray(y_ref, np.float64)
-    steps = len(y_ref) - 1 if steps is None else int(steps)
-    length = min(int(segment), steps)
-    init, run_segment = _programs(system, length, mesh, int(table.input_delay))
-    y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
-    keys = np.asarray(jax.random.key_data(table.noise_keys()))
-    per_call, positions = chunk * mesh.size, _local_positions(mesh)
-    local_rows = np.concatenate([np.arange(p * chunk, (p + 1) * chunk) for p in positions])
-    dt = jnp.float64(dt)
-    programs = None
-    for first in range(0, len(table), per_call):
-        if first in skip:
-            continue
-        compile_s = 0.0
-        rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
-        ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
-        params = system.make_params(mu=ep[0], kappa=ep[1])
-        episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std), jnp.asarray(table.dead_zone))
-        if programs is None:  # compiled ahead of the first call, to time the compilation
-            tic = time.perf_counter()
-            init_c = init.lower(mpc, ep[2]).compile()
-            carry = init_c(mpc, ep[2])
-            programs = (init_c, run_segment.lower(mpc, dt, y_pad, episodes, carry, 0, steps).compile())
-            compile_s = time.perf_counter() - tic
-        else:
-            carry = programs[0](mpc, ep[2])
-        xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
-        for t0 in range(0, steps, length):
-            carry, out = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)
-            x_next, record, u_plant = _gather(out)
-            xs.append(np.swapaxes(x_next, 0, 1))
-            records.append(jax.tree.map(lambda a: np.swapaxes(a, 0, 1), (record, u_plant)))
-            if progress is not None:
-                progress(min(len(table) - first, per_call) * min(length, steps - t0))
-        n = min(len(table) - first, per_call)
-        x = np.concatenate([xs[0][:, None]] + xs[1:], axis=1)[:n, : steps + 1]
-        rec, u_plant = jax.tree.map(lambda *a, n=n: np.concatenate(a, axis=1)[:n, :steps], *records)
-        now = time.perf_counter()
-        yield first, BatchResult(x, rec.u, u_plant, rec.cost, rec.iterations, rec.failures, rec.inaccurate,
-                                 rec.qp_iterations, now - start, compile_s)
-        start = time.perf_counter()

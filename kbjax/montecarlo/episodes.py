@@ -27,7 +27,10 @@ import jax
 import numpy as np
 
 from ..errors import InvalidInputError
+from ..systems.base import ControlAffineSystem
 from ..validation import check_array
+
+__all__ = ["EpisodeTable", "Randomization", "draw_episodes"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +64,8 @@ class Randomization:
         if width is not None and not (width.ndim == 1 and np.all(np.isfinite(width) & (width >= 0.0))):
             raise InvalidInputError(f"dead_zone must be one finite width >= 0 per input, got {self.dead_zone!r}")
 
-    def as_dict(self):
+    def as_dict(self) -> dict:
+        """The distributions, JSON-ready."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
 
@@ -81,22 +85,23 @@ class EpisodeTable:
     input_delay: int
     dead_zone: np.ndarray
 
-    def __len__(self):
+    def __len__(self) -> int:
         return len(self.index)
 
-    def take(self, rows):
+    def take(self, rows: np.ndarray) -> "EpisodeTable":
         """The episodes at positions `rows` of this table."""
         rows = np.asarray(rows)
         return dataclasses.replace(self, index=self.index[rows], mu=self.mu[rows], kappa=self.kappa[rows],
                                    x0=self.x0[rows], offset=self.offset[rows])
 
-    def noise_keys(self):
+    def noise_keys(self) -> jax.Array:
         """The episodes' `jax.random` keys of the measurement noise, `(K,)`."""
         root = jax.random.key(self.seed)
         return jax.vmap(jax.random.fold_in, (None, 0))(root, np.asarray(self.index, np.uint32))
 
 
-def draw_episodes(system, x0_reference, episodes, seed=0, randomization=None, first=0):
+def draw_episodes(system: ControlAffineSystem, x0_reference: np.ndarray, episodes: int, seed: int = 0,
+                  randomization: Randomization | None = None, first: int = 0) -> EpisodeTable:
     """Episodes `first .. first + episodes - 1` of the study `seed` (module docstring) for
     `system` (the tractor-trailer: state `[x0, y0, theta0, theta1, tan_phi, v]`) starting
     around `x0_reference: (n_x,)` (`randomization`: `Randomization()` if omitted). Returns an

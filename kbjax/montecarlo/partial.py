@@ -29,6 +29,9 @@ import numpy as np
 from ..errors import DataFileError, InvalidInputError
 from ..io import load_npz, save_npz, strict_json, write_json
 from .distributed import BatchResult
+from .episodes import EpisodeTable
+
+__all__ = ["RUN_FILE", "PartialRun", "file_digest"]
 
 RUN_FILE = "run.json"
 _COUNTERS = ("iterations", "failures", "inaccurate", "qp_iterations")
@@ -46,7 +49,8 @@ class PartialRun:
     `PartialRun` whose `run.json` covers this one (`child`).
     """
 
-    def __init__(self, directory, description, resume=False, writer=True, parent=None):
+    def __init__(self, directory: str | Path, description: dict, resume: bool = False, writer: bool = True,
+                 parent: "PartialRun | None" = None) -> None:
         self.directory = Path(directory)
         self.description = json.loads(strict_json(description))  # tuples as lists, as read back
         self.resume, self.writer = bool(resume), bool(writer)
@@ -74,7 +78,7 @@ class PartialRun:
                 f"{k} {_short(theirs.get(k))} there, {_short(self.description.get(k))} now" for k in differ))
         self._started = self._verified = True
 
-    def child(self, name):
+    def child(self, name: str) -> "PartialRun":
         """The `PartialRun` of one run of a study in the subfolder `name`, under this `run.json`."""
         return PartialRun(self.directory / name, self.description, self.resume, self.writer, parent=self)
 
@@ -85,7 +89,7 @@ class PartialRun:
     def chunk_path(self, first: int) -> Path:
         return self.directory / f"chunk-{first:06d}.npz"
 
-    def load(self, first, table, steps, n_x, m):
+    def load(self, first: int, table: EpisodeTable, steps: int, n_x: int, m: int) -> BatchResult | None:
         """The kept `BatchResult` of the chunk from row `first` whose episodes are `table`
         (`EpisodeTable` of the chunk's rows), `steps` samples of `n_x` states and `m` inputs;
         `None` if there is none (not resuming, or not written) or it fails a check (said on
@@ -101,7 +105,7 @@ class PartialRun:
         self.kept += len(table)
         return part
 
-    def save(self, first, table, part):
+    def save(self, first: int, table: EpisodeTable, part: BatchResult) -> None:
         """Write the chunk from row `first` (episodes `table`, result `part`) atomically."""
         if not self.writer:
             return
@@ -126,7 +130,7 @@ class PartialRun:
             shutil.rmtree(self.directory)
 
 
-def file_digest(path) -> str:
+def file_digest(path: str | Path) -> str:
     """The sha256 of the file `path` (hex)."""
     digest = hashlib.sha256()
     with open(path, "rb") as fh:

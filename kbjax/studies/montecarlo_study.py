@@ -1,0 +1,136 @@
+"""The Monte Carlo study's report: the summary of a `montecarlo.MonteCarloResult`, its Markdown
+table, its files and its figures."""
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..io import save_npz, write_json, write_text
+from ..montecarlo import MonteCarloResult
+from ..provenance import versions, versions_markdown
+
+__all__ = ["SUMMARY_METRICS", "plot_histograms", "plot_metrics", "plot_trajectories", "summarize",
+           "summary_markdown", "write_study"]
+
+SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "e_max", "mean_cost", "mean_stage_cost",
+                   "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1", "mean_iterations",
+                   "qp_failures", "max_constraint_violation", "max_input_violation")
+
+
+def summarize(mc: MonteCarloResult) -> dict:
+    """The summary of a `MonteCarloResult` as a JSON-ready dict: `episodes`, `success_rate`,
+    `qp_failures` (failed QPs, all episodes), `episodes_with_qp_failures`, `wall_s`,
+    `compile_s`, `episode_steps_per_second` (steps of all episodes over the wall time less
+    the compilation), `metrics` (`{name: {mean, p5, p50, p95}}`), and `info`."""
+    r, K = mc.result, len(mc.success)
+    steps = r.u.shape[1]
+    stats = {}
+    for key in SUMMARY_METRICS:
+        v = mc.metrics[key]
+        stats[key] = {"mean": float(np.mean(v)), "p5": float(np.percentile(v, 5)),
+                      "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
+    return {
+        "episodes": int(K), "steps": int(steps), "success_rate": float(np.mean(mc.success)),
+        "qp_failures": int(np.sum(r.failures)),
+        "episodes_with_qp_failures": int(np.sum(np.sum(r.failures, axis=1) > 0)),
+        "wall_s": float(r.wall_s), "compile_s": float(r.compile_s),
+        "episode_steps_per_second": float(K * steps / max(r.wall_s - r.compile_s, 1e-9)),
+        "metrics": stats, **mc.info,
+    }
+
+
+def summary_markdown(summary: dict) -> str:
+    """The summary as a Markdown table (one row per metric: mean, p5, p50, p95)."""
+    s = summary
+    lines = [f"# Monte Carlo: {s.get('controller', '')} ({s.get('backend', '')} backend), {s['episodes']} episodes",
+             "",
+             f"success rate {100 * s['success_rate']:.1f} % (final pose within {s.get('position_tol')} m and "
+             f"{s.get('heading_tol')} rad), QP failures {s['qp_failures']} "
+             f"(in {s['episodes_with_qp_failures']} episodes), wall {s['wall_s']:.1f} s "
+             f"(compile {s['compile_s']:.1f} s), {s['episode_steps_per_second']:.0f} episode-steps/s",
+             "", "| metric | mean | p5 | p50 | p95 |", "|---|---|---|---|---|"]
+    for key, v in s["metrics"].items():
+        lines.append(f"| {key} | {v['mean']:.4g} | {v['p5']:.4g} | {v['p50']:.4g} | {v['p95']:.4g} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: bool = True) -> dict:
+    """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
+    `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
+    `dead_zone`; the tractor and trailer paths
+    `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png`, `trajectories.png` and
+    `metrics.png` into `out_dir`. Returns the summary dict."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(mc)
+    write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
+    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
+    t = mc.table
+    save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
+             noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
+             paths=mc.y[:, :, [0, 1, 6, 7]].astype(np.float32),
+             **{f"metric_{k}": v for k, v in mc.metrics.items()})
+    if plot:
+        from ..plots import save_figure
+
+        save_figure(plot_histograms(mc), out / "histograms.png")
+        save_figure(plot_trajectories(mc, walls), out / "trajectories.png")
+        save_figure(plot_metrics(mc), out / "metrics.png")
+    return summary
+
+
+def plot_histograms(mc: MonteCarloResult) -> Any:
+    """A `Figure`: histograms of the mean and final tracking errors over the episodes."""
+    from matplotlib.figure import Figure
+
+    keys = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1")
+    fig = Figure(figsize=(14, 6), layout="constrained")
+    for ax, key in zip(fig.subplots(2, 4).ravel(), keys):
+        ax.hist(mc.metrics[key], bins=30, color="C0")
+        ax.set(xlabel=key + (" (m)" if "x" in key.split("_")[-1] else " (rad)"), ylabel="episodes")
+    fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: success "
+                 f"{100 * np.mean(mc.success):.1f} %", fontsize=10)
+    return fig
+
+
+def plot_metrics(mc: MonteCarloResult) -> Any:
+    """A `Figure`: bar charts of the mean and final position (m) and heading (rad) errors over
+    the episodes, each bar the mean with an error bar from p5 to p95 of the episodes."""
+    from matplotlib.figure import Figure
+
+    from ..plots import bar_chart
+
+    groups = (("position error (m)", ("e_x0y0", "e_x1y1", "final_e_x0y0", "final_e_x1y1")),
+              ("heading error (rad)", ("e_th0", "e_th1", "final_e_th0", "final_e_th1")))
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    for ax, (label, keys) in zip(fig.subplots(1, 2), groups):
+        values = [mc.metrics[k] for k in keys]
+        bar_chart(ax, keys, [float(np.mean(v)) for v in values],
+                  np.array([np.percentile(v, [5, 95]) for v in values]).T)
+        ax.set_ylabel(f"{label}: mean, p5-p95")
+    fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: mean tracking and final errors, "
+                 "error bars from p5 to p95 of the episodes", fontsize=10)
+    return fig
+
+
+def plot_trajectories(mc: MonteCarloResult, walls: Any = None, max_paths: int = 200) -> Any:
+    """A `Figure`: the tractor and trailer paths of (up to `max_paths`) episodes over the
+    reference (and the scenario's `walls`); failed episodes in red."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon
+
+    fig = Figure(figsize=(9, 7), layout="constrained")
+    ax = fig.subplots()
+    for wall in [] if walls is None else walls:
+        ax.add_patch(Polygon(wall, closed=True, facecolor="0.85", edgecolor="0.5"))
+    for k in range(min(len(mc.success), max_paths)):
+        color = "C0" if mc.success[k] else "C3"
+        ax.plot(mc.y[k, :, 0], mc.y[k, :, 1], color=color, lw=0.5, alpha=0.4)
+        ax.plot(mc.y[k, :, 6], mc.y[k, :, 7], color=color, lw=0.5, alpha=0.4, ls=":")
+    ax.plot(mc.y_ref[:, 0], mc.y_ref[:, 1], "k--", lw=1, label="reference (tractor)")
+    ax.plot(mc.y_ref[:, 6], mc.y_ref[:, 7], "k:", lw=1, label="reference (trailer)")
+    ax.set_aspect("equal")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title="episodes: tractor (solid), trailer (dotted); failures in red")
+    ax.legend(fontsize=8)
+    return fig
