@@ -380,7 +380,8 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert "--local-processes needs" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--mu-range", "0.99", "0.97"]) == 2
     assert "LOW" in capsys.readouterr().err
-    assert main([*args, "--controller", "lmpc", "--horizon", "0"]) == 2
-    assert "horizon" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # an argparse usage error
+        main([*args, "--controller", "lmpc", "--horizon", "0"])
+    assert exit_.value.code == 2 and "--horizon" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err
