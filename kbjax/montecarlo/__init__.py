@@ -30,8 +30,3 @@ from .runner import episode_metrics as episode_metrics
 from .runner import run as run
 from .sequential import Sequential as Sequential
 from .sequential import run_sequential as run_sequential
-
-__all__ = ["DEFAULT_QP_SETTINGS", "AbstractEngine", "BatchResult", "Batched", "BatchedMPC", "EpisodeTable",
-           "MonteCarloResult", "Randomization", "Sequential", "Track", "controller_step", "draw_episodes",
-           "episode_mesh", "episode_metrics", "init_distributed", "measurement_noise", "run", "run_batched",
-           "run_sequential"]
