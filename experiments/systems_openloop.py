@@ -7,7 +7,7 @@ For each system: `--train` trajectories of `--train-steps` RK4 steps from `gener
 0; each trajectory its own plant parameters, uniform in `system.training_param_ranges()`, i.e.
 5-15 % off the nominal model), a KBM of order `--rho` identified from them (`identify`), and
 `--test` fresh trajectories of `--steps` steps from the same distribution (seed 1). Each model of
-`openloop.default_models` (KBM, LKBM, NM, LLNM, calibrated nominal) predicts the outputs from the
+`kbjax.studies.openloop.default_models` (KBM, LKBM, NM, LLNM, calibrated nominal) predicts the outputs from the
 first state and the whole input sequence. Errors are means over trajectories and steps 1..S:
 `e_position` the Euclidean distance of the position outputs (quadrotor x, z in m; cart-pole p in
 m), `e_theta` the absolute angle error (rad). `KBM/NM_position` is the ratio the issue asks to be
@@ -21,8 +21,9 @@ import time
 import numpy as np
 
 from kbjax.dataset import generate_dataset
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
-from kbjax.openloop import default_models, predict_batch
+from kbjax.studies.openloop import default_models
 from kbjax.systems import get_system
 
 POSITIONS = {"planar_quadrotor": ("x", "z"), "cart_pole": ("p",)}

@@ -8,6 +8,7 @@ imports from here.
 - `tracking`: the closed-loop tracking study (Table III, Fig. 3-4);
 - `adaptation`: K-BMPC against adaptive K-BMPC, NMPC, LMPC and the oracle over seeded plants;
 - `robustness`: K-BMPC, LMPC and NMPC under noise, delay, dead zone, pose error and slip;
+- `montecarlo_study`: a Monte Carlo run's summary, Markdown report and figures;
 - `reproduce`: the whole paper in one call (`kbjax reproduce`);
 - `report`: the Markdown table helpers and the versions footer every report shares;
 - `figures`: every matplotlib figure (the studies', a closed-loop run's, a reference's).

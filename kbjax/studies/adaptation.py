@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kbjax.closed_loop import run_closed_loop
+from kbjax.closed_loop import LoopOptions, run_closed_loop
 from kbjax.errors import InvalidInputError
 from kbjax.mpc.adaptive import kbmpc_adaptive
 from kbjax.mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
@@ -116,7 +116,7 @@ def run_adaptation_study(reference, kbm, family, settings: AdaptationConfig = Ad
         for row in rows:
             controller = _controller(row, kbm, family, offline, system, reference.dt, config, true)
             result = run_closed_loop(controller, system, reference.y, reference.x0, true, reference.dt,
-                                     steps=steps, progress=progress)
+                                     steps=steps, options=LoopOptions(progress=progress))
             record["rows"][row] = {k: result.metrics[k] for k in METRICS}
             if row == "adaptive K-BMPC":
                 record.update(_estimate_record(controller, result))

@@ -8,6 +8,7 @@ drawings overlap; `draw_pose` draws one, labelled with its time.
 """
 
 import io
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -15,6 +16,9 @@ from kbjax.closed_loop import wrap_angle
 from kbjax.evaluation import ERRORS
 from kbjax.io import atomic_path
 from kbjax.planning import geometry
+
+if TYPE_CHECKING:
+    from kbjax.montecarlo import MonteCarloResult
 
 
 def _figure():
@@ -368,4 +372,62 @@ def plot_closed_loop(result, walls=None):
     fig.suptitle(f"{r.controller}, plant {r.params}: e_x0y0 {m.get('e_x0y0', np.nan):.3f} m, "
                  f"e_x1y1 {m.get('e_x1y1', np.nan):.3f} m, solve {m['solve_ms_median']:.2f} ms median",
                  fontsize=9)
+    return fig
+
+
+# --- a Monte Carlo run ---------------------------------------------------------------------------
+
+
+def plot_histograms(mc: "MonteCarloResult") -> Any:
+    """A `Figure`: histograms of the mean and final tracking errors over the episodes."""
+    from matplotlib.figure import Figure
+
+    keys = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1")
+    fig = Figure(figsize=(14, 6), layout="constrained")
+    for ax, key in zip(fig.subplots(2, 4).ravel(), keys):
+        ax.hist(mc.metrics[key], bins=30, color="C0")
+        ax.set(xlabel=key + (" (m)" if "x" in key.split("_")[-1] else " (rad)"), ylabel="episodes")
+    fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: success "
+                 f"{100 * np.mean(mc.success):.1f} %", fontsize=10)
+    return fig
+
+
+def plot_metrics(mc: "MonteCarloResult") -> Any:
+    """A `Figure`: bar charts of the mean and final position (m) and heading (rad) errors over
+    the episodes, each bar the mean with an error bar from p5 to p95 of the episodes."""
+    from matplotlib.figure import Figure
+
+
+    groups = (("position error (m)", ("e_x0y0", "e_x1y1", "final_e_x0y0", "final_e_x1y1")),
+              ("heading error (rad)", ("e_th0", "e_th1", "final_e_th0", "final_e_th1")))
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    for ax, (label, keys) in zip(fig.subplots(1, 2), groups):
+        values = [mc.metrics[k] for k in keys]
+        bar_chart(ax, keys, [float(np.mean(v)) for v in values],
+                  np.array([np.percentile(v, [5, 95]) for v in values]).T)
+        ax.set_ylabel(f"{label}: mean, p5-p95")
+    fig.suptitle(f"{mc.info.get('controller', '')}, {len(mc.success)} episodes: mean tracking and final errors, "
+                 "error bars from p5 to p95 of the episodes", fontsize=10)
+    return fig
+
+
+def plot_trajectories(mc: "MonteCarloResult", walls: Any = None, max_paths: int = 200) -> Any:
+    """A `Figure`: the tractor and trailer paths of (up to `max_paths`) episodes over the
+    reference (and the scenario's `walls`); failed episodes in red."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon
+
+    fig = Figure(figsize=(9, 7), layout="constrained")
+    ax = fig.subplots()
+    for wall in [] if walls is None else walls:
+        ax.add_patch(Polygon(wall, closed=True, facecolor="0.85", edgecolor="0.5"))
+    for k in range(min(len(mc.success), max_paths)):
+        color = "C0" if mc.success[k] else "C3"
+        ax.plot(mc.y[k, :, 0], mc.y[k, :, 1], color=color, lw=0.5, alpha=0.4)
+        ax.plot(mc.y[k, :, 6], mc.y[k, :, 7], color=color, lw=0.5, alpha=0.4, ls=":")
+    ax.plot(mc.y_ref[:, 0], mc.y_ref[:, 1], "k--", lw=1, label="reference (tractor)")
+    ax.plot(mc.y_ref[:, 6], mc.y_ref[:, 7], "k:", lw=1, label="reference (trailer)")
+    ax.set_aspect("equal")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title="episodes: tractor (solid), trailer (dotted); failures in red")
+    ax.legend(fontsize=8)
     return fig

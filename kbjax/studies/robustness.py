@@ -14,7 +14,7 @@ corrections of the feedback are lost.
 
 Every controller of a condition runs the same episodes (same seed: the same draws, scaled to
 the condition's ranges); NMPC runs the first `nmpc_episodes` of them. Success is the Monte
-Carlo's (`montecarlo.study`: the final tractor and trailer poses within 0.3 m and 0.1 rad of
+Carlo's (`montecarlo.runner`: the final tractor and trailer poses within 0.3 m and 0.1 rad of
 the reference's end). Besides the errors, each row counts the non-finite inputs and the largest
 violation of `system.input_bounds` over both the controller's inputs and the inputs the plant
 applied, computed from the arrays (not trusting the controller's clipping).
@@ -29,13 +29,15 @@ import jax
 import numpy as np
 
 from kbjax.errors import InvalidInputError
+from kbjax.montecarlo import Batched, Sequential, Track, run
 from kbjax.montecarlo.episodes import Randomization
-from kbjax.montecarlo.study import BACKENDS, run_montecarlo
 from kbjax.mpc import kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.problem import MPCConfig
 from kbjax.systems import TractorTrailer
 
 from .report import write_json_report, write_markdown
+
+BACKENDS = ("jax", "osqp")
 
 _DEG = math.pi / 180.0
 
@@ -120,7 +122,7 @@ def _controllers(names, model, system, dt, config):
 class RobustnessConfig:
     """What the study runs: the `conditions` (names of `CONDITIONS`, all if None) with each of
     `controllers` (of `CONTROLLERS`); K-BMPC and LMPC on the `backend` (`"jax"`: batched, with
-    `chunk` and `segment` as in `montecarlo.run_montecarlo`; `"osqp"`: sequential) for `episodes`
+    `chunk` and `segment` of `montecarlo.Batched`; `"osqp"`: `montecarlo.Sequential`) for `episodes`
     episodes, NMPC on the sequential OSQP backend for `nmpc_episodes`; the first `steps` samples
     of the reference (all if None); episodes seeded by `seed`. Checked at construction
     (`InvalidInputError`)."""
@@ -178,10 +180,10 @@ def run_robustness(reference, model, settings: RobustnessConfig = RobustnessConf
             if on_run is not None:
                 on_run(cond, name)
             nmpc = name == "nmpc"
-            mc = run_montecarlo(controller, reference.y, reference.x0, reference.dt,
-                                nmpc_episodes if nmpc else episodes, seed, CONDITIONS[cond].randomization,
-                                "osqp" if nmpc else backend, steps, chunk, settings.segment, progress=progress,
-                                partial=None if partial is None else partial.child(f"{cond}.{name}"))
+            engine = Batched(chunk, settings.segment) if backend == "jax" and not nmpc else Sequential(chunk)
+            mc = run(controller, Track.of(reference, steps), nmpc_episodes if nmpc else episodes, seed,
+                     CONDITIONS[cond].randomization, engine, progress,
+                     None if partial is None else partial.child(f"{cond}.{name}"))
             rows.append(condition_row(cond, name, mc, system))
     return {"rows": rows, "checks": checks(rows),
             "conditions": {n: {"description": CONDITIONS[n].description,
