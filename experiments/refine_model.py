@@ -16,6 +16,12 @@ trajectories (seed 11). Prints ONE JSON object:
 The refined model is saved with `kbjax.checkpoint.save_model` to `--out`.
 
     nice -n 10 python experiments/refine_model.py --out /tmp/kbjax_refined
+
+Measured (2026-12-17, shared 2-core machine; tractor position error of KBM/NM at step 80 on the
+80-step test set, and Table II e_x1y1 / e_theta0 in 1e-4): the EDMD model 1.204, 12.95 / 7.87;
+the defaults (2000 x 80-step training trajectories, horizons 20 40 80, 20 L-BFGS steps each,
+one_step_weight 1e5; refine 464 s) 1.198, 16.26 / 7.88. The issue's targets (<= 0.5 at step 80,
+theta0 <= 3e-4 rad) are not reached by this refinement; the calibrated nominal model reaches 0.19.
 """
 
 import argparse
