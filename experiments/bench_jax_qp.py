@@ -37,7 +37,7 @@ import osqp
 import scipy.sparse as sp
 
 import kbjax  # noqa: F401  (float64)
-from kbjax.mpc.jax_qp import SOLVED, STATUS_NAMES, JaxQPSettings, solve_qp
+from kbjax.mpc.jax_qp import SOLVED, STATUS_NAMES, JaxQPSettings, WarmStart, solve_qp
 
 DT, HORIZON, DRAG = 0.1, 20, 0.5
 Q = np.diag([10.0, 1.0, 10.0, 1.0])  # state (p_x, v_x, p_y, v_y)
@@ -194,7 +194,7 @@ def time_jax_single(qps, warm, settings, episodes, repeats):
         for episode in data:
             rho = settings.rho
             for a in episode:
-                sol = jax.block_until_ready(solve_qp(*a, rho0=rho, settings=settings))
+                sol = jax.block_until_ready(solve_qp(*a, WarmStart(rho=rho), settings=settings))
                 iters.append(sol.iterations)
                 rho = sol.rho
         return iters
@@ -208,7 +208,7 @@ def time_jax_vmap(qps, warm, settings, batch, repeats):
     """`batch` episodes per call, the steps in order, each episode's `rho` carried."""
     T = qps[0].shape[1]
     solve = jax.jit(jax.vmap(lambda P, q, A, l, u, x0, y0, rho0: solve_qp(
-        P, q, A, l, u, x0, y0, rho0, settings)))
+        P, q, A, l, u, WarmStart(x0, y0, rho0), settings)))
     data = [[jnp.asarray(a[:batch, t]) for a in (*qps, *warm)] for t in range(T)]
     rho0 = jnp.full(batch, settings.rho)
     start = time.perf_counter()

@@ -29,12 +29,12 @@ import json
 import time
 
 import numpy as np
+from kbjax.openloop import calibrated_params, compare
 
 from kbjax.checkpoint import save_model
 from kbjax.dataset import generate_dataset
 from kbjax.identify import identify
 from kbjax.models import NM
-from kbjax.openloop import calibrated_params, compare
 from kbjax.refine import refine
 from kbjax.systems import get_system
 

@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from kbjax.montecarlo.study import HEADING_TOL, POSITION_TOL
 
 from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
-from kbjax.montecarlo.study import HEADING_TOL, POSITION_TOL
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import load_reference, plan

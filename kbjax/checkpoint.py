@@ -44,6 +44,8 @@ from .models import KBM
 from .systems import get_system
 from .systems.identity import SystemIdentityError, check_fingerprint, describe, rebuild
 
+__all__ = ["FORMAT_VERSION", "check_checkpoint_path", "load_model", "save_model"]
+
 FORMAT_VERSION = 1
 
 

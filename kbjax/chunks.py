@@ -10,6 +10,8 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+__all__ = ["accumulate", "pad_rows", "row_blocks"]
+
 
 def pad_rows(arrays: Sequence[np.ndarray], size: int) -> tuple[list[np.ndarray], np.ndarray]:
     """`arrays` (each with the same leading length `n <= size`) padded to `size` rows by

@@ -33,6 +33,9 @@ from .systems import SYSTEMS, get_system
 from .systems.base import ControlAffineSystem, check_system
 from .validation import as_real_array, as_real_scalar, check_array, check_finite, check_positive, check_seed
 
+__all__ = ["UNKNOWN_SYSTEM", "block_rows", "check_dataset", "Dataset", "generate_dataset", "load_dataset",
+           "save_dataset", "simulate_chunk"]
+
 UNKNOWN_SYSTEM = "unknown"
 
 

@@ -21,6 +21,8 @@ from .chunks import accumulate, row_blocks
 from .errors import InvalidInputError
 from .validation import check_array, check_positive
 
+__all__ = ["BilinearFit", "chunk_sums", "fit_bilinear", "NormalEquations", "regressors", "scaled_ridge_solve"]
+
 
 def regressors(z, u):
     """`phi: (N + m N + m, *batch)` from `z: (N, *batch)`, `u: (m, *batch)`."""

@@ -55,6 +55,8 @@ from .progress import iterate
 from .simulate import rollout
 from .validation import as_real_array, check_array, check_positive
 
+__all__ = ["MODES", "fit_params", "fitted_nominal", "GaussNewtonSettings", "ParamFit", "prediction_loss", "summarize"]
+
 MODES = ("global", "per-trajectory")
 
 

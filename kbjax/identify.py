@@ -29,6 +29,8 @@ from .store import StoredDataset
 from .systems import ControlAffineSystem
 from .validation import check_positive
 
+__all__ = ["identify", "nominal_system"]
+
 
 @eqx.filter_jit
 def _chunk_sums(lifting, x, u, valid, mask):

@@ -34,6 +34,9 @@ from .models import KBM
 from .progress import iterate
 from .systems import TractorTrailer
 
+__all__ = ["DEFAULT_BOX", "DEFAULT_INPUT_FRACTION", "build_family", "family_dataset", "identify_parametric",
+           "ParametricKBM"]
+
 
 class ParametricKBM(eqx.Module):
     """KBMs `at(theta)` for the variable parameters `theta: (q,)` (module docstring).

@@ -40,6 +40,8 @@ from .errors import InvalidInputError
 from .models import KBM
 from .validation import check_array, check_positive, check_seed
 
+__all__ = ["refine", "rollout_loss"]
+
 
 def _windows_loss(kbm, z0, us, y_true, weights):
     """Rollout loss of `kbm` from `z0: (W, N)` under `us: (W, L, m)` against `y_true: (W, L, n_y)`."""

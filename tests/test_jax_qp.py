@@ -20,7 +20,7 @@ from helpers import osqp_solve, random_qp
 
 from kbjax.errors import InvalidInputError
 from kbjax.mpc import jax_qp
-from kbjax.mpc.jax_qp import JaxQPSettings, solve_qp
+from kbjax.mpc.jax_qp import JaxQPSettings, WarmStart, solve_qp
 
 SHORT = JaxQPSettings(max_iter=50)  # default tolerances, a small budget
 
@@ -84,7 +84,7 @@ def test_vmap_equals_loop(problems, solved):
 
 def test_warm_start_from_solution(problems, solved):
     for qp, s, r in zip(problems[:5], *solved):
-        warm = solve_qp(*qp, x0=s.x, y0=s.y, settings=TIGHT)
+        warm = solve_qp(*qp, WarmStart(s.x, s.y), settings=TIGHT)
         assert warm.status == jax_qp.SOLVED
         assert warm.iterations == TIGHT.check_every < s.iterations  # one block of iterations
         np.testing.assert_allclose(warm.x, s.x, atol=1e-6)
@@ -105,7 +105,7 @@ def test_rho_carries_over_like_an_osqp_workspace(problems):
     solver.update(Px=sp.csc_matrix(np.triu(P)).data, Ax=sp.csc_matrix(A).data, q=q, l=l, u=u)
     solver.warm_start(x=np.zeros(N), y=np.zeros(M))
     ref = solver.solve(raise_error=False)
-    s = solve_qp(*second, rho0=solve_qp(*first, settings=TIGHT).rho, settings=TIGHT)
+    s = solve_qp(*second, WarmStart(rho=solve_qp(*first, settings=TIGHT).rho), settings=TIGHT)
     assert s.iterations == ref.info.iter != solve_qp(*second, settings=TIGHT).iterations
     np.testing.assert_allclose(s.x, ref.x, atol=1e-9)
 
@@ -170,7 +170,7 @@ def test_one_compilation_for_values_and_tolerances(problems):
     solve_qp(*problems[4], settings=SHORT)
     before = jax_qp._solve._cache_size()
     solve_qp(*(jnp.asarray(a) for a in problems[5]), settings=SHORT)
-    solve_qp(*problems[6], x0=np.ones(N), y0=np.ones(M), settings=TIGHT)
+    solve_qp(*problems[6], WarmStart(np.ones(N), np.ones(M)), settings=TIGHT)
     solve_qp(*problems[6], settings=JaxQPSettings(eps_abs=1e-5, eps_rel=0.0, max_iter=100))
     assert jax_qp._solve._cache_size() == before
 
@@ -180,7 +180,7 @@ def test_bad_arguments(problems):
     with pytest.raises(InvalidInputError, match="A must have shape"):
         solve_qp(P, q, A[:, :-1], l, u)
     with pytest.raises(InvalidInputError, match="y0 must have shape"):
-        solve_qp(P, q, A, l, u, y0=np.zeros(3))
+        solve_qp(P, q, A, l, u, WarmStart(y=np.zeros(3)))
     with pytest.raises(InvalidInputError, match="settings"):
         solve_qp(P, q, A, l, u, settings={"eps_abs": 1e-5})
     with pytest.raises(InvalidInputError, match="multiple of check_every"):

@@ -4,11 +4,11 @@ motion, their equilibria and conserved quantities, and a numpy RK4."""
 import jax
 import numpy as np
 import pytest
+from kbjax.openloop import predict_batch
 
 from kbjax.dataset import generate_dataset
 from kbjax.identify import identify
 from kbjax.models import NM
-from kbjax.openloop import predict_batch
 from kbjax.simulate import simulate
 from kbjax.systems import CartPole, PlanarQuadrotor
 

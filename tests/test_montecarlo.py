@@ -40,7 +40,7 @@ from kbjax.montecarlo import (
 )
 from kbjax.mpc import MPCConfig, jax_qp, kbmpc, lmpc
 from kbjax.mpc.controllers import apply_increment, build_qp
-from kbjax.mpc.jax_qp import solve_qp, solve_qp_batch
+from kbjax.mpc.jax_qp import WarmStart, solve_qp, solve_qp_batch
 from kbjax.planning import save_reference
 
 HORIZON, STEPS, SEGMENT = 5, 20, 10
@@ -156,7 +156,7 @@ def test_jax_qp_on_recorded_controller_qps(controller, reference, tractor):
     errors = []
     for qp, y0 in recorded:
         data = (qp.P, qp.q, qp.A, qp.l, qp.u)
-        ours = solve_qp(*data, y0=y0, settings=TIGHT)
+        ours = solve_qp(*data, WarmStart(y=y0), settings=TIGHT)
         ref = osqp_solve(data, TIGHT, np.zeros(len(qp.q)), y0)
         assert ours.status == jax_qp.SOLVED and ref.info.status_val == osqp.SolverStatus.OSQP_SOLVED
         errors.append(np.linalg.norm(ours.x - ref.x) / max(np.linalg.norm(ref.x), 1e-12))

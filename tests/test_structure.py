@@ -294,41 +294,26 @@ def imports_between_tests(directory: Path) -> list[str]:
 # --- the checks on kbjax ---
 
 
-def still_failing(reason: str) -> pytest.MarkDecorator:
-    """A check that fails on today's kbjax, for `reason` (who fixes it): an XPASS once fixed."""
-    return pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason)
-
-
 def test_no_import_cycle():
     cycles = import_cycles(ROOT, PACKAGE)
     assert not cycles, "module-level import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
-@still_failing("kbjax/montecarlo/__init__.py re-exports the study montecarlo/study.py "
-              "(helpers 'studies'/'montecarlo' move it)")
 def test_no_library_module_imports_a_study():
     found = study_imports(ROOT, PACKAGE)
     assert not found, "library modules that import a study:\n" + "\n".join(found)
 
 
-@still_failing("dataset.py imports simulate._simulate (helper 'identification'); "
-              "montecarlo/distributed.py imports batched._segment (helper 'montecarlo')")
 def test_no_private_name_crosses_a_module():
     found = private_imports(ROOT, PACKAGE)
     assert not found, "private names used outside their module:\n" + "\n".join(found)
 
 
-@still_failing("closed_loop.{run_closed_loop,tracking_metrics} and "
-              "montecarlo.{distributed,sequential} (helper 'montecarlo'), fit_params (helper 'identification'), "
-              "mpc.jax_qp.solve_qp{,_batch} (helper 'mpc'), planning.planner.plan (unowned)")
 def test_no_public_function_has_more_than_8_parameters():
     found = long_signatures(ROOT, PACKAGE)
     assert not found, f"public functions with more than {MAX_PARAMETERS} parameters:\n" + "\n".join(found)
 
 
-@still_failing("modules of helpers 'mpc', 'identification', 'systems', 'montecarlo', "
-              "'studies', 'baselines' and the unowned checkpoint.py, montecarlo/{__init__,disturbances,"
-              "partial}.py, planning/__init__.py, printed by the check")
 def test_every_public_module_has_all():
     found = modules_without_all(ROOT, PACKAGE)
     assert not found, "public modules without __all__:\n" + "\n".join(found)

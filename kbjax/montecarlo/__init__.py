@@ -30,3 +30,8 @@ from .runner import episode_metrics as episode_metrics
 from .runner import run as run
 from .sequential import Sequential as Sequential
 from .sequential import run_sequential as run_sequential
+
+__all__ = ["DEFAULT_QP_SETTINGS", "AbstractEngine", "Batched", "BatchedMPC", "BatchResult", "controller_step",
+           "draw_episodes", "episode_mesh", "episode_metrics", "EpisodeTable", "init_distributed",
+           "measurement_noise", "MonteCarloResult", "Randomization", "run", "run_batched", "run_sequential",
+           "Sequential", "Track"]

@@ -51,14 +51,15 @@ import jax.numpy as jnp
 from ..errors import InvalidInputError
 from ..mpc.condense import condense, dual_shift_order, linear_rollout, state_sensitivities
 from ..mpc.controllers import estimate_defect, objective, restart_if_broken, shift_estimate
-from ..mpc.jax_qp import JaxQPSettings, solve_qp_batch
+from ..mpc.jax_qp import JaxQPSettings, WarmStart, solve_qp_batch
 from ..mpc.linearize import linearize
 from ..mpc.precision import check_precision, clipped_float64, in_precision, to_float32, to_float64
 from ..mpc.qp import QPStatus, accepted
 from ..simulate import rk4_step
+from ..systems.base import ControlAffineSystem
 from .disturbances import plant_input
 
-__all__ = ["DEFAULT_QP_SETTINGS", "BatchedMPC", "ControllerState", "StepRecord", "controller_step",
+__all__ = ["DEFAULT_QP_SETTINGS", "BatchedMPC", "ControllerState", "Plant", "StepRecord", "controller_step",
            "init_controller", "Episodes", "measurement_noise"]
 
 # ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5), check
@@ -178,7 +179,7 @@ def _iterate(mpc, state, x, z0, y_ref):
 
     def body(c):
         qp, lin = qp_at(problem, x, z0, y_ref, c.z_hat, c.u_hat)
-        sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, jnp.zeros_like(qp.q), c.y_dual, c.rho, s)
+        sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, WarmStart(jnp.zeros_like(qp.q), c.y_dual, c.rho), s)
         finite = jnp.all(jnp.isfinite(sol.x), axis=1) & jnp.all(jnp.isfinite(sol.y), axis=1)
         ok = c.active & accepted(sol.status) & finite
         du = jnp.where(ok[:, None], sol.x, 0.0)
@@ -239,7 +240,15 @@ def measurement_noise(key: jax.Array, t, noise_std: jax.Array) -> jax.Array:
     return noise_std * jax.random.normal(jax.random.fold_in(key, t), noise_std.shape)
 
 
-def segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
+class Plant(NamedTuple):
+    """The simulated plant of a batched closed loop: the `system` (its parameters are each
+    episode's, `Episodes.params`) stepped by RK4 every `dt` s."""
+
+    system: ControlAffineSystem
+    dt: float
+
+
+def segment(mpc, plant, y_pad, episodes, carry, t0, steps, length):
     """`length` samples `t0, t0+1, ..` of the closed loop of the batch (one `lax.scan`);
     samples from `steps` on leave the state as it is. `y_pad: (T + N_p, n_y)` is the reference
     padded with its last sample. The carry is `(x, ControllerState, delay buffer: (B, d, m))`
@@ -254,7 +263,7 @@ def segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length):
         y_ref = jax.lax.dynamic_slice(y_pad, (t + 1, 0), (horizon, n_y))
         u, ctrl, record = controller_step(mpc, ctrl, x + noise(episodes.keys, t, episodes.noise_std), y_ref)
         u_plant, buffer = plant_input(buffer, u, episodes.dead_zone)
-        x_next = rk4_step(system, x.T, u_plant.T, episodes.params, dt).T
+        x_next = rk4_step(plant.system, x.T, u_plant.T, episodes.params, plant.dt).T
         return (x_next, ctrl, buffer), (x_next, record, u_plant)
 
     def idle(carry, t):

@@ -47,7 +47,7 @@ from ..mpc.jax_qp import JaxQPSettings
 from ..resources import condensed_qp_bytes, step_program_bytes
 from ..systems.base import ControlAffineSystem
 from ..validation import check_positive
-from .batched import DEFAULT_QP_SETTINGS, BatchedMPC, Episodes, init_controller
+from .batched import DEFAULT_QP_SETTINGS, BatchedMPC, Episodes, Plant, init_controller
 from .batched import segment as batched_segment
 from .disturbances import delay_buffer
 from .engine import AbstractEngine, Track
@@ -112,7 +112,7 @@ def _programs(system, length, mesh, delay):
 
     def segment(mpc, dt, y_pad, episodes, carry, t0, steps):
         episodes = episodes._replace(keys=jax.random.wrap_key_data(episodes.keys))
-        return batched_segment(mpc, system, dt, y_pad, episodes, carry, t0, steps, length)
+        return batched_segment(mpc, Plant(system, dt), y_pad, episodes, carry, t0, steps, length)
 
     init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(rep, row), out_specs=row, check_vma=False))
     segment = jax.jit(jax.shard_map(segment, mesh=mesh, in_specs=(rep, rep, rep, ep_specs, row, rep, rep),

@@ -16,6 +16,8 @@ first, started at zero (`delay_buffer`). Both act elementwise over any leading b
 
 import jax.numpy as jnp
 
+__all__ = ["dead_zone", "delay_buffer", "delay_step", "plant_input"]
+
 
 def delay_buffer(batch_shape, delay, m):
     """The initial delay buffer: zeros `(*batch_shape, delay, m)`."""

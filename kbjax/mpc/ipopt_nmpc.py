@@ -29,6 +29,8 @@ from ..validation import check_array
 from .controllers import MPCState, StepInfo
 from .problem import MPCConfig, constraints_from_system
 
+__all__ = ["DEFAULT_FATROP_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "IpoptNMPC"]
+
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 DEFAULT_IPOPT_OPTIONS = {"print_level": 0, "sb": "yes", "tol": 1e-8}
 DEFAULT_FATROP_OPTIONS = {"print_level": 0, "tol": 1e-8}

@@ -73,8 +73,8 @@ from ..errors import InvalidInputError
 from ..validation import check_positive
 from .qp import STATUS_NAMES, QPSolution, QPStatus
 
-__all__ = ["JaxQPSettings", "DEFAULT_JAX_QP_SETTINGS", "solve_qp", "solve_qp_batch", "QPSolution", "QPStatus",
-           "STATUS_NAMES"]
+__all__ = ["COLD", "JaxQPSettings", "DEFAULT_JAX_QP_SETTINGS", "WarmStart", "solve_qp", "solve_qp_batch", "QPSolution",
+           "QPStatus", "STATUS_NAMES"]
 
 # The shared status codes (`kbjax.mpc.qp.QPStatus`) as plain ints, the form the loop's arrays hold.
 SOLVED = int(QPStatus.SOLVED)
@@ -373,14 +373,26 @@ def _solve(P, q, A, l, u, x0, y0, rho0, settings):
     return QPSolution(d.D * it.x, d.E * it.y / d.c[:, None], status, loop.k, prim_res, dual_res, loop.rho)
 
 
-def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_JAX_QP_SETTINGS):
+class WarmStart(NamedTuple):
+    """Where the ADMM starts: primal `x: (n,)` and dual `y: (m,)` iterates (zeros if None; `z`
+    starts at `A x`) and the step size `rho` (`settings.rho` if None; the previous solve's
+    `QPSolution.rho` carries the adaptation over, as an OSQP workspace does). In a batch, each
+    given leaf has the leading batch axis."""
+
+    x: jax.Array | None = None
+    y: jax.Array | None = None
+    rho: jax.Array | None = None
+
+
+COLD = WarmStart()
+
+
+def solve_qp(P, q, A, l, u, warm: WarmStart = COLD, settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS):
     """Solve `min 1/2 x'Px + q'x  s.t.  l <= Ax <= u` with OSQP's ADMM (module docstring).
 
     **Arguments:** `P: (n, n)` symmetric PSD (its upper triangle is read), `q: (n,)`,
-    `A: (m, n)`, `l, u: (m,)` with `l <= u` (infinite entries allowed); the warm start
-    `x0: (n,)`, `y0: (m,)` (zeros if omitted; `z` starts at `A x0`) and the step size `rho0`
-    (`settings.rho` if omitted; passing the previous solve's `QPSolution.rho` carries the
-    adaptation over from solve to solve, as an OSQP workspace does); `settings`
+    `A: (m, n)`, `l, u: (m,)` with `l <= u` (infinite entries allowed); `warm`, a `WarmStart`
+    (cold: zeros and `settings.rho`); `settings`
     (`JaxQPSettings`, OSQP's defaults if omitted). One problem per call: `jax.vmap` it for a
     batch; it runs under `jit`, `vmap` and `lax.scan`.
 
@@ -388,13 +400,13 @@ def solve_qp(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_JAX_QP
     `status`, never raised; a QP is solved when `status` is `SOLVED` (or `SOLVED_INACCURATE`,
     which OSQP also accepts).
     """
-    args = _checked(P, q, A, l, u, x0, y0, rho0, settings, batch=())
+    args = _checked(P, q, A, l, u, *_warm(warm), settings, batch=())
     return jax.tree.map(lambda a: a[0], _solve(*(a[None] for a in args), settings))
 
 
-def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_JAX_QP_SETTINGS):
+def solve_qp_batch(P, q, A, l, u, warm: WarmStart = COLD, settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS):
     """`solve_qp` for a batch of `B` problems in one call: `P: (B, n, n)`, `q: (B, n)`,
-    `A: (B, m, n)`, `l, u: (B, m)`, `x0: (B, n)`, `y0: (B, m)`, `rho0: (B,)`; returns a
+    `A: (B, m, n)`, `l, u: (B, m)`, `warm` of `x: (B, n)`, `y: (B, m)`, `rho: (B,)`; returns a
     `QPSolution` of `(B, ...)` arrays, each problem's as `solve_qp` would give it.
 
     Unlike `jax.vmap(solve_qp)`, the KKT matrices are refactored only when some problem of the
@@ -404,7 +416,13 @@ def solve_qp_batch(P, q, A, l, u, x0=None, y0=None, rho0=None, settings=DEFAULT_
     batch = jnp.shape(q)[:1]
     if len(batch) != 1:
         raise InvalidInputError(f"q must be (B, n), got shape {jnp.shape(q)}")
-    return _solve(*_checked(P, q, A, l, u, x0, y0, rho0, settings, batch), settings)
+    return _solve(*_checked(P, q, A, l, u, *_warm(warm), settings, batch), settings)
+
+
+def _warm(warm):
+    if not isinstance(warm, WarmStart):
+        raise InvalidInputError(f"warm must be a WarmStart, got {type(warm).__name__}")
+    return warm.x, warm.y, warm.rho
 
 
 def _checked(P, q, A, l, u, x0, y0, rho0, settings, batch):

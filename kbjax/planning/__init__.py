@@ -19,3 +19,6 @@ from .reference import resample as resample
 from .reference import save_reference as save_reference
 from .scenarios import SCENARIOS as SCENARIOS
 from .scenarios import Scenario as Scenario
+
+__all__ = ["REPORT_KEYS", "SCENARIOS", "dynamic_defect", "Footprint", "get_scenario", "load_reference", "plan",
+           "Reference", "resample", "save_reference", "Scenario"]

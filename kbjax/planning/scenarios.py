@@ -26,6 +26,8 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..validation import check_array, check_positive
 
+__all__ = ["LANE_CHANGE", "PARKING", "REVERSE_PARKING", "S_CURVE", "SCENARIOS", "Scenario"]
+
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:

@@ -13,3 +13,5 @@ imports from here.
 - `report`: the Markdown table helpers and the versions footer every report shares;
 - `figures`: every matplotlib figure (the studies', a closed-loop run's, a reference's).
 """
+
+__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "tracking"]

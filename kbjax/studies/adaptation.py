@@ -34,6 +34,9 @@ from kbjax.validation import check_positive
 
 from .report import table_head, table_row, write_json_report, write_markdown
 
+__all__ = ["METRICS", "RATIO_TARGET", "ROWS", "STEP_MS_TARGET", "adaptation_table", "AdaptationConfig",
+           "episode_params", "run_adaptation_study", "target_checks", "write_adaptation_study"]
+
 ROWS = ("K-BMPC", "K-BMPC (family at prior)", "adaptive K-BMPC", "NMPC", "LMPC", "oracle NMPC")
 METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_stage_cost", "solve_ms_median", "solve_ms_p95",
            "qp_failures", "max_constraint_violation")

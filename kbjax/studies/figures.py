@@ -20,6 +20,10 @@ from kbjax.planning import geometry
 if TYPE_CHECKING:
     from kbjax.montecarlo import MonteCarloResult
 
+__all__ = ["LINE_STYLES", "bar_chart", "draw_pose", "draw_vehicle", "line_style", "plot_closed_loop",
+           "plot_error_propagation", "plot_histograms", "plot_metrics", "plot_order_sweep", "plot_paths",
+           "plot_reference", "plot_tracking", "plot_trajectories", "save_figure", "spread_poses"]
+
 
 def _figure():
     from matplotlib.figure import Figure

@@ -46,6 +46,10 @@ from kbjax.systems import get_system
 
 from .report import cell, error_columns, table_head, table_row
 
+__all__ = ["FITTED", "MODEL_ORDER", "PAPER_TABLE_II", "calibrated_params", "default_models", "derivative_maxima",
+           "openloop_json", "openloop_table", "order_sweep", "output_derivatives", "run_openloop", "sweep_table",
+           "target_checks", "truncation_bounds"]
+
 MODEL_ORDER = ("KBM", "LKBM", "NM", "LLNM", "calibrated nominal")
 FITTED = "fitted nominal"
 PAPER_TABLE_II = {

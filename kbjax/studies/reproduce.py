@@ -50,6 +50,9 @@ from .openloop import MODEL_ORDER, PAPER_TABLE_II, calibrated_params, openloop_j
 from .report import cell, error_columns, table_head, table_row, with_versions, write_json_report, write_markdown
 from .tracking import PAPER_TABLE_III, run_tracking_study, write_study
 
+__all__ = ["COST_COLUMNS", "DEFAULT_MODEL", "DT", "FULL_SIZES", "LMPC_IS_NMPC", "QUICK_SIZES", "QUICK_TRACK_STEPS",
+           "RHO", "SCENARIO", "TRACKING_COLUMNS", "reproduce", "summary_tables"]
+
 DEFAULT_MODEL = shipped_model_path()
 FULL_SIZES = {"n_train": 50_000, "train_steps": 40, "n_test": 1000, "test_steps": 20, "track_steps": None}
 QUICK_TRACK_STEPS = 400

@@ -37,6 +37,10 @@ from kbjax.systems import TractorTrailer
 
 from .report import write_json_report, write_markdown
 
+__all__ = ["BACKENDS", "COMBINED", "CONDITIONS", "CONTROLLERS", "ERRORS", "SUCCESS_TARGET", "checks", "Condition",
+           "condition_row", "input_checks", "robustness_markdown", "RobustnessConfig", "run_robustness",
+           "write_robustness"]
+
 BACKENDS = ("jax", "osqp")
 
 _DEG = math.pi / 180.0

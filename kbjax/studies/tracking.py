@@ -20,6 +20,9 @@ from kbjax.mpc.problem import MPCConfig
 from .figures import plot_tracking
 from .report import cell, table_head, table_row, write_json_report, write_markdown
 
+__all__ = ["COLUMNS", "PAPER_TABLE_III", "ROWS", "realized_cost", "realized_stage_costs", "run_tracking_study",
+           "target_checks", "tracking_table", "write_study"]
+
 PAPER_TABLE_III = {
     "K-BMPC": {"e_x0y0": 0.0861, "e_x1y1": 0.1783, "e_th0": 0.0347, "e_th1": 0.0213},
     "NMPC": {"e_x0y0": 0.0627, "e_x1y1": 0.1903, "e_th0": 0.0281, "e_th1": 0.0223},

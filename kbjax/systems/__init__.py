@@ -14,6 +14,10 @@ from .planar_quadrotor import PlanarQuadrotorParams as PlanarQuadrotorParams
 from .tractor_trailer import TractorTrailer as TractorTrailer
 from .tractor_trailer import TractorTrailerParams as TractorTrailerParams
 
+__all__ = ["SYSTEMS", "CartPole", "CartPoleParams", "check_system", "ControlAffineSystem", "get_system",
+           "LinearConstraints", "LinearParams", "LinearSystem", "Pendulum", "PendulumParams", "PlanarQuadrotor",
+           "PlanarQuadrotorParams", "TractorTrailer", "TractorTrailerParams"]
+
 SYSTEMS = {
     "tractor_trailer": TractorTrailer,
     "pendulum": Pendulum,

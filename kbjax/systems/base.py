@@ -25,6 +25,8 @@ import numpy as np
 
 from ..errors import InvalidInputError
 
+__all__ = ["check_system", "ControlAffineSystem", "LinearConstraints"]
+
 
 class LinearConstraints(eqx.Module):
     """Two-sided linear constraints `lower <= G @ y <= upper` on a system's output.

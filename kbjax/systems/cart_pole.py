@@ -22,6 +22,8 @@ import numpy as np
 
 from .base import ControlAffineSystem, LinearConstraints
 
+__all__ = ["CartPole", "CartPoleParams"]
+
 
 class CartPoleParams(eqx.Module):
     """`pole_mass` (kg) and `pole_length` (m); scalars or `(K,)` batches."""

@@ -8,6 +8,8 @@ import numpy as np
 
 from .base import ControlAffineSystem
 
+__all__ = ["LinearParams", "LinearSystem"]
+
 
 class LinearParams(eqx.Module):
     """A linear system has no unknown parameters: an empty pytree."""

@@ -14,6 +14,8 @@ import numpy as np
 
 from .base import ControlAffineSystem, LinearConstraints
 
+__all__ = ["Pendulum", "PendulumParams"]
+
 
 class PendulumParams(eqx.Module):
     mass: float = 1.0

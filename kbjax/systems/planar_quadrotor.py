@@ -24,6 +24,8 @@ import numpy as np
 
 from .base import ControlAffineSystem, LinearConstraints
 
+__all__ = ["PlanarQuadrotor", "PlanarQuadrotorParams"]
+
 
 class PlanarQuadrotorParams(eqx.Module):
     """`mass` (kg) and `inertia` (kg m^2); scalars or `(K,)` batches."""

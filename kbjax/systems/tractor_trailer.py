@@ -16,6 +16,8 @@ import numpy as np
 from .. import fastmath
 from .base import ControlAffineSystem, LinearConstraints
 
+__all__ = ["TractorTrailer", "TractorTrailerParams"]
+
 
 class TractorTrailerParams(eqx.Module):
     """Slip parameters: `mu` (longitudinal) and `kappa` (side); scalars or `(K,)` batches."""
