@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InvalidInputError
+from .mpc.controllers import AbstractController
 from .progress import iterate
 from .simulate import rk4_step
 from .systems.base import ControlAffineSystem
@@ -189,7 +190,7 @@ def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndar
                     params: Any = None, dt: float = 0.05, steps: int | None = None,
                     options: LoopOptions | None = None) -> ClosedLoopResult:
     """Track `y_ref: (T, n_y)` from the plant state `x0: (n_x,)` with `controller` (an
-    `IterativeMPC` or anything with its `init`, `step`, `horizon`, `config` and `name`).
+    `AbstractController` with a `horizon` and a `config`, e.g. an `IterativeMPC`).
 
     `params`: the plant's true parameters (nominal if omitted); `dt`: the sampling time (s);
     `steps`: run only the first `steps` steps (all `T-1` if omitted; the windows still see the
@@ -199,10 +200,12 @@ def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndar
     """
     if not isinstance(system, ControlAffineSystem):
         raise InvalidInputError(f"system must be a kbjax system (kbjax.systems), got {type(system).__name__}")
-    missing = [a for a in ("init", "step", "horizon", "config", "name") if not hasattr(controller, a)]
+    if not isinstance(controller, AbstractController):
+        raise InvalidInputError(f"controller must be a kbjax controller (a kbjax.mpc.AbstractController), got "
+                                f"{type(controller).__name__}")
+    missing = [a for a in ("horizon", "config") if not hasattr(controller, a)]
     if missing:
-        raise InvalidInputError(f"controller must be a kbjax controller (kbjax.mpc), got "
-                                f"{type(controller).__name__} without {missing}")
+        raise InvalidInputError(f"controller {type(controller).__name__} has no {missing}")
     options = LoopOptions() if options is None else options
     if not isinstance(options, LoopOptions):
         raise InvalidInputError(f"options must be a closed_loop.LoopOptions, got {type(options).__name__}")
@@ -211,7 +214,7 @@ def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndar
         raise InvalidInputError(f"y_ref must hold at least 2 samples, got {len(y_ref)}")
     x0 = check_array("x0", x0, (system.n_x,))
     dt = check_positive("dt", dt)
-    model_dt = getattr(controller, "dt", None)
+    model_dt = controller.dt
     if model_dt is not None and abs(model_dt - dt) > 1e-9 * dt:
         raise InvalidInputError(f"the controller's model is sampled every {model_dt} s, the loop (dt) every {dt} s")
     params = system.nominal_params() if params is None else params

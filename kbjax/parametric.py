@@ -34,7 +34,8 @@ from .models import KBM
 from .progress import iterate
 from .systems import TractorTrailer
 
-__all__ = ["DEFAULT_BOX", "DEFAULT_INPUT_FRACTION", "build_family", "family_dataset", "identify_parametric",
+__all__ = ["DEFAULT_BOX", "DEFAULT_INPUT_FRACTION", "as_family", "build_family", "family_dataset",
+           "identify_parametric",
            "ParametricKBM"]
 
 
@@ -169,6 +170,14 @@ def family_dataset(system, n, steps, dt, box=None, input_fraction=DEFAULT_INPUT_
                           (input_fraction * system.omega_max, input_fraction * system.a_max))
     data = generate_dataset(sampler, n, steps, dt, seed, DEFAULT_BOX if box is None else box)
     return dataclasses.replace(data, plant=system)
+
+
+
+def as_family(value: object, name: str = "family") -> "ParametricKBM":
+    """`value` if it is a `ParametricKBM`; `InvalidInputError` naming `name` otherwise."""
+    if not isinstance(value, ParametricKBM):
+        raise InvalidInputError(f"{name} must be a kbjax.parametric.ParametricKBM, got {type(value).__name__}")
+    return value
 
 
 def build_family(lifting, dt, n=5000, steps=40, box=None, input_fraction=DEFAULT_INPUT_FRACTION, seed=0,

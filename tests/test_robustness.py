@@ -29,7 +29,7 @@ from kbjax.montecarlo import (
 )
 from kbjax.montecarlo.disturbances import dead_zone, delay_buffer, plant_input
 from kbjax.mpc import MPCConfig, lmpc
-from kbjax.mpc.controllers import StepInfo
+from kbjax.mpc.controllers import AbstractController, StepInfo
 from kbjax.planning import save_reference
 from kbjax.studies.robustness import RobustnessConfig, input_checks, run_robustness
 
@@ -72,7 +72,7 @@ def test_dead_zone_is_the_shifted_dead_zone():
     np.testing.assert_array_equal(dead_zone(u, np.zeros(2)), u)  # no dead zone: exactly the input
 
 
-class _Proportional:
+class _Proportional(AbstractController):
     """A stand-in for the controller in both backends: `u = y_ref[0, 4:6] - x[4:6]` (the next
     reference steering and speed minus the measured ones), as cheap to compile as the plant."""
 

@@ -165,9 +165,9 @@ class Batched(AbstractEngine):
         return self.chunk * self._mesh().size
 
     def check(self, controller: Any) -> None:
-        # A controller with a model family adapts its model from step to step (adaptive
-        # K-BMPC); `BatchedMPC.from_controller` would take its offline model and never adapt it.
-        if getattr(controller, "family", None) is not None:
+        # `BatchedMPC.from_controller` would take an adapting controller's offline model and
+        # never adapt it.
+        if controller.adapts_model:
             raise InvalidInputError(f"controller {controller.name!r} (adaptive K-BMPC) runs with the Sequential "
                                     "engine (backend 'osqp') only: the batched jax loop takes a fixed model")
 

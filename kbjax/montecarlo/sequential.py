@@ -79,10 +79,8 @@ def run_sequential(controller: Any, system: ControlAffineSystem, y_ref: np.ndarr
         jax.block_until_ready(_noise(keys[0], jnp.arange(steps), jnp.asarray(table.noise_std)))
     compile_s = time.perf_counter() - tic
     runs = []
-    solver = getattr(controller, "backend", None)
     for k in range(K):
-        if solver is not None:
-            solver.reset()
+        controller.reset()
         params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
         options = LoopOptions(progress=progress or False, noise=noise, actuator=actuator, warmup=False)

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from ..estimator import EstimatorState, ParamEstimator
-from ..parametric import ParametricKBM
+from ..parametric import ParametricKBM, as_family
 from .controllers import IterativeMPC, MPCState, StepInfo, step_qp
 
 __all__ = ["AdaptiveState", "AdaptiveKBMPC", "kbmpc_adaptive"]
@@ -42,11 +42,6 @@ class AdaptiveState(NamedTuple):
     mpc: MPCState
     estimate: EstimatorState
     last: tuple | None
-
-
-def _check_family(family):
-    if not isinstance(family, ParametricKBM):
-        raise InvalidInputError(f"family must be a kbjax.parametric.ParametricKBM, got {type(family).__name__}")
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2, 3))
@@ -75,9 +70,11 @@ class AdaptiveKBMPC(IterativeMPC):
     (a `ParamEstimator` of the family's parameters); `config`, `constraints`, `osqp_settings`
     as for `IterativeMPC`. `offline` is the family at the estimator's prior."""
 
+    adapts_model = True
+
     def __init__(self, family, estimator, config=None, constraints=None, osqp_settings=None,
                  name="kbmpc-adaptive"):
-        _check_family(family)
+        as_family(family)
         if not isinstance(estimator, ParamEstimator):
             raise InvalidInputError(f"estimator must be a kbjax.estimator.ParamEstimator, "
                                     f"got {type(estimator).__name__}")
@@ -137,7 +134,7 @@ def kbmpc_adaptive(family: ParametricKBM, config=None, constraints=None, osqp_se
     """Adaptive K-BMPC with `family` (a `ParametricKBM`) and a `ParamEstimator` of its
     parameters, bounded by its identification box, with `estimator_options` (`prior`,
     `prior_std`, `noise_std`, `forgetting`, `max_step`, `min_information`)."""
-    _check_family(family)
+    as_family(family)
     low, high = np.array(family.box).T
     estimator = ParamEstimator(family.system, family.dt, family.names, fixed=dict(family.fixed), low=low, high=high,
                                **estimator_options)

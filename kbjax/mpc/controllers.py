@@ -51,7 +51,7 @@ import copy
 import functools
 import time
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -93,12 +93,26 @@ class AbstractController(abc.ABC):
     `step(state, x: (n_x,), y_ref: (N_p, n_y)) -> (u: (m,), next state, info)`. A step reads
     its state from the argument and returns the next one; the next input depends on nothing
     else (an `IterativeMPC` remembers only that it has warned, and its OSQP workspace the
-    adapted step size).
+    adapted step size, which `reset` forgets).
+
+    **Attributes:** `name`; `horizon` N_p; `dt`, the sampling time (s) of the controller's
+    model if it has one (the closed loop checks its own against it); `adapts_model`, whether
+    the controller changes its model from step to step (adaptive K-BMPC), which the batched
+    Monte Carlo engine, compiled for one fixed model, cannot run.
     """
+
+    name: str = "controller"
+    horizon: int
+    dt: float | None = None
+    adapts_model: ClassVar[bool] = False
 
     @abc.abstractmethod
     def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> Any:
         """The state before the first step from the initial state `x0`."""
+
+    def reset(self) -> None:  # noqa: B027 (a hook with a default, not an abstract method)
+        """Forget what a previous closed loop left outside the state (a solver's workspace),
+        before an independent run; nothing to forget by default."""
 
     @abc.abstractmethod
     def step(self, state: Any, x: np.ndarray, y_ref: np.ndarray) -> tuple[np.ndarray, Any, Any]:
@@ -345,6 +359,10 @@ class IterativeMPC(AbstractController):
         out = jax.block_until_ready(fn(*args))
         self._timings(stage, time.perf_counter() - start)
         return out
+
+    def reset(self) -> None:
+        """Forget the adapted step size of the OSQP workspace (`OSQPBackend.reset`)."""
+        self.backend.reset()
 
     def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> MPCState:
         """Algorithm 1's initial estimate: `z_hat = lift(x0)` and `u_hat = u0` (zeros if

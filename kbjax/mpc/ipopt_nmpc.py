@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import InvalidInputError, KbjaxError
 from ..systems import TractorTrailer
 from ..validation import check_array
-from .controllers import MPCState, StepInfo
+from .controllers import AbstractController, MPCState, StepInfo
 from .problem import MPCConfig, constraints_from_system
 
 __all__ = ["DEFAULT_FATROP_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "IpoptNMPC"]
@@ -66,7 +66,7 @@ def _tractor_functions(ca, system, params, dt):
     return step, ca.Function("h", [x], [y])
 
 
-class IpoptNMPC:
+class IpoptNMPC(AbstractController):
     """NMPC of the tractor-trailer by CasADi + IPOPT or fatrop (module docstring).
 
     **Arguments:** `system` (a `TractorTrailer`), `dt` (s), `config` (`MPCConfig`, the paper's
