@@ -93,18 +93,8 @@ def _pruning_samples(data, n_prune_samples):
     return data.x[flat // S1, flat % S1]
 
 
-def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False, *, nominal=None):
-    """Identify a `KBM` of order `rho` from a `Dataset` (or a `StoredDataset`).
-
-    `nominal`: the system the derivative lifting is built on, at its nominal parameters (the
-    paper's nominal model); its sizes and state names must be the data's, its parameters need
-    not (default: the data set's own system, `nominal_system`). Only the used steps of the
-    data set enter the fit (`Dataset.valid`).
-
-    Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
-    number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
-    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
-    """
+def _checked(data, nominal, chunk, n_prune_samples):
+    """`(system, chunk, n_prune_samples)` checked for `identify` and `normal_equations`."""
     if not isinstance(data, Dataset | StoredDataset):
         raise InvalidInputError(f"data must be a Dataset or a StoredDataset (generate_dataset, load_dataset), "
                                 f"got {type(data).__name__}")
@@ -117,26 +107,72 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
         raise InvalidInputError("the data set holds no step with both of its states measured")
     chunk = check_positive("chunk", chunk, integer=True)
     n_prune_samples = check_positive("n_prune_samples", n_prune_samples, integer=True)
-    if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
-        # checked here, not only by the solve: that comes after the whole data set is lifted
-        raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
+    return system, max(1, min(chunk, data.n_trajectories)), n_prune_samples
+
+
+def normal_equations(data, rho: int = 2, chunk: int = 1000, n_prune_samples: int = 2000, progress: bool = False, *,
+                     nominal=None, part: tuple[int, int] = (0, 1)):
+    """The lifting of `identify(data, rho, ...)` and the EDMD normal equations of part `part =
+    (index, count)` of `data`'s blocks of `chunk` trajectories (`Dataset.blocks`): the sums one
+    of `count` processes adds; the sums of every part, added, are those of the whole data set.
+    The lifting depends on `data`, `rho`, `n_prune_samples` and `nominal` only, so every part
+    builds the same one. Returns `(lifting, eqs: NormalEquations, lifting_s, accumulate_s)`."""
+    system, chunk, n_prune_samples = _checked(data, nominal, chunk, n_prune_samples)
+    return _normal_equations(data, system, rho, chunk, n_prune_samples, progress, part)
+
+
+def _normal_equations(data, system, rho, chunk, n_prune_samples, progress, part):
     t0 = time.perf_counter()
     lifting = build_lifting(system, rho, samples=_pruning_samples(data, n_prune_samples))
-    K = data.n_trajectories
-    chunk = max(1, min(chunk, K))
     check_fits(f"identify's EDMD (N = {lifting.N}, chunks of {chunk} trajectories of {data.steps} steps)",
                edmd_bytes(lifting.N, system.n_u, chunk, data.steps))
     t1 = time.perf_counter()
     eqs = NormalEquations(lifting.N, system.n_u)
-    part = (jax.process_index(), jax.process_count())
-    n_blocks = -(-len(block_rows(K, chunk, part)) // chunk)
+    n_blocks = -(-len(block_rows(data.n_trajectories, chunk, part)) // chunk)
     blocks = iterate(_step_blocks(data, chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks)
     sums, _ = accumulate(lambda x, u, valid, mask: _chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u),
                                                                jnp.asarray(valid), jnp.asarray(mask)), blocks, chunk)
     if sums is not None:
         eqs.add(sums[:3], int(sums[3]))
-    if part[1] > 1:
-        eqs.sum_across_processes()
+    return lifting, eqs, t1 - t0, time.perf_counter() - t1
+
+
+def _sum_across_processes(eqs):
+    eqs.sum_across_processes()
+    return eqs
+
+
+def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False, *, nominal=None,
+             part=None, reduce=None):
+    """Identify a `KBM` of order `rho` from a `Dataset` (or a `StoredDataset`).
+
+    `nominal`: the system the derivative lifting is built on, at its nominal parameters (the
+    paper's nominal model); its sizes and state names must be the data's, its parameters need
+    not (default: the data set's own system, `nominal_system`). Only the used steps of the
+    data set enter the fit (`Dataset.valid`).
+
+    Several processes: this one accumulates part `part = (index, count)` of the blocks
+    (`normal_equations`), then `reduce(eqs)` returns the sums of every part. Default: in a
+    `jax.distributed` run of `count` processes, this process's part, reduced by
+    `NormalEquations.sum_across_processes`; else the whole data set.
+
+    Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
+    number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
+    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
+    """
+    system, chunk, n_prune_samples = _checked(data, nominal, chunk, n_prune_samples)
+    if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
+        # checked here, not only by the solve: that comes after the whole data set is lifted
+        raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
+    if part is None:
+        part = (jax.process_index(), jax.process_count())
+        if reduce is None and part[1] > 1:
+            reduce = _sum_across_processes
+    lifting, eqs, lifting_s, accumulate_s = _normal_equations(data, system, rho, chunk, n_prune_samples, progress,
+                                                              part)
+    t1 = time.perf_counter()
+    if reduce is not None:
+        eqs = reduce(eqs)
     t2 = time.perf_counter()
     if not (np.all(np.isfinite(eqs.G)) and np.all(np.isfinite(eqs.R))):
         raise InvalidInputError(f"the lifted data set is not finite: its states (largest |x| = "
@@ -153,6 +189,6 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
         "condition_number": fit.condition_number,
         "residual_rms_outputs": fit.residual_rms[: system.n_y].tolist(),
         "relative_residual_max": float(np.max(fit.relative_residual)),
-        "lifting_s": t1 - t0, "edmd_accumulate_s": t2 - t1, "solve_s": t3 - t2,
+        "lifting_s": lifting_s, "edmd_accumulate_s": accumulate_s + t2 - t1, "solve_s": t3 - t2,
     }
     return model, report

@@ -25,6 +25,7 @@ import queue
 import shutil
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
@@ -207,6 +208,36 @@ def finish_store(path) -> list[int]:
     if not missing and not meta["complete"]:
         group.attrs[ATTRIBUTE] = {**meta, "complete": True}
     return missing
+
+
+def wait_for_store(path, timeout_s: float = 600.0, poll_s: float = 0.5):
+    """Wait until the store `path` exists (another process creates it), up to `timeout_s` s;
+    `DataFileError` after that."""
+    deadline = time.monotonic() + timeout_s
+    while not Path(path).is_dir():
+        if time.monotonic() > deadline:
+            raise DataFileError(f"data store {str(path)!r} was not created within {timeout_s:g} s (process 0 "
+                                "of the run creates it)")
+        time.sleep(poll_s)
+
+
+def wait_for_chunks(path, stall_s: float = 600.0, poll_s: float = 0.5) -> None:
+    """Wait until every chunk of the store `path` is marked written (by any process), then mark
+    the store complete (`finish_store`). `DataFileError` naming the missing chunks if none is
+    added for `stall_s` s (a process of the run has stopped: its chunks are written by a rerun
+    with `resume=True`)."""
+    missing = finish_store(path)
+    last_change = time.monotonic()
+    while missing:
+        if time.monotonic() - last_change > stall_s:
+            raise DataFileError(f"data store {str(path)!r}: no chunk was written for {stall_s:g} s, "
+                                f"{_describe(missing)} are missing: rerun the processes that write them "
+                                "with --resume (resume=True)")
+        time.sleep(poll_s)
+        now = finish_store(path)
+        if len(now) < len(missing):
+            last_change = time.monotonic()
+        missing = now
 
 
 def write_store(path, spec: StoreSpec, resume: bool = False, progress: bool = False,

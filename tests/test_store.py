@@ -268,3 +268,53 @@ def test_cli_two_processes_write_the_same_store(store, tmp_path):
                  "--out", str(out), "--local-processes", "2", "--quiet"]) == 0
     for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
         assert np.array_equal(got, want)
+
+
+@pytest.mark.slow
+def test_cli_identify_in_two_processes_is_identify_in_one(tractor, tmp_path):
+    from kbjax.checkpoint import load_model
+
+    many = write_store(tmp_path / "many.zarr", spec(tractor, n=240))  # 960 samples: see above
+    out = tmp_path / "two"
+    assert main(["identify", "--data", many.path, "--order", "1", "--chunk", "50", "--local-processes", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    one, _ = identify(many, rho=1, chunk=50)
+    two = load_model(out)[0]
+    for name in ("A", "B", "H"):
+        want, got = np.asarray(getattr(one, name)), np.asarray(getattr(two, name))
+        assert not np.array_equal(got, 0 * want)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.max(np.abs(want)))
+
+
+def test_completion_waits_for_every_chunk(tractor, store, tmp_path):
+    path = tmp_path / "half.zarr"
+    create_store(path, spec(tractor))
+    write_chunks(path, range(0, 3, 2))  # process 0 of 2; process 1's chunk 1 never comes
+    with pytest.raises(DataFileError, match=r"no chunk was written for 0.2 s, 1 chunks \(1\) are missing"):
+        kbjax.store.wait_for_chunks(path, stall_s=0.2, poll_s=0.05)
+    assert not open_store(path, allow_incomplete=True).meta["complete"]
+    write_chunks(path, [1])
+    kbjax.store.wait_for_chunks(path, stall_s=0.2, poll_s=0.05)
+    for got, want in zip(arrays(open_store(path)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
+
+
+@pytest.mark.slow
+def test_cli_processes_given_their_ids_write_the_same_store(store, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "ids.zarr"
+    argv = ["generate", "--n", str(N), "--steps", str(STEPS), "--seed", str(SEED), "--chunk", str(CHUNK),
+            "--out", str(out), "--num-processes", "2", "--quiet"]
+    # process 1 starts first: it waits for process 0 to create the store
+    other = subprocess.Popen([sys.executable, "-m", "kbjax", *argv, "--process-id", "1"], stderr=subprocess.PIPE)
+    try:
+        assert main(argv + ["--process-id", "0"]) == 0
+        assert other.wait(timeout=300) == 0, other.stderr.read().decode()[-2000:]
+    finally:
+        other.kill()
+    assert open_store(out).meta["complete"]
+    for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
+        assert np.array_equal(got, want)
+    assert main(argv + ["--process-id", "2"]) == 2

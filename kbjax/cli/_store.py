@@ -3,7 +3,7 @@
 import sys
 import time
 
-from ._types import positive_int
+from ._types import UsageError, nonnegative_int, positive_int
 from ._workers import local_workers
 
 DTYPE_CHOICES = ("float64", "float32")
@@ -24,16 +24,37 @@ def add_store_options(p):
     p.add_argument("--local-processes", type=positive_int, default=1, metavar="N",
                    help="N processes on this machine write the chunks of a .zarr store, each on its own "
                         "cores (default 1)")
+    p.add_argument("--num-processes", type=positive_int, metavar="N",
+                   help="a .zarr store written by N processes (on one host or several, sharing its directory), "
+                   "each started with its --process-id: process P writes chunks P, P+N, ...; process 0 creates "
+                   "the store and marks it complete once every process's chunks are written")
+    p.add_argument("--process-id", type=nonnegative_int, metavar="P", help="with --num-processes: this process's index")
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="with --num-processes: also join a jax.distributed run with this coordinator (as "
+                   "`kbjax montecarlo`; the processes need none to share the chunks)")
 
 
 def check_npz_options(args):
     """Refuse the store-only options for a `.npz` output."""
-    from ._types import UsageError
-
     used = [flag for flag, on in (("--dtype float32", args.dtype != "float64"), ("--resume", args.resume),
-                                  ("--local-processes", args.local_processes > 1)) if on]
+                                  ("--local-processes", args.local_processes > 1),
+                                  ("--num-processes", args.num_processes is not None),
+                                  ("--process-id", args.process_id is not None),
+                                  ("--coordinator", args.coordinator is not None)) if on]
     if used:
         raise UsageError(f"{', '.join(used)}: only for a chunked store (--out NAME.zarr), not {args.out!r}")
+
+
+def check_process_options(args):
+    """Refuse inconsistent multi-process options of a store."""
+    if (args.num_processes is None) != (args.process_id is None):
+        raise UsageError("--num-processes and --process-id go together")
+    if args.coordinator is not None and args.num_processes is None:
+        raise UsageError("--coordinator needs --num-processes and --process-id")
+    if args.num_processes is not None and args.process_id >= args.num_processes:
+        raise UsageError(f"--process-id must be below --num-processes {args.num_processes}")
+    if args.num_processes is not None and args.local_processes > 1:
+        raise UsageError("--local-processes and --num-processes exclude each other")
 
 
 def run_store(args) -> dict:
@@ -42,9 +63,12 @@ def run_store(args) -> dict:
     from ..store import StoreSpec, create_store, finish_store, n_chunks, write_chunks
     from ..systems import get_system
 
+    check_process_options(args)
     start = time.perf_counter()
     spec = StoreSpec(get_system(args.system), args.n, args.steps, args.dt, args.seed, chunk=args.chunk,
                      dtype=args.dtype)
+    if args.num_processes is not None:
+        return _run_one_of_several(args, spec, start)
     meta = dict(create_store(args.out, spec, args.resume).attrs["kbjax_dataset"])
     try:
         if args.local_processes > 1:
@@ -60,6 +84,28 @@ def run_store(args) -> dict:
         raise DataFileError(f"{args.out!r}: {len(missing)} chunks were not written; rerun with --resume")
     return {"time_s": time.perf_counter() - start, "chunks": n_chunks(meta), "dtype": args.dtype,
             "processes": args.local_processes}
+
+
+def _run_one_of_several(args, spec, start) -> dict:
+    """Process `args.process_id` of `args.num_processes`: process 0 creates (or resumes) the
+    store, writes its chunks, waits for the others' and marks the store complete; any other
+    waits for the store, checks it is this run's, and writes its chunks."""
+    from ..store import create_store, n_chunks, wait_for_chunks, wait_for_store, write_chunks
+
+    process, processes = args.process_id, args.num_processes
+    if args.coordinator is not None:
+        from ..montecarlo import init_distributed
+
+        init_distributed(args.coordinator, processes, process)
+    if process != 0:
+        wait_for_store(args.out)
+    group = create_store(args.out, spec, resume=args.resume or process != 0)
+    chunks = n_chunks(group.attrs["kbjax_dataset"])
+    written = write_chunks(args.out, range(process, chunks, processes), progress=not args.quiet)
+    if process == 0:
+        wait_for_chunks(args.out)
+    return {"time_s": time.perf_counter() - start, "chunks": chunks, "dtype": args.dtype,
+            "processes": processes, "process_id": process, "chunks_written": written}
 
 
 def _write_in_processes(path, chunks, processes, progress):

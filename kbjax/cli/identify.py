@@ -1,6 +1,10 @@
 """`kbjax identify`: derivative lifting + bilinear EDMD on a data set, saved as a checkpoint."""
 
+import os
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 from ..progress import add_quiet_option
 from ..resources import MAX_ORDER
@@ -30,6 +34,9 @@ def add_parser(sub):
     p.add_argument("--ridge", type=nonnegative_float, default=0.0, help="Tikhonov regularization (default 0)")
     p.add_argument("--chunk", type=positive_int, default=1000, help="trajectories per batch (bounds memory)")
     p.add_argument("--out", required=True, help="output checkpoint directory (replaced if it exists)")
+    p.add_argument("--local-processes", type=positive_int, default=1, metavar="N",
+                   help="N processes on this machine, each on its own cores, accumulate a share of the chunks; "
+                   "their sums are added here (the model of one process, up to rounding; default 1)")
     add_quiet_option(p)
     p.set_defaults(run=run)
 
@@ -43,10 +50,13 @@ def run(args):
 
     check_checkpoint_path(args.out)
     start = time.perf_counter()
-    data = load_dataset(args.data)
     nominal = None if args.system is None else get_system(args.system)
-    model, report = identify(data, args.order, ridge=args.ridge, chunk=args.chunk, progress=not args.quiet,
-                             nominal=nominal)
+    fit = {"ridge": args.ridge, "chunk": args.chunk, "progress": not args.quiet, "nominal": nominal}
+    if args.local_processes > 1:
+        data, model, report = _identify_in_processes(args, fit)
+    else:
+        data = load_dataset(args.data)
+        model, report = identify(data, args.order, **fit)
     produced_by = versions()
     info = {"data_seed": data.seed, "data_trajectories": data.n_trajectories, "data_steps": data.steps,
             "data_param_ranges": data.param_ranges, "report": report, "versions": produced_by}
@@ -58,3 +68,72 @@ def run(args):
          f"({r['identify_s']:.1f} s)",
          {"out": str(args.out), **{k: r[k] for k in ("N", "n_raw", "rho", "n_samples", "condition_number",
                                                       "identify_s")}, "versions": produced_by})
+
+
+def _identify_in_processes(args, fit):
+    """`(data, model, report)` of `identify` with the blocks split between this process (part 0)
+    and `args.local_processes - 1` workers (`worker_main`), which write their sums to files
+    that this process adds in process order: no collectives."""
+    from ..dataset import load_dataset
+    from ..identify import identify
+    from ._workers import local_workers
+
+    n = args.local_processes
+    with tempfile.TemporaryDirectory(prefix="kbjax-identify-") as parts:
+        cmd = [sys.executable, "-c", "from kbjax.cli.identify import worker_main; worker_main()", args.data, parts,
+               str(args.order), str(args.chunk), args.system or ""]
+        with local_workers(cmd, n):
+            data = load_dataset(args.data)
+            model, report = identify(data, args.order, **fit, part=(0, n),
+                                     reduce=lambda eqs: _add_parts(eqs, Path(parts), n))
+    return data, model, report
+
+
+def _part_file(parts, i):
+    return Path(parts) / f"part{i}.npz"
+
+
+def _add_parts(eqs, parts, n, poll_s=0.1):
+    """`eqs` plus the sums of workers `1 .. n-1`, waiting for their files (a worker that fails
+    raises its `WorkerError`)."""
+    import numpy as np
+
+    from ._workers import failed_worker
+
+    for i in range(1, n):
+        while not _part_file(parts, i).exists():
+            failed = failed_worker()
+            if failed is not None:
+                raise failed
+            time.sleep(poll_s)
+        with np.load(_part_file(parts, i)) as part:
+            eqs.add((part["G"], part["R"], part["T"]), int(part["count"]))
+    return eqs
+
+
+def worker_main():
+    """A worker of `_identify_in_processes`: `argv = [data, parts_dir, order, chunk, system,
+    "--coordinator", ADDRESS, "--num-processes", N, "--process-id", P]` (as `local_workers`
+    starts it); writes the sums of part `P` of `N` to `parts_dir/partP.npz`."""
+    import numpy as np
+
+    from ..dataset import load_dataset
+    from ..errors import KbjaxError
+    from ..identify import normal_equations
+    from ..systems import get_system
+    from ._workers import exit_with_parent
+
+    exit_with_parent()
+    data_path, parts, order, chunk, system = sys.argv[1:6]
+    options = dict(zip(sys.argv[6::2], sys.argv[7::2]))
+    process, processes = int(options["--process-id"]), int(options["--num-processes"])
+    try:
+        nominal = get_system(system) if system else None
+        _, eqs, _, _ = normal_equations(load_dataset(data_path), int(order), int(chunk), nominal=nominal,
+                                        part=(process, processes))
+    except KbjaxError as err:
+        print(f"kbjax: error: {err}", file=sys.stderr)
+        sys.exit(1)
+    tmp = _part_file(parts, process).with_suffix(".tmp.npz")
+    np.savez(tmp, G=eqs.G, R=eqs.R, T=eqs.T, count=eqs.count)
+    os.replace(tmp, _part_file(parts, process))
