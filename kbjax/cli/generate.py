@@ -37,7 +37,9 @@ def add_parser(sub):
 def run(args):
     if is_store_path(args.out):
         info = run_store(args)
-        emit(args, f"wrote {args.out}: {args.n} trajectories x {args.steps} steps in {info['chunks']} chunks, "
+        share = "" if "process_id" not in info else \
+            f" (process {info['process_id']} of {info['processes']} wrote {info['chunks_written']})"
+        emit(args, f"wrote {args.out}: {args.n} trajectories x {args.steps} steps in {info['chunks']} chunks{share}, "
              f"dt={args.dt} s, seed={args.seed}, {args.dtype} ({info['time_s']:.1f} s)",
              {"out": args.out, "system": args.system, "n": args.n, "steps": args.steps, "dt": args.dt,
               "seed": args.seed, **info})
