@@ -318,3 +318,16 @@ def test_cli_processes_given_their_ids_write_the_same_store(store, tmp_path):
     for got, want in zip(arrays(open_store(out)), arrays(store), strict=True):
         assert np.array_equal(got, want)
     assert main(argv + ["--process-id", "2"]) == 2
+
+
+@pytest.mark.parametrize("extra, named", [(["--num-processes", "2"], "go together"),
+                                          (["--process-id", "0"], "go together"),
+                                          (["--coordinator", "h:1"], "--coordinator needs"),
+                                          (["--num-processes", "2", "--process-id", "2"], "below --num-processes 2"),
+                                          (["--num-processes", "2", "--process-id", "0", "--local-processes", "2"],
+                                           "exclude each other")])
+def test_cli_process_options_that_do_not_fit_are_usage_errors(tmp_path, capsys, extra, named):
+    out = tmp_path / "d.zarr"
+    assert main(["generate", "--n", "3", "--out", str(out), "--quiet", *extra]) == 2
+    assert named in capsys.readouterr().err and not out.exists()
+    assert main(["generate", "--n", "3", "--out", str(tmp_path / "d.npz"), "--quiet", *extra]) == 2
