@@ -1,0 +1,1 @@
+"""The studies built on the library: they use its public API; no library module imports from here."""

@@ -1,0 +1,236 @@
+"""Studies of the literature systems: the open-loop table and a closed-loop tracking run.
+
+For a system of `SETTINGS` (the planar quadrotor, the cart-pole) `run_system_study`:
+
+1. generates `train` training trajectories of `train_steps` RK4 steps of `dt` (seed `seed`;
+   each trajectory its own plant parameters, uniform in `system.training_param_ranges()`,
+   5-15 % off the nominal model) and identifies a KBM of order `rho` on the nominal model;
+2. **open loop** (as Table II): `test` fresh trajectories of `steps` steps from the same
+   distribution (seed `seed + 1`), predicted by KBM, LKBM, NM and LLNM from the first state
+   and the whole input sequence; `e_position` is the mean over trajectories and steps 1..S of
+   the Euclidean distance of the position outputs (quadrotor `x, z`; cart-pole `p`; m),
+   `e_theta` of the absolute angle error (rad);
+3. **closed loop**: K-BMPC with the identified KBM, NMPC and LMPC on the nominal model, all
+   with the same horizon and weights (`StudySettings`), track a smooth transfer (`reference`)
+   of the plant at the midpoint of the training ranges (the mismatched plant). Per
+   controller: `e_position` (mean position error, m), `e_theta` (mean |theta error|, rad),
+   `final_e_position` (m, last sample), `mean_stage_cost`, `qp_failures`, `solve_ms_median`.
+
+The references (`reference`): from rest at the origin, a quintic transfer of the positions
+(quadrotor `x: 0 -> 1 m`, `z: 0 -> 0.5 m`; cart-pole `p: 0 -> 0.5 m`) over `transfer_s`, then
+held for `hold_s`, the angles and angular rates 0 and the velocities the transfer's own. The
+quadrotor's thrusts are weighted about hover (`u^T R u` with a tiny `R`: the cost must not pull
+the thrusts below the weight); the cart-pole's force costs more, its pole angle most.
+"""
+
+import dataclasses
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..closed_loop import run_closed_loop
+from ..dataset import generate_dataset
+from ..identify import identify
+from ..models import LKBM, LLNM, NM
+from ..montecarlo.batched import BatchedMPC, controller_step, init_controller
+from ..mpc import MPCConfig, kbmpc, lmpc, nmpc
+from ..mpc.controllers import nmpc_config
+from ..openloop import calibrated_params, predict_batch
+from ..simulate import rk4_step
+from ..systems import get_system
+from ..validation import check_array
+
+__all__ = ["SETTINGS", "BatchedEpisodes", "StudySettings", "SystemStudyResult", "batched_episodes",
+           "closed_loop_table", "draw_plants", "open_loop_table", "reference", "run_system_study"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySettings:
+    """One system's study: `positions` (the output names of the position error), the sampling
+    time `dt` (s), the transfer `goal` (`{output name: final value}`), `transfer_s` and `hold_s`
+    (s), the MPC `horizon` (samples) and the diagonals of `Q: (n_y,)` and `R: (m,)`."""
+
+    positions: tuple[str, ...]
+    dt: float
+    goal: dict
+    transfer_s: float
+    hold_s: float
+    horizon: int
+    Q: tuple[float, ...]
+    R: tuple[float, ...]
+
+
+SETTINGS = {
+    "planar_quadrotor": StudySettings(("x", "z"), 0.02, {"x": 1.0, "z": 0.5}, 3.0, 1.0, 25,
+                                      (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4)),
+    "cart_pole": StudySettings(("p",), 0.01, {"p": 0.5}, 3.0, 1.0, 30,
+                               (10.0, 10.0, 0.1, 0.1), (1e-2,)),
+}
+OPENLOOP_MODELS = ("KBM", "LKBM", "NM", "LLNM")
+CONTROLLERS = ("kbmpc", "nmpc", "lmpc")
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemStudyResult:
+    """`openloop` (`{model: {"e_position", "e_theta"}}`), `closed_loop` (`{controller:
+    {metric: value}}`), the closed-loop runs `runs` (`{controller: ClosedLoopResult}`), the
+    study's `info` (sizes, plant, times) and both tables as `markdown`."""
+
+    openloop: dict
+    closed_loop: dict
+    runs: dict
+    info: dict
+    markdown: str
+
+
+def reference(system, settings: StudySettings) -> np.ndarray:
+    """The transfer of the module docstring, `(T, n_y)` sampled every `settings.dt` (the
+    outputs are the state for both systems, so it is also the reference state)."""
+    dt, names = settings.dt, list(system.output_names)
+    t = np.arange(round((settings.transfer_s + settings.hold_s) / dt) + 1) * dt
+    tau = np.clip(t / settings.transfer_s, 0.0, 1.0)
+    shape = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    rate = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / settings.transfer_s
+    y = np.zeros((len(t), system.n_y))
+    for name, goal in settings.goal.items():
+        y[:, names.index(name)] = goal * shape
+        y[:, names.index(name + "dot")] = goal * rate
+    return y
+
+
+def _errors(system, positions, y_true, y_pred):
+    """`{"e_position", "e_theta"}`: means over trajectories and steps 1..S of `y: (M, S+1, n_y)`."""
+    names = list(system.output_names)
+    diff = (np.asarray(y_pred) - np.asarray(y_true))[:, 1:]
+    position = [names.index(n) for n in positions]
+    return {"e_position": float(np.linalg.norm(diff[..., position], axis=-1).mean()),
+            "e_theta": float(np.abs(diff[..., names.index("theta")]).mean())}
+
+
+def open_loop_table(kbm, positions, n=200, steps=20, seed=1) -> dict:
+    """`{model: {"e_position", "e_theta"}}` of KBM, LKBM, NM and LLNM on `n` fresh trajectories
+    of `steps` steps (module docstring, item 2)."""
+    system, dt = kbm.lifting.system, kbm.dt
+    nm = NM(system, dt)
+    models = {"KBM": kbm, "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm)}
+    test = generate_dataset(system, n, steps, dt, seed=seed)
+    y_true = np.asarray(system.output(test.x.reshape(-1, system.n_x).T)).T.reshape(*test.x.shape[:2], -1)
+    return {label: _errors(system, positions, y_true, predict_batch(model, test.x[:, 0], test.u))
+            for label, model in models.items()}
+
+
+def closed_loop_table(kbm, settings: StudySettings, params=None):
+    """`({controller: metrics}, {controller: ClosedLoopResult})` of K-BMPC (the KBM `kbm`),
+    nominal NMPC and nominal LMPC tracking `reference` against the plant `params` (the
+    midpoint of the training ranges if omitted); module docstring, item 3."""
+    system, dt = kbm.lifting.system, kbm.dt
+    params = calibrated_params(system) if params is None else params
+    config = MPCConfig(horizon=settings.horizon, Q=list(settings.Q), R=list(settings.R))
+    controllers = {"kbmpc": kbmpc(kbm, config), "nmpc": nmpc(system, dt, nmpc_config(config)),
+                   "lmpc": lmpc(system, dt, config)}
+    y_ref = reference(system, settings)
+    names = list(system.output_names)
+    position = [names.index(n) for n in settings.positions]
+    table, runs = {}, {}
+    for label, controller in controllers.items():
+        run = run_closed_loop(controller, system, y_ref, y_ref[0], params, dt)
+        err = run.y - run.y_ref
+        distance = np.linalg.norm(err[:, position], axis=-1)
+        table[label] = {"e_position": float(distance.mean()),
+                        "e_theta": float(np.abs(err[:, names.index("theta")]).mean()),
+                        "final_e_position": float(distance[-1]),
+                        **{k: run.metrics[k] for k in ("mean_stage_cost", "qp_failures", "solve_ms_median")}}
+        runs[label] = run
+    return table, runs
+
+
+def _markdown(name, info, openloop, closed_loop):
+    lines = [f"## {name}: open loop ({info['test']} trajectories of {info['steps']} steps, dt {info['dt']} s)", "",
+             "| model | e_position (m) | e_theta (rad) |", "|---|---|---|"]
+    lines += [f"| {k} | {v['e_position']:.4g} | {v['e_theta']:.4g} |" for k, v in openloop.items()]
+    lines += ["", f"KBM/NM position: {info['KBM/NM_position']:.3f}", "",
+              f"## {name}: closed loop (horizon {info['horizon']}, plant {info['plant']})", "",
+              "| controller | e_position (m) | e_theta (rad) | final e_position (m) | stage cost | QP failures "
+              "| solve ms (median) |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {k} | {v['e_position']:.4g} | {v['e_theta']:.4g} | {v['final_e_position']:.4g} | "
+              f"{v['mean_stage_cost']:.4g} | {v['qp_failures']} | {v['solve_ms_median']:.3g} |"
+              for k, v in closed_loop.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run_system_study(name: str, train: int = 2000, train_steps: int = 20, test: int = 200, steps: int = 20,
+                     rho: int = 2, seed: int = 0, settings: StudySettings | None = None) -> SystemStudyResult:
+    """The study of the module docstring for the registered system `name` (a key of
+    `SETTINGS`, or any system with `settings` given). Returns a `SystemStudyResult`."""
+    system = get_system(name)
+    settings = SETTINGS[name] if settings is None else settings
+    start = time.perf_counter()
+    data = generate_dataset(system, train, train_steps, settings.dt, seed=seed)
+    kbm, report = identify(data, rho)
+    identify_s = time.perf_counter() - start
+    openloop = open_loop_table(kbm, settings.positions, test, steps, seed + 1)
+    plant = calibrated_params(system)
+    closed_loop, runs = closed_loop_table(kbm, settings, plant)
+    info = {"system": name, "train": train, "train_steps": train_steps, "test": test, "steps": steps,
+            "dt": settings.dt, "rho": rho, "N": report["N"], "horizon": settings.horizon,
+            "Q": list(settings.Q), "R": list(settings.R), "seed": seed, "identify_s": identify_s,
+            "plant": {k: float(getattr(plant, k)) for k in system.param_names},
+            "KBM/NM_position": openloop["KBM"]["e_position"] / openloop["NM"]["e_position"],
+            "KBMPC/NMPC_position": closed_loop["kbmpc"]["e_position"] / closed_loop["nmpc"]["e_position"]}
+    return SystemStudyResult(openloop, closed_loop, runs, info, _markdown(name, info, openloop, closed_loop))
+
+
+class BatchedEpisodes(eqx.Module):
+    """The closed loops of `K` episodes: states `x: (K, T+1, n_x)`, applied inputs `u: (K, T, m)`,
+    outputs `y: (K, T+1, n_y)`, QP `failures: (K, T)` and the episodes' plant `params`."""
+
+    x: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    failures: np.ndarray
+    params: object
+
+
+def draw_plants(system, episodes: int, seed: int = 0):
+    """`episodes` plants, each parameter uniform in `system.training_param_ranges()` (from
+    `numpy.random.default_rng(seed)`): `system.make_params` with `(episodes,)` leaves."""
+    rng = np.random.default_rng(seed)
+    ranges = system.training_param_ranges()
+    return system.make_params(**{k: rng.uniform(*ranges[k], episodes) for k in system.param_names})
+
+
+@eqx.filter_jit
+def _batched_loop(mpc, system, y_pad, x0, params, dt, steps):
+    def step(carry, t):
+        x, state = carry
+        window = jax.lax.dynamic_slice(y_pad, (t + 1, 0), (mpc.horizon, y_pad.shape[1]))
+        u, state, record = controller_step(mpc, state, x, window)
+        x_next = rk4_step(system, x.T, u.T, params, dt).T
+        return (x_next, state), (x_next, u, record.failures)
+
+    _, (x, u, failures) = jax.lax.scan(step, (x0, init_controller(mpc, x0)), jnp.arange(steps))
+    return x, u, failures
+
+
+def batched_episodes(controller, y_ref, x0, params, dt: float) -> BatchedEpisodes:
+    """Run `K` episodes of `controller` (an `IterativeMPC`, e.g. `kbmpc(kbm)`) at once, one
+    jitted `lax.scan` over the samples with the batched JAX-QP controller of the Monte Carlo
+    engine (`montecarlo.batched.BatchedMPC`), each against its own plant (`params` with `(K,)`
+    leaves, e.g. `draw_plants`) from `x0: (K, n_x)` along `y_ref: (T+1, n_y)` every `dt` s.
+
+    Unlike `montecarlo.run_montecarlo`, whose episodes draw the tractor-trailer's slip and pose
+    offsets, this takes any system's parameters; no noise, delay or dead zone."""
+    system = controller.system
+    y_ref = check_array("y_ref", y_ref, (None, system.n_y))
+    x0 = check_array("x0", x0, (None, system.n_x))
+    system.check_params(params)
+    mpc = BatchedMPC.from_controller(controller)
+    y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
+    steps = len(y_ref) - 1
+    x, u, failures = _batched_loop(mpc, system, y_pad, jnp.asarray(x0), params, jnp.float64(dt), steps)
+    x = np.concatenate([np.asarray(x0)[:, None], np.swapaxes(np.asarray(x), 0, 1)], axis=1)
+    y = np.asarray(jax.vmap(jax.vmap(system.output))(jnp.asarray(x)))
+    return BatchedEpisodes(x, np.swapaxes(np.asarray(u), 0, 1), y, np.swapaxes(np.asarray(failures), 0, 1), params)
