@@ -4,7 +4,8 @@ For a system of `SETTINGS` (the planar quadrotor, the cart-pole) `run_system_stu
 
 1. generates `train` training trajectories of `train_steps` RK4 steps of `dt` (seed `seed`;
    each trajectory its own plant parameters, uniform in `system.training_param_ranges()`,
-   5-15 % off the nominal model) and identifies a KBM of order `rho` on the nominal model;
+   5-15 % off the nominal model) and identifies a KBM of order `rho` on the nominal model
+   (`dt`, `train_steps`, `rho` and the MPC's tuning per system in `SETTINGS`);
 2. **open loop** (as Table II): `test` fresh trajectories of `steps` steps from the same
    distribution (seed `seed + 1`), predicted by KBM, LKBM, NM and LLNM from the first state
    and the whole input sequence; `e_position` is the mean over trajectories and steps 1..S of
@@ -18,9 +19,16 @@ For a system of `SETTINGS` (the planar quadrotor, the cart-pole) `run_system_stu
 
 The references (`reference`): from rest at the origin, a quintic transfer of the positions
 (quadrotor `x: 0 -> 1 m`, `z: 0 -> 0.5 m`; cart-pole `p: 0 -> 0.5 m`) over `transfer_s`, then
-held for `hold_s`, the angles and angular rates 0 and the velocities the transfer's own. The
-quadrotor's thrusts are weighted about hover (`u^T R u` with a tiny `R`: the cost must not pull
-the thrusts below the weight); the cart-pole's force costs more, its pole angle most.
+held for `hold_s`, the angles and angular rates 0 and the velocities the transfer's own.
+
+Tuning (`SETTINGS`): the quadrotor samples every 0.02 s with a horizon of 25 steps (0.5 s, the
+time its thrusts take to tilt it and move it sideways); the stage cost weighs its thrusts
+absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the cost pull them below its weight. The
+cart-pole samples every 0.02 s with 25 steps (0.5 s, long enough to bring the cart back
+without letting the pole fall; at 0.3 s the cart ran to the end of its track), a KBM of order
+3 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
+beyond them), and weighs the cart's position and the pole's angle 10, their rates 1, the force
+1e-2 per N^2.
 """
 
 import dataclasses
@@ -51,7 +59,8 @@ __all__ = ["SETTINGS", "BatchedEpisodes", "StudySettings", "SystemStudyResult", 
 class StudySettings:
     """One system's study: `positions` (the output names of the position error), the sampling
     time `dt` (s), the transfer `goal` (`{output name: final value}`), `transfer_s` and `hold_s`
-    (s), the MPC `horizon` (samples) and the diagonals of `Q: (n_y,)` and `R: (m,)`."""
+    (s), the MPC `horizon` (samples), the diagonals of `Q: (n_y,)` and `R: (m,)`, the KBM's
+    order `rho` and the training trajectories' length `train_steps` (samples)."""
 
     positions: tuple[str, ...]
     dt: float
@@ -61,13 +70,15 @@ class StudySettings:
     horizon: int
     Q: tuple[float, ...]
     R: tuple[float, ...]
+    rho: int = 2
+    train_steps: int = 20
 
 
 SETTINGS = {
     "planar_quadrotor": StudySettings(("x", "z"), 0.02, {"x": 1.0, "z": 0.5}, 3.0, 1.0, 25,
                                       (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4)),
-    "cart_pole": StudySettings(("p",), 0.01, {"p": 0.5}, 3.0, 1.0, 30,
-                               (10.0, 10.0, 0.1, 0.1), (1e-2,)),
+    "cart_pole": StudySettings(("p",), 0.02, {"p": 0.5}, 3.0, 1.0, 25,
+                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=3, train_steps=25),
 }
 OPENLOOP_MODELS = ("KBM", "LKBM", "NM", "LLNM")
 CONTROLLERS = ("kbmpc", "nmpc", "lmpc")
@@ -161,12 +172,13 @@ def _markdown(name, info, openloop, closed_loop):
     return "\n".join(lines) + "\n"
 
 
-def run_system_study(name: str, train: int = 2000, train_steps: int = 20, test: int = 200, steps: int = 20,
-                     rho: int = 2, seed: int = 0, settings: StudySettings | None = None) -> SystemStudyResult:
+def run_system_study(name: str, train: int = 2000, test: int = 200, steps: int = 20, seed: int = 0,
+                     settings: StudySettings | None = None) -> SystemStudyResult:
     """The study of the module docstring for the registered system `name` (a key of
     `SETTINGS`, or any system with `settings` given). Returns a `SystemStudyResult`."""
     system = get_system(name)
     settings = SETTINGS[name] if settings is None else settings
+    rho, train_steps = settings.rho, settings.train_steps
     start = time.perf_counter()
     data = generate_dataset(system, train, train_steps, settings.dt, seed=seed)
     kbm, report = identify(data, rho)
