@@ -98,8 +98,9 @@ class SystemStudyResult:
 
 
 def reference(system, settings: StudySettings) -> np.ndarray:
-    """The transfer of the module docstring, `(T, n_y)` sampled every `settings.dt` (the
-    outputs are the state for both systems, so it is also the reference state)."""
+    """The transfer of the module docstring, `(T, n_y)` sampled every `settings.dt`; each output
+    `name` of `settings.goal` has its rate in the output `name + "dot"` (the outputs are the
+    state for both systems, so it is also the reference state)."""
     dt, names = settings.dt, list(system.output_names)
     t = np.arange(round((settings.transfer_s + settings.hold_s) / dt) + 1) * dt
     tau = np.clip(t / settings.transfer_s, 0.0, 1.0)
