@@ -26,8 +26,8 @@ time its thrusts take to tilt it and move it sideways); the stage cost weighs it
 absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the cost pull them below its weight. The
 cart-pole samples every 0.02 s with 25 steps (0.5 s, long enough to bring the cart back
 without letting the pole fall; at 0.3 s the cart ran to the end of its track), a KBM of order
-3 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
-beyond them), and weighs the cart's position and the pole's angle 10, their rates 1, the force
+4 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
+beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's error), and weighs the cart's position and the pole's angle 10, their rates 1, the force
 1e-2 per N^2.
 """
 
@@ -78,7 +78,7 @@ SETTINGS = {
     "planar_quadrotor": StudySettings(("x", "z"), 0.02, {"x": 1.0, "z": 0.5}, 3.0, 1.0, 25,
                                       (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4)),
     "cart_pole": StudySettings(("p",), 0.02, {"p": 0.5}, 3.0, 1.0, 25,
-                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=3, train_steps=25),
+                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=4, train_steps=25),
 }
 OPENLOOP_MODELS = ("KBM", "LKBM", "NM", "LLNM")
 CONTROLLERS = ("kbmpc", "nmpc", "lmpc")
