@@ -9,9 +9,10 @@ imports from here.
 - `adaptation`: K-BMPC against adaptive K-BMPC, NMPC, LMPC and the oracle over seeded plants;
 - `robustness`: K-BMPC, LMPC and NMPC under noise, delay, dead zone, pose error and slip;
 - `montecarlo_study`: a Monte Carlo run's summary, Markdown report and figures;
+- `systems`: the open-loop and closed-loop study of the planar quadrotor and the cart-pole;
 - `reproduce`: the whole paper in one call (`kbjax reproduce`);
 - `report`: the Markdown table helpers and the versions footer every report shares;
 - `figures`: every matplotlib figure (the studies', a closed-loop run's, a reference's).
 """
 
-__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "tracking"]
+__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "systems", "tracking"]
