@@ -15,4 +15,5 @@ imports from here.
 - `figures`: every matplotlib figure (the studies', a closed-loop run's, a reference's).
 """
 
-__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "systems", "tracking"]
+__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "systems",
+           "tracking"]
