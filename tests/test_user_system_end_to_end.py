@@ -8,6 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from kbjax.openloop import predict_batch
 
 from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import generate_dataset
@@ -16,7 +17,6 @@ from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
 from kbjax.mpc.controllers import nmpc_config
-from kbjax.openloop import predict_batch
 from kbjax.studies.systems import batched_episodes, draw_plants
 from kbjax.systems import ControlAffineSystem, get_system
 from kbjax.systems.base import LinearConstraints

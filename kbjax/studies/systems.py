@@ -27,8 +27,8 @@ absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the cost pull them below its 
 cart-pole samples every 0.02 s with 25 steps (0.5 s, long enough to bring the cart back
 without letting the pole fall; at 0.3 s the cart ran to the end of its track), a KBM of order
 4 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
-beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's error), and weighs the cart's position and the pole's angle 10, their rates 1, the force
-1e-2 per N^2.
+beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's error), and
+weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-2 per N^2.
 """
 
 import dataclasses
