@@ -40,3 +40,13 @@ def test_a_small_quadrotor_study_gives_both_tables():
         assert metrics["qp_failures"] == 0 and metrics["e_position"] < 0.8 * at_rest
     assert "| kbmpc |" in study.markdown and "| KBM |" in study.markdown
     assert study.info["plant"] == {"mass": 2.2, "inertia": 1.1}
+
+
+def test_reproduce_offers_the_studied_systems_and_refuses_quick(tmp_path, capsys):
+    from kbjax.cli import main
+    from kbjax.cli.reproduce import LITERATURE_SYSTEMS
+    from kbjax.studies.systems import SETTINGS
+
+    assert LITERATURE_SYSTEMS == tuple(sorted(SETTINGS))
+    assert main(["reproduce", "--system", "cart_pole", "--quick", "--out", str(tmp_path / "r")]) == 2
+    assert "--quick and --model apply to the paper's study" in capsys.readouterr().err

@@ -6,6 +6,8 @@ from ..progress import add_quiet_option
 from ._output import emit
 from ._types import UsageError, nonnegative_int
 
+LITERATURE_SYSTEMS = ("cart_pole", "planar_quadrotor")
+
 
 def add_parser(sub):
     p = sub.add_parser(
@@ -22,11 +24,17 @@ def add_parser(sub):
     p.add_argument("--seed", type=nonnegative_int, default=0, help="training data seed (default 0)")
     p.add_argument("--quick", action="store_true", help="shipped checkpoint, smaller study (under a minute)")
     p.add_argument("--model", help="with --quick: the checkpoint to use (default: the shipped one)")
+    p.add_argument("--system", choices=LITERATURE_SYSTEMS,
+                   help="instead of the paper's study, the study of a system from the Koopman-control literature: "
+                   "its data, KBM, open-loop table (KBM, LKBM, NM, LLNM) and closed-loop tracking of K-BMPC, "
+                   "NMPC and LMPC against a plant off nominal (kbjax.studies.systems; a few minutes)")
     add_quiet_option(p)
     p.set_defaults(run=run)
 
 
 def run(args):
+    if args.system is not None:
+        return _run_system(args)
     from ..studies.reproduce import reproduce
 
     if args.model is not None and not args.quick:
@@ -39,3 +47,20 @@ def run(args):
          f"{errors}; the tables are in {args.out}/summary.md",
          {"out": args.out, "time_s": seconds} | {k: result[k] for k in ("files", "openloop", "tracking", "stage_s",
                                                                          "sizes", "config")})
+
+
+def _run_system(args):
+    from ..io import check_output_dir
+    from ..studies.systems import run_system_study, write_system_study
+
+    if args.quick or args.model is not None:
+        raise UsageError("--quick and --model apply to the paper's study, not to --system")
+    check_output_dir(args.out)
+    start = time.perf_counter()
+    study = run_system_study(args.system, seed=args.seed)
+    files = write_system_study(study, args.out)
+    info = study.info
+    emit(args, f"wrote {len(files)} files to {args.out}/ in {time.perf_counter() - start:.0f} s: {args.system} "
+         f"KBM/NM position error {info['KBM/NM_position']:.2f}, K-BMPC/NMPC tracking error "
+         f"{info['KBMPC/NMPC_position']:.2f}; the tables are in {args.out}/summary.md",
+         {"out": args.out, "info": info, "openloop": study.openloop, "closed_loop": study.closed_loop})

@@ -52,7 +52,8 @@ from ..systems import get_system
 from ..validation import check_array
 
 __all__ = ["SETTINGS", "BatchedEpisodes", "StudySettings", "SystemStudyResult", "batched_episodes",
-           "closed_loop_table", "draw_plants", "open_loop_table", "reference", "run_system_study"]
+           "closed_loop_table", "draw_plants", "open_loop_table", "reference", "run_system_study",
+           "write_system_study"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,3 +248,17 @@ def batched_episodes(controller, y_ref, x0, params, dt: float) -> BatchedEpisode
     x = np.concatenate([np.asarray(x0)[:, None], np.swapaxes(np.asarray(x), 0, 1)], axis=1)
     y = np.asarray(jax.vmap(jax.vmap(system.output))(jnp.asarray(x)))
     return BatchedEpisodes(x, np.swapaxes(np.asarray(u), 0, 1), y, np.swapaxes(np.asarray(failures), 0, 1), params)
+
+
+def write_system_study(study: SystemStudyResult, out_dir) -> list:
+    """Write `study` to `out_dir`: `summary.md` (both tables) and `systems_study.json`; returns the paths."""
+    from pathlib import Path
+
+    from .report import write_json_report, write_markdown
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_markdown(out / "summary.md", study.markdown)
+    write_json_report(out / "systems_study.json", {"info": study.info, "openloop": study.openloop,
+                                                  "closed_loop": study.closed_loop})
+    return [out / "summary.md", out / "systems_study.json"]
