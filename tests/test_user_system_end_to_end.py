@@ -8,11 +8,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from kbjax.openloop import predict_batch
 
 from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import generate_dataset
 from kbjax.errors import InvalidInputError
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
