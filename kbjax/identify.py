@@ -11,6 +11,8 @@ added across the processes, so every process identifies the same model.
 """
 
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -29,7 +31,7 @@ from .store import StoredDataset
 from .systems import ControlAffineSystem
 from .validation import check_positive
 
-__all__ = ["identify", "nominal_system"]
+__all__ = ["Share", "identify", "nominal_system", "normal_equations"]
 
 
 @eqx.filter_jit
@@ -144,8 +146,17 @@ def _sum_across_processes(eqs):
     return eqs
 
 
+class Share(NamedTuple):
+    """This process's share of a data set identified by several: the blocks of part
+    `part = (index, count)`, and `reduce(eqs)`, which returns the sums of every part's
+    `NormalEquations` from this one's."""
+
+    part: tuple[int, int]
+    reduce: Callable[[NormalEquations], NormalEquations] | None = None
+
+
 def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False, *, nominal=None,
-             part=None, reduce=None):
+             share: Share | None = None):
     """Identify a `KBM` of order `rho` from a `Dataset` (or a `StoredDataset`).
 
     `nominal`: the system the derivative lifting is built on, at its nominal parameters (the
@@ -153,10 +164,10 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     not (default: the data set's own system, `nominal_system`). Only the used steps of the
     data set enter the fit (`Dataset.valid`).
 
-    Several processes: this one accumulates part `part = (index, count)` of the blocks
-    (`normal_equations`), then `reduce(eqs)` returns the sums of every part. Default: in a
-    `jax.distributed` run of `count` processes, this process's part, reduced by
-    `NormalEquations.sum_across_processes`; else the whole data set.
+    Several processes: `share` (a `Share`): this one accumulates part `share.part = (index,
+    count)` of the blocks (`normal_equations`), then `share.reduce(eqs)` returns the sums of
+    every part. Default: in a `jax.distributed` run of `count` processes, this process's part,
+    reduced by `NormalEquations.sum_across_processes`; else the whole data set.
 
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
@@ -166,10 +177,11 @@ def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=
     if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
         # checked here, not only by the solve: that comes after the whole data set is lifted
         raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
-    if part is None:
+    if share is None:
         part = (jax.process_index(), jax.process_count())
-        if reduce is None and part[1] > 1:
-            reduce = _sum_across_processes
+        reduce = _sum_across_processes if part[1] > 1 else None
+    else:
+        part, reduce = share
     lifting, eqs, lifting_s, accumulate_s = _normal_equations(data, system, rho, chunk, n_prune_samples, progress,
                                                               part)
     t1 = time.perf_counter()

@@ -224,7 +224,7 @@ def test_a_one_sample_reference_is_refused_as_too_short(tmp_path, tractor):
         arrays = {k: f[k] for k in f.files}
     one = {**arrays, "t": arrays["t"][:1], "x": arrays["x"][:1], "y": arrays["y"][:1], "u": arrays["u"][:0]}
     save_npz(tmp_path / "one.npz", **one)
-    with pytest.raises(DataFileError, match=r"needs T >= 2 samples, t has shape \(1,\)"):
+    with pytest.raises(DataFileError, match=r"y must be \(T, n_y\) with T >= 2 samples, got shape \(1, 8\)"):
         load_reference(tmp_path / "one.npz")
     save_npz(tmp_path / "complex.npz", **{**arrays, "walls": arrays["walls"] + 0j})
     with pytest.raises(DataFileError, match="walls must be a numeric array .*complex"):

@@ -42,15 +42,17 @@ def _is_public(name):
 
 def public_names(path):
     """Dotted names, relative to the module, of the public functions and classes that `path`
-    defines and of those classes' public methods; the names in `__all__` if it is given."""
+    defines and of those classes' public methods; of those, only the ones `__all__` lists if it
+    is given (names a package's `__all__` re-exports are documented where they are defined)."""
     tree = ast.parse(path.read_text())
+    exported = None
     for node in tree.body:
         targets = node.targets if isinstance(node, ast.Assign) else []
         if any(isinstance(t, ast.Name) and t.id == "__all__" for t in targets):
             try:
-                return sorted(ast.literal_eval(node.value))
+                exported = set(ast.literal_eval(node.value))
             except ValueError:  # built from other names (a lazy package's re-exports): its own definitions count
-                break
+                pass
     names = []
     for node in tree.body:
         if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and _is_public(node.name):
@@ -59,7 +61,7 @@ def public_names(path):
             names.append(node.name)
             names += [f"{node.name}.{m.name}" for m in node.body
                       if isinstance(m, ast.FunctionDef | ast.AsyncFunctionDef) and _is_public(m.name)]
-    return names
+    return [n for n in names if exported is None or n.split(".")[0] in exported]
 
 
 def directives():

@@ -4,9 +4,9 @@ motion, their equilibria and conserved quantities, and a numpy RK4."""
 import jax
 import numpy as np
 import pytest
-from kbjax.openloop import predict_batch
 
 from kbjax.dataset import generate_dataset
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.simulate import simulate

@@ -73,7 +73,7 @@ def _identify_in_processes(args, fit):
     and `args.local_processes - 1` workers (`worker_main`), which write their sums to files
     that this process adds in process order: no collectives."""
     from ..dataset import load_dataset
-    from ..identify import identify
+    from ..identify import Share, identify
     from ._workers import local_workers
 
     n = args.local_processes
@@ -82,8 +82,8 @@ def _identify_in_processes(args, fit):
                str(args.order), str(args.chunk), args.system or ""]
         with local_workers(cmd, n):
             data = load_dataset(args.data, system=fit["nominal"])
-            model, report = identify(data, args.order, **fit, part=(0, n),
-                                     reduce=lambda eqs: _add_parts(eqs, Path(parts), n))
+            model, report = identify(data, args.order, **fit,
+                                     share=Share((0, n), lambda eqs: _add_parts(eqs, Path(parts), n)))
     return data, model, report
 
 

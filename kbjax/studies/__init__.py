@@ -15,5 +15,4 @@ imports from here.
 - `figures`: every matplotlib figure (the studies', a closed-loop run's, a reference's).
 """
 
-__all__ = ["adaptation", "figures", "montecarlo_study", "openloop", "reproduce", "report", "robustness", "systems",
-           "tracking"]
+__all__: list[str] = []  # the studies are the submodules, imported by name
