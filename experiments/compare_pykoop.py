@@ -47,14 +47,16 @@ def trailer_position(system, x):
     return np.stack([x1, y1], axis=-1)
 
 
-def errors(system, x_true, x_pred):
-    """Table II's mean errors (1e-4 m / rad) of predicted states `(M, S+1, 6)` on steps 1..S."""
+def errors(system, x_true, x_pred, trailer_pred=None):
+    """Table II's mean errors (1e-4 m / rad) of predicted states `(M, S+1, 6)` on steps 1..S;
+    the trailer's predicted position `(M, S+1, 2)` is `trailer_pred` if given (the KBM predicts
+    it as an output, as Table II reads it), else eq. 2 of the predicted state."""
     t, p = x_true[:, 1:], x_pred[:, 1:]
+    trailer = trailer_position(system, x_pred) if trailer_pred is None else trailer_pred
     wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
     return {
         "e_x0y0": float(SCALE * np.linalg.norm(p[..., :2] - t[..., :2], axis=-1).mean()),
-        "e_x1y1": float(SCALE * np.linalg.norm(trailer_position(system, p) - trailer_position(system, t),
-                                               axis=-1).mean()),
+        "e_x1y1": float(SCALE * np.linalg.norm(trailer[:, 1:] - trailer_position(system, t), axis=-1).mean()),
         "e_theta0": float(SCALE * np.abs(wrap(p[..., 2] - t[..., 2])).mean()),
         "e_theta1": float(SCALE * np.abs(wrap(p[..., 3] - t[..., 3])).mean()),
     }
@@ -128,7 +130,8 @@ def main(argv=None):
     out = {"protocol": {"n_train": args.n_train, "train_steps": TRAIN_STEPS, "n_test": args.n_test,
                         "steps": args.steps, "train_seed": TRAIN_SEED, "test_seed": TEST_SEED,
                         "units": "1e-4 m / 1e-4 rad, mean over test trajectories and steps 1..S"},
-           "KBM (shipped)": {**errors(system, test.x, x_kbm), "predict_s": kbm_s}}
+           "KBM (shipped)": {**errors(system, test.x, x_kbm, y_kbm[..., [names.index("x1"), names.index("y1")]]),
+                             "predict_s": kbm_s}}
     for label, trig in (("pykoop poly2", False), ("pykoop poly2+trig", True)):
         pipeline, fit_s = fit_pykoop(pykoop, train.x, train.u, trig)
         start = time.perf_counter()
