@@ -3,6 +3,7 @@
 from .base import ControlAffineSystem as ControlAffineSystem
 from .base import LinearConstraints as LinearConstraints
 from .base import check_system as check_system
+from .base import with_nominal as with_nominal
 from .cart_pole import CartPole as CartPole
 from .cart_pole import CartPoleParams as CartPoleParams
 from .linear import LinearParams as LinearParams

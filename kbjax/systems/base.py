@@ -16,6 +16,7 @@ each state component is then one contiguous vector.
 """
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -56,6 +57,9 @@ class ControlAffineSystem(eqx.Module):
     output_names: ClassVar[tuple[str, ...]]
     param_names: ClassVar[tuple[str, ...]]
 
+    # `((name, value), ...)`: nominal parameters other than `make_params`' defaults (`with_nominal`).
+    nominal_values: tuple[tuple[str, float], ...] = eqx.field(default=(), static=True, kw_only=True)
+
     # --- the model -------------------------------------------------------------------------
     @abc.abstractmethod
     def drift(self, x, params):
@@ -89,8 +93,9 @@ class ControlAffineSystem(eqx.Module):
         """The parameter pytree; missing values take their nominal value."""
 
     def nominal_params(self):
-        """Parameters of the nominal model used for lifting and the nominal controllers."""
-        return self.make_params()
+        """Parameters of the nominal model used for lifting and the nominal controllers:
+        `make_params`' defaults, but for those set by `with_nominal`."""
+        return self.make_params(**dict(self.nominal_values))
 
     def param_bounds(self):
         """`{name: (low, high)}`: values outside are rejected by `check_params` (low exclusive)."""
@@ -152,6 +157,34 @@ class ControlAffineSystem(eqx.Module):
     @property
     def n_y(self):
         return len(self.output_names)
+
+
+def with_nominal(system: ControlAffineSystem, **values: float) -> ControlAffineSystem:
+    """A copy of `system` whose nominal parameters (`nominal_params`) take `values` (`{name:
+    float}`, names from `system.param_names`); the others keep their defaults. Everything built
+    on the nominal model follows: the derivative lifting, `NM`, the nominal controllers and a
+    checkpoint's system record. `InvalidInputError` for an unknown name or a value that is not a
+    real number or lies outside `param_bounds`. `with_nominal(system)` restores the defaults.
+
+    Example: the tractor-trailer's lifting at the training distribution's midpoint,
+    `identify(data, nominal=with_nominal(TractorTrailer(), mu=0.98, kappa=0.94))`.
+    """
+    if not isinstance(system, ControlAffineSystem):
+        raise InvalidInputError(f"system must be a kbjax system (kbjax.systems), got {type(system).__name__}")
+    unknown = sorted(set(values) - set(system.param_names))
+    if unknown:
+        raise InvalidInputError(f"system {system.name!r} has no parameter {unknown[0]!r}; "
+                                f"its parameters are {list(system.param_names)}")
+    pairs = []
+    for name in system.param_names:  # in the system's order, so equal values give equal systems
+        if name in values:
+            value = values[name]
+            if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+                raise InvalidInputError(f"nominal {name} must be a real number, got {value!r}")
+            pairs.append((name, float(value)))
+    renominalized = dataclasses.replace(system, nominal_values=tuple(pairs))
+    renominalized.check_params(renominalized.nominal_params())
+    return renominalized
 
 
 # --- the check at first use ----------------------------------------------------------------

@@ -51,6 +51,8 @@ def _fields(system: ControlAffineSystem) -> dict[str, Any]:
             out[field.name] = value
         elif isinstance(value, tuple) and all(isinstance(v, bool | int | float | str) for v in value):
             out[field.name] = list(value)
+        elif field.name == "nominal_values":  # ((name, value), ...) of `with_nominal`
+            out[field.name] = [[name, float(v)] for name, v in value]
         else:
             raise SystemIdentityError(f"system {import_path(system)}: field {field.name!r} is a "
                                       f"{type(value).__name__}; only numbers, strings and tuples of them can be "
@@ -98,12 +100,17 @@ def rebuild(description: dict[str, Any]) -> ControlAffineSystem:
                                   ) from None
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):
         raise SystemIdentityError(f"{path} is not a kbjax ControlAffineSystem class")
-    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in description["fields"].items()}
+    fields = {k: _tuples(v) for k, v in description["fields"].items()}
     try:
         return obj(**fields)
     except TypeError as err:
         raise SystemIdentityError(f"cannot construct the system {path} with the recorded fields {fields} ({err})"
                                   ) from None
+
+
+def _tuples(value):
+    """`value` with its (nested) JSON lists as tuples."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 def check_fingerprint(system: ControlAffineSystem, description: dict[str, Any]) -> ControlAffineSystem:
