@@ -1,0 +1,74 @@
+"""The re-lifted KBM: a KBM that lifts its predicted state again at every step.
+
+A KBM predicts `z_{k+1} = A z_k + B u_k + sum_j u_kj H_j z_k` in the lifted space, and the
+lifted state drifts off the lifting's manifold `{psi(x)}` step by step: the truncated
+observables of the derivative tower have no exact bilinear dynamics. Over 80 steps (4 s) of the
+tractor-trailer the drift dominates: the shipped KBM predicts the tractor position worse than
+the nominal model it corrects (issue 21).
+
+`ReliftedKBM` reads the state out of the predicted lifted state and lifts it again before the
+next step:
+
+    x_{k+1} = S (A psi(x_k) + B u_k + sum_j u_kj H_j psi(x_k)),    y_k = h(x_k),
+
+with `S` the rows of the lifted state that hold the state components (outputs named like a
+state; the tractor-trailer's outputs start with its whole state). Each step is then the KBM's
+one-step prediction, which EDMD fits; the errors of later steps no longer compound in the
+lifted space. It is a nonlinear model of the `n_x` states (like `NM`): controllers linearize it
+with the generic `jax.jacfwd` of `AbstractLiftedModel`.
+"""
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from .errors import InvalidInputError
+from .models import KBM, AbstractLiftedModel
+
+__all__ = ["ReliftedKBM", "state_rows"]
+
+
+def state_rows(system) -> tuple[int, ...]:
+    """`(n_x,)` indices of the outputs of `system` named like its states, in state order (the
+    rows of a KBM's lifted state `z[:n_y] = h(x)` that hold `x`); `InvalidInputError` if a state
+    is not an output."""
+    missing = [name for name in system.state_names if name not in system.output_names]
+    if missing:
+        raise InvalidInputError(f"system {system.name!r}: the re-lifted KBM reads the state from the outputs, and "
+                                f"the states {missing} are not among its outputs {list(system.output_names)}")
+    return tuple(system.output_names.index(name) for name in system.state_names)
+
+
+class ReliftedKBM(AbstractLiftedModel):
+    """`kbm` predicting with its lifting re-applied at every step (module docstring). Its model
+    state is the system's state: `lift(x) = x: (n_x,)`, `step(x, u) -> (n_x,)`,
+    `output(x) = h(x): (n_y,)`."""
+
+    kbm: KBM
+    rows: tuple[int, ...] = eqx.field(static=True)
+
+    def __init__(self, kbm: KBM):
+        if not isinstance(kbm, KBM):
+            raise InvalidInputError(f"kbm must be a KBM (kbjax.models.KBM), got {type(kbm).__name__}")
+        self.kbm = kbm
+        self.rows = state_rows(kbm.system)
+
+    @property
+    def system(self):
+        return self.kbm.system
+
+    @property
+    def dt(self) -> float:
+        return self.kbm.dt
+
+    def identified_model(self) -> KBM:
+        return self.kbm
+
+    def lift(self, x: jax.Array) -> jax.Array:
+        return x
+
+    def step(self, x: jax.Array, u: jax.Array) -> jax.Array:
+        return self.kbm.step(self.kbm.lift(x), u)[np.asarray(self.rows)]
+
+    def output(self, x: jax.Array) -> jax.Array:
+        return self.kbm.system.output(x)
