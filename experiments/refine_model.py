@@ -32,10 +32,11 @@ import numpy as np
 
 from kbjax.checkpoint import save_model
 from kbjax.dataset import generate_dataset
+from kbjax.evaluation import compare
 from kbjax.identify import identify
 from kbjax.models import NM
-from kbjax.openloop import calibrated_params, compare
 from kbjax.refine import refine
+from kbjax.studies.openloop import calibrated_params
 from kbjax.systems import get_system
 
 LENGTHS = (10, 20, 40, 60, 80)
