@@ -29,7 +29,6 @@ import json
 import time
 
 import numpy as np
-from kbjax.openloop import calibrated_params, compare
 
 from kbjax.checkpoint import save_model
 from kbjax.dataset import generate_dataset
