@@ -42,6 +42,8 @@ from .validation import check_array, check_positive, check_seed
 
 __all__ = ["refine", "rollout_loss"]
 
+EVAL_EVERY = 5  # L-BFGS steps between evaluations of the validation loss
+
 
 def _windows_loss(kbm, z0, us, y_true, weights):
     """Rollout loss of `kbm` from `z0: (W, N)` under `us: (W, L, m)` against `y_true: (W, L, n_y)`."""
@@ -120,7 +122,7 @@ def _one_step_penalty(theta, theta0, G):
 
 
 def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons=(20, 40, 80), iterations: int = 20,
-           one_step_weight: float = 1e5, output_weights=None, eval_every: int = 5, seed: int = 0) -> KBM:
+           one_step_weight: float = 1e5, output_weights=None, seed: int = 0) -> KBM:
     """The KBM `kbm` with A, B, H refined on the rollout loss (module docstring).
 
     **Arguments:** `kbm` the starting model (EDMD); `data` training trajectories `x: (K, S+1, n_x)`,
@@ -128,7 +130,7 @@ def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons=(20, 40, 80), 
     `horizons[-1]` steps; `horizons` the curriculum of loss horizons L (positive integers);
     `iterations` L-BFGS steps per horizon; `one_step_weight` (>= 0) the weight of the one-step
     penalty; `output_weights: (n_y,)` the weights w of the outputs (ones: metres and radians count
-    alike); the validation loss is evaluated every `eval_every` steps; `seed` draws the start of
+    alike); the validation loss is evaluated every `EVAL_EVERY` steps; `seed` draws the start of
     each training window.
 
     **Returns:** a `KBM` with the lifting and `dt` of `kbm` and the refined `A: (N, N)`,
@@ -143,7 +145,6 @@ def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons=(20, 40, 80), 
     if not (isinstance(one_step_weight, int | float | np.floating) and np.isfinite(one_step_weight)
             and one_step_weight >= 0):
         raise InvalidInputError(f"one_step_weight must be a finite number >= 0, got {one_step_weight!r}")
-    eval_every = check_positive("eval_every", eval_every, integer=True)
     rng = np.random.default_rng(check_seed("seed", seed))
 
     z, y = _lifted_trajectories(kbm, data)
@@ -182,7 +183,7 @@ def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons=(20, 40, 80), 
         state = optimizer.init(theta)
         for it in range(1, iterations + 1):
             theta, state = lbfgs_step(theta, state, window)
-            if it % eval_every == 0 or it == iterations:
+            if it % EVAL_EVERY == 0 or it == iterations:
                 current = float(val_loss(theta, val_args))
                 if np.isfinite(current) and current < best_loss:
                     best, best_loss = theta, current

@@ -55,7 +55,7 @@ def test_rollout_loss_gradient_matches_finite_differences(pendulum_problem):
     {"horizons": (10, 31)},  # longer than the training trajectories
     {"iterations": 0}, {"one_step_weight": -1.0}, {"one_step_weight": float("nan")},
     {"output_weights": np.ones(3)}, {"output_weights": np.zeros(2)}, {"output_weights": [1.0, -1.0]},
-    {"eval_every": 0}, {"seed": -1},
+    {"seed": -1},
 ])
 def test_bad_arguments_are_refused(pendulum_problem, kwargs):
     kbm, train, validation = pendulum_problem
