@@ -178,27 +178,29 @@ def edmd_bytes(N: int, m: int, chunk: int, steps: int) -> int:
 
 
 def condensed_qp_bytes(horizon: int, N: int, m: int, n_input_rows: int, n_output_rows: int,
-                       soft: bool = False) -> int:
+                       soft: bool = False, moves: int | None = None) -> int:
     """Memory of one controller's condensed QP (`mpc.condense`) for horizon `N_p` and lifted
     dimension `N`: the state sensitivities `Z: (N_p+1, N, N_p m)` (built, then sliced: twice),
     `P: (n, n)` with `n = N_p m` (plus its slack block if `soft`), `A: (n_c N_p, n)` (the
     condensed matrices, the packed copy handed to OSQP and its CSC form: three times), their
     boolean sparsity patterns, and OSQP's factorization of the KKT matrix, dense for a dense `P`
-    (`(n + rows)^2 / 2`)."""
-    n = horizon * m
+    (`(n + rows)^2 / 2`). With move blocking (`moves` `n_b`, `None` for `N_p`) the columns are
+    the moves', `n = n_b m`."""
+    n = (horizon if moves is None else moves) * m
     n_s = n_output_rows * horizon if soft else 0
     cols, rows = n + 2 * n_s, (n_input_rows + n_output_rows) * horizon + 2 * n_s
     floats = 2 * (horizon + 1) * N * n + 3 * (cols * cols + rows * cols) + (cols + rows) ** 2 // 2
     return _FLOAT * floats + cols * cols + rows * cols
 
 
-def step_program_bytes(horizon: int, N: int, m: int) -> int:
+def step_program_bytes(horizon: int, N: int, m: int, moves: int | None = None) -> int:
     """Memory XLA takes to compile and run a controller's jitted step, which unrolls the
     condensing over the horizon: 3 MB per stage and 300 B per `N m` stage^2, fitted to the
     tractor-trailer KBM (`N = 48`, `m = 2`), whose first step grew the peak RSS by 423, 780 and
     1070 MB at `N_p = 50, 100, 150` (this gives 222, 588 and 1098 MB, beyond the first 200 MB
-    that any horizon takes)."""
-    return int(3e6 * horizon + 300 * N * m * horizon**2)
+    that any horizon takes). With move blocking (`moves` `n_b`) the sensitivities are
+    `n_b m` wide: `N_p n_b` in place of `N_p^2`."""
+    return int(3e6 * horizon + 300 * N * m * horizon * (horizon if moves is None else moves))
 
 
 def montecarlo_bytes(episodes: int, steps: int, n_x: int, n_y: int, m: int) -> int:

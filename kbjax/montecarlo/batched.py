@@ -20,6 +20,10 @@ iterations are those of `IterativeMPC._run`, vectorized:
    policy `IterativeMPC` applies): a non-finite estimate restarts from the measured state and
    non-finite duals from zero.
 
+Move blocking (`MPCConfig.moves`, `kbjax.mpc.problem`): the controller's `MPCProblem.blocks`
+parametrize the batch's QPs as they do `IterativeMPC`'s (`n_b m` variables), so a long look-ahead
+costs about `N_p n_b` instead of `N_p^2` per QP build.
+
 Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
 them) and the wall-time bound `max_step_time`.
 
@@ -49,7 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from ..errors import InvalidInputError
-from ..mpc.condense import condense, dual_shift_order, linear_rollout, state_sensitivities
+from ..mpc.condense import condense, dual_shift_order, expand_moves, linear_rollout, state_sensitivities
 from ..mpc.controllers import estimate_defect, objective, restart_if_broken, shift_estimate
 from ..mpc.jax_qp import JaxQPSettings, solve_qp_batch
 from ..mpc.linearize import linearize
@@ -129,15 +133,17 @@ def _qp_at(problem, x, z0, y_ref, z_hat, u_hat):
     """`build_qp`'s QP at the estimate (one episode; `z0` the lifted `x`) and the linearization
     it came from."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
-    sens = state_sensitivities(lin, problem.model.stage_product(lin, u_hat), output_rows=True)
-    qp, _ = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
+    sens = state_sensitivities(lin, problem.model.stage_product(lin, u_hat), output_rows=True, blocks=problem.blocks)
+    qp, _ = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints, problem.blocks)
     return qp, lin
 
 
 def _apply(problem, lin, z_hat, u_hat, du):
-    """Eq. (18) for one episode: `(z_hat + dz, u_hat + du)`."""
-    dz = linear_rollout(lin, du, problem.model.stage_product(lin, u_hat))
-    return z_hat + dz, u_hat + du.reshape(u_hat.shape)
+    """Eq. (18) for one episode: `(z_hat + dz, u_hat + du)`; `du` the QP's solution (the moves,
+    with move blocking: each held over its block)."""
+    du = expand_moves(problem.blocks, du, *u_hat.shape)
+    dz = linear_rollout(lin, du.reshape(-1), problem.model.stage_product(lin, u_hat))
+    return z_hat + dz, u_hat + du
 
 
 def _bcast(mask, a):

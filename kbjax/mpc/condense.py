@@ -21,6 +21,13 @@ n_output_rows N_p` of them, in the output rows' order) is split as `e = s_plus -
 `[du, s_plus, s_minus]` (`N_p m + 2 n_s`), the output rows `l <= A_out du + s_plus - s_minus
 <= u`, and the rows `s_plus >= 0`, `s_minus >= 0` (stage-major, `n_s` each) follow the hard
 rows, whose layout is unchanged. The first `N_p m` entries of a solution are the increment.
+
+Move blocking (`blocks`, `problem.move_blocks`): with block lengths `(L_0, .., L_{n_b-1})` the
+increment is held over each block, `du = T dv`, `T = kron(M, I_m)` with `M: (N_p, n_b)` the 0/1
+map of each stage to its block; the decision variable is `dv` (`n = n_b m`, block-major),
+`Z_k` holds the columns of `Z_k T` and the QP is the one above in `dv` (`R_bar` becomes
+`T' R_bar T`). Every stage keeps its tracking term and constraint rows (same rows, same order).
+`blocks=None` is full resolution (`T = I`) and computes exactly what it did without blocking.
 """
 
 from collections.abc import Callable
@@ -33,7 +40,8 @@ import numpy as np
 from .linearize import Linearization
 
 __all__ = ["QP", "Sensitivities", "StageProduct", "state_sensitivities", "linear_rollout", "condense", "n_slacks",
-           "soften", "hessian_pattern", "dual_shift_order", "constraint_pattern"]
+           "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften", "hessian_pattern",
+           "dual_shift_order", "constraint_pattern"]
 
 StageProduct = Callable[[int, jax.Array], jax.Array]
 
@@ -63,14 +71,48 @@ class QP(eqx.Module):
 
 
 class Sensitivities(eqx.Module):
-    """Condensed linear model `dz_k = Z[k] du + w[k]`: `Z: (N_p+1, N, N_p m)`, `w: (N_p+1, N)`."""
+    """Condensed linear model `dz_k = Z[k] du + w[k]`: `Z: (N_p+1, N, n)` (`n = N_p m`, or `n_b m`
+    with move blocking: then `du` is the moves `dv`), `w: (N_p+1, N)`."""
 
     Z: jax.Array
     w: jax.Array
 
     def dz(self, du):
-        """Lifted increments `(N_p+1, N)` for the stacked input increment `du: (N_p m,)`."""
+        """Lifted increments `(N_p+1, N)` for the stacked input increment (or moves) `du: (n,)`."""
         return self.Z @ du + self.w
+
+
+def n_variables(horizon: int, m: int, blocks: tuple[int, ...] | None = None) -> int:
+    """`n`, the increment's variables: `N_p m`, or `n_b m` with move blocking (`blocks`)."""
+    return m * (horizon if blocks is None else len(blocks))
+
+
+def block_starts(horizon: int, blocks: tuple[int, ...] | None = None) -> np.ndarray:
+    """`(N_p,)` bool: whether stage `k` is the first of its block (all, at full resolution)."""
+    if blocks is None:
+        return np.ones(horizon, bool)
+    return np.isin(np.arange(horizon), np.cumsum((0,) + tuple(blocks[:-1])))
+
+
+def stage_blocks(horizon: int, blocks: tuple[int, ...] | None = None) -> np.ndarray:
+    """`(N_p,)` int: the block of each stage."""
+    return np.cumsum(block_starts(horizon, blocks)) - 1
+
+
+def move_matrix(horizon: int, m: int, blocks: tuple[int, ...] | None = None) -> np.ndarray | None:
+    """`T: (N_p m, n_b m)`, `du = T dv` (module docstring); `None` at full resolution."""
+    if blocks is None:
+        return None
+    M = np.eye(len(blocks))[stage_blocks(horizon, blocks)]
+    return np.kron(M, np.eye(m))
+
+
+def expand_moves(blocks: tuple[int, ...] | None, dv: jax.Array, horizon: int, m: int) -> jax.Array:
+    """The increment `du: (N_p, m)` of the moves `dv: (n_b m,)` (each held over its block);
+    `dv.reshape(N_p, m)` at full resolution."""
+    if blocks is None:
+        return dv.reshape(horizon, m)
+    return dv.reshape(len(blocks), m)[stage_blocks(horizon, blocks)]
 
 
 def _stage_product(lin, stage_product):
@@ -78,7 +120,7 @@ def _stage_product(lin, stage_product):
 
 
 def state_sensitivities(lin: Linearization, stage_product: StageProduct | None = None,
-                        output_rows: bool = False) -> Sensitivities:
+                        output_rows: bool = False, blocks: tuple[int, ...] | None = None) -> Sensitivities:
     """`Sensitivities` of the linearization `lin` by forward recursion.
 
     `stage_product(k, M)` is `A_k M` (`lin.A[k] @ M` if omitted; a model's own product,
@@ -89,17 +131,24 @@ def state_sensitivities(lin: Linearization, stage_product: StageProduct | None =
     The recursion is unrolled over the horizon; the free response `w_k` rides along as the
     last column of `[Z_k | w_k]`, which is only as wide as its nonzero columns (`k m + 1`):
     on CPU these small products are bound by the number of operations more than by flops.
+    With move blocking (`blocks`, module docstring) the columns are those of the moves: a
+    stage inside a block adds its `B_k` to its block's columns, and the width is at most
+    `n_b m + 1`.
     """
     horizon, N, m = lin.B.shape
-    n = horizon * m
+    n = n_variables(horizon, m, blocks)
     rows = lin.C.shape[0] if output_rows and lin.leading_output else N
     times_A = _stage_product(lin, stage_product)
-    Zw = lin.dz0[:, None]  # columns du_0 .. du_{k-1}, then w_k
+    Zw = lin.dz0[:, None]  # columns du_0 .. du_{k-1} (the moves begun), then w_k
     Z, w = [jnp.zeros((rows, n), lin.dz0.dtype)], [lin.dz0[:rows]]
-    for k in range(horizon):
+    for k, starts in enumerate(block_starts(horizon, blocks)):
         p = times_A(k, Zw)
-        Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
-        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - (k + 1) * m))))
+        if starts:
+            Zw = jnp.concatenate([p[:, :-1], lin.B[k], p[:, -1:] + lin.c[k][:, None]], axis=1)
+        else:
+            Zw = jnp.concatenate([p[:, : -1 - m], p[:, -1 - m : -1] + lin.B[k], p[:, -1:] + lin.c[k][:, None]],
+                                 axis=1)
+        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - Zw.shape[1] + 1))))
         w.append(Zw[:rows, -1])
     return Sensitivities(jnp.stack(Z), jnp.stack(w))
 
@@ -119,17 +168,19 @@ def linear_rollout(lin: Linearization, du: jax.Array, stage_product: StageProduc
 
 
 def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: jax.Array, Q: jax.Array,
-             R: jax.Array, Q_N: jax.Array, constraints) -> tuple[QP, jax.Array]:
+             R: jax.Array, Q_N: jax.Array, constraints, blocks: tuple[int, ...] | None = None) -> tuple[QP, jax.Array]:
     """The dense QP of the increment `du` (module docstring) and its constant `J_0`.
 
-    **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`), `u_hat: (N_p, m)`,
-    `y_ref: (N_p, n_y)` (`y^r_1 .. y^r_Np`), weights `Q, Q_N: (n_y, n_y)`, `R: (m, m)`,
-    `constraints` (`Constraints`).
+    **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`, of the same `blocks`),
+    `u_hat: (N_p, m)`, `y_ref: (N_p, n_y)` (`y^r_1 .. y^r_Np`), weights `Q, Q_N: (n_y, n_y)`,
+    `R: (m, m)`, `constraints` (`Constraints`), `blocks` the move blocks (`None`: full
+    resolution; else the QP is in the moves `dv`).
 
     **Returns:** `(QP, J_0)`.
     """
     horizon, m = u_hat.shape
-    n = horizon * m
+    n = n_variables(horizon, m, blocks)
+    T = move_matrix(horizon, m, blocks)
     if lin.leading_output:  # C = [I, 0]: a slice, not a product
         n_y = lin.C.shape[0]
         S, y_lin = sens.Z[:, :n_y], lin.y_hat + sens.w[:, :n_y]
@@ -147,14 +198,20 @@ def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: j
     S_flat, WS_flat = S[1:].reshape(horizon * n_y, n), WS.reshape(horizon * n_y, n)
     R_bar = jnp.kron(jnp.eye(horizon), R)
     u_flat = u_hat.reshape(-1)
-    P = 2.0 * (S_flat.T @ WS_flat + R_bar)
-    q = 2.0 * (S_flat.T @ We.reshape(-1) + R_bar @ u_flat)
+    R_u = R_bar @ u_flat
     J0 = jnp.sum(e * We) + u_flat @ R_bar @ u_flat
+    if T is not None:
+        T = jnp.asarray(T, R.dtype)
+        R_bar, R_u = T.T @ R_bar @ T, T.T @ R_u
+    P = 2.0 * (S_flat.T @ WS_flat + R_bar)
+    q = 2.0 * (S_flat.T @ We.reshape(-1) + R_u)
 
     n_in = constraints.n_input_rows
     E_in, F_in, E_out = constraints.E[:n_in], constraints.F[:n_in], constraints.E[n_in:]
     # Input rows at k = 0..N_p-1: E S_k + F (selecting du_k); offsets E y_lin_k + F u_hat_k.
-    F_sel = jnp.einsum("kj,rm->krjm", jnp.eye(horizon), F_in).reshape(horizon * n_in, n)
+    F_sel = jnp.einsum("kj,rm->krjm", jnp.eye(horizon), F_in).reshape(horizon * n_in, horizon * m)
+    if T is not None:
+        F_sel = F_sel @ T
     A_in = jnp.einsum("ry,kyd->krd", E_in, S[:-1]).reshape(-1, n) + F_sel
     off_in = y_lin[:-1] @ E_in.T + u_hat @ F_in.T
     # Output rows at k = 1..N_p.
@@ -193,10 +250,11 @@ def soften(qp: QP, constraints, horizon: int, weight, quadratic) -> QP:
     return QP(P, q, A, l, u)
 
 
-def hessian_pattern(constraints, horizon: int, m: int, soft: bool = False) -> np.ndarray:
+def hessian_pattern(constraints, horizon: int, m: int, soft: bool = False,
+                    blocks: tuple[int, ...] | None = None) -> np.ndarray:
     """Boolean `(n, n)`: the entries of the QP's `P` that can be nonzero (the increment's block
-    is dense; a slack only has its diagonal entry)."""
-    n = horizon * m
+    is dense; a slack only has its diagonal entry); `blocks` as for `condense`."""
+    n = n_variables(horizon, m, blocks)
     if not soft:
         return np.ones((n, n), bool)
     n_all = n + 2 * n_slacks(constraints, horizon)
@@ -220,28 +278,34 @@ def dual_shift_order(constraints, horizon: int, soft: bool = False) -> np.ndarra
     return np.concatenate(order)
 
 
-def constraint_pattern(constraints, horizon: int, soft: bool = False) -> np.ndarray:
+def constraint_pattern(constraints, horizon: int, soft: bool = False,
+                       blocks: tuple[int, ...] | None = None) -> np.ndarray:
     """Boolean `(n_c, n)`: the entries of `condense`'s `A` (`soften`'s, if `soft`) that can
-    be nonzero.
+    be nonzero; `blocks` as for `condense`.
 
     An input row at stage `k` depends on `du_j`, `j < k`, through `E` (if its `E` row is nonzero)
     and on `du_k` through the nonzero entries of its `F` row; an output row at stage `k` on
-    `du_j`, `j < k` (and on its two slacks, if soft).
+    `du_j`, `j < k` (and on its two slacks, if soft). With move blocking a move's column counts
+    as `du_j` from the first stage `j` of its block on.
     """
     E, F = np.asarray(constraints.E), np.asarray(constraints.F)
     n_in, m = constraints.n_input_rows, F.shape[1]
-    stage = np.repeat(np.arange(horizon), m)  # the stage of each column
-    blocks = []
+    of_stage = stage_blocks(horizon, blocks)
+    first = np.flatnonzero(block_starts(horizon, blocks))
+    start = np.repeat(first, m)  # the first stage of each column's block
+    column_block = np.repeat(np.arange(first.size), m)
+    F_cols = np.tile(F[:n_in] != 0, first.size)
+    rows = []
     for k in range(horizon):
-        past = np.any(E[:n_in] != 0, axis=1)[:, None] & (stage < k)[None]
-        blocks.append(past | ((stage == k)[None] & np.tile(F[:n_in] != 0, horizon)))
+        past = np.any(E[:n_in] != 0, axis=1)[:, None] & (start < k)[None]
+        rows.append(past | ((column_block == of_stage[k])[None] & F_cols))
     for k in range(1, horizon + 1):
-        blocks.append(np.broadcast_to((stage < k)[None], (E.shape[0] - n_in, stage.size)))
-    pattern = np.concatenate(blocks)
+        rows.append(np.broadcast_to((start < k)[None], (E.shape[0] - n_in, start.size)))
+    pattern = np.concatenate(rows)
     if not soft:
         return pattern
     n_s = n_slacks(constraints, horizon)
     eye = np.eye(n_s, dtype=bool)
     slack_cols = np.zeros((pattern.shape[0], 2 * n_s), bool)
     slack_cols[pattern.shape[0] - n_s:] = np.concatenate([eye, eye], axis=1)
-    return np.block([[pattern, slack_cols], [np.zeros((2 * n_s, stage.size), bool), np.eye(2 * n_s, dtype=bool)]])
+    return np.block([[pattern, slack_cols], [np.zeros((2 * n_s, start.size), bool), np.eye(2 * n_s, dtype=bool)]])

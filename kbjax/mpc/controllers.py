@@ -69,8 +69,10 @@ from .condense import (
     condense,
     constraint_pattern,
     dual_shift_order,
+    expand_moves,
     hessian_pattern,
     n_slacks,
+    n_variables,
     soften,
     state_sensitivities,
 )
@@ -109,7 +111,8 @@ class MPCProblem(eqx.Module):
     """The data of the jitted part of a controller: the model, the weights `Q, R, Q_N`, the
     `Constraints`, the physical input limits `u_min, u_max: (m,)`; `soft_weight` and
     `soft_quadratic` (`MPCConfig.soft_output_weight`, `soft_output_quadratic`) if the output
-    rows are soft, else `None`."""
+    rows are soft, else `None`; `blocks` (static) the move blocks (`MPCConfig.blocks`, `None` at
+    full resolution)."""
 
     model: AbstractLiftedModel
     Q: jax.Array
@@ -120,6 +123,7 @@ class MPCProblem(eqx.Module):
     u_max: jax.Array
     soft_weight: jax.Array | None = None
     soft_quadratic: jax.Array | None = None
+    blocks: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
 
 class MPCState(NamedTuple):
@@ -141,7 +145,9 @@ class StepInfo(NamedTuple):
     `QPSolution.status_name`);
     `time_limited` (`MPCConfig.max_step_time` stopped the iterations), `out_of_domain` (the
     measured state is outside the model's training domain), `slack` (the largest output slack
-    of the last solved QP: its predicted constraint violation; 0 with hard constraints)."""
+    of the last solved QP: its predicted constraint violation; 0 with hard constraints);
+    `moves` the input moves over the horizon (`MPCConfig.n_moves`: the horizon at full
+    resolution, fewer with move blocking; 0 where not given)."""
 
     iterations: int
     qp_failures: int
@@ -155,6 +161,7 @@ class StepInfo(NamedTuple):
     time_limited: bool = False
     out_of_domain: bool = False
     slack: float = 0.0
+    moves: int = 0
 
 
 def build_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
@@ -163,8 +170,9 @@ def build_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Arr
     with soft output rows, `soften`'s QP, whose variables are `[du, s_plus, s_minus]`); `z0` is
     the lifted `x` if already computed."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
-    sens = state_sensitivities(lin)
-    qp, J0 = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints)
+    sens = state_sensitivities(lin, blocks=problem.blocks)
+    qp, J0 = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints,
+                      problem.blocks)
     if problem.soft_weight is not None:
         qp = soften(qp, problem.constraints, u_hat.shape[0], problem.soft_weight, problem.soft_quadratic)
     return qp, J0, sens
@@ -177,12 +185,14 @@ def objective(problem: MPCProblem, z_hat: jax.Array, u_hat: jax.Array, y_ref: ja
     return track + jnp.einsum("ka,ab,kb->", u_hat, problem.R, u_hat)
 
 
-def apply_increment(sens: Sensitivities, z_hat: jax.Array, u_hat: jax.Array,
-                    du: jax.Array) -> tuple[jax.Array, jax.Array]:
+def apply_increment(sens: Sensitivities, z_hat: jax.Array, u_hat: jax.Array, du: jax.Array,
+                    blocks: tuple[int, ...] | None = None) -> tuple[jax.Array, jax.Array]:
     """Eq. (18): `(z_hat + dz, u_hat + du)` with `dz` from the condensed linear model; `du` the
-    QP's solution, of which the first `N_p m` entries are the increment (the rest, slacks)."""
-    du = du[: u_hat.size]
-    return z_hat + sens.dz(du), u_hat + du.reshape(u_hat.shape)
+    QP's solution, of which the first `n` entries are the increment (`N_p m`; with move blocking
+    `blocks`, the `n_b m` moves, each held over its block; the rest, slacks)."""
+    horizon, m = u_hat.shape
+    du = du[: n_variables(horizon, m, blocks)]
+    return z_hat + sens.dz(du), u_hat + expand_moves(blocks, du, horizon, m)
 
 
 def estimate_defect(problem: MPCProblem, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array) -> jax.Array:
@@ -241,7 +251,7 @@ def _qp(treedef, precision, leaves, x, y_ref, z_hat, u_hat):
 def _increment_step(problem, z0, y_ref, z_hat, u_hat, sens, du):
     """`_update`'s arithmetic: the new estimate, it shifted, its first input (0 where not finite)
     and `[cost, defect]`."""
-    z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du)
+    z_hat, u_hat = apply_increment(sens, z_hat, u_hat, du, problem.blocks)
     scalars = jnp.stack([objective(problem, z_hat, u_hat, y_ref), estimate_defect(problem, z0, z_hat, u_hat)])
     u = jnp.where(jnp.isfinite(u_hat[0]), u_hat[0], 0.0)
     return (z_hat, u_hat), shift_estimate(z_hat, u_hat), u, scalars
@@ -301,16 +311,19 @@ class IterativeMPC(AbstractController):
         self.horizon, self.m, self.dt = config.horizon, system.n_u, getattr(model, "dt", None)
         u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
         soft = config.soft_output_weight is not None
+        blocks = config.blocks
         self.problem = jax.tree.map(jnp.asarray, MPCProblem(
             model, config.Q, config.R, config.Q_N, constraints, u_min, u_max,
-            *((config.soft_output_weight, config.soft_output_quadratic) if soft else ())))
+            *((config.soft_output_weight, config.soft_output_quadratic) if soft else (None, None)), blocks=blocks))
         N = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0]
-        check_fits(f"{name}'s condensed QP (horizon {self.horizon}, lifted dimension {N}, {self.m} inputs)",
+        moves = config.n_moves
+        check_fits(f"{name}'s condensed QP (horizon {self.horizon}, {moves} moves, lifted dimension {N}, "
+                   f"{self.m} inputs)",
                    condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
-                                      soft) + step_program_bytes(self.horizon, N, self.m))
-        pattern = constraint_pattern(constraints, self.horizon, soft=soft)
+                                      soft, moves) + step_program_bytes(self.horizon, N, self.m, moves))
+        pattern = constraint_pattern(constraints, self.horizon, soft=soft, blocks=blocks)
         self.backend = OSQPBackend(pattern.shape[1], pattern,
-                                   hessian_pattern(constraints, self.horizon, self.m, soft=soft),
+                                   hessian_pattern(constraints, self.horizon, self.m, soft=soft, blocks=blocks),
                                    **(osqp_settings or {}))
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
         self._n_s = n_slacks(constraints, self.horizon) if soft else 0
@@ -324,9 +337,16 @@ class IterativeMPC(AbstractController):
         # Read once: an equinox module's attribute costs microseconds, and a step reads these.
         self._sizes = (system.n_x, system.n_y)
         self._stop = (config.tol, config.defect_tol, config.iter_max, config.max_step_time)
-        n = self.horizon * self.m
+        self.n_moves = moves
+        n = n_variables(self.horizon, self.m, blocks)
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
+
+    def __repr__(self) -> str:
+        blocks = self.config.blocks
+        resolution = "full resolution" if blocks is None else f"move blocks {list(blocks)}"
+        return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, moves={self.n_moves} "
+                f"({resolution}), precision={self.precision!r})")
 
     def with_timings(self, timings: Callable[[str, float], None]) -> "IterativeMPC":
         """This controller (sharing its OSQP workspace) reporting each stage of a step to
@@ -379,7 +399,7 @@ class IterativeMPC(AbstractController):
         x = check_array("x", x, (n_x,), finite=False)
         y_ref = check_array("y_ref", y_ref, (self.horizon, n_y))
         self._check_state(state)
-        (tol, defect_tol, iter_max, max_step_time), n = self._stop, self.horizon * self.m
+        (tol, defect_tol, iter_max, max_step_time), n = self._stop, self.n_moves * self.m
         out_of_domain = self._outside(x)
         if out_of_domain and not self._warned:
             warn_outside(self.name, self.domain, x)
@@ -428,7 +448,7 @@ class IterativeMPC(AbstractController):
         if shift:
             y = self._shift_duals(y)
         info = StepInfo(iterations, failures, int(inaccurate), converged, step_norm, defect, float(cost),
-                        qp_iters, sol.status_name, time_limited, out_of_domain, slack)
+                        qp_iters, sol.status_name, time_limited, out_of_domain, slack, self.n_moves)
         return u, MPCState(z_hat, u_hat, y), info, model_state
 
     def _first_qp(self, model_state, x, y_ref, z_hat, u_hat):
@@ -491,7 +511,8 @@ def nmpc_config(config: MPCConfig | None = None) -> MPCConfig:
     config = MPCConfig() if config is None else config
     return MPCConfig(config.horizon, config.Q, config.R, config.Q_N, **NMPC_ITERATIONS,
                      soft_output_weight=config.soft_output_weight,
-                     soft_output_quadratic=config.soft_output_quadratic, max_step_time=config.max_step_time)
+                     soft_output_quadratic=config.soft_output_quadratic, max_step_time=config.max_step_time,
+                     moves=config.moves)
 
 
 def nmpc(system, dt: float = 0.05, config: MPCConfig | None = None, constraints: Constraints | None = None,

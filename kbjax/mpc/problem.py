@@ -12,6 +12,23 @@ A row that involves the input (`F` row nonzero) applies at `k = 0 .. N_p-1`; a r
 alone applies at `k = 1 .. N_p` (at `k = 0` it would constrain the measured output, which no
 input can change, and would make the QP infeasible whenever the plant is slightly outside).
 
+The reference window past the reference's end: the closed loop (`closed_loop.reference_window`,
+the Monte Carlo engines) repeats the reference's last sample, so a horizon longer than what is
+left of the reference (or than the whole reference) asks the plant to stay at its final point.
+
+Input parametrization (`MPCConfig.moves`, move blocking): the input increment `du_k` of stage
+`k` is held over blocks of consecutive stages, `du_k = dv_b` for the stages of block `b`
+(`MPCConfig.blocks`, the block lengths, first block first). The QP has `n_b m` variables
+(`n_b` moves) instead of `N_p m`, the condensing's sensitivity recursion costs about
+`N_p n_b N^2 m` instead of `N_p^2 N^2 m / 2`, and the cost and constraints are those of the full-
+resolution problem evaluated on the held increments (every stage keeps its own tracking term and
+constraint rows). The default (`moves="auto"`) is full resolution up to `FULL_RESOLUTION_UP_TO`
+steps and `DEFAULT_MOVES` moves beyond (`move_blocks`: single-step blocks first, then equal
+longer blocks); `moves="full"` (or `None`) is full resolution at any horizon.
+
+Terminal cost: `Q_N` weighs the last predicted output (`J`'s `e_Np' Q_N e_Np`), `10 Q` by default;
+it must be symmetric positive semidefinite.
+
 Soft output constraints (`MPCConfig.soft_output_weight`): each output row at each stage gets a
 free slack `e` (`lower <= E y_k + e <= upper`) whose cost `rho |e| + sigma e^2` is added to J.
 It is an exact penalty: when the hard problem is feasible and `rho` exceeds the magnitude of
@@ -23,6 +40,8 @@ over the horizon: a shared slack would let an unavoidable violation at the first
 the same violation at every later one for free.
 """
 
+import math
+
 import equinox as eqx
 import numpy as np
 
@@ -30,12 +49,57 @@ from ..errors import InvalidInputError
 from ..resources import check_horizon
 from ..validation import check_positive
 
-__all__ = ["PAPER_Q", "PAPER_R", "MPCConfig", "Constraints", "constraints_from_system"]
+__all__ = ["PAPER_Q", "PAPER_R", "FULL_RESOLUTION_UP_TO", "DEFAULT_MOVES", "MPCConfig", "Constraints",
+           "constraints_from_system", "move_blocks"]
 
 # The paper's tuning (section V-B) for the tractor-trailer's output
 # [x0, y0, theta0, theta1, tan_phi, v, x1, y1] and input [omega, a].
 PAPER_Q = (10.0, 10.0, 1.0, 1.0, 0.0, 0.0, 10.0, 10.0)
 PAPER_R = (0.01, 1.0)
+
+
+# The default input parametrization (`move_blocks`): full resolution up to this horizon, and
+# `DEFAULT_MOVES` moves beyond it.
+FULL_RESOLUTION_UP_TO = 20
+DEFAULT_MOVES = 20
+
+
+def move_blocks(horizon: int, moves="auto") -> tuple[int, ...] | None:
+    """The block lengths of `moves` input moves over `horizon` steps, `None` for full resolution.
+
+    `moves`: `"auto"` (full resolution up to `FULL_RESOLUTION_UP_TO` steps, else `DEFAULT_MOVES`
+    moves), `"full"` or `None` (full resolution), an integer `n_b` in `[1, horizon]` (the first
+    `n_b // 2` blocks one step long, the remaining steps split into `n_b - n_b // 2` blocks of
+    equal length, the longer ones last), or a sequence of positive block lengths summing to
+    `horizon`. Raises `InvalidInputError` otherwise. Given moves are kept as blocks even when
+    each is one step long (the blocked QP, equal to full resolution's)."""
+    if moves is None or (isinstance(moves, str) and moves == "full"):
+        return None
+    if isinstance(moves, str):
+        if moves != "auto":
+            raise InvalidInputError(f"moves must be 'auto', 'full', None, an integer or block lengths, got {moves!r}")
+        if horizon <= FULL_RESOLUTION_UP_TO:
+            return None
+        moves = DEFAULT_MOVES
+    if hasattr(moves, "__index__") and not isinstance(moves, bool):
+        n_b = int(moves)
+        if not 1 <= n_b <= horizon:
+            raise InvalidInputError(f"moves must be in [1, horizon = {horizon}], got {n_b}")
+        singles = n_b // 2
+        rest, n_long = horizon - singles, n_b - singles
+        lengths = [1] * singles + [rest // n_long + (i >= n_long - rest % n_long) for i in range(n_long)]
+    else:
+        try:
+            moves = tuple(moves)
+            lengths = [int(b) for b in moves]
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"moves must be 'auto', 'full', None, an integer or block lengths, "
+                                    f"got {moves!r}") from None
+        if (not lengths or any(b < 1 for b in lengths) or sum(lengths) != horizon
+                or any(not math.isclose(b, float(v)) for b, v in zip(lengths, moves, strict=True))):
+            raise InvalidInputError(f"block lengths must be positive integers summing to horizon = {horizon}, "
+                                    f"got {tuple(moves)!r}")
+    return tuple(lengths)
 
 
 def _weight(name, value, *, definite):
@@ -59,8 +123,13 @@ def _weight(name, value, *, definite):
 class MPCConfig(eqx.Module):
     """Tuning of the iterative MPC; the defaults are the paper's (section V-B).
 
-    **Fields:** `horizon` N_p; `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (each given as a
-    matrix or its diagonal; `Q_N = 10 Q` if omitted); `iter_max` the cap on QP iterations per
+    **Fields:** `horizon` N_p (steps, >= 1; past the reference's end the window repeats its last
+    sample, module docstring); `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (the terminal
+    weight on the last predicted output; each given as a matrix or its diagonal, `Q` and `Q_N`
+    positive semidefinite, `R` definite; `Q_N = 10 Q` if omitted); `moves` the input
+    parametrization (`move_blocks`: `"auto"` default, `"full"`, a number of moves or block
+    lengths), resolved into `blocks` (the block lengths, `None` at full resolution) and
+    `n_moves` (`n_b`, the QP's variables per input); `iter_max` the cap on QP iterations per
     step. The iterations of a step stop when either test passes:
 
     - `tol`: the input increment is small, `max |du| < tol`;
@@ -85,6 +154,7 @@ class MPCConfig(eqx.Module):
     """
 
     horizon: int = eqx.field(static=True)
+    blocks: tuple[int, ...] | None = eqx.field(static=True)
     Q: np.ndarray
     R: np.ndarray
     Q_N: np.ndarray
@@ -96,8 +166,9 @@ class MPCConfig(eqx.Module):
     max_step_time: float | None = eqx.field(static=True)
 
     def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3,
-                 soft_output_weight=None, soft_output_quadratic=None, max_step_time=None):
+                 soft_output_weight=None, soft_output_quadratic=None, max_step_time=None, moves="auto"):
         self.horizon = check_horizon(check_positive("horizon", horizon, integer=True))
+        self.blocks = move_blocks(self.horizon, moves)
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
         self.Q_N = 10.0 * self.Q if Q_N is None else _weight("Q_N", Q_N, definite=False)
@@ -113,6 +184,16 @@ class MPCConfig(eqx.Module):
         else:
             self.soft_output_quadratic = None if soft_output_weight is None else 100.0 * self.soft_output_weight
         self.max_step_time = None if max_step_time is None else check_positive("max_step_time", max_step_time)
+
+    @property
+    def n_moves(self) -> int:
+        """`n_b`, the number of input moves over the horizon (`horizon` at full resolution)."""
+        return self.horizon if self.blocks is None else len(self.blocks)
+
+    @property
+    def moves(self):
+        """The `moves` argument that gives this parametrization: `"full"` or the block lengths."""
+        return "full" if self.blocks is None else self.blocks
 
     def check_sizes(self, n_y, m):
         """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
