@@ -1,7 +1,8 @@
 """Benchmark: per-step time of K-BMPC, LMPC, NMPC and CasADi + IPOPT / fatrop NMPCs in closed loop.
 
     taskset -c 0 python experiments/bench_control.py [--horizons 20 40 80] [--scenario reverse_parking]
-        [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive]
+        [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive] [--controllers kbmpc lmpc ...]
+        [--full-resolution]
 
 Run it pinned to one core (`taskset -c 0`): every controller here is sequential, and pinning
 keeps jax, OSQP and the CasADi solvers from spreading over cores differently.
@@ -25,6 +26,12 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
 The instrumented calls wait for their results, so the split's total is a little above the
 plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its parametric
 family built from 5000 trajectories first, as `kbjax track` does) is timed as well.
+K-BMPC, LMPC and NMPC use `MPCConfig`'s default input parametrization at each horizon (full
+resolution up to 20 steps, move blocking beyond: `kbjax.mpc.problem`; `moves` in each entry);
+with `--full-resolution` also `kbmpc_full` and `lmpc_full` (full resolution at every horizon),
+and `*_blocked_vs_full` gives the relative differences of their tracking errors (the default's
+over full resolution's, minus 1). `--controllers` runs only those named (the ratios that need
+an absent one are left out).
 K-BMPC runs twice, in float64 and with `precision="float32"` (`kbjax.mpc.precision`);
 `kbmpc_float32_vs_float64` gives the relative differences of the two closed loops' metrics and
 the largest differences of their states and inputs. Prints one JSON object with one entry
@@ -132,6 +139,7 @@ def split(controller, system, ref, params, steps):
 def bench_horizon(horizon, system, ref, params, kbm, args):
     """The JSON entry of one horizon N_p (module docstring)."""
     config = MPCConfig(horizon=horizon)
+    full = MPCConfig(horizon=horizon, moves="full")
     make = {
         "kbmpc": lambda: kbmpc(kbm, config),
         "kbmpc_float32": lambda: kbmpc(kbm, config, precision="float32"),
@@ -140,12 +148,17 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
         "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt, config),
         "fatrop_nmpc": lambda: IpoptNMPC(system, ref.dt, config, solver="fatrop"),
     }
+    if args.full_resolution:
+        make["kbmpc_full"] = lambda: kbmpc(kbm, full)
+        make["lmpc_full"] = lambda: lmpc(system, ref.dt, full)
     if args.adaptive:
         from kbjax.parametric import build_family
 
         family = build_family(kbm.lifting, ref.dt)[0]
         make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family, config)
-    out, results = {"load_avg_1min_start": os.getloadavg()[0]}, {}
+    if args.controllers:
+        make = {name: build for name, build in make.items() if name in args.controllers}
+    out, results = {"load_avg_1min_start": os.getloadavg()[0], "moves": config.n_moves}, {}
     for name, build in make.items():
         controller = build()
         cpu_ms = record_cpu_time(controller)
@@ -154,24 +167,36 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
         out[name] = {"step_ms": distribution(result.solve_ms), "step_cpu_ms": distribution(cpu_ms[2:]),
                      **{key: m[key] for key in ACCURACY}}
         results[name] = result
+    for name in ("kbmpc", "lmpc"):
+        if name in results and f"{name}_full" in results:
+            out[f"{name}_blocked_vs_full"] = {key: results[name].metrics[key] / results[f"{name}_full"].metrics[key] - 1
+                                              for key in ACCURACY[:4]}
     # float32 K-BMPC against float64 (`kbjax.mpc.precision`): the metrics' relative differences
     # and the largest difference of the closed loops' states and inputs.
-    ref64, ref32 = results["kbmpc"], results["kbmpc_float32"]
-    out["kbmpc_float32_vs_float64"] = {
+    if "kbmpc" in results and "kbmpc_float32" in results:
+        out["kbmpc_float32_vs_float64"] = float32_vs_float64(results["kbmpc"], results["kbmpc_float32"])
+    if args.split_steps > 0:
+        steps = min(args.split_steps, args.steps or len(ref.y) - 1)
+        for name in ("kbmpc", "kbmpc_float32", "lmpc"):
+            if name in make:
+                out[name]["split_median_ms"] = split(make[name](), system, ref, params, steps)
+    for clock in ("step_ms", "step_cpu_ms"):
+        for kb in ("kbmpc", "kbmpc_float32"):
+            for other in ("fatrop_nmpc", "ipopt_nmpc", "nmpc"):
+                if kb in out and other in out:
+                    out[f"{kb}_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out[kb][clock]["median"]
+    out["load_avg_1min_end"] = os.getloadavg()[0]
+    return out
+
+
+def float32_vs_float64(ref64, ref32):
+    """The relative differences of the float32 and float64 K-BMPC closed loops' metrics and the
+    largest differences of their states and inputs."""
+    return {
         **{key: abs(ref32.metrics[key] - ref64.metrics[key]) / abs(ref64.metrics[key]) for key in ACCURACY[:6]},
         "max_state_difference": float(np.max(np.abs(ref32.x - ref64.x))),
         "max_input_difference": float(np.max(np.abs(ref32.u - ref64.u))),
         **{key: (ref64.metrics[key], ref32.metrics[key]) for key in ACCURACY[6:]}}
-    if args.split_steps > 0:
-        steps = min(args.split_steps, args.steps or len(ref.y) - 1)
-        for name in ("kbmpc", "kbmpc_float32", "lmpc"):
-            out[name]["split_median_ms"] = split(make[name](), system, ref, params, steps)
-    for clock in ("step_ms", "step_cpu_ms"):
-        for kb in ("kbmpc", "kbmpc_float32"):
-            for other in ("fatrop_nmpc", "ipopt_nmpc", "nmpc"):
-                out[f"{kb}_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out[kb][clock]["median"]
-    out["load_avg_1min_end"] = os.getloadavg()[0]
-    return out
 
 
 def main():
@@ -183,6 +208,9 @@ def main():
     parser.add_argument("--steps", type=int, help="steps of the closed loop (default: the whole reference)")
     parser.add_argument("--split-steps", type=int, default=400, help="steps of the instrumented runs (0: none)")
     parser.add_argument("--adaptive", action="store_true", help="also time the adaptive K-BMPC")
+    parser.add_argument("--full-resolution", action="store_true",
+                        help="also run K-BMPC and LMPC at full resolution (kbmpc_full, lmpc_full)")
+    parser.add_argument("--controllers", nargs="+", help="run only these controllers (default: all)")
     args = parser.parse_args()
     if min(args.horizons) < 1:
         parser.error(f"--horizons must be >= 1, got {args.horizons}")
@@ -199,7 +227,9 @@ def main():
     first = out["horizons"][str(args.horizons[0])]
     for horizon in args.horizons[1:]:
         entry = out["horizons"][str(horizon)]
-        for name in ("kbmpc", "fatrop_nmpc"):
+        for name in ("kbmpc", "kbmpc_full", "lmpc", "fatrop_nmpc"):
+            if name not in entry or name not in first:
+                continue
             out[f"{name}_step_ratio_{horizon}_over_{args.horizons[0]}"] = (
                 entry[name]["step_ms"]["median"] / first[name]["step_ms"]["median"])
     print(json.dumps(out, indent=1))

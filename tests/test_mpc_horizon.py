@@ -13,9 +13,13 @@ from helpers import CONDENSE_M as M
 from helpers import CONDENSE_N_P as N_P
 from helpers import (
     CONTROLLER_HORIZON,
+    X0,
+    assert_one_error_line,
     bilinear_reference,
+    planner_like_reference,
     random_problem,
     row_offsets,
+    run_cli,
     simulate_linear,
     stable_kbm,
     stacked_cost_and_rows,
@@ -36,6 +40,7 @@ from kbjax.mpc.condense import (
 )
 from kbjax.mpc.controllers import apply_increment, build_qp
 from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, move_blocks
+from kbjax.planning import save_reference
 
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
 BLOCKS = (1, 3, 6)  # over CONTROLLER_HORIZON = 10 steps
@@ -168,3 +173,15 @@ def test_window_past_the_reference_repeats_its_last_sample():
     """A horizon longer than the reference: the window holds the reference's last sample."""
     y = np.arange(6.0).reshape(3, 2)
     np.testing.assert_array_equal(reference_window(y, 0, 5), y[[1, 2, 2, 2, 2]])
+
+
+@pytest.mark.parametrize("moves, words", [("0", ["--moves", "'0'"]), ("11", ["--moves", "[1, horizon = 10]"])])
+def test_cli_refuses_moves_that_do_not_fit_the_horizon(capsys, tmp_path, tractor, moves, words):
+    reference = tmp_path / "ref.npz"
+    save_reference(reference, planner_like_reference(tractor, X0, 2))
+    out = tmp_path / "r.json"
+    code, _, err = run_cli(capsys, "track", "--reference", reference, "--controller", "lmpc", "--horizon", 10,
+                           "--moves", moves, "--out", out)
+    assert code == 2
+    assert_one_error_line(err, *words)
+    assert not out.exists()

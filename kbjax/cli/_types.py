@@ -35,6 +35,28 @@ positive_float = _number(float, 0.0, True, "a positive finite number")
 nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
 order = _number(int, 0, False, f"an integer order in [0, {MAX_ORDER}]", MAX_ORDER)
 horizon = _number(int, 0, True, f"a horizon in [1, {MAX_HORIZON}] steps", MAX_HORIZON)
+_positive_moves = _number(int, 0, True, "'auto', 'full' or a positive number of input moves")
+
+
+def moves(text):
+    """`--moves`: `auto`, `full` or a positive number of input moves (`MPCConfig.moves`)."""
+    return text if text in ("auto", "full") else _positive_moves(text)
+
+
+def mpc_config(horizon, moves):
+    """`MPCConfig(horizon=horizon, moves=moves)`; moves that do not fit the horizon are a usage error."""
+    from ..mpc import MPCConfig
+
+    try:
+        return MPCConfig(horizon=horizon, moves=moves)
+    except InvalidInputError as e:
+        raise UsageError(f"--moves: {e}") from None
+
+
+MOVES_HELP = ("input moves over the horizon (move blocking, kbjax.mpc.problem): auto (default: full resolution up "
+              "to 20 steps, 20 moves beyond), full, or a number <= --horizon")
+
+
 sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s",
                         DT_RANGE[1])
 

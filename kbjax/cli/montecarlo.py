@@ -10,7 +10,17 @@ from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
-from ._types import UsageError, horizon, nonnegative_float, nonnegative_int, positive_float, positive_int
+from ._types import (
+    MOVES_HELP,
+    UsageError,
+    horizon,
+    moves,
+    mpc_config,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+)
 
 
 def add_parser(sub):
@@ -41,6 +51,7 @@ def add_parser(sub):
     p.add_argument("--horizon", type=horizon, default=20,
                    help=f"prediction horizon N_p of the controller in steps (default 20, the paper's; at most "
                    f"{MAX_HORIZON}; past the reference's end its windows repeat its last sample)")
+    p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
@@ -138,7 +149,7 @@ def _run(args):
 
     from ..montecarlo import Randomization, Track, run
     from ..montecarlo.partial import PartialRun
-    from ..mpc import MPCConfig, kbmpc, lmpc
+    from ..mpc import kbmpc, lmpc
     from ..planning import load_reference
     from ..studies.montecarlo_study import write_study
     from ..systems import TractorTrailer
@@ -146,7 +157,7 @@ def _run(args):
     ref = load_reference(args.reference)
     if args.controller in KBM_CONTROLLERS:
         model = load_tractor_kbm(args.model, ref.dt)
-    config = MPCConfig(horizon=args.horizon)
+    config = mpc_config(args.horizon, args.moves)
     if args.controller == "kbmpc":
         controller = kbmpc(model, config)
     elif args.controller == "kbmpc-adaptive":
@@ -178,7 +189,8 @@ def _run(args):
     bar.close()
     if not main:
         return
-    mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon)
+    mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon,
+                   moves=controller.n_moves)
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
@@ -214,5 +226,5 @@ def _description(args, steps, randomization):
             "controller": args.controller, "backend": args.backend, "seed": args.seed,
             "randomization": randomization.as_dict(), "episodes": args.episodes, "steps": steps,
             "chunk": _engine(args).chunk, "segment": args.segment, "precision": args.precision,
-            "horizon": args.horizon,
+            "horizon": args.horizon, "moves": args.moves,
             "devices": jax.device_count(), "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None}

@@ -8,7 +8,17 @@ from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
 from ._models import KBM_CONTROLLERS, load_tractor_kbm
 from ._output import emit
-from ._types import UsageError, check_plot_path, horizon, nonnegative_int, positive_float, positive_int
+from ._types import (
+    MOVES_HELP,
+    UsageError,
+    check_plot_path,
+    horizon,
+    moves,
+    mpc_config,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+)
 
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
 
@@ -39,6 +49,7 @@ def add_parser(sub):
     p.add_argument("--steps", type=positive_int, help="track only the first STEPS steps of the reference")
     p.add_argument("--horizon", type=horizon, default=20,
                    help=f"prediction horizon N_p in steps (default 20, the paper's; at most {MAX_HORIZON})")
+    p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
     p.add_argument("--precision", choices=("float64", "float32"), default="float64",
                    help="kbmpc: the arithmetic of its jitted linearization, condensing and update (default "
                    "float64; float32 is faster on a CPU, see kbjax.mpc.precision); OSQP solves in float64")
@@ -71,7 +82,7 @@ def run(args):
     _check_args(args)
     from ..closed_loop import LoopOptions, draw_params, run_closed_loop
     from ..io import atomic_path, write_json
-    from ..mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
+    from ..mpc import kbmpc, lmpc, nmpc, nmpc_config
     from ..planning import load_reference
     from ..planning.reference import initial_state
     from ..provenance import versions
@@ -84,7 +95,7 @@ def run(args):
     else:
         system = TractorTrailer()
     params, values = draw_params(system, args.seed, mu=args.mu, kappa=args.kappa)
-    config = MPCConfig(horizon=args.horizon)
+    config = mpc_config(args.horizon, args.moves)
     if args.controller == "kbmpc":
         controller = kbmpc(model, config, precision=args.precision)
     elif args.controller == "kbmpc-adaptive":
@@ -101,7 +112,8 @@ def run(args):
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
-               "horizon": controller.horizon, "dt": ref.dt, "precision": args.precision, "versions": versions()}
+               "horizon": controller.horizon, "moves": controller.n_moves, "dt": ref.dt, "precision": args.precision,
+               "versions": versions()}
     if args.controller == "kbmpc-adaptive":
         states = controller.estimator.run(result.x, result.u)
         summary["estimate"] = dict(zip(controller.estimator.names, map(float, states.theta[-1]), strict=True))
