@@ -317,8 +317,8 @@ class IterativeMPC(AbstractController):
             *((config.soft_output_weight, config.soft_output_quadratic) if soft else (None, None)), blocks=blocks))
         N = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0]
         moves = config.n_moves
-        check_fits(f"{name}'s condensed QP (horizon {self.horizon}, {moves} moves, lifted dimension {N}, "
-                   f"{self.m} inputs)",
+        in_moves = "" if blocks is None else f", {moves} moves"
+        check_fits(f"{name}'s condensed QP (horizon {self.horizon}{in_moves}, lifted dimension {N}, {self.m} inputs)",
                    condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
                                       soft, moves) + step_program_bytes(self.horizon, N, self.m, moves))
         pattern = constraint_pattern(constraints, self.horizon, soft=soft, blocks=blocks)
