@@ -54,7 +54,7 @@ def mpc_config(horizon, moves):
 
 
 MOVES_HELP = ("input moves over the horizon (move blocking, kbjax.mpc.problem): auto (default: full resolution up "
-              "to 20 steps, 20 moves beyond), full, or a number <= --horizon")
+              "to 20 steps, 10 moves beyond), full, or a number <= --horizon")
 
 
 sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s",

@@ -61,7 +61,7 @@ PAPER_R = (0.01, 1.0)
 # The default input parametrization (`move_blocks`): full resolution up to this horizon, and
 # `DEFAULT_MOVES` moves beyond it.
 FULL_RESOLUTION_UP_TO = 20
-DEFAULT_MOVES = 20
+DEFAULT_MOVES = 10
 
 
 def move_blocks(horizon: int, moves="auto") -> tuple[int, ...] | None:
