@@ -20,7 +20,7 @@ import scipy.sparse as sp
 from kbjax.cli import main
 from kbjax.models import KBM
 from kbjax.mpc import MPCConfig, kbmpc
-from kbjax.mpc.condense import condense, state_sensitivities
+from kbjax.mpc.condense import Weights, condense, state_sensitivities
 from kbjax.mpc.jax_qp import JaxQPSettings
 from kbjax.mpc.linearize import Linearization
 from kbjax.mpc.problem import Constraints
@@ -172,7 +172,9 @@ def osqp_solve(qp, settings, x0=None, y0=None):
 # --- random condensed problems (eq. 17) and their stacked numpy reference ---
 
 CONDENSE_N_P, CONDENSE_N, CONDENSE_M, CONDENSE_N_Y = 5, 4, 2, 3
-sensitivities_jit, condense_jit = jax.jit(state_sensitivities), jax.jit(condense)
+sensitivities_jit = jax.jit(state_sensitivities)
+condense_jit = jax.jit(lambda lin, sens, u_hat, y_ref, Q, R, Q_N, constraints: condense(
+    lin, sens, u_hat, y_ref, Weights(Q, R, Q_N), constraints))
 
 
 def random_problem(seed, linear_output=False):

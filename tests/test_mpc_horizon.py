@@ -31,6 +31,7 @@ from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import batched
 from kbjax.mpc import MPCConfig, kbmpc
 from kbjax.mpc.condense import (
+    Weights,
     condense,
     constraint_pattern,
     expand_moves,
@@ -60,7 +61,9 @@ def test_blocked_qp_is_the_full_cost_and_rows_of_the_held_increment(blocks):
     args = random_problem(2)
     lin, cons = args[0], args[-1]
     sens = jax.jit(state_sensitivities, static_argnames=("blocks",))(lin, blocks=blocks)
-    qp, J0 = jax.jit(condense, static_argnames=("blocks",))(*args[:1], sens, *args[1:], blocks=blocks)
+    lin, u_hat, y_ref, Q, R, Q_N, cons = args
+    qp, J0 = jax.jit(condense, static_argnames=("blocks",))(lin, sens, u_hat, y_ref, Weights(Q, R, Q_N), cons,
+                                                            blocks=blocks)
     assert qp.P.shape == (len(blocks) * M, len(blocks) * M)
     rng = np.random.default_rng(3)
     for _ in range(3):

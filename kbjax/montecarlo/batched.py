@@ -53,7 +53,14 @@ import jax
 import jax.numpy as jnp
 
 from ..errors import InvalidInputError
-from ..mpc.condense import condense, dual_shift_order, expand_moves, linear_rollout, state_sensitivities
+from ..mpc.condense import (
+    Weights,
+    condense,
+    dual_shift_order,
+    expand_moves,
+    linear_rollout,
+    state_sensitivities,
+)
 from ..mpc.controllers import estimate_defect, objective, restart_if_broken, shift_estimate
 from ..mpc.jax_qp import JaxQPSettings, WarmStart, solve_qp_batch
 from ..mpc.linearize import linearize
@@ -135,7 +142,8 @@ def _qp_at(problem, x, z0, y_ref, z_hat, u_hat):
     it came from."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
     sens = state_sensitivities(lin, problem.model.stage_product(lin, u_hat), output_rows=True, blocks=problem.blocks)
-    qp, _ = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints, problem.blocks)
+    qp, _ = condense(lin, sens, u_hat, y_ref, Weights(problem.Q, problem.R, problem.Q_N), problem.constraints,
+                     problem.blocks)
     return qp, lin
 
 

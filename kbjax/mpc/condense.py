@@ -31,6 +31,7 @@ map of each stage to its block; the decision variable is `dv` (`n = n_b m`, bloc
 """
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -39,8 +40,8 @@ import numpy as np
 
 from .linearize import Linearization
 
-__all__ = ["QP", "Sensitivities", "StageProduct", "state_sensitivities", "linear_rollout", "condense", "n_slacks",
-           "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften", "hessian_pattern",
+__all__ = ["QP", "Sensitivities", "Weights", "StageProduct", "state_sensitivities", "linear_rollout", "condense",
+           "n_slacks", "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften", "hessian_pattern",
            "dual_shift_order", "constraint_pattern"]
 
 StageProduct = Callable[[int, jax.Array], jax.Array]
@@ -167,17 +168,27 @@ def linear_rollout(lin: Linearization, du: jax.Array, stage_product: StageProduc
     return jnp.stack(dz)
 
 
-def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: jax.Array, Q: jax.Array,
-             R: jax.Array, Q_N: jax.Array, constraints, blocks: tuple[int, ...] | None = None) -> tuple[QP, jax.Array]:
+class Weights(NamedTuple):
+    """The cost's weights: `Q: (n_y, n_y)` on the outputs at steps 1 .. N_p-1, `R: (m, m)` on the
+    inputs, `Q_N: (n_y, n_y)` on the output at the horizon's end (the terminal weight)."""
+
+    Q: jax.Array
+    R: jax.Array
+    Q_N: jax.Array
+
+
+def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: jax.Array, weights: Weights,
+             constraints, blocks: tuple[int, ...] | None = None) -> tuple[QP, jax.Array]:
     """The dense QP of the increment `du` (module docstring) and its constant `J_0`.
 
     **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`, of the same `blocks`),
-    `u_hat: (N_p, m)`, `y_ref: (N_p, n_y)` (`y^r_1 .. y^r_Np`), weights `Q, Q_N: (n_y, n_y)`,
-    `R: (m, m)`, `constraints` (`Constraints`), `blocks` the move blocks (`None`: full
+    `u_hat: (N_p, m)`, `y_ref: (N_p, n_y)` (`y^r_1 .. y^r_Np`), `weights` (`Weights`: `Q, Q_N:
+    (n_y, n_y)`, `R: (m, m)`), `constraints` (`Constraints`), `blocks` the move blocks (`None`: full
     resolution; else the QP is in the moves `dv`).
 
     **Returns:** `(QP, J_0)`.
     """
+    Q, R, Q_N = weights
     horizon, m = u_hat.shape
     n = n_variables(horizon, m, blocks)
     T = move_matrix(horizon, m, blocks)

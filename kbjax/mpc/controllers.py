@@ -66,6 +66,7 @@ from ..validation import check_array
 from .condense import (
     QP,
     Sensitivities,
+    Weights,
     condense,
     constraint_pattern,
     dual_shift_order,
@@ -185,7 +186,7 @@ def build_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Arr
     the lifted `x` if already computed."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
     sens = state_sensitivities(lin, blocks=problem.blocks)
-    qp, J0 = condense(lin, sens, u_hat, y_ref, problem.Q, problem.R, problem.Q_N, problem.constraints,
+    qp, J0 = condense(lin, sens, u_hat, y_ref, Weights(problem.Q, problem.R, problem.Q_N), problem.constraints,
                       problem.blocks)
     if problem.soft_weight is not None:
         qp = soften(qp, problem.constraints, u_hat.shape[0], problem.soft_weight, problem.soft_quadratic)
