@@ -1,6 +1,6 @@
 """A user's own system, defined here and registered nowhere, through the whole pipeline:
 generate_dataset -> identify -> KBM.predict -> kbmpc / lmpc / nmpc -> run_closed_loop -> a batch of
-episodes on the JAX-QP controller of the Monte Carlo engine (issue 20, item 1)."""
+episodes through `montecarlo.run` with the batched JAX-QP engine (issue 20, item 1)."""
 
 from typing import ClassVar
 
@@ -8,16 +8,17 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from kbjax.openloop import predict_batch
 
 from kbjax.closed_loop import run_closed_loop
 from kbjax.dataset import generate_dataset
 from kbjax.errors import InvalidInputError
+from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
 from kbjax.models import NM
+from kbjax.montecarlo import Batched, Randomization, Track, draw_episodes
+from kbjax.montecarlo import run as run_montecarlo
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
 from kbjax.mpc.controllers import nmpc_config
-from kbjax.studies.systems import batched_episodes, draw_plants
 from kbjax.systems import ControlAffineSystem, get_system
 from kbjax.systems.base import LinearConstraints
 
@@ -108,17 +109,41 @@ def test_controllers_track_the_mismatched_plant(duffing_kbm, y_ref):
         assert np.abs(run.y - y_ref).mean() < 0.1 * free, controller.name
 
 
+def test_episodes_draw_the_systems_own_parameters_and_state_offsets(y_ref):
+    system = Duffing()
+    default = draw_episodes(system, y_ref[0], 20, seed=2)
+    for name, (low, high) in system.training_param_ranges().items():
+        values = default.params[name]
+        assert np.all((values >= low) & (values <= high)) and len(set(values)) == 20
+    assert np.all(default.offset == 0)
+    wide = Randomization(param_ranges={"cubic": (2.0, 3.0)}, state_offset=(0.1, 0.0))
+    table = draw_episodes(system, y_ref[0], 20, seed=2, randomization=wide)
+    assert np.all((table.params["cubic"] >= 2.0) & (table.params["cubic"] <= 3.0))
+    assert np.all(table.params["damping"] == 0.2)  # no range: the nominal value
+    assert np.all(np.abs(table.offset[:, 0]) <= 0.1) and np.all(np.abs(table.offset[:, 0]) > 0)
+    assert np.all(table.offset[:, 1] == 0)
+    with pytest.raises(InvalidInputError, match="mu"):
+        draw_episodes(system, y_ref[0], 2, randomization=Randomization(param_ranges={"mu": (0.9, 1.0)}))
+    with pytest.raises(InvalidInputError, match="cubic"):
+        draw_episodes(system, y_ref[0], 2, randomization=Randomization(param_ranges={"cubic": (-2.0, -1.0)}))
+    with pytest.raises(InvalidInputError, match="state_offset"):
+        draw_episodes(system, y_ref[0], 2, randomization=Randomization(state_offset=(0.1, 0.1, 0.1)))
+
+
 @pytest.mark.slow
 def test_a_batch_of_episodes_runs_on_the_jax_qp_controller(duffing_kbm, y_ref):
     system = Duffing()
     controller = kbmpc(duffing_kbm, MPCConfig(horizon=HORIZON, Q=[10.0, 1.0], R=[0.01]))
-    plants = draw_plants(system, 3, seed=2)
-    x0 = y_ref[0] + np.array([[0.0, 0.0], [0.1, 0.0], [-0.1, 0.2]])
-    batch = batched_episodes(controller, y_ref, x0, plants, DT)
-    assert batch.x.shape == (3, len(y_ref), 2) and batch.u.shape == (3, len(y_ref) - 1, 1)
-    assert batch.failures.sum() == 0
+    randomization = Randomization(state_offset=(0.1, 0.2))
+    mc = run_montecarlo(controller, Track(y_ref, y_ref[0], DT), 3, seed=2, randomization=randomization,
+             engine=Batched(chunk=3))
+    assert mc.result.x.shape == (3, len(y_ref), 2) and mc.result.u.shape == (3, len(y_ref) - 1, 1)
+    assert mc.result.failures.sum() == 0 and np.all(mc.metrics["qp_failures"] == 0)
     # Episode 2 is the closed loop of the OSQP controller with that plant and start, to the QPs' tolerances.
-    plant = system.make_params(**{k: float(getattr(plants, k)[2]) for k in system.param_names})
-    one = run_closed_loop(controller, system, y_ref, x0[2], plant, DT)
-    np.testing.assert_allclose(batch.x[2], one.x, atol=2e-3)
-    assert np.abs(batch.y - y_ref).mean() < 0.1 * np.abs(y_ref).mean()
+    one = run_closed_loop(controller, system, y_ref, mc.table.x0[2], mc.table.plant_params(system, 2), DT)
+    np.testing.assert_allclose(mc.result.x[2], one.x, atol=2e-3)
+    assert np.abs(mc.y - y_ref).mean() < 0.1 * np.abs(y_ref).mean()
+    final = np.linalg.norm(mc.y[:, -1] - y_ref[-1], axis=1)
+    np.testing.assert_allclose(mc.metrics["final_e_output"], final)
+    np.testing.assert_array_equal(mc.success, final <= Track(y_ref, y_ref[0], DT).output_tol)
+    assert mc.info["output_tol"] == 0.1 and "position_tol" not in mc.info

@@ -221,17 +221,18 @@ class Batched(AbstractEngine):
                 continue
             compile_s = 0.0
             rows = np.minimum(first + local_rows, len(table) - 1)  # padding repeats the last episode
-            ep = _global(mesh, (table.mu[rows], table.kappa[rows], table.x0[rows], keys[rows]), len(rows))
-            params = system.make_params(mu=ep[0], kappa=ep[1])
-            episodes = Episodes(params, ep[2], ep[3], jnp.asarray(table.noise_std), jnp.asarray(table.dead_zone))
+            values, x0, ep_keys = _global(mesh, ({k: v[rows] for k, v in table.params.items()}, table.x0[rows],
+                                                 keys[rows]), len(rows))
+            episodes = Episodes(system.make_params(**values), x0, ep_keys, jnp.asarray(table.noise_std),
+                                jnp.asarray(table.dead_zone))
             if programs is None:  # compiled ahead of the first call, to time the compilation
                 tic = time.perf_counter()
-                init_c = init.lower(mpc, ep[2]).compile()
-                carry = init_c(mpc, ep[2])
+                init_c = init.lower(mpc, x0).compile()
+                carry = init_c(mpc, x0)
                 programs = (init_c, run_segment.lower(mpc, dt, y_pad, episodes, carry, 0, steps).compile())
                 compile_s = time.perf_counter() - tic
             else:
-                carry = programs[0](mpc, ep[2])
+                carry = programs[0](mpc, x0)
             xs, records = [table.x0[np.minimum(first + np.arange(per_call), len(table) - 1)]], []
             for t0 in range(0, steps, length):
                 carry, out = programs[1](mpc, dt, y_pad, episodes, carry, t0, steps)

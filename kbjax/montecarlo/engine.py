@@ -23,7 +23,8 @@ class Track(NamedTuple):
     """What every episode of a study does: follow `y: (T, n_y)` every `dt` s from around `x0:
     (n_x,)` for `steps` samples (all `T - 1` if `None`; the controller's windows still see the
     reference beyond), and end within `position_tol` (m) and `heading_tol` (rad) of its last
-    sample to count as a success (`runner` module docstring)."""
+    sample (the tractor-trailer), or with an output error norm of at most `output_tol` (any
+    other system), to count as a success (`runner` module docstring)."""
 
     y: np.ndarray
     x0: np.ndarray
@@ -31,12 +32,13 @@ class Track(NamedTuple):
     steps: int | None = None
     position_tol: float = 0.3
     heading_tol: float = 0.1
+    output_tol: float = 0.1
 
     @classmethod
     def of(cls, reference: Any, steps: int | None = None, position_tol: float = 0.3,
-           heading_tol: float = 0.1) -> "Track":
+           heading_tol: float = 0.1, output_tol: float = 0.1) -> "Track":
         """The track of `reference` (anything with `y`, `x0` and `dt`: a `planning.Reference`)."""
-        return cls(reference.y, reference.x0, reference.dt, steps, position_tol, heading_tol)
+        return cls(reference.y, reference.x0, reference.dt, steps, position_tol, heading_tol, output_tol)
 
     @property
     def n_steps(self) -> int:

@@ -3,8 +3,10 @@
 Per episode: `closed_loop.tracking_metrics` of its trajectory (the metrics of `kbjax track`;
 `solve_ms` is the measured step time with the `Sequential` engine and, with the `Batched`
 engine, where steps of many episodes run together, the run's wall time per episode-step),
-the final errors `final_e_x0y0`, `final_e_x1y1` (m), `final_e_th0`, `final_e_th1` (rad) at the
-last sample against the reference's last sample, and `success`:
+`qp_iterations` (mean ADMM/OSQP iterations per step), the final errors at the last sample
+against the reference's last sample, and `success`. For the tractor-trailer (a system with the
+outputs `x0, y0, theta0, theta1, x1, y1`) the final errors are `final_e_x0y0`, `final_e_x1y1`
+(m), `final_e_th0`, `final_e_th1` (rad), and
 
     success = final_e_x0y0 <= position_tol and final_e_x1y1 <= position_tol
               and final_e_th0 <= heading_tol and final_e_th1 <= heading_tol
@@ -12,7 +14,13 @@ last sample against the reference's last sample, and `success`:
 (`Track.position_tol`, `Track.heading_tol`, defaults 0.3 m and 0.1 rad: the tractor and the
 trailer end where the reference parks them, to a third of a metre and about 6 degrees; the
 shipped K-BMPC ends parking within 0.1 m / 0.04 rad on the tractor and 0.25 m / 0.02 rad on
-the trailer).
+the trailer). For any other system they are the Euclidean norms of the output error over all
+outputs (in the outputs' own units, angles not wrapped), `mean_e_output` (mean over the
+samples) and `final_e_output` (at the last sample), and
+
+    success = final_e_output <= output_tol
+
+(`Track.output_tol`, default 0.1).
 """
 
 import dataclasses
@@ -34,6 +42,7 @@ from .partial import PartialRun
 
 __all__ = ["MonteCarloResult", "episode_metrics", "run"]
 
+_TRACTOR_OUTPUTS = ("x0", "y0", "theta0", "theta1", "x1", "y1")
 _outputs = jax.jit(lambda system, x: jax.vmap(system.output)(x), static_argnums=0)
 
 
@@ -52,25 +61,42 @@ class MonteCarloResult:
     info: dict
 
 
+def _tractor_pose(system: ControlAffineSystem) -> list[int] | None:
+    """The output indices of `x0, y0, theta0, theta1, x1, y1` (a tractor-trailer), else `None`."""
+    names = list(system.output_names)
+    return [names.index(n) for n in _TRACTOR_OUTPUTS] if set(_TRACTOR_OUTPUTS) <= set(names) else None
+
+
 def episode_metrics(system: ControlAffineSystem, result: BatchResult, y_ref: np.ndarray, Q: np.ndarray,
-                    R: np.ndarray, position_tol: float = 0.3,
-                    heading_tol: float = 0.1) -> tuple[np.ndarray, dict, np.ndarray]:
+                    R: np.ndarray, position_tol: float = 0.3, heading_tol: float = 0.1,
+                    output_tol: float = 0.1) -> tuple[np.ndarray, dict, np.ndarray]:
     """`(y: (K, T+1, n_y), metrics {name: (K,)}, success: (K,))` of a `BatchResult` (module
-    docstring); `y_ref: (T+1, n_y)`, `Q`, `R` the stage cost's weights."""
+    docstring); `y_ref: (T+1, n_y)`, `Q`, `R` the stage cost's weights; `position_tol`,
+    `heading_tol` the tractor-trailer's success tolerances, `output_tol` any other system's."""
     K, T1 = result.x.shape[:2]
     y = np.asarray(_outputs(system, result.x.reshape(K * T1, -1))).reshape(K, T1, -1)
     steps = T1 - 1
     solve_ms = np.full(steps, 1e3 * (result.wall_s - result.compile_s) / max(K * steps, 1))
+    pose = _tractor_pose(system)
     rows = []
     for k in range(K):
         stats = StepStats(result.cost[k], solve_ms, result.iterations[k], result.failures[k], result.inaccurate[k])
         m = tracking_metrics(system, y[k], y_ref, result.u[k], stats, Q, R)
         e = y[k, -1] - y_ref[-1]
-        m.update(final_e_x0y0=float(np.hypot(e[0], e[1])), final_e_x1y1=float(np.hypot(e[6], e[7])),
-                 final_e_th0=float(abs(wrap_angle(e[2]))), final_e_th1=float(abs(wrap_angle(e[3]))),
-                 qp_iterations=float(np.mean(result.qp_iterations[k])))
+        if pose is not None:
+            x0, y0, th0, th1, x1, y1 = (e[i] for i in pose)
+            m.update(final_e_x0y0=float(np.hypot(x0, y0)), final_e_x1y1=float(np.hypot(x1, y1)),
+                     final_e_th0=float(abs(wrap_angle(th0))), final_e_th1=float(abs(wrap_angle(th1))))
+        else:
+            m.update(mean_e_output=float(np.mean(np.linalg.norm(y[k] - y_ref, axis=1))),
+                     final_e_output=float(np.linalg.norm(e)))
+        m.update(qp_iterations=float(np.mean(result.qp_iterations[k])))
         rows.append(m)
-    metrics = {key: np.array([r[key] for r in rows]) for key in rows[0]} if rows else {}
+    if not rows:
+        return y, {}, np.zeros(0, bool)
+    metrics = {key: np.array([r[key] for r in rows]) for key in rows[0]}
+    if pose is None:
+        return y, metrics, metrics["final_e_output"] <= output_tol
     success = ((metrics["final_e_x0y0"] <= position_tol) & (metrics["final_e_x1y1"] <= position_tol)
                & (metrics["final_e_th0"] <= heading_tol) & (metrics["final_e_th1"] <= heading_tol))
     return y, metrics, success
@@ -126,8 +152,9 @@ def run(controller: Any, track: Track, episodes: int, seed: int = 0, randomizati
     result = BatchResult.concatenate([parts[first] for first in sorted(parts)])
     T1 = result.x.shape[1]
     y, metrics, success = episode_metrics(system, result, y_ref[:T1], controller.config.Q, controller.config.R,
-                                          track.position_tol, track.heading_tol)
+                                          track.position_tol, track.heading_tol, track.output_tol)
+    tolerances = ({"position_tol": track.position_tol, "heading_tol": track.heading_tol}
+                  if _tractor_pose(system) is not None else {"output_tol": track.output_tol})
     info = {"controller": controller.name, "seed": int(seed), "randomization": randomization.as_dict(),
-            "position_tol": track.position_tol, "heading_tol": track.heading_tol,
-            "processes": jax.process_count(), "dt": float(track.dt), **engine.info()}
+            **tolerances, "processes": jax.process_count(), "dt": float(track.dt), **engine.info()}
     return MonteCarloResult(table, result, y, y_ref[:T1], metrics, success, info)

@@ -3,7 +3,7 @@
 Each episode is `closed_loop.run_closed_loop`'s loop with the Monte Carlo's randomization: the
 controller (`IterativeMPC`, one OSQP workspace for all episodes) sees the plant state plus the
 episode's measurement noise (`batched.measurement_noise`, the same numbers as the batched
-backend), the plant is the same RK4 step with the episode's `mu`, `kappa`, under the same
+backend), the plant is the same RK4 step with the episode's parameters, under the same
 input delay and dead zone (`disturbances`). Each episode starts from a fresh OSQP workspace
 (`OSQPBackend.reset`: OSQP adapts its step size `rho` from solve to solve), so an episode's
 result does not depend on the episodes run before it in the same call.
@@ -74,14 +74,14 @@ def run_sequential(controller: Any, system: ControlAffineSystem, y_ref: np.ndarr
     keys = table.noise_keys()
     if K:  # the plant's programs too, or the first episode's steps would time their compilation
         applied, _ = actuator.apply(actuator.init(), jnp.zeros(m))
-        params = system.make_params(mu=float(table.mu[0]), kappa=float(table.kappa[0]))
+        params = table.plant_params(system, 0)
         jax.block_until_ready(_plant_step(system, jnp.asarray(table.x0[0]), applied, params, dt_j))
         jax.block_until_ready(_noise(keys[0], jnp.arange(steps), jnp.asarray(table.noise_std)))
     compile_s = time.perf_counter() - tic
     runs = []
     for k in range(K):
         controller.reset()
-        params = system.make_params(mu=float(table.mu[k]), kappa=float(table.kappa[k]))
+        params = table.plant_params(system, k)
         noise = np.asarray(_noise(keys[k], jnp.arange(steps), jnp.asarray(table.noise_std)))
         options = LoopOptions(progress=progress or False, noise=noise, actuator=actuator, warmup=False)
         runs.append(run_closed_loop(controller, system, y_ref, table.x0[k], params, dt, steps, options))

@@ -41,15 +41,16 @@ import numpy as np
 
 from ..closed_loop import run_closed_loop
 from ..dataset import generate_dataset
+from ..evaluation import predict_batch
 from ..identify import identify
 from ..models import LKBM, LLNM, NM
 from ..montecarlo.batched import BatchedMPC, controller_step, init_controller
 from ..mpc import MPCConfig, kbmpc, lmpc, nmpc
 from ..mpc.controllers import nmpc_config
-from ..openloop import calibrated_params, predict_batch
 from ..simulate import rk4_step
 from ..systems import get_system
 from ..validation import check_array
+from .openloop import calibrated_params
 
 __all__ = ["SETTINGS", "BatchedEpisodes", "StudySettings", "SystemStudyResult", "batched_episodes",
            "closed_loop_table", "draw_plants", "open_loop_table", "reference", "run_system_study"]
