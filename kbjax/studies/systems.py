@@ -34,9 +34,6 @@ weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-
 import dataclasses
 import time
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..closed_loop import run_closed_loop
@@ -44,16 +41,13 @@ from ..dataset import generate_dataset
 from ..evaluation import predict_batch
 from ..identify import identify
 from ..models import LKBM, LLNM, NM
-from ..montecarlo.batched import BatchedMPC, controller_step, init_controller
 from ..mpc import MPCConfig, kbmpc, lmpc, nmpc
 from ..mpc.controllers import nmpc_config
-from ..simulate import rk4_step
 from ..systems import get_system
-from ..validation import check_array
 from .openloop import calibrated_params
 
-__all__ = ["SETTINGS", "BatchedEpisodes", "StudySettings", "SystemStudyResult", "batched_episodes",
-           "closed_loop_table", "draw_plants", "open_loop_table", "reference", "run_system_study"]
+__all__ = ["SETTINGS", "StudySettings", "SystemStudyResult", "closed_loop_table", "open_loop_table", "reference",
+           "run_system_study"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,56 +189,3 @@ def run_system_study(name: str, train: int = 2000, test: int = 200, steps: int =
             "KBM/NM_position": openloop["KBM"]["e_position"] / openloop["NM"]["e_position"],
             "KBMPC/NMPC_position": closed_loop["kbmpc"]["e_position"] / closed_loop["nmpc"]["e_position"]}
     return SystemStudyResult(openloop, closed_loop, runs, info, _markdown(name, info, openloop, closed_loop))
-
-
-class BatchedEpisodes(eqx.Module):
-    """The closed loops of `K` episodes: states `x: (K, T+1, n_x)`, applied inputs `u: (K, T, m)`,
-    outputs `y: (K, T+1, n_y)`, QP `failures: (K, T)` and the episodes' plant `params`."""
-
-    x: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    failures: np.ndarray
-    params: object
-
-
-def draw_plants(system, episodes: int, seed: int = 0):
-    """`episodes` plants, each parameter uniform in `system.training_param_ranges()` (from
-    `numpy.random.default_rng(seed)`): `system.make_params` with `(episodes,)` leaves."""
-    rng = np.random.default_rng(seed)
-    ranges = system.training_param_ranges()
-    return system.make_params(**{k: rng.uniform(*ranges[k], episodes) for k in system.param_names})
-
-
-@eqx.filter_jit
-def _batched_loop(mpc, system, y_pad, x0, params, dt, steps):
-    def step(carry, t):
-        x, state = carry
-        window = jax.lax.dynamic_slice(y_pad, (t + 1, 0), (mpc.horizon, y_pad.shape[1]))
-        u, state, record = controller_step(mpc, state, x, window)
-        x_next = rk4_step(system, x.T, u.T, params, dt).T
-        return (x_next, state), (x_next, u, record.failures)
-
-    _, (x, u, failures) = jax.lax.scan(step, (x0, init_controller(mpc, x0)), jnp.arange(steps))
-    return x, u, failures
-
-
-def batched_episodes(controller, y_ref, x0, params, dt: float) -> BatchedEpisodes:
-    """Run `K` episodes of `controller` (an `IterativeMPC`, e.g. `kbmpc(kbm)`) at once, one
-    jitted `lax.scan` over the samples with the batched JAX-QP controller of the Monte Carlo
-    engine (`montecarlo.batched.BatchedMPC`), each against its own plant (`params` with `(K,)`
-    leaves, e.g. `draw_plants`) from `x0: (K, n_x)` along `y_ref: (T+1, n_y)` every `dt` s.
-
-    Unlike `montecarlo.run_montecarlo`, whose episodes draw the tractor-trailer's slip and pose
-    offsets, this takes any system's parameters; no noise, delay or dead zone."""
-    system = controller.system
-    y_ref = check_array("y_ref", y_ref, (None, system.n_y))
-    x0 = check_array("x0", x0, (None, system.n_x))
-    system.check_params(params)
-    mpc = BatchedMPC.from_controller(controller)
-    y_pad = jnp.asarray(np.concatenate([y_ref, np.repeat(y_ref[-1:], mpc.horizon, 0)]))
-    steps = len(y_ref) - 1
-    x, u, failures = _batched_loop(mpc, system, y_pad, jnp.asarray(x0), params, jnp.float64(dt), steps)
-    x = np.concatenate([np.asarray(x0)[:, None], np.swapaxes(np.asarray(x), 0, 1)], axis=1)
-    y = np.asarray(jax.vmap(jax.vmap(system.output))(jnp.asarray(x)))
-    return BatchedEpisodes(x, np.swapaxes(np.asarray(u), 0, 1), y, np.swapaxes(np.asarray(failures), 0, 1), params)
