@@ -41,8 +41,8 @@ import numpy as np
 from .linearize import Linearization
 
 __all__ = ["QP", "Sensitivities", "Weights", "StageProduct", "state_sensitivities", "linear_rollout", "condense",
-           "n_slacks", "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften", "hessian_pattern",
-           "dual_shift_order", "constraint_pattern"]
+           "n_slacks", "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften",
+           "hessian_pattern", "dual_shift_order", "constraint_pattern"]
 
 StageProduct = Callable[[int, jax.Array], jax.Array]
 
