@@ -17,10 +17,10 @@ time of the whole controller step (`closed_loop.run_closed_loop`), compilation e
 its process CPU time (`step_cpu_ms`, less sensitive to other jobs on a shared machine). For
 K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each step into
 
-- `qp_build`: the jitted linearization and condensing (`controllers._qp`), lifting included;
+- `qp_build`: the jitted linearization and condensing, lifting included;
 - `lifting`: the lifting alone, timed separately on the same states (a part of `qp_build`);
 - `osqp`: the OSQP solves (update of the numbers, refactorization, ADMM);
-- `update`: the jitted increment, defect, cost and shift (`controllers._update`);
+- `update`: the jitted increment, defect, cost and shift;
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
 
 The instrumented calls wait for their results, so the split's total is a little above the
@@ -51,7 +51,7 @@ import numpy as np
 
 from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
-from kbjax.mpc import MPCConfig, controllers, kbmpc, lmpc, nmpc, nmpc_config
+from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.adaptive import kbmpc_adaptive
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import SCENARIOS, load_reference, plan
@@ -66,19 +66,6 @@ ACCURACY = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost"
 def distribution(ms):
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(np.max(ms)),
             "mean": float(np.mean(ms))}
-
-
-class Timed:
-    """Wrap `fn`, adding its wall time (results waited for) to `totals[key]`."""
-
-    def __init__(self, fn, totals, key):
-        self.fn, self.totals, self.key = fn, totals, key
-
-    def __call__(self, *args, **kwargs):
-        start = time.perf_counter()
-        out = jax.block_until_ready(self.fn(*args, **kwargs))
-        self.totals[self.key] += time.perf_counter() - start
-        return out
 
 
 def record_cpu_time(controller):
@@ -96,14 +83,17 @@ def record_cpu_time(controller):
 
 
 def split(controller, system, ref, params, steps):
-    """Median per-step milliseconds of each part (module docstring) over `steps` steps."""
+    """Median per-step milliseconds of each part (module docstring) over `steps` steps, timed
+    through the controller's public hook (`IterativeMPC.with_timings`)."""
     per_step = {key: [] for key in (*PARTS, "total")}
     totals = dict.fromkeys(PARTS, 0.0)
-    originals = controllers._qp, controllers._update, controller.backend.solve_packed
-    controllers._qp = Timed(originals[0], totals, "qp_build")
-    controllers._update = Timed(originals[1], totals, "update")
-    controller.backend.solve_packed = Timed(originals[2], totals, "osqp")
-    step = controller.step
+    stage_part = {"qp_build": "qp_build", "solve": "osqp", "update": "update"}
+
+    def timings(stage, seconds):
+        totals[stage_part[stage]] += seconds
+
+    timed = controller.with_timings(timings)
+    step = timed.step
 
     def timed_step(state, x, y_ref):
         for key in PARTS:
@@ -115,12 +105,8 @@ def split(controller, system, ref, params, steps):
             per_step[key].append(totals[key])
         return out
 
-    controller.step = timed_step
-    try:
-        result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=steps)
-    finally:
-        controllers._qp, controllers._update, controller.backend.solve_packed = originals
-        del controller.step
+    timed.step = timed_step
+    result = run_closed_loop(timed, system, ref.y, ref.x0, params, ref.dt, steps=steps)
     ms = {key: 1e3 * np.asarray(v[1:]) for key, v in per_step.items()}  # [0]: the compiling call
     ms["python"] = ms["total"] - sum(ms[key] for key in PARTS)
     model = controller.problem.model
