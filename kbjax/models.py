@@ -36,16 +36,19 @@ computation.
 
 import abc
 import warnings
+from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
 from .simulate import rk4_step
-from .systems.base import LinearConstraints
+from .systems.base import ControlAffineSystem, LinearConstraints
 from .validation import as_real_array, check_finite, check_positive, first_nonfinite
 
 __all__ = ["AbstractPredictionModel", "AbstractLiftedModel", "KBM", "AffineModel", "LKBM", "NM", "LLNM",
@@ -90,7 +93,8 @@ class AbstractPredictionModel(eqx.Module):
         return y
 
 
-def step_jacobians(model: "AbstractLiftedModel", z: jax.Array, u: jax.Array):
+def step_jacobians(model: "AbstractLiftedModel", z: jax.Array,
+                   u: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
     """`((df/dz: (N, N), df/du: (N, m)), f: (N,))`: the Jacobians of `model.step` at one
     `(z: (N,), u: (m,))` by `jax.jacfwd`, and the step itself from the same pass."""
     return jax.jacfwd(lambda z, u: _twice(model.step(z, u)), argnums=(0, 1), has_aux=True)(z, u)
@@ -135,20 +139,20 @@ class AbstractLiftedModel(AbstractPredictionModel):
     def predict_unchecked(self, x0: jax.Array, us: jax.Array) -> jax.Array:
         return jax.vmap(self.output)(self.rollout(self.lift(x0), us))
 
-    def linearize_dynamics(self, z_hat: jax.Array, u_hat: jax.Array):
+    def linearize_dynamics(self, z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The stage Jacobians and defects along the estimate: `(A: (N_p, N, N), B: (N_p, N, m),
         c: (N_p, N))` with `c_k = step(z_hat_k, u_hat_k) - z_hat_{k+1}` (eq. 15)."""
         (A, B), f = jax.vmap(lambda z, u: step_jacobians(self, z, u))(z_hat[:-1], u_hat)
         return A, B, f - z_hat[1:]
 
-    def linearize_output(self, z_hat: jax.Array):
+    def linearize_output(self, z_hat: jax.Array) -> tuple[jax.Array, jax.Array, bool]:
         """`(C, y_hat: (N_p+1, n_y), leading_output)`: the output Jacobians `C: (N_p+1, n_y, N)`
         at the estimate (or `(n_y, N)` for a linear output map), its outputs, and whether
         `C = [I, 0]` (the output is the first `n_y` lifted coordinates)."""
         C, y_hat = jax.vmap(jax.jacfwd(lambda z: _twice(self.output(z)), has_aux=True))(z_hat)
         return C, y_hat, False
 
-    def stage_product(self, lin, u_hat: jax.Array):
+    def stage_product(self, lin: Any, u_hat: jax.Array) -> Callable[[int, jax.Array], jax.Array]:
         """`f(k, M) = A_k M` for the stage `k` of the linearization `lin` (`kbjax.mpc.linearize.
         Linearization`) along `u_hat: (N_p, m)` and `M: (N, w)`."""
         return lambda k, M: lin.A[k] @ M
@@ -171,30 +175,30 @@ class KBM(AbstractLiftedModel):
     dt: float = eqx.field(static=True)
 
     @property
-    def system(self):
+    def system(self) -> ControlAffineSystem:
         return self.lifting.system
 
     @property
-    def n_y(self):
+    def n_y(self) -> int:
         return self.lifting.system.n_y
 
-    def identified_model(self):
+    def identified_model(self) -> "KBM":
         return self
 
     @property
     def supports_float32(self) -> bool:
         return True
 
-    def lift(self, x):
+    def lift(self, x: jax.Array) -> jax.Array:
         return self.lifting.lift(x)
 
-    def step(self, z, u):
+    def step(self, z: jax.Array, u: jax.Array) -> jax.Array:
         return self.A @ z + self.B @ u + jnp.einsum("j,jnk,k->n", u, self.H, z)
 
-    def output(self, z):
+    def output(self, z: jax.Array) -> jax.Array:
         return z[: self.n_y]
 
-    def linearize_dynamics(self, z_hat, u_hat):
+    def linearize_dynamics(self, z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Eq. (16) for every stage at once: `jacfwd` would push N basis tangents through `A @ z`
         (N^3 work per stage). `A_k` is a multiply-add over the few inputs (one fused loop, not a
         product with an inner dimension of m)."""
@@ -206,10 +210,10 @@ class KBM(AbstractLiftedModel):
              - z_hat[1:])
         return A, self.B + Hz, c
 
-    def linearize_output(self, z_hat):
+    def linearize_output(self, z_hat: jax.Array) -> tuple[jax.Array, jax.Array, bool]:
         return jnp.eye(self.n_y, z_hat.shape[1]), z_hat[:, : self.n_y], True
 
-    def stage_product(self, lin, u_hat):
+    def stage_product(self, lin: Any, u_hat: jax.Array) -> Callable[[int, jax.Array], jax.Array]:
         """`A_k M = A M + sum_j u_hat[k, j] H_j M` without forming `A_k`: one product with the
         stacked `[A; H_1; ..; H_m]`, the same for every sample of a batch (under `vmap`, one
         product for the whole batch), and `m` scalings (not an `einsum` over `j`: its batched
@@ -223,7 +227,7 @@ class KBM(AbstractLiftedModel):
 
         return product
 
-    def states_after(self, z0, us):
+    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
         """Unrolled (a step's few small products cost less than a `lax.scan` iteration on CPU),
         each step one product `[A | H_1 | .. | H_m] [z; u_1 z; ..; u_m z]`, the `B u` terms of all
         steps in one product beforehand: about half the operations of `step`'s three products."""
@@ -235,7 +239,7 @@ class KBM(AbstractLiftedModel):
             zs.append(z)
         return jnp.stack(zs)
 
-    def linearize_at(self, z0, u0):
+    def linearize_at(self, z0: jax.Array, u0: jax.Array) -> "AffineModel":
         """The LKBM of this model at `(z0, u0)`."""
         A_hat = self.A + jnp.einsum("j,jnk->nk", u0, self.H)
         B_hat = self.B + jnp.einsum("jnk,k->nj", self.H, z0)
@@ -252,19 +256,19 @@ class AffineModel(AbstractLiftedModel):
     base: AbstractLiftedModel
 
     @property
-    def system(self):
+    def system(self) -> ControlAffineSystem:
         return self.base.system
 
-    def identified_model(self):
+    def identified_model(self) -> "KBM | None":
         return self.base.identified_model()
 
-    def lift(self, x):
+    def lift(self, x: jax.Array) -> jax.Array:
         return self.base.lift(x)
 
-    def step(self, z, u):
+    def step(self, z: jax.Array, u: jax.Array) -> jax.Array:
         return self.A @ z + self.B @ u + self.c
 
-    def output(self, z):
+    def output(self, z: jax.Array) -> jax.Array:
         return self.base.output(z)
 
 
@@ -280,13 +284,13 @@ class LKBM(AbstractPredictionModel):
             raise ValueError(f"u0 must be 'zero' or 'first', got {self.u0!r}")
 
     @property
-    def system(self):
+    def system(self) -> ControlAffineSystem:
         return self.kbm.system
 
-    def identified_model(self):
+    def identified_model(self) -> KBM:
         return self.kbm
 
-    def predict_unchecked(self, x0, us):
+    def predict_unchecked(self, x0: jax.Array, us: jax.Array) -> jax.Array:
         z0 = self.kbm.lift(x0)
         u0 = jnp.zeros_like(us[0]) if self.u0 == "zero" else us[0]
         model = self.kbm.linearize_at(z0, u0)
@@ -300,7 +304,7 @@ class NM(AbstractLiftedModel):
     params: object
     dt: float = eqx.field(static=True)
 
-    def __init__(self, system, dt, params=None):
+    def __init__(self, system: ControlAffineSystem, dt: float, params: Any = None):
         self.system = system
         # Arrays, not Python floats: `eqx.filter_jit` would make float leaves static, and every
         # parameter value would compile its own program.
@@ -308,13 +312,13 @@ class NM(AbstractLiftedModel):
         self.params = jax.tree.map(lambda p: jnp.asarray(p, jnp.float64), params)
         self.dt = check_positive("dt", dt)
 
-    def lift(self, x):
+    def lift(self, x: jax.Array) -> jax.Array:
         return x
 
-    def step(self, z, u):
+    def step(self, z: jax.Array, u: jax.Array) -> jax.Array:
         return rk4_step(self.system, z, u, self.params, self.dt)
 
-    def output(self, z):
+    def output(self, z: jax.Array) -> jax.Array:
         return self.system.output(z)
 
 
@@ -324,10 +328,10 @@ class LLNM(AbstractPredictionModel):
     nm: NM
 
     @property
-    def system(self):
+    def system(self) -> ControlAffineSystem:
         return self.nm.system
 
-    def predict_unchecked(self, x0, us):
+    def predict_unchecked(self, x0: jax.Array, us: jax.Array) -> jax.Array:
         system, params, dt = self.nm.system, self.nm.params, self.nm.dt
         u0 = us[0]
         F = lambda x, u: system.dynamics(x, u, params)  # noqa: E731
@@ -342,7 +346,8 @@ class LLNM(AbstractPredictionModel):
         return lin.predict_unchecked(x0, us)
 
 
-def check_prediction_inputs(model, x0, us):
+def check_prediction_inputs(model: AbstractPredictionModel, x0: ArrayLike,
+                            us: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """`x0: (M, n_x)` and `us: (M, S, m)` as float64 arrays, checked for `model` (a
     `AbstractPredictionModel`; module docstring): `InvalidInputError` if they are not real, finite or
     of its sizes (M, S >= 1), an `OutOfDomainWarning` if an initial state or an input is
@@ -390,7 +395,8 @@ def _warn_outside_training(name, kbm, x0, us):
         return
 
 
-def check_predictions(y):
+def check_predictions(y: ArrayLike) -> None:
+
     """Raise `InvalidInputError` if the predictions `y: (M, S+1, n_y)` hold NaN/inf, naming the
     first trajectory and step."""
     where = first_nonfinite(y)

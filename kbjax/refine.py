@@ -28,11 +28,14 @@ over the training states, `A~ = D^-1 A D`, `B~ = D^-1 B`, `H~_j = D^-1 H_j D` wi
 Everything is float64; the result is a pure function of its arguments and `seed`.
 """
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.typing import ArrayLike
 
 from .dataset import Dataset
 from .edmd import regressors
@@ -64,7 +67,7 @@ def _lifted_trajectories(kbm, data):
     return z, y
 
 
-def rollout_loss(kbm: KBM, data: Dataset, horizon: int, output_weights=None) -> float:
+def rollout_loss(kbm: KBM, data: Dataset, horizon: int, output_weights: ArrayLike | None = None) -> float:
     """The rollout loss (module docstring) of `kbm` on the windows of `horizon` steps that start at
     the first state of each trajectory of `data` (`x: (K, S+1, n_x)`, `S >= horizon`); `output_weights:
     (n_y,)`, ones by default."""
@@ -121,8 +124,9 @@ def _one_step_penalty(theta, theta0, G):
     return jnp.sum((dK @ G) * dK)
 
 
-def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons=(20, 40, 80), iterations: int = 20,
-           one_step_weight: float = 1e5, output_weights=None, seed: int = 0) -> KBM:
+def refine(kbm: KBM, data: Dataset, validation: Dataset, horizons: Sequence[int] = (20, 40, 80),
+           iterations: int = 20, one_step_weight: float = 1e5, output_weights: ArrayLike | None = None,
+           seed: int = 0) -> KBM:
     """The KBM `kbm` with A, B, H refined on the rollout loss (module docstring).
 
     **Arguments:** `kbm` the starting model (EDMD); `data` training trajectories `x: (K, S+1, n_x)`,

@@ -24,11 +24,12 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .models import KBM, AbstractLiftedModel
+from .systems.base import ControlAffineSystem
 
 __all__ = ["ReliftedKBM", "state_rows"]
 
 
-def state_rows(system) -> tuple[int, ...]:
+def state_rows(system: ControlAffineSystem) -> tuple[int, ...]:
     """`(n_x,)` indices of the outputs of `system` named like its states, in state order (the
     rows of a KBM's lifted state `z[:n_y] = h(x)` that hold `x`); `InvalidInputError` if a state
     is not an output."""
@@ -54,7 +55,7 @@ class ReliftedKBM(AbstractLiftedModel):
         self.rows = state_rows(kbm.system)
 
     @property
-    def system(self):
+    def system(self) -> ControlAffineSystem:
         return self.kbm.system
 
     @property

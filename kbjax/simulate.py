@@ -46,7 +46,8 @@ def rollout(system: "ControlAffineSystem", x0: ArrayLike, us: ArrayLike, params:
 
 
 @eqx.filter_jit
-def simulate_batch(system, x0, us, params, dt):
+def simulate_batch(system: "ControlAffineSystem", x0: ArrayLike, us: ArrayLike, params: Any,
+                   dt: ArrayLike) -> jax.Array:
     """`simulate` without its checks: `x0: (K, n_x)`, `us: (K, S, m)`, `params` leaves scalars or
     `(K,)`, `dt` a float64 scalar; returns `xs: (K, S+1, n_x)`."""
     # The scan runs on (n_x, K) states and emits each step as (K, n_x): transposing one small

@@ -27,7 +27,7 @@ SYSTEMS = {
 }
 
 
-def get_system(name):
+def get_system(name: str) -> ControlAffineSystem:
     """The default-constructed system called `name` (one of `SYSTEMS`)."""
     try:
         return SYSTEMS[name]()

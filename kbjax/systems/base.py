@@ -17,12 +17,13 @@ each state component is then one contiguous vector.
 
 import abc
 import dataclasses
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 
@@ -40,7 +41,7 @@ class LinearConstraints(eqx.Module):
     upper: np.ndarray
     names: tuple[str, ...] = eqx.field(static=True)
 
-    def violation(self, y):
+    def violation(self, y: ArrayLike) -> jax.Array:
         """Largest constraint violation of outputs `y: (..., n_y)` (0 when satisfied)."""
         gy = jnp.asarray(y) @ jnp.asarray(self.G).T
         return jnp.maximum(jnp.max(gy - self.upper, initial=0.0), jnp.max(self.lower - gy, initial=0.0))
@@ -64,18 +65,18 @@ class ControlAffineSystem(eqx.Module):
 
     # --- the model -------------------------------------------------------------------------
     @abc.abstractmethod
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: Any) -> jax.Array:
         """f(x; p): `x: (n_x, *batch)` -> `(n_x, *batch)`."""
 
     @abc.abstractmethod
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: Any) -> jax.Array | np.ndarray:
         """g(x; p): `x: (n_x, *batch)` -> `(n_x, m, *batch)`; a numpy `(n_x, m)` if constant."""
 
-    def output(self, x):
+    def output(self, x: ArrayLike) -> jax.Array:
         """h(x): `x: (n_x, *batch)` -> `y: (n_y, *batch)`. Defaults to the state itself."""
         return x
 
-    def dynamics(self, x, u, params):
+    def dynamics(self, x: ArrayLike, u: ArrayLike, params: Any) -> jax.Array:
         """dx/dt = f(x; p) + g(x; p) u for `x: (n_x, *batch)`, `u: (m, *batch)`."""
         # The products g u are written out as multiply-adds, not as `g @ u` or a reduction:
         # XLA fuses them with the drift, while a reduction splits the RK4 step (4x slower).
@@ -91,23 +92,23 @@ class ControlAffineSystem(eqx.Module):
 
     # --- parameters ------------------------------------------------------------------------
     @abc.abstractmethod
-    def make_params(self, **values):
+    def make_params(self, **values: Any) -> Any:
         """The parameter pytree; missing values take their nominal value."""
 
-    def nominal_params(self):
+    def nominal_params(self) -> Any:
         """Parameters of the nominal model used for lifting and the nominal controllers:
         `make_params`' defaults, but for those set by `with_nominal`."""
         return self.make_params(**dict(self.nominal_values))
 
-    def param_bounds(self):
+    def param_bounds(self) -> dict[str, tuple[float, float]]:
         """`{name: (low, high)}`: values outside are rejected by `check_params` (low exclusive)."""
         return {}
 
-    def training_param_ranges(self):
+    def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         """`{name: (low, high)}`: the default uniform ranges of the identification data set."""
         return {}
 
-    def check_params(self, params):
+    def check_params(self, params: Any) -> Any:
         """Raise `InvalidInputError` if a parameter is NaN/inf or outside `param_bounds`."""
         for name, (low, high) in self.param_bounds().items():
             value = np.asarray(getattr(params, name), dtype=np.float64)
@@ -121,43 +122,44 @@ class ControlAffineSystem(eqx.Module):
     # --- constraints and the sampling domain -----------------------------------------------
     @property
     @abc.abstractmethod
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """`(u_min, u_max)`, each `(m,)`."""
 
     @property
-    def output_constraints(self):
+    def output_constraints(self) -> LinearConstraints:
         """`LinearConstraints` on `y`; none by default."""
         return LinearConstraints(np.zeros((0, self.n_y)), np.zeros(0), np.zeros(0), ())
 
     @abc.abstractmethod
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         """`(low, high)`, each `(n_x,)`: the box initial states of data sets are drawn from."""
 
-    def state_from_unit(self, r):
+    def state_from_unit(self, r: ArrayLike) -> jax.Array:
         """Map `r: (n_x,)` uniform in [0, 1) to an initial state; uniform in `state_box`
         by default (subclasses may restrict the domain)."""
         low, high = self.state_box()
         return low + (high - low) * r
 
-    def sample_state(self, key):
+    def sample_state(self, key: jax.Array) -> jax.Array:
         """One initial state `(n_x,)` drawn with `state_from_unit`."""
         return self.state_from_unit(jax.random.uniform(key, (self.n_x,)))
 
-    def sample_inputs(self, key, steps):
+    def sample_inputs(self, key: jax.Array, steps: int) -> jax.Array:
         """An input sequence `(steps, m)`, each step uniform in `input_bounds` (zero-order hold)."""
         low, high = self.input_bounds
         return low + (high - low) * jax.random.uniform(key, (steps, len(low)))
 
     @property
-    def n_x(self):
+    def n_x(self) -> int:
         return len(self.state_names)
 
     @property
-    def n_u(self):
+    def n_u(self) -> int:
         return len(self.input_names)
 
     @property
-    def n_y(self):
+    def n_y(self) -> int:
+
         return len(self.output_names)
 
 

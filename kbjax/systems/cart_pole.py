@@ -17,8 +17,10 @@ m/s, rad/s), input `u = [F]` (N), output `y = x`. Unknown parameters: the pole m
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .base import ControlAffineSystem, LinearConstraints
 
@@ -53,7 +55,7 @@ class CartPole(ControlAffineSystem):
         sin, cos = jnp.sin(theta), jnp.cos(theta)
         return sin, cos, 1.0 / (self.cart_mass + params.pole_mass * sin**2)
 
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: CartPoleParams) -> jax.Array:
         theta, pdot, thetadot = x[1], x[2], x[3]
         m_p, length = params.pole_mass, params.pole_length
         sin, cos, inv_d = self._inertia_terms(theta, params)
@@ -65,31 +67,31 @@ class CartPole(ControlAffineSystem):
             ((self.cart_mass + m_p) * self.gravity * sin - cos * centrifugal) * inv_d / length,
         ])
 
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: CartPoleParams) -> jax.Array:
         sin, cos, inv_d = self._inertia_terms(x[1], params)
         zero = jnp.zeros_like(sin)
         return jnp.stack([zero, zero, inv_d, -cos * inv_d / params.pole_length])[:, None]
 
-    def make_params(self, pole_mass=0.2, pole_length=0.4):
+    def make_params(self, pole_mass: ArrayLike = 0.2, pole_length: ArrayLike = 0.4) -> CartPoleParams:
         return CartPoleParams(pole_mass=pole_mass, pole_length=pole_length)
 
-    def param_bounds(self):
+    def param_bounds(self) -> dict[str, tuple[float, float]]:
         return {"pole_mass": (0.0, 100.0), "pole_length": (0.0, 100.0)}
 
-    def training_param_ranges(self):
+    def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"pole_mass": (0.21, 0.23), "pole_length": (0.42, 0.46)}
 
     @property
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([-self.force_max]), np.array([self.force_max])
 
     @property
-    def output_constraints(self):
+    def output_constraints(self) -> LinearConstraints:
         G = np.array([[1.0, 0.0, 0.0, 0.0]])
         bound = np.array([self.track_half_length])
         return LinearConstraints(G, -bound, bound, ("p",))
 
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         v = self.velocity_max
         high = np.array([self.track_half_length, self.theta_range, v, v])
         return -high, high

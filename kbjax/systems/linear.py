@@ -3,8 +3,10 @@
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .base import ControlAffineSystem
 
@@ -42,41 +44,41 @@ class LinearSystem(ControlAffineSystem):
 
     # Names depend on the instance's size, so they are properties here, not class constants.
     @property
-    def state_names(self):
+    def state_names(self) -> tuple[str, ...]:
         return tuple(f"x{i}" for i in range(self.n_x))
 
     @property
-    def input_names(self):
+    def input_names(self) -> tuple[str, ...]:
         return tuple(f"u{j}" for j in range(self.n_u))
 
     @property
-    def output_names(self):
+    def output_names(self) -> tuple[str, ...]:
         return self.state_names
 
     @property
-    def n_x(self):
+    def n_x(self) -> int:
         return np.shape(self.A)[0]
 
     @property
-    def n_u(self):
+    def n_u(self) -> int:
         return np.shape(self.B)[1]
 
     @property
-    def n_y(self):
+    def n_y(self) -> int:
         return self.n_x
 
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: LinearParams) -> jax.Array:
         return jnp.tensordot(jnp.asarray(self.A), x, axes=1)
 
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: LinearParams) -> np.ndarray:
         return np.asarray(self.B, dtype=np.float64)
 
-    def make_params(self):
+    def make_params(self) -> LinearParams:
         return LinearParams()
 
     @property
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return -self.u_max * np.ones(self.n_u), self.u_max * np.ones(self.n_u)
 
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         return -self.box * np.ones(self.n_x), self.box * np.ones(self.n_x)

@@ -9,8 +9,10 @@ import math
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .base import ControlAffineSystem, LinearConstraints
 
@@ -34,33 +36,33 @@ class Pendulum(ControlAffineSystem):
     output_names: ClassVar[tuple[str, ...]] = ("theta", "omega")
     param_names: ClassVar[tuple[str, ...]] = ("mass", "damping")
 
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: PendulumParams) -> jax.Array:
         theta, omega = x
         inertia = params.mass * self.length**2
         return jnp.stack([omega, -self.gravity / self.length * jnp.sin(theta) - params.damping * omega / inertia])
 
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: PendulumParams) -> jax.Array:
         batch = x.shape[1:]
         gain = jnp.broadcast_to(1.0 / (params.mass * self.length**2), batch)
         return jnp.stack([jnp.zeros(batch, x.dtype), gain])[:, None]
 
-    def make_params(self, mass=1.0, damping=0.1):
+    def make_params(self, mass: ArrayLike = 1.0, damping: ArrayLike = 0.1) -> PendulumParams:
         return PendulumParams(mass=mass, damping=damping)
 
-    def param_bounds(self):
+    def param_bounds(self) -> dict[str, tuple[float, float]]:
         return {"mass": (0.0, 100.0), "damping": (-1e-12, 100.0)}
 
-    def training_param_ranges(self):
+    def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"mass": (0.9, 1.1), "damping": (0.1, 0.1)}
 
     @property
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([-self.tau_max]), np.array([self.tau_max])
 
     @property
-    def output_constraints(self):
+    def output_constraints(self) -> LinearConstraints:
         G = np.array([[0.0, 1.0]])
         return LinearConstraints(G, np.array([-self.omega_max]), np.array([self.omega_max]), ("omega",))
 
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([-math.pi, -self.omega_max / 2]), np.array([math.pi, self.omega_max / 2])

@@ -19,8 +19,10 @@ import math
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .base import ControlAffineSystem, LinearConstraints
 
@@ -50,12 +52,12 @@ class PlanarQuadrotor(ControlAffineSystem):
     output_names: ClassVar[tuple[str, ...]] = ("x", "z", "theta", "xdot", "zdot", "thetadot")
     param_names: ClassVar[tuple[str, ...]] = ("mass", "inertia")
 
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: PlanarQuadrotorParams) -> jax.Array:
         xdot, zdot, thetadot = x[3], x[4], x[5]
         zero = jnp.zeros_like(xdot)
         return jnp.stack([xdot, zdot, thetadot, zero, zero - self.gravity, zero])
 
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: PlanarQuadrotorParams) -> jax.Array:
         batch = x.shape[1:]
         sin, cos = jnp.sin(x[2]), jnp.cos(x[2])
         inv_m = 1.0 / params.mass
@@ -67,26 +69,26 @@ class PlanarQuadrotor(ControlAffineSystem):
             both(-sin * inv_m), both(cos * inv_m), jnp.stack([-torque, torque]),
         ])
 
-    def make_params(self, mass=2.0, inertia=1.0):
+    def make_params(self, mass: ArrayLike = 2.0, inertia: ArrayLike = 1.0) -> PlanarQuadrotorParams:
         return PlanarQuadrotorParams(mass=mass, inertia=inertia)
 
-    def param_bounds(self):
+    def param_bounds(self) -> dict[str, tuple[float, float]]:
         return {"mass": (0.0, 100.0), "inertia": (0.0, 100.0)}
 
-    def training_param_ranges(self):
+    def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"mass": (2.1, 2.3), "inertia": (1.05, 1.15)}
 
     @property
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(2), np.full(2, self.thrust_max)
 
     @property
-    def output_constraints(self):
+    def output_constraints(self) -> LinearConstraints:
         G = np.zeros((1, 6))
         G[0, 2] = 1.0
         return LinearConstraints(G, np.array([-self.theta_max]), np.array([self.theta_max]), ("theta",))
 
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         r, v = self.position_range, self.velocity_max
         high = np.array([r, r, self.theta_max, v, v, v])
         return -high, high

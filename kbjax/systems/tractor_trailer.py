@@ -10,8 +10,10 @@ import math
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .. import fastmath
 from .base import ControlAffineSystem, LinearConstraints
@@ -47,7 +49,7 @@ class TractorTrailer(ControlAffineSystem):
     )
     param_names: ClassVar[tuple[str, ...]] = ("mu", "kappa")
 
-    def drift(self, x, params):
+    def drift(self, x: ArrayLike, params: TractorTrailerParams) -> jax.Array:
         _, _, th0, th1, tan_phi, v = x
         mu, kappa = params.mu, params.kappa
         # tan(kappa phi) from the state tan(phi). For a concrete kappa = 1 (the nominal model,
@@ -71,12 +73,12 @@ class TractorTrailer(ControlAffineSystem):
             zero,
         ])
 
-    def input_matrix(self, x, params):
+    def input_matrix(self, x: ArrayLike, params: TractorTrailerParams) -> np.ndarray:
         g = np.zeros((6, 2))
         g[4, 0] = g[5, 1] = 1.0
         return g
 
-    def output(self, x):
+    def output(self, x: ArrayLike) -> jax.Array:
         x0, y0, th0, th1 = x[0], x[1], x[2], x[3]
         sin0, cos0 = fastmath.sincos(th0)
         sin1, cos1 = fastmath.sincos(th1)
@@ -84,22 +86,22 @@ class TractorTrailer(ControlAffineSystem):
         y1 = y0 - self.lH * sin0 - self.l1 * sin1
         return jnp.concatenate([x, jnp.stack([x1, y1])], axis=0)
 
-    def make_params(self, mu=1.0, kappa=1.0):
+    def make_params(self, mu: ArrayLike = 1.0, kappa: ArrayLike = 1.0) -> TractorTrailerParams:
         return TractorTrailerParams(mu=mu, kappa=kappa)
 
-    def param_bounds(self):
+    def param_bounds(self) -> dict[str, tuple[float, float]]:
         return {"mu": (0.0, 2.0), "kappa": (0.0, 2.0)}
 
-    def training_param_ranges(self):
+    def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"mu": (0.97, 0.99), "kappa": (0.94, 0.94)}
 
     @property
-    def input_bounds(self):
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         u_max = np.array([self.omega_max, self.a_max])
         return -u_max, u_max
 
     @property
-    def output_constraints(self):
+    def output_constraints(self) -> LinearConstraints:
         tan_max, jk = math.tan(self.phi_max), self.jackknife_max
         G = np.zeros((3, 8))
         G[0, 4] = 1.0  # tan(phi)
@@ -108,12 +110,12 @@ class TractorTrailer(ControlAffineSystem):
         bound = np.array([tan_max, self.v_max, jk])
         return LinearConstraints(G, -bound, bound, ("tan_phi", "v", "jackknife"))
 
-    def state_box(self):
+    def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         r, tan_max = self.position_range, math.tan(self.phi_max)
         low = np.array([-r, -r, -math.pi, -math.pi - self.jackknife_max, -tan_max, -self.v_max])
         return low, -low
 
-    def state_from_unit(self, r):
+    def state_from_unit(self, r: ArrayLike) -> jax.Array:
         """Uniform position, heading, jack-knife angle, tan(phi) and speed inside Table I.
 
         theta0 ~ U[-pi, pi] and the jack-knife angle theta0 - theta1 ~ U[-jk_max, jk_max]
