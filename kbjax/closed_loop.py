@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
 from .mpc.controllers import AbstractController
@@ -120,12 +121,12 @@ class LoopOptions:
     warmup: bool = True
 
 
-def reference_window(y_ref, t, horizon):
+def reference_window(y_ref: np.ndarray, t: int, horizon: int) -> np.ndarray:
     """`y_ref[t+1 .. t+horizon]`, `(horizon, n_y)`, the last sample repeated past the end."""
     return y_ref[np.minimum(np.arange(t + 1, t + 1 + horizon), len(y_ref) - 1)]
 
 
-def draw_params(system, seed=0, **given):
+def draw_params(system: ControlAffineSystem, seed: int = 0, **given: float | None) -> tuple[Any, dict[str, float]]:
     """The plant's parameters: each of `system.param_names` from `given`, else uniform in
     `system.training_param_ranges()` (tractor-trailer: mu ~ U[0.97, 0.99], kappa = 0.94) from
     `seed`. Returns `(params pytree, {name: float})`."""
@@ -146,7 +147,7 @@ def draw_params(system, seed=0, **given):
     return params, values
 
 
-def wrap_angle(angle):
+def wrap_angle(angle: ArrayLike) -> np.ndarray:
     """Angles (any shape, rad) wrapped to [-pi, pi)."""
     return (angle + np.pi) % (2 * np.pi) - np.pi
 

@@ -46,11 +46,12 @@ QP and the estimate are those of `build_qp` and `apply_increment` (to rounding;
 Arrays are batch-first here: `x: (B, n_x)`, `z_hat: (B, N_p+1, N)`, ...
 """
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..mpc.condense import (
@@ -61,7 +62,7 @@ from ..mpc.condense import (
     linear_rollout,
     state_sensitivities,
 )
-from ..mpc.controllers import estimate_defect, objective, restart_if_broken, shift_estimate
+from ..mpc.controllers import IterativeMPC, estimate_defect, objective, restart_if_broken, shift_estimate
 from ..mpc.jax_qp import JaxQPSettings, WarmStart, solve_qp_batch
 from ..mpc.linearize import linearize
 from ..mpc.precision import check_precision, clipped_float64, in_precision, to_float32, to_float64
@@ -98,7 +99,7 @@ class BatchedMPC(eqx.Module):
     precision: str = eqx.field(static=True, default="float64")
 
     @classmethod
-    def from_controller(cls, controller, qp_settings: JaxQPSettings = DEFAULT_QP_SETTINGS,
+    def from_controller(cls, controller: IterativeMPC, qp_settings: JaxQPSettings = DEFAULT_QP_SETTINGS,
                         precision: str = "float64") -> "BatchedMPC":
         """The batched form of `controller` (an `IterativeMPC`: `kbmpc(model)`, `lmpc(...)`)
         with hard output constraints (soft ones, `MPCConfig.soft_output_weight`, are not
@@ -248,7 +249,7 @@ class Episodes(NamedTuple):
     dead_zone: jax.Array
 
 
-def measurement_noise(key: jax.Array, t, noise_std: jax.Array) -> jax.Array:
+def measurement_noise(key: jax.Array, t: ArrayLike, noise_std: jax.Array) -> jax.Array:
     """The noise added to the plant state at sample `t` (`(n_x,)`): a function of the
     episode's key and `t` only, so every backend, batch size and device sees the same."""
     return noise_std * jax.random.normal(jax.random.fold_in(key, t), noise_std.shape)
@@ -262,7 +263,9 @@ class Plant(NamedTuple):
     dt: float
 
 
-def segment(mpc, plant, y_pad, episodes, carry, t0, steps, length):
+def segment(mpc: BatchedMPC, plant: Plant, y_pad: jax.Array, episodes: Episodes,
+            carry: tuple[jax.Array, ControllerState, jax.Array], t0: ArrayLike, steps: ArrayLike,
+            length: int) -> tuple[tuple[jax.Array, ControllerState, jax.Array], Any]:
     """`length` samples `t0, t0+1, ..` of the closed loop of the batch (one `lax.scan`);
     samples from `steps` on leave the state as it is. `y_pad: (T + N_p, n_y)` is the reference
     padded with its last sample. The carry is `(x, ControllerState, delay buffer: (B, d, m))`

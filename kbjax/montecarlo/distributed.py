@@ -93,7 +93,7 @@ class BatchResult(NamedTuple):
     compile_s: float
 
     @staticmethod
-    def concatenate(parts):
+    def concatenate(parts: Collection["BatchResult"]) -> "BatchResult":
         """The `BatchResult` of the episodes of `parts` (`BatchResult`s) one after another;
         their `wall_s` and `compile_s` added."""
         arrays = [np.concatenate([getattr(p, f) for p in parts]) for f in BatchResult._fields[:-2]]

@@ -28,6 +28,7 @@ samples earlier, zero during the first `d` samples) and an actuator `dead_zone` 
 """
 
 import dataclasses
+from typing import Any
 
 import jax
 import numpy as np
@@ -173,7 +174,7 @@ class EpisodeTable:
         return dataclasses.replace(self, index=self.index[rows], params={k: v[rows] for k, v in self.params.items()},
                                    x0=self.x0[rows], offset=self.offset[rows])
 
-    def plant_params(self, system: ControlAffineSystem, row: int):
+    def plant_params(self, system: ControlAffineSystem, row: int) -> Any:
         """`system.make_params` of the episode at position `row` (scalar leaves)."""
         return system.make_params(**{k: float(v[row]) for k, v in self.params.items()})
 

@@ -22,7 +22,7 @@ batched loop of `kbjax.montecarlo` takes a fixed `MPCProblem`.
 """
 
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -31,6 +31,8 @@ from ..errors import InvalidInputError
 from ..estimator import EstimatorState, ParamEstimator
 from ..parametric import ParametricKBM, as_family
 from .controllers import IterativeMPC, MPCState, StepInfo, step_qp
+from .osqp_backend import OSQPSettings
+from .problem import Constraints, MPCConfig
 
 __all__ = ["AdaptiveState", "AdaptiveKBMPC", "kbmpc_adaptive"]
 
@@ -72,8 +74,9 @@ class AdaptiveKBMPC(IterativeMPC):
 
     adapts_model = True
 
-    def __init__(self, family, estimator, config=None, constraints=None, osqp_settings=None,
-                 name="kbmpc-adaptive"):
+    def __init__(self, family: ParametricKBM, estimator: ParamEstimator, config: MPCConfig | None = None,
+                 constraints: Constraints | None = None, osqp_settings: OSQPSettings | None = None,
+                 name: str = "kbmpc-adaptive") -> None:
         as_family(family)
         if not isinstance(estimator, ParamEstimator):
             raise InvalidInputError(f"estimator must be a kbjax.estimator.ParamEstimator, "
@@ -129,8 +132,8 @@ class AdaptiveKBMPC(IterativeMPC):
         return dict(zip(self.estimator.names, theta.tolist(), strict=True))
 
 
-def kbmpc_adaptive(family: ParametricKBM, config=None, constraints=None, osqp_settings=None,
-                   **estimator_options) -> AdaptiveKBMPC:
+def kbmpc_adaptive(family: ParametricKBM, config: MPCConfig | None = None, constraints: Constraints | None = None,
+                   osqp_settings: OSQPSettings | None = None, **estimator_options: Any) -> AdaptiveKBMPC:
     """Adaptive K-BMPC with `family` (a `ParametricKBM`) and a `ParamEstimator` of its
     parameters, bounded by its identification box, with `estimator_options` (`prior`,
     `prior_std`, `noise_std`, `forgetting`, `max_step`, `min_information`)."""

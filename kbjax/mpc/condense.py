@@ -31,14 +31,18 @@ map of each stage to its block; the decision variable is `dv` (`n = n_b m`, bloc
 """
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .linearize import Linearization
+
+if TYPE_CHECKING:
+    from .problem import Constraints
 
 __all__ = ["QP", "Sensitivities", "Weights", "StageProduct", "state_sensitivities", "linear_rollout", "condense",
            "n_slacks", "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften",
@@ -57,10 +61,10 @@ class QP(eqx.Module):
     l: jax.Array
     u: jax.Array
 
-    def objective(self, x):
+    def objective(self, x: ArrayLike) -> jax.Array:
         return 0.5 * x @ self.P @ x + self.q @ x
 
-    def packed(self):
+    def packed(self) -> jax.Array:
         """The QP as one float64 array `[P, A, q, l, u, finite]` (`P`, `A` row-major; `finite`
         1.0 if `P`, `A`, `q` are finite and `l`, `u` have no NaN, else 0.0): a jitted step
         hands it to the host as one array (`OSQPBackend.solve_packed`; each array read costs
@@ -78,7 +82,7 @@ class Sensitivities(eqx.Module):
     Z: jax.Array
     w: jax.Array
 
-    def dz(self, du):
+    def dz(self, du: ArrayLike) -> jax.Array:
         """Lifted increments `(N_p+1, N)` for the stacked input increment (or moves) `du: (n,)`."""
         return self.Z @ du + self.w
 
@@ -178,7 +182,7 @@ class Weights(NamedTuple):
 
 
 def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: jax.Array, weights: Weights,
-             constraints, blocks: tuple[int, ...] | None = None) -> tuple[QP, jax.Array]:
+             constraints: "Constraints", blocks: tuple[int, ...] | None = None) -> tuple[QP, jax.Array]:
     """The dense QP of the increment `du` (module docstring) and its constant `J_0`.
 
     **Arguments:** `lin` (`Linearization`), `sens` (its `Sensitivities`, of the same `blocks`),
@@ -237,12 +241,12 @@ def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: j
     return QP(0.5 * (P + P.T), q, A, lower - offset, upper - offset), J0
 
 
-def n_slacks(constraints, horizon: int) -> int:
+def n_slacks(constraints: "Constraints", horizon: int) -> int:
     """`n_s`, the number of free slacks of `soften` (one per output row and stage)."""
     return constraints.n_output_rows * horizon
 
 
-def soften(qp: QP, constraints, horizon: int, weight, quadratic) -> QP:
+def soften(qp: QP, constraints: "Constraints", horizon: int, weight: ArrayLike, quadratic: ArrayLike) -> QP:
     """`condense`'s `qp` with soft output rows (module docstring): the cost gains
     `weight (s_plus + s_minus) + quadratic (s_plus^2 + s_minus^2)` summed over the slacks, i.e.
     `rho |e| + sigma e^2` per row and stage (`s_plus s_minus = 0` at a solution)."""
@@ -261,7 +265,7 @@ def soften(qp: QP, constraints, horizon: int, weight, quadratic) -> QP:
     return QP(P, q, A, l, u)
 
 
-def hessian_pattern(constraints, horizon: int, m: int, soft: bool = False,
+def hessian_pattern(constraints: "Constraints", horizon: int, m: int, soft: bool = False,
                     blocks: tuple[int, ...] | None = None) -> np.ndarray:
     """Boolean `(n, n)`: the entries of the QP's `P` that can be nonzero (the increment's block
     is dense; a slack only has its diagonal entry); `blocks` as for `condense`."""
@@ -274,7 +278,7 @@ def hessian_pattern(constraints, horizon: int, m: int, soft: bool = False,
     return pattern
 
 
-def dual_shift_order(constraints, horizon: int, soft: bool = False) -> np.ndarray:
+def dual_shift_order(constraints: "Constraints", horizon: int, soft: bool = False) -> np.ndarray:
     """`(n_c,)` indices that move the duals of `condense`'s rows (`soften`'s, if `soft`) one
     stage earlier within each block of rows (input, output and, if `soft`, the two slack
     blocks), the last stage repeated: `y[order]` is the warm start matching the shifted
@@ -289,7 +293,7 @@ def dual_shift_order(constraints, horizon: int, soft: bool = False) -> np.ndarra
     return np.concatenate(order)
 
 
-def constraint_pattern(constraints, horizon: int, soft: bool = False,
+def constraint_pattern(constraints: "Constraints", horizon: int, soft: bool = False,
                        blocks: tuple[int, ...] | None = None) -> np.ndarray:
     """Boolean `(n_c, n)`: the entries of `condense`'s `A` (`soften`'s, if `soft`) that can
     be nonzero; `blocks` as for `condense`.

@@ -57,11 +57,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..models import NM, AbstractLiftedModel
 from ..resources import check_fits, condensed_qp_bytes, step_program_bytes
-from ..systems.base import LinearConstraints
+from ..systems.base import ControlAffineSystem, LinearConstraints
 from ..validation import check_array
 from .condense import (
     QP,
@@ -225,7 +226,7 @@ def shift_estimate(z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.A
     return (jnp.concatenate([z_hat[1:], z_hat[-1:]]), jnp.concatenate([u_hat[1:], u_hat[-1:]]))
 
 
-def restart_if_broken(failed, x: jax.Array, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
+def restart_if_broken(failed: ArrayLike, x: jax.Array, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
                       y_dual: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The fallback policy after a step whose QP failed (`failed`, a boolean): a non-finite
     estimate `(z_hat: (N_p+1, N), u_hat: (N_p, m))` (e.g. a state given from outside) would fail
@@ -310,9 +311,10 @@ class IterativeMPC(AbstractController):
       condensing and update in float32 (`kbjax.mpc.precision`); OSQP solves in float64.
     """
 
-    def __init__(self, model: AbstractLiftedModel, system, config: MPCConfig | None = None,
+    def __init__(self, model: AbstractLiftedModel, system: ControlAffineSystem, config: MPCConfig | None = None,
                  constraints: Constraints | None = None, osqp_settings: OSQPSettings | None = None,
-                 name: str = "mpc", domain="model", precision: str = "float64"):
+                 name: str = "mpc", domain: str | LinearConstraints | None = "model",
+                 precision: str = "float64") -> None:
         config = MPCConfig() if config is None else config
         constraints = constraints_from_system(system) if constraints is None else constraints
         if not isinstance(config, MPCConfig):
@@ -491,8 +493,9 @@ class IterativeMPC(AbstractController):
         return y[self._dual_order]
 
 
-def kbmpc(model, config: MPCConfig | None = None, constraints: Constraints | None = None,
-          osqp_settings: OSQPSettings | None = None, domain="model", precision: str = "float64") -> IterativeMPC:
+def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constraints: Constraints | None = None,
+          osqp_settings: OSQPSettings | None = None, domain: str | LinearConstraints | None = "model",
+          precision: str = "float64") -> IterativeMPC:
     """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default;
     `domain` (the model's training domain) and `precision` as in `IterativeMPC`."""
     if not (isinstance(model, AbstractLiftedModel) and model.identified_model() is model):
@@ -501,8 +504,9 @@ def kbmpc(model, config: MPCConfig | None = None, constraints: Constraints | Non
                         domain=domain, precision=precision)
 
 
-def lmpc(system, dt: float = 0.05, config: MPCConfig | None = None, constraints: Constraints | None = None,
-         params=None, osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
+def lmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None = None,
+         constraints: Constraints | None = None, params: Any = None,
+         osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """LMPC: the nominal RK4 model (or `params`) iteratively linearized like K-BMPC."""
     return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, osqp_settings,
                         name="lmpc")
@@ -534,8 +538,9 @@ def nmpc_config(config: MPCConfig | None = None) -> MPCConfig:
                      moves=config.moves)
 
 
-def nmpc(system, dt: float = 0.05, config: MPCConfig | None = None, constraints: Constraints | None = None,
-         params=None, osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
+def nmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None = None,
+         constraints: Constraints | None = None, params: Any = None,
+         osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """NMPC: the nominal model (or `params`, e.g. the plant's true ones for an oracle) solved to
     convergence by SQP; `config` defaults to `nmpc_config()` (the paper's weights, iterated to
     convergence); a given `config` is used as it is."""

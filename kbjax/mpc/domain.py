@@ -19,6 +19,8 @@ interpolated, not certainly mispredicted.
 
 import functools
 import warnings
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -27,6 +29,9 @@ import numpy as np
 
 from ..lifting import Lifting
 from ..systems.base import LinearConstraints
+
+if TYPE_CHECKING:
+    from ..models import AbstractPredictionModel
 
 __all__ = ["MARGIN", "OutOfDomainWarning", "training_domain", "outside_test", "outside", "warn_outside"]
 
@@ -64,7 +69,7 @@ def _row_name(g, names):
     return out
 
 
-def training_domain(model) -> LinearConstraints | None:
+def training_domain(model: "AbstractPredictionModel") -> LinearConstraints | None:
     """The training domain of `model` (module docstring) as `LinearConstraints` on the state
     (`G: (n_d, n_x)`, each row scaled to a largest entry of 1, named after its combination of
     states); `None` for a model without a derivative `Lifting` (its lifting has no data set's
@@ -116,7 +121,7 @@ def _domain(system, n_samples=32, seed=0):
 MARGIN = 0.01
 
 
-def outside_test(domain: LinearConstraints | None):
+def outside_test(domain: LinearConstraints | None) -> Callable[[np.ndarray], bool]:
     """The function `x: (n_x,) numpy -> bool`: whether `x` is outside `domain` by more than
     `MARGIN` times a row's width (`False` for `domain = None` or a non-finite `x`). The bounds
     are widened once here: a controller runs the test every step."""

@@ -20,11 +20,14 @@ part of the `test` extra). It has the controller interface of `IterativeMPC` (`i
 """
 
 import math
+from typing import Any
 
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError, KbjaxError
 from ..systems import TractorTrailer
+from ..systems.base import ControlAffineSystem
 from ..validation import check_array
 from .controllers import AbstractController, MPCState, StepInfo
 from .problem import MPCConfig, constraints_from_system
@@ -76,8 +79,9 @@ class IpoptNMPC(AbstractController):
     `DEFAULT_FATROP_OPTIONS`; `name` (default `"<solver>-nmpc"`).
     """
 
-    def __init__(self, system, dt=0.05, config=None, params=None, ipopt_options=None, name=None, *,
-                 solver="ipopt"):
+    def __init__(self, system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None = None,
+                 params: Any = None, ipopt_options: dict[str, Any] | None = None, name: str | None = None, *,
+                 solver: str = "ipopt") -> None:
         if not isinstance(system, TractorTrailer):
             raise NotImplementedError(f"IpoptNMPC models the tractor-trailer only, not {type(system).__name__}")
         if solver not in ("ipopt", "fatrop"):
@@ -143,13 +147,13 @@ class IpoptNMPC(AbstractController):
         self._lbx[self._u_index], self._ubx[self._u_index] = np.tile(u_min, N), np.tile(u_max, N)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
 
-    def init(self, x0, u0=None):
+    def init(self, x0: ArrayLike, u0: ArrayLike | None = None) -> MPCState:
         """First guess: `x0` held over the horizon, inputs `u0` (zeros if omitted)."""
         x0 = check_array("x0", x0, (self.system.n_x,))
         u0 = np.zeros(self.m) if u0 is None else check_array("u0", u0, (self.m,))
         return MPCState(np.tile(x0, (self.horizon + 1, 1)), np.tile(u0, (self.horizon, 1)), None)
 
-    def solve(self, state, x, y_ref):
+    def solve(self, state: MPCState, x: ArrayLike, y_ref: ArrayLike) -> tuple[MPCState, StepInfo]:
         """Solve the NLP from `x: (n_x,)` for `y_ref: (N_p, n_y)` warm-started at `state`:
         `(plan, StepInfo)`, the plan's `z_hat` the predicted states `(N_p+1, n_x)`."""
         x = check_array("x", x, (self.system.n_x,))
@@ -169,7 +173,7 @@ class IpoptNMPC(AbstractController):
                         float(sol["f"]), int(stats["iter_count"]), str(stats["return_status"]))
         return MPCState(X, U, None), info
 
-    def step(self, state, x, y_ref):
+    def step(self, state: MPCState, x: ArrayLike, y_ref: ArrayLike) -> tuple[np.ndarray, MPCState, StepInfo]:
         """One step: `(u: (m,), next state, StepInfo)`, the first input clipped to the limits and
         the plan shifted by one stage as the next warm start."""
         plan, info = self.solve(state, x, y_ref)

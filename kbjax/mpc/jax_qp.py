@@ -68,6 +68,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..validation import check_positive
@@ -387,7 +388,8 @@ class WarmStart(NamedTuple):
 COLD = WarmStart()
 
 
-def solve_qp(P, q, A, l, u, warm: WarmStart = COLD, settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS):
+def solve_qp(P: ArrayLike, q: ArrayLike, A: ArrayLike, l: ArrayLike, u: ArrayLike, warm: WarmStart = COLD,
+             settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS) -> QPSolution:
     """Solve `min 1/2 x'Px + q'x  s.t.  l <= Ax <= u` with OSQP's ADMM (module docstring).
 
     **Arguments:** `P: (n, n)` symmetric PSD (its upper triangle is read), `q: (n,)`,
@@ -404,7 +406,8 @@ def solve_qp(P, q, A, l, u, warm: WarmStart = COLD, settings: JaxQPSettings = DE
     return jax.tree.map(lambda a: a[0], _solve(*(a[None] for a in args), settings))
 
 
-def solve_qp_batch(P, q, A, l, u, warm: WarmStart = COLD, settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS):
+def solve_qp_batch(P: ArrayLike, q: ArrayLike, A: ArrayLike, l: ArrayLike, u: ArrayLike, warm: WarmStart = COLD,
+                   settings: JaxQPSettings = DEFAULT_JAX_QP_SETTINGS) -> QPSolution:
     """`solve_qp` for a batch of `B` problems in one call: `P: (B, n, n)`, `q: (B, n)`,
     `A: (B, m, n)`, `l, u: (B, m)`, `warm` of `x: (B, n)`, `y: (B, m)`, `rho: (B,)`; returns a
     `QPSolution` of `(B, ...)` arrays, each problem's as `solve_qp` would give it.

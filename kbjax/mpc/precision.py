@@ -12,8 +12,12 @@ agreement with float64 is measured by `experiments/bench_control.py` (sequential
 is the model's `supports_float32`.
 """
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
 
 from ..errors import InvalidInputError
 from ..models import AbstractPredictionModel
@@ -34,7 +38,7 @@ def check_precision(precision: str, model: AbstractPredictionModel, name: str) -
     return precision
 
 
-def cast(tree, floating, integer):
+def cast(tree: Any, floating: DTypeLike, integer: DTypeLike) -> Any:
     """`tree` with its floating leaves as `floating` and its integer leaves as `integer` (other
     leaves, booleans included, as they are)."""
 
@@ -47,17 +51,17 @@ def cast(tree, floating, integer):
     return jax.tree.map(cast_leaf, tree)
 
 
-def to_float32(tree):
+def to_float32(tree: Any) -> Any:
     """`cast(tree, float32, int32)`: the arguments of a step traced with 64-bit types off."""
     return cast(tree, jnp.float32, jnp.int32)
 
 
-def to_float64(tree):
+def to_float64(tree: Any) -> Any:
     """`cast(tree, float64, int64)`."""
     return cast(tree, jnp.float64, jnp.int64)
 
 
-def in_precision(precision: str, fn, *args):
+def in_precision(precision: str, fn: Callable[..., Any], *args: Any) -> Any:
     """`fn(*args)` as it is for `"float64"`; for `"float32"` traced with 64-bit types off
     (`jax.enable_x64(False)`) on `to_float32(args)`, its results float32."""
     if precision == "float64":

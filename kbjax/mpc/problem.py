@@ -41,13 +41,19 @@ the same violation at every later one for free.
 """
 
 import math
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..resources import check_horizon
 from ..validation import check_positive
+
+if TYPE_CHECKING:
+    from ..systems.base import ControlAffineSystem, LinearConstraints
 
 __all__ = ["PAPER_Q", "PAPER_R", "FULL_RESOLUTION_UP_TO", "DEFAULT_MOVES", "MPCConfig", "Constraints",
            "constraints_from_system", "move_blocks"]
@@ -64,7 +70,7 @@ FULL_RESOLUTION_UP_TO = 20
 DEFAULT_MOVES = 10
 
 
-def move_blocks(horizon: int, moves="auto") -> tuple[int, ...] | None:
+def move_blocks(horizon: int, moves: str | int | Sequence[int] | None = "auto") -> tuple[int, ...] | None:
     """The block lengths of `moves` input moves over `horizon` steps, `None` for full resolution.
 
     `moves`: `"auto"` (full resolution up to `FULL_RESOLUTION_UP_TO` steps, else `DEFAULT_MOVES`
@@ -165,8 +171,10 @@ class MPCConfig(eqx.Module):
     soft_output_quadratic: float | None = eqx.field(static=True)
     max_step_time: float | None = eqx.field(static=True)
 
-    def __init__(self, horizon=20, Q=PAPER_Q, R=PAPER_R, Q_N=None, iter_max=3, tol=1e-4, defect_tol=1e-3,
-                 soft_output_weight=None, soft_output_quadratic=None, max_step_time=None, moves="auto"):
+    def __init__(self, horizon: int = 20, Q: ArrayLike = PAPER_Q, R: ArrayLike = PAPER_R, Q_N: ArrayLike | None = None,
+                 iter_max: int = 3, tol: float = 1e-4, defect_tol: float | None = 1e-3,
+                 soft_output_weight: float | None = None, soft_output_quadratic: float | None = None,
+                 max_step_time: float | None = None, moves: str | int | Sequence[int] | None = "auto") -> None:
         self.horizon = check_horizon(check_positive("horizon", horizon, integer=True))
         self.blocks = move_blocks(self.horizon, moves)
         self.Q = _weight("Q", Q, definite=False)
@@ -191,11 +199,11 @@ class MPCConfig(eqx.Module):
         return self.horizon if self.blocks is None else len(self.blocks)
 
     @property
-    def moves(self):
+    def moves(self) -> str | tuple[int, ...]:
         """The `moves` argument that gives this parametrization: `"full"` or the block lengths."""
         return "full" if self.blocks is None else self.blocks
 
-    def check_sizes(self, n_y, m):
+    def check_sizes(self, n_y: int, m: int) -> None:
         """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
         if self.Q.shape != (n_y, n_y):
             raise InvalidInputError(f"Q must be ({n_y}, {n_y}) for this system, got {self.Q.shape}")
@@ -217,7 +225,8 @@ class Constraints(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     n_input_rows: int = eqx.field(static=True)
 
-    def __init__(self, E, F, lower, upper, names=None):
+    def __init__(self, E: ArrayLike, F: ArrayLike, lower: ArrayLike, upper: ArrayLike,
+                 names: Iterable[str] | None = None) -> None:
         E, F = np.atleast_2d(np.asarray(E, np.float64)), np.atleast_2d(np.asarray(F, np.float64))
         lower, upper = np.asarray(lower, np.float64).ravel(), np.asarray(upper, np.float64).ravel()
         n_c = E.shape[0]
@@ -237,15 +246,15 @@ class Constraints(eqx.Module):
         self.n_input_rows = int(np.count_nonzero(np.any(F != 0, axis=1)))
 
     @property
-    def n_output_rows(self):
+    def n_output_rows(self) -> int:
         return self.E.shape[0] - self.n_input_rows
 
-    def check_sizes(self, n_y, m):
+    def check_sizes(self, n_y: int, m: int) -> None:
         if self.E.shape[1] != n_y or self.F.shape[1] != m:
             raise InvalidInputError(f"constraints must have E (n_c, {n_y}) and F (n_c, {m}), "
                                     f"got {self.E.shape} and {self.F.shape}")
 
-    def violation(self, y, u=None):
+    def violation(self, y: ArrayLike, u: ArrayLike | None = None) -> float:
         """Largest violation `(0 if none)` of the rows on outputs `y: (T, n_y)` and, if given,
         of the input rows on `(y[:-1], u: (T-1, m))`."""
         y = np.asarray(y, np.float64)
@@ -259,7 +268,8 @@ class Constraints(eqx.Module):
         return float(worst)
 
 
-def constraints_from_system(system, input_bounds=None, output_constraints=None) -> "Constraints":
+def constraints_from_system(system: "ControlAffineSystem", input_bounds: tuple[ArrayLike, ArrayLike] | None = None,
+                            output_constraints: "LinearConstraints | None" = None) -> "Constraints":
     """The input box and the output constraints of `system` as `Constraints`.
 
     `input_bounds = (u_min, u_max)` and `output_constraints` (a `LinearConstraints`) override the

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
+from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from .condense import QP
@@ -59,7 +60,7 @@ STATUS_NAMES = {
 }
 
 
-def accepted(status):
+def accepted(status: ArrayLike) -> bool | np.ndarray | jax.Array:
     """Whether `status` (an int, a `QPStatus` or an integer array) is `SOLVED` or
     `SOLVED_INACCURATE`: a solution a controller applies."""
     return (status == QPStatus.SOLVED) | (status == QPStatus.SOLVED_INACCURATE)
