@@ -31,6 +31,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +44,9 @@ from .lifting import Lifting, Observable, raw_observables
 from .models import KBM
 from .systems import get_system
 from .systems.identity import SystemIdentityError, check_fingerprint, describe, rebuild
+
+if TYPE_CHECKING:
+    from .systems.base import ControlAffineSystem
 
 __all__ = ["FORMAT_VERSION", "check_checkpoint_path", "load_model", "save_model"]
 
@@ -92,7 +96,7 @@ def _not_a_checkpoint(path):
     return None
 
 
-def check_checkpoint_path(path):
+def check_checkpoint_path(path: str | os.PathLike) -> Path:
     """Raise `CheckpointError` unless a checkpoint can be written to `path`: its parent is a
     writable directory, and `path` is absent, an empty directory, or a complete kbjax checkpoint
     with nothing else inside it (which `save_model` replaces). Any other directory is refused,
@@ -114,7 +118,7 @@ def check_checkpoint_path(path):
     return path
 
 
-def save_model(path, model, info=None):
+def save_model(path: str | os.PathLike, model: KBM, info: dict[str, Any] | None = None) -> Path:
     """Write `model` (a `KBM`) to the checkpoint directory `path` (replaced if it is one; see
     `check_checkpoint_path`). Returns the absolute path.
 
@@ -297,7 +301,7 @@ def _nominal_system(path, meta, system):
         raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
 
 
-def load_model(path, system=None):
+def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = None) -> tuple[KBM, dict[str, Any]]:
     """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
     while the previous checkpoint was moved aside, that checkpoint is moved back first.
 

@@ -17,11 +17,14 @@ a seed and does not depend on the chunk size used to generate it.
 
 import dataclasses
 import json
-from collections.abc import Mapping
+import os
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from . import __version__
 from .errors import DataFileError, InvalidInputError
@@ -32,6 +35,9 @@ from .simulate import simulate_batch
 from .systems import SYSTEMS, get_system
 from .systems.base import ControlAffineSystem, check_system
 from .validation import as_real_array, as_real_scalar, check_array, check_finite, check_positive, check_seed
+
+if TYPE_CHECKING:
+    from .store import StoredDataset
 
 __all__ = ["UNKNOWN_SYSTEM", "block_rows", "check_dataset", "Dataset", "generate_dataset", "load_dataset",
            "save_dataset", "simulate_chunk"]
@@ -67,8 +73,8 @@ class Dataset:
     valid: np.ndarray | None = None
 
     @classmethod
-    def from_arrays(cls, x, u, dt: float, *, mask=None, system: "ControlAffineSystem | str | None" = None
-                    ) -> "Dataset":
+    def from_arrays(cls, x: ArrayLike | list, u: ArrayLike | list, dt: float, *, mask: ArrayLike | list | None = None,
+                    system: "ControlAffineSystem | str | None" = None) -> "Dataset":
         """A data set of measured trajectories; no simulator parameters are needed.
 
         **Arguments:**
@@ -107,11 +113,11 @@ class Dataset:
             object.__setattr__(self, name, value)
 
     @property
-    def n_trajectories(self):
+    def n_trajectories(self) -> int:
         return self.x.shape[0]
 
     @property
-    def steps(self):
+    def steps(self) -> int:
         return self.u.shape[1]
 
     @property
@@ -125,7 +131,7 @@ class Dataset:
             return self.plant
         return get_system(self.system) if self.system in SYSTEMS else None
 
-    def blocks(self, size, part=(0, 1)):
+    def blocks(self, size: int, part: tuple[int, int] = (0, 1)) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """`(x, u)` of trajectories `0..size-1`, `size..2 size-1`, ... (the last may be shorter);
         with `part = (index, count)` only the `index`-th of `count` contiguous runs of them."""
         rows = block_rows(self.n_trajectories, size, part)
@@ -133,7 +139,7 @@ class Dataset:
             yield self.x[start : min(start + size, rows.stop)], self.u[start : min(start + size, rows.stop)]
 
 
-def block_rows(n, size, part):
+def block_rows(n: int, size: int, part: tuple[int, int]) -> range:
     """The trajectories `range(start, stop)` of part `part = (index, count)` of `n` trajectories
     cut into blocks of `size`: the blocks are split into `count` contiguous runs as evenly as
     can be, and every block belongs to exactly one part."""
@@ -174,7 +180,7 @@ def _padded_episodes(x, u, mask):
     return x, u, mask.astype(bool)
 
 
-def check_dataset(data):
+def check_dataset(data: "Dataset") -> dict[str, Any]:
     """The fields of `data` as checked: raises `InvalidInputError` naming the field (and the
     trajectory and step of a NaN/inf) unless `x: (K, S+1, n_x)` and `u: (K, S, m)` (S >= 1) and
     each parameter `(K,)` hold finite real numbers, `dt` is a positive finite number, `seed` a
@@ -259,7 +265,9 @@ def _sample_chunk(system, param_ranges, steps, seed, start, size):
 _sample = jax.jit(_sample_chunk, static_argnums=(0, 1, 2, 5))
 
 
-def simulate_chunk(system, param_ranges, steps, dt, seed, start, size):
+def simulate_chunk(system: ControlAffineSystem, param_ranges: Mapping[str, tuple[float, float]], steps: int,
+                   dt: float, seed: int, start: int, size: int
+                   ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Trajectories `start .. start+size-1` of the data set of `seed` (each from `(seed, i)`
     alone): states `x: (size, steps+1, n_x)`, inputs `u: (size, steps, m)` and parameters
     `{name: (size,)}` as float64 numpy arrays."""
@@ -268,7 +276,9 @@ def simulate_chunk(system, param_ranges, steps, dt, seed, start, size):
     return np.asarray(xs), np.asarray(us), {name: np.asarray(v) for name, v in p.items()}
 
 
-def generate_dataset(system, n, steps, dt, seed=0, param_ranges=None, chunk=10_000, progress=False):
+def generate_dataset(system: ControlAffineSystem, n: int, steps: int, dt: float, seed: int = 0,
+                     param_ranges: Mapping[str, tuple[float, float]] | None = None, chunk: int = 10_000,
+                     progress: bool = False) -> "Dataset":
     """Generate `n` trajectories of `steps` RK4 steps of `dt` seconds (see module docstring).
 
     Memory stays bounded by `chunk` trajectories of JAX work at a time; the result arrays are
@@ -319,7 +329,7 @@ class _frozen(dict):
         return hash(tuple(sorted(self.items())))
 
 
-def save_dataset(path, data):
+def save_dataset(path: str | os.PathLike, data: "Dataset") -> None:
     """Write `data` to the `.npz` file `path` atomically (arrays `x`, `u`, one per parameter,
     `dt`, `seed`, `system` (the name), the sampling bounds, and `meta` as JSON). Measured data
     (`Dataset.from_arrays`) are written as `x`, `u`, `dt`, `system` and, for episodes of
@@ -342,7 +352,7 @@ def save_dataset(path, data):
     )
 
 
-def load_dataset(path, system=None):
+def load_dataset(path: str | os.PathLike, system: ControlAffineSystem | None = None) -> "Dataset | StoredDataset":
     """Read and check a data set: a `.npz` file written by `save_dataset`, or any `.npz` of
     measured trajectories with arrays `x: (K, S+1, n_x)`, `u: (K, S, m)`, `dt` and optionally
     `mask: (K, S+1)` and `system` (a name) (`Dataset.from_arrays`; a file without `seed` is

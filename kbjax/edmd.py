@@ -16,6 +16,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .chunks import accumulate, row_blocks
 from .errors import InvalidInputError
@@ -24,7 +25,7 @@ from .validation import check_array, check_positive
 __all__ = ["BilinearFit", "chunk_sums", "fit_bilinear", "NormalEquations", "regressors", "scaled_ridge_solve"]
 
 
-def regressors(z, u):
+def regressors(z: ArrayLike, u: ArrayLike) -> jax.Array:
     """`phi: (N + m N + m, *batch)` from `z: (N, *batch)`, `u: (m, *batch)`."""
     return jnp.concatenate([z] + [u[j][None] * z for j in range(u.shape[0])] + [u], axis=0)
 
@@ -33,20 +34,20 @@ class NormalEquations:
     """Running sums `G = sum phi phi^T (D, D)`, `R = sum phi z+^T (D, N)`, `T = sum z+ z+^T`
     (for the residuals) and the sample count. Add chunks with `add`, then `solve`."""
 
-    def __init__(self, N, m):
+    def __init__(self, N: int, m: int):
         D = N + m * N + m
         self.N, self.m = N, m
         self.G, self.R, self.T = np.zeros((D, D)), np.zeros((D, N)), np.zeros((N, N))
         self.count = 0
 
-    def add(self, sums, count):
+    def add(self, sums: tuple[ArrayLike, ArrayLike, ArrayLike], count: int) -> None:
         G, R, T = (np.asarray(s) for s in sums)
         self.G += G
         self.R += R
         self.T += T
         self.count += int(count)
 
-    def sum_across_processes(self):
+    def sum_across_processes(self) -> None:
         """Replace the sums by their totals over the processes of a `jax.distributed` run (added
         in process order), the same on every process."""
         from jax.experimental import multihost_utils
@@ -56,7 +57,7 @@ class NormalEquations:
         self.G, self.R, self.T = (np.sum(np.asarray(parts[k]), axis=0) for k in ("G", "R", "T"))
         self.count = int(np.sum(np.asarray(parts["count"])))
 
-    def solve(self, ridge=0.0):
+    def solve(self, ridge: float = 0.0) -> "BilinearFit":
         """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`."""
         if self.count == 0:
             raise InvalidInputError("no samples were accumulated")
@@ -74,7 +75,7 @@ class NormalEquations:
         return BilinearFit(A, B, H, rms, rms / np.where(target_rms > 0, target_rms, 1.0), cond, self.count)
 
 
-def scaled_ridge_solve(G, R, ridge=0.0):
+def scaled_ridge_solve(G: np.ndarray, R: np.ndarray, ridge: float = 0.0) -> tuple[np.ndarray, float]:
     """`(W, condition_number)`: the solution `W: (D, k)` of the normal equations `G W = R`
     (`G: (D, D)`, `R: (D, k)`) solved with the columns scaled to unit diagonal (Jacobi) and
     `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`. Raises
@@ -102,14 +103,16 @@ class BilinearFit:
 
 
 @jax.jit
-def chunk_sums(z, u, z_next, mask):
+def chunk_sums(z: ArrayLike, u: ArrayLike, z_next: ArrayLike, mask: ArrayLike
+               ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Normal-equation sums of one chunk: `z, z_next: (N, M)`, `u: (m, M)`, `mask: (M,)` 0/1."""
     phi = regressors(z, u) * mask
     z_next = z_next * mask
     return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T
 
 
-def fit_bilinear(z, u, z_next, ridge=0.0, chunk=100_000):
+def fit_bilinear(z: ArrayLike, u: ArrayLike, z_next: ArrayLike, ridge: float = 0.0, chunk: int = 100_000
+                 ) -> "BilinearFit":
     """Fit `z+ = A z + B u + sum_j u_j H_j z` to samples `z, z_next: (M, N)`, `u: (M, m)`,
     streaming `chunk` samples at a time. Returns a `BilinearFit`."""
     z, u, z_next = (check_array(name, a, (None,) * np.ndim(a)) for name, a in (("z", z), ("u", u), ("z_next", z_next)))

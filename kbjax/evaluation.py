@@ -8,14 +8,21 @@ sequence, never seeing the plant again. Errors, on steps k = 1..S, in units of 1
 
 import dataclasses
 import time
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .errors import InvalidInputError
-from .models import check_prediction_inputs, check_predictions
+from .models import AbstractPredictionModel, check_prediction_inputs, check_predictions
+
+if TYPE_CHECKING:
+    from .dataset import Dataset
+    from .systems.base import ControlAffineSystem
 
 __all__ = ["ERRORS", "POSITION_ERRORS", "SCALE", "OpenLoopResult", "compare", "error_indices", "predict_batch",
            "prediction_errors"]
@@ -36,7 +43,7 @@ def _predict_batch(model, x0, us):
     return jax.vmap(model.predict)(x0, us)
 
 
-def predict_batch(model, x0, us) -> np.ndarray:
+def predict_batch(model: AbstractPredictionModel, x0: ArrayLike, us: ArrayLike) -> np.ndarray:
     """Predictions `(M, S+1, n_y)` of `model` from `x0: (M, n_x)` under `us: (M, S, m)`, checked
     (`kbjax.models.check_prediction_inputs`, `check_predictions`): `InvalidInputError` for bad
     inputs or non-finite predictions, `OutOfDomainWarning` outside the training domain."""
@@ -46,7 +53,7 @@ def predict_batch(model, x0, us) -> np.ndarray:
     return y
 
 
-def error_indices(system) -> dict[str, list[int]]:
+def error_indices(system: "ControlAffineSystem") -> dict[str, list[int]]:
     """`{key: [output index, ...]}` of each of `ERRORS` in `system.output_names`;
     `InvalidInputError` if the system lacks one of their outputs."""
     names = list(system.output_names)
@@ -57,7 +64,7 @@ def error_indices(system) -> dict[str, list[int]]:
                                 f"system {system.name!r} has {names}") from None
 
 
-def prediction_errors(system, y_true, y_pred) -> dict[str, np.ndarray]:
+def prediction_errors(system: "ControlAffineSystem", y_true: ArrayLike, y_pred: ArrayLike) -> dict[str, np.ndarray]:
     """Errors `{key: (M, S)}` in units of 1e-4 on steps 1..S of `y: (M, S+1, n_y)`."""
     diff = np.asarray(y_pred)[:, 1:] - np.asarray(y_true)[:, 1:]
     return {key: SCALE * np.linalg.norm(diff[..., idx], axis=-1) for key, idx in error_indices(system).items()}
@@ -76,17 +83,18 @@ class OpenLoopResult:
     predict_s: dict
 
     @property
-    def per_step(self):
+    def per_step(self) -> dict[str, dict[str, np.ndarray]]:
         """Mean over trajectories at each step: `{model: {key: (S,)}}` (Fig. 2)."""
         return {m: {k: e.mean(axis=0) for k, e in errs.items()} for m, errs in self.errors.items()}
 
     @property
-    def mean(self):
+    def mean(self) -> dict[str, dict[str, float]]:
         """Mean over trajectories and steps: `{model: {key: float}}` (Table II)."""
         return {m: {k: float(e.mean()) for k, e in errs.items()} for m, errs in self.errors.items()}
 
 
-def compare(system, models, data) -> OpenLoopResult:
+def compare(system: "ControlAffineSystem", models: Mapping[str, AbstractPredictionModel], data: "Dataset"
+            ) -> OpenLoopResult:
     """Predict the test trajectories `data` (a `Dataset`) with each of `models` (`{name: model}`)."""
     y_true = np.asarray(system.output(data.x.reshape(-1, system.n_x).T)).T.reshape(*data.x.shape[:2], -1)
     y_pred, errors, seconds = {}, {}, {}

@@ -41,11 +41,14 @@ import dataclasses
 import math
 import numbers
 import time
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .chunks import pad_rows, row_blocks
 from .dataset import Dataset, check_dataset
@@ -55,12 +58,16 @@ from .progress import iterate
 from .simulate import rollout
 from .validation import as_real_array, check_array, check_positive
 
+if TYPE_CHECKING:
+    from .systems.base import ControlAffineSystem
+
 __all__ = ["MODES", "fit_params", "fitted_nominal", "GaussNewtonSettings", "ParamFit", "prediction_loss", "summarize"]
 
 MODES = ("global", "per-trajectory")
 
 
-def prediction_loss(system, params, x0, us, xs, dt, weights=None):
+def prediction_loss(system: "ControlAffineSystem", params: Any, x0: ArrayLike, us: ArrayLike, xs: ArrayLike,
+                    dt: ArrayLike, weights: ArrayLike | None = None) -> jax.Array:
     """Mean squared multi-step prediction error of each trajectory (components-first layout).
 
     **Arguments:** `params` with leaves scalar or `(*batch)`; `x0: (n_x, *batch)` the state the
@@ -102,7 +109,7 @@ class ParamFit:
     time_s: float
     weights: np.ndarray
 
-    def global_params(self):
+    def global_params(self) -> dict[str, float]:
         """`{name: float}` of the global and fixed parameters (a fit without per-trajectory ones)."""
         per = [n for n, m in self.modes.items() if m == "per-trajectory"]
         if per:
@@ -196,7 +203,10 @@ class GaussNewtonSettings:
             check_positive(name, getattr(self, name))
 
 
-def fit_params(data, modes=None, *, init=None, weights=None, settings=None, system=None, progress=False):
+def fit_params(data: Dataset, modes: Mapping[str, str | float] | None = None, *,
+               init: Mapping[str, ArrayLike] | None = None, weights: ArrayLike | None = None,
+               settings: "GaussNewtonSettings | None" = None, system: "ControlAffineSystem | None" = None,
+               progress: bool = False) -> "ParamFit":
     """Fit the physical parameters of `data`'s system by Gauss-Newton on the prediction error.
 
     **Arguments:**
@@ -321,7 +331,7 @@ def _errors(estimate, true):
             "correlation": corr}
 
 
-def summarize(fit, true_params=None):
+def summarize(fit: "ParamFit", true_params: Mapping[str, ArrayLike] | None = None) -> dict[str, Any]:
     """A JSON-ready report of `fit`: each parameter's estimate (per-trajectory: mean, std, min,
     max over the well-conditioned trajectories, and the information), the loss, and, given the
     true values `{name: (K,)}` (e.g. `data.params`), the errors against them (per-trajectory:
@@ -355,7 +365,7 @@ def summarize(fit, true_params=None):
     return report
 
 
-def fitted_nominal(system, dt, fit):
+def fitted_nominal(system: "ControlAffineSystem", dt: float, fit: "ParamFit | Mapping[str, float]") -> NM:
     """The nominal model `NM(system, dt)` with the fitted global parameters of `fit` (a `ParamFit`
     without per-trajectory parameters, or a mapping `{name: float}`)."""
     values = fit.global_params() if isinstance(fit, ParamFit) else dict(fit)

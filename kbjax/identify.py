@@ -12,7 +12,7 @@ added across the processes, so every process identifies the same model.
 
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -23,7 +23,7 @@ from .chunks import accumulate, row_blocks
 from .dataset import Dataset, block_rows, check_dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
-from .lifting import build_lifting
+from .lifting import Lifting, build_lifting
 from .models import KBM
 from .progress import iterate
 from .resources import check_fits, edmd_bytes
@@ -47,7 +47,7 @@ def _chunk_sums(lifting, x, u, valid, mask):
     return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T, jnp.sum(w)
 
 
-def nominal_system(data, nominal=None) -> ControlAffineSystem:
+def nominal_system(data: Dataset | StoredDataset, nominal: ControlAffineSystem | None = None) -> ControlAffineSystem:
     """The system `identify` builds the lifting on: `nominal`, checked against `data` (its sizes,
     and the state and input names of the data's own system when known; its parameters may
     differ), or the data's own system (`Dataset.own_system`) at its nominal parameters."""
@@ -114,8 +114,9 @@ def _checked(data, nominal, chunk, n_prune_samples):
     return system, max(1, min(chunk, data.n_trajectories)), n_prune_samples
 
 
-def normal_equations(data, rho: int = 2, chunk: int = 1000, n_prune_samples: int = 2000, progress: bool = False, *,
-                     nominal=None, part: tuple[int, int] = (0, 1)):
+def normal_equations(data: Dataset | StoredDataset, rho: int = 2, chunk: int = 1000, n_prune_samples: int = 2000,
+                     progress: bool = False, *, nominal: ControlAffineSystem | None = None,
+                     part: tuple[int, int] = (0, 1)) -> tuple[Lifting, NormalEquations, float, float]:
     """The lifting of `identify(data, rho, ...)` and the EDMD normal equations of part `part =
     (index, count)` of `data`'s blocks of `chunk` trajectories (`Dataset.blocks`): the sums one
     of `count` processes adds; the sums of every part, added, are those of the whole data set.
@@ -155,8 +156,9 @@ class Share(NamedTuple):
     reduce: Callable[[NormalEquations], NormalEquations] | None = None
 
 
-def identify(data, rho=2, ridge=0.0, chunk=1000, n_prune_samples=2000, progress=False, *, nominal=None,
-             share: Share | None = None):
+def identify(data: Dataset | StoredDataset, rho: int = 2, ridge: float = 0.0, chunk: int = 1000,
+             n_prune_samples: int = 2000, progress: bool = False, *, nominal: ControlAffineSystem | None = None,
+             share: Share | None = None) -> tuple[KBM, dict[str, Any]]:
     """Identify a `KBM` of order `rho` from a `Dataset` (or a `StoredDataset`).
 
     `nominal`: the system the derivative lifting is built on, at its nominal parameters (the

@@ -20,11 +20,14 @@ their coordinates and a controller can switch members between steps.
 
 import dataclasses
 import time
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from .chunks import accumulate, row_blocks
 from .dataset import Dataset, generate_dataset
@@ -33,6 +36,10 @@ from .errors import InvalidInputError
 from .models import KBM
 from .progress import iterate
 from .systems import TractorTrailer
+
+if TYPE_CHECKING:
+    from .lifting import Lifting
+    from .systems.base import ControlAffineSystem
 
 __all__ = ["DEFAULT_BOX", "DEFAULT_INPUT_FRACTION", "as_family", "build_family", "family_dataset",
            "identify_parametric",
@@ -60,20 +67,20 @@ class ParametricKBM(eqx.Module):
     fixed: tuple = eqx.field(static=True)
 
     @property
-    def system(self):
+    def system(self) -> "ControlAffineSystem":
         return self.lifting.system
 
-    def coefficients(self, theta):
+    def coefficients(self, theta: ArrayLike) -> jax.Array:
         """`c: (P,)`, the multilinear monomials of the scaled `theta: (q,)` (subset `i` by bits)."""
         return _monomials((theta - self.center) / self.half_width)
 
-    def at(self, theta):
+    def at(self, theta: ArrayLike) -> KBM:
         """The `KBM` of the parameters `theta: (q,)` (values of `names`)."""
         c = self.coefficients(jnp.asarray(theta))
         return KBM(jnp.tensordot(c, self.A, 1), jnp.tensordot(c, self.B, 1), jnp.tensordot(c, self.H, 1),
                    self.lifting, self.dt)
 
-    def params(self, theta):
+    def params(self, theta: ArrayLike) -> Any:
         """The system's parameter pytree for `theta: (q,)` and the fixed values."""
         values = dict(self.fixed) | dict(zip(self.names, theta, strict=True))
         return self.system.make_params(**values)
@@ -100,7 +107,9 @@ def _chunk_sums(lifting, x, u, s, mask):
     return full @ full.T, full @ z_next.T
 
 
-def identify_parametric(data, lifting, box=None, ridge=1e-10, chunk=500, progress=False):
+def identify_parametric(data: Dataset, lifting: "Lifting", box: Mapping[str, tuple[float, float]] | None = None,
+                        ridge: float = 1e-10, chunk: int = 500, progress: bool = False
+                        ) -> tuple["ParametricKBM", dict[str, Any]]:
     """Fit a `ParametricKBM` over `lifting` to `data` (a `Dataset` whose trajectories each
     have their own parameters, e.g. drawn uniform over `box`).
 
@@ -158,7 +167,9 @@ DEFAULT_BOX = {"mu": (0.9, 1.05), "kappa": (0.85, 1.05)}
 DEFAULT_INPUT_FRACTION = 0.5
 
 
-def family_dataset(system, n, steps, dt, box=None, input_fraction=DEFAULT_INPUT_FRACTION, seed=0):
+def family_dataset(system: TractorTrailer, n: int, steps: int, dt: float,
+                   box: Mapping[str, tuple[float, float]] | None = None,
+                   input_fraction: float = DEFAULT_INPUT_FRACTION, seed: int = 0) -> Dataset:
     """`n` trajectories of `steps` steps of the tractor-trailer `system` drawn like the training
     set (`kbjax.dataset`) but with the parameters uniform over `box` (`DEFAULT_BOX` if omitted)
     and the inputs uniform over `input_fraction` of the input box."""
@@ -180,8 +191,9 @@ def as_family(value: object, name: str = "family") -> "ParametricKBM":
     return value
 
 
-def build_family(lifting, dt, n=5000, steps=40, box=None, input_fraction=DEFAULT_INPUT_FRACTION, seed=0,
-                 progress=False):
+def build_family(lifting: "Lifting", dt: float, n: int = 5000, steps: int = 40,
+                 box: Mapping[str, tuple[float, float]] | None = None, input_fraction: float = DEFAULT_INPUT_FRACTION,
+                 seed: int = 0, progress: bool = False) -> tuple["ParametricKBM", dict[str, Any]]:
     """A `ParametricKBM` over `lifting` (e.g. the offline KBM's) identified on `family_dataset`.
     Returns `(model, report)`."""
     data = family_dataset(lifting.system, n, steps, dt, box, input_fraction, seed)

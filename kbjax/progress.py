@@ -17,7 +17,10 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import TextIO, TypeVar
+from typing import TYPE_CHECKING, TextIO, TypeVar
+
+if TYPE_CHECKING:
+    import argparse
 
 __all__ = ["DEFAULT_INTERVAL", "INTERVAL_ENV", "default_interval", "Progress", "iterate", "add_quiet_option"]
 
@@ -138,6 +141,6 @@ def iterate(iterable: Iterable[_T], desc: str = "", unit: str = "it", enabled: b
             progress.update(1)
 
 
-def add_quiet_option(parser) -> None:
+def add_quiet_option(parser: "argparse.ArgumentParser") -> None:
     """The commands' `--quiet`: no progress display."""
     parser.add_argument("--quiet", action="store_true", help="show no progress (bar or lines on stderr)")

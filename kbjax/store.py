@@ -221,7 +221,7 @@ def finish_store(path: str | os.PathLike) -> list[int]:
     return missing
 
 
-def wait_for_store(path, timeout_s: float = 600.0, poll_s: float = 0.5):
+def wait_for_store(path: str | os.PathLike, timeout_s: float = 600.0, poll_s: float = 0.5) -> None:
     """Wait until the store `path` exists (another process creates it), up to `timeout_s` s;
     `DataFileError` after that."""
     deadline = time.monotonic() + timeout_s
@@ -232,7 +232,7 @@ def wait_for_store(path, timeout_s: float = 600.0, poll_s: float = 0.5):
         time.sleep(poll_s)
 
 
-def wait_for_chunks(path, stall_s: float = 600.0, poll_s: float = 0.5) -> None:
+def wait_for_chunks(path: str | os.PathLike, stall_s: float = 600.0, poll_s: float = 0.5) -> None:
     """Wait until every chunk of the store `path` is marked written (by any process), then mark
     the store complete (`finish_store`). `DataFileError` naming the missing chunks if none is
     added for `stall_s` s (a process of the run has stopped: its chunks are written by a rerun
@@ -369,7 +369,8 @@ class StoredDataset:
     def n_trajectories(self) -> int:
         return self.meta["n"]
 
-    def own_system(self):
+    def own_system(self) -> "ControlAffineSystem":
+
         """The registered system the data come from (`Dataset.own_system`)."""
         return get_system(self.system)
 

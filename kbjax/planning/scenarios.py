@@ -57,7 +57,8 @@ class Scenario:
             raise InvalidInputError(f"{self.name}: fractions must be positive and sum to 1, "
                                     f"got {self.fractions}")
 
-    def initial_guess(self, n_intervals, dt_plan):
+    def initial_guess(self, n_intervals: int, dt_plan: float) -> tuple[np.ndarray, np.ndarray]:
+
         """Node states `(N+1, 6)` and inputs `(N, 2)` along the guide: cubic Hermite curves
         between the guide poses, both headings along the curve, at rest at each pose. The guess
         does not satisfy the dynamics; it only puts the optimizer in the right homotopy class
