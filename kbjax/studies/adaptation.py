@@ -21,7 +21,10 @@ the estimate at the end of each episode and how many steps each parameter spent 
 """
 
 import dataclasses
+import os
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +36,11 @@ from kbjax.mpc.problem import MPCConfig
 from kbjax.validation import check_positive
 
 from .report import table_head, table_row, write_json_report, write_markdown
+
+if TYPE_CHECKING:
+    from kbjax.models import KBM
+    from kbjax.parametric import ParametricKBM
+    from kbjax.planning import Reference
 
 __all__ = ["METRICS", "RATIO_TARGET", "ROWS", "STEP_MS_TARGET", "adaptation_table", "AdaptationConfig",
            "episode_params", "run_adaptation_study", "target_checks", "write_adaptation_study"]
@@ -62,7 +70,8 @@ class AdaptationConfig:
             raise InvalidInputError(f"rows must be a non-empty subset of {list(ROWS)}, got {list(self.rows)}")
 
 
-def episode_params(episodes, seed=0, mu_range=(0.95, 1.0), kappa_range=(0.9, 0.98)):
+def episode_params(episodes: int, seed: int = 0, mu_range: tuple[float, float] = (0.95, 1.0),
+                   kappa_range: tuple[float, float] = (0.9, 0.98)) -> list[dict[str, float]]:
     """`[{mu, kappa}]`, one per episode (module docstring)."""
     episodes = check_positive("episodes", episodes, integer=True)
     for name, (low, high) in (("mu_range", mu_range), ("kappa_range", kappa_range)):
@@ -98,7 +107,8 @@ def _estimate_record(controller, result):
             "steps_on_prior": dict(zip(estimator.names, on_prior.tolist(), strict=True))}
 
 
-def run_adaptation_study(reference, kbm, family, settings: AdaptationConfig = AdaptationConfig(),
+def run_adaptation_study(reference: "Reference", kbm: "KBM", family: "ParametricKBM",
+                         settings: AdaptationConfig = AdaptationConfig(),
                          config: MPCConfig | None = None, progress: bool = False) -> dict:
     """Run the rows of `settings` (an `AdaptationConfig`) on `reference` (a
     `kbjax.planning.Reference`) over its seeded plants; `kbm` the offline KBM, `family` the
@@ -136,7 +146,7 @@ def run_adaptation_study(reference, kbm, family, settings: AdaptationConfig = Ad
     return study
 
 
-def target_checks(study):
+def target_checks(study: Mapping[str, Any]) -> dict[str, Any]:
     """The targets of the module docstring, from the rows the study ran."""
     s, out = study["summary"], {}
     if "adaptive K-BMPC" in s and "oracle NMPC" in s:
@@ -153,7 +163,7 @@ def target_checks(study):
     return out
 
 
-def adaptation_table(study):
+def adaptation_table(study: Mapping[str, Any]) -> str:
     """Markdown: the summary table, the episodes, the targets."""
     cfg, s = study["config"], study["summary"]
     lines = [f"# Adaptation study: {cfg['scenario']}", "",
@@ -180,7 +190,7 @@ def adaptation_table(study):
     return "\n".join(lines) + "\n"
 
 
-def write_adaptation_study(study, out_dir):
+def write_adaptation_study(study: Mapping[str, Any], out_dir: str | os.PathLike) -> str:
     """Write `adapt_study.md` and `adapt_study.json` into `out_dir` (created); returns the table."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

@@ -8,17 +8,21 @@ drawings overlap; `draw_pose` draws one, labelled with its time.
 """
 
 import io
+import os
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from jax.typing import ArrayLike
 
-from kbjax.closed_loop import wrap_angle
+from kbjax.closed_loop import ClosedLoopResult, wrap_angle
 from kbjax.evaluation import ERRORS
 from kbjax.io import atomic_path
 from kbjax.planning import geometry
 
 if TYPE_CHECKING:
     from kbjax.montecarlo import MonteCarloResult
+    from kbjax.planning import Reference
 
 __all__ = ["LINE_STYLES", "bar_chart", "draw_pose", "draw_vehicle", "line_style", "plot_closed_loop",
            "plot_error_propagation", "plot_histograms", "plot_metrics", "plot_order_sweep", "plot_paths",
@@ -32,7 +36,7 @@ def _figure():
     return fig, fig.subplots(2, 2, sharex=True).ravel()
 
 
-def save_figure(fig, path, dpi=120):
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 120) -> str | os.PathLike:
     """Write the matplotlib `Figure` `fig` to `path` as PNG, atomically; returns `path`."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
@@ -44,7 +48,8 @@ def save_figure(fig, path, dpi=120):
     return path
 
 
-def plot_error_propagation(per_step, dt, path, title="Open-loop prediction error propagation"):
+def plot_error_propagation(per_step: Mapping[str, Mapping[str, np.ndarray]], dt: float, path: str | os.PathLike,
+                           title: str = "Open-loop prediction error propagation") -> str | os.PathLike:
     """Fig. 2: mean error at each step of each model, one panel per error, log scale.
 
     `per_step`: `{model: {key: (S,)}}` in 1e-4 units (`OpenLoopResult.per_step`); `dt` in s.
@@ -65,7 +70,8 @@ def plot_error_propagation(per_step, dt, path, title="Open-loop prediction error
     return save_figure(fig, path)
 
 
-def plot_order_sweep(sweep, dt, path, floor=None):
+def plot_order_sweep(sweep: Mapping[str, Any], dt: float, path: str | os.PathLike,
+                     floor: Mapping[str, np.ndarray] | None = None) -> str | os.PathLike:
     """KBM error per step for each derivative order (solid) against its Taylor truncation bound
     (dashed), one panel per error, log scale. `sweep` from `kbjax.studies.openloop.order_sweep`;
     `floor`: `{key: (S,)}`, the calibrated nominal model's errors, drawn in black."""
@@ -89,7 +95,8 @@ def plot_order_sweep(sweep, dt, path, floor=None):
     return save_figure(fig, path)
 
 
-def draw_vehicle(ax, footprint, y, color, alpha=1.0, label=None):
+def draw_vehicle(ax: Any, footprint: ArrayLike, y: ArrayLike, color: str, alpha: float = 1.0, label: str | None = None
+                 ) -> None:
     """Draw the tractor (solid) and trailer (dashed) bodies of `footprint` (`(5,)`,
     `Footprint.extents`) at the output `y: (8,)` to scale on `ax`; `label` names the pair."""
     labels = (None, None) if label is None else (f"{label} tractor body", f"{label} trailer body")
@@ -101,13 +108,14 @@ def draw_vehicle(ax, footprint, y, color, alpha=1.0, label=None):
 LINE_STYLES = (("-", 2.4), ("--", 1.7), ("-.", 1.3), (":", 1.3), ("-", 0.8), ("--", 0.8))
 
 
-def line_style(i):
+def line_style(i: int) -> dict[str, Any]:
     """`{color, ls, lw}` of the `i`-th controller (`LINE_STYLES`, colors C0, C1, ...)."""
     ls, lw = LINE_STYLES[i % len(LINE_STYLES)]
     return {"color": f"C{i}", "ls": ls, "lw": lw}
 
 
-def plot_paths(results, walls=None, footprint=None, poses=5):
+def plot_paths(results: Mapping[str, ClosedLoopResult], walls: ArrayLike | None = None,
+               footprint: ArrayLike | None = None, poses: int = 5) -> Any:
     """`path.png`'s `Figure`: one panel per controller of `results` (`{name: ClosedLoopResult}`,
     `y, y_ref: (T, 8)`), sharing the axes (m, equal scale): the walls (`(n, 4, 2)`), the
     reference's and the controller's tractor and trailer axle paths, and, with `footprint`
@@ -169,7 +177,8 @@ def plot_paths(results, walls=None, footprint=None, poses=5):
     return fig
 
 
-def plot_tracking(results, out_dir, walls=None, footprint=None, poses=5):
+def plot_tracking(results: Mapping[str, ClosedLoopResult], out_dir: str | os.PathLike, walls: ArrayLike | None = None,
+                  footprint: ArrayLike | None = None, poses: int = 5) -> None:
     """The tracking study's figures (paper Fig. 3-4), PNG files in `out_dir`.
 
     `results`: `{controller: ClosedLoopResult}` on one reference (`t: (T,)`, `y, y_ref: (T, 8)`,
@@ -236,7 +245,7 @@ def plot_tracking(results, out_dir, walls=None, footprint=None, poses=5):
     save_figure(fig, out / "cost_time.png")
 
 
-def bar_chart(ax, names, values, spread=None):
+def bar_chart(ax: Any, names: Sequence[str], values: ArrayLike, spread: ArrayLike | None = None) -> None:
     """Bars of `values` (one per name, colors C0, C1, ...) on `ax`, with error bars from
     `spread[0]` to `spread[1]` (`(2, len(names))`, e.g. p5 and p95) if given."""
     x = np.arange(len(names))
@@ -260,7 +269,7 @@ def _overlap(a, b):
     return Path(a, closed=False).intersects_path(Path(b, closed=False), filled=True)
 
 
-def spread_poses(extents, y, count, candidates=None):
+def spread_poses(extents: ArrayLike, y: ArrayLike, count: int, candidates: ArrayLike | None = None) -> list[int]:
     """Sorted indices of at most `count` samples of `y: (T, 8)` whose tractor and trailer bodies
     (`extents`, `Footprint.extents`) overlap nowhere. The last sample comes first, then, of the
     `candidates` (default `3 * count` evenly spaced samples), the one farthest in time from those
@@ -280,7 +289,8 @@ def spread_poses(extents, y, count, candidates=None):
     return sorted(kept)
 
 
-def draw_pose(ax, extents, y, t, color, alpha=1.0, labels=(None, None)):
+def draw_pose(ax: Any, extents: ArrayLike, y: ArrayLike, t: float | None, color: str, alpha: float = 1.0,
+              labels: tuple[str | None, str | None] = (None, None)) -> Any:
     """Draw the tractor (solid) and trailer (dashed) bodies of `extents` at the output `y: (8,)`
     on `ax`, to scale, and, unless `t` is None, write the time `t` (s) at the tractor body's
     centre; `labels` are the legend labels of the two bodies. Returns the time's `Text` (or None)."""
@@ -298,7 +308,7 @@ def draw_pose(ax, extents, y, t, color, alpha=1.0, labels=(None, None)):
     return text
 
 
-def plot_reference(ref, poses=8):
+def plot_reference(ref: "Reference", poses: int = 8) -> Any:
     """A matplotlib `Figure` of `ref` (a `Reference`: `t (T,)`, `y (T, 8)`, `walls (n, 4, 2)`,
     `footprint (5,)`): the walls, the tractor's and the trailer's axle paths, and both bodies
     drawn to scale at up to `poses` times that do not overlap (`spread_poses`); axes in m, equal
@@ -331,7 +341,7 @@ def plot_reference(ref, poses=8):
     return fig
 
 
-def plot_closed_loop(result, walls=None):
+def plot_closed_loop(result: ClosedLoopResult, walls: ArrayLike | None = None) -> Any:
     """A matplotlib `Figure` of a tractor-trailer `ClosedLoopResult`: the tractor and trailer
     paths against the reference (and `walls: (n, k, 2)` polygons, if given), the position and
     heading errors, the inputs, and the per-step cost and solve time. Built without pyplot, so it

@@ -31,20 +31,26 @@ and inputs along the true plant, the derivatives by nested `jax.jvp` with the in
 
 import math
 import time
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-from kbjax.dataset import generate_dataset
-from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, compare, error_indices
+from kbjax.dataset import Dataset, generate_dataset
+from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, OpenLoopResult, compare, error_indices
 from kbjax.fit_params import fitted_nominal
 from kbjax.identify import identify
-from kbjax.models import LKBM, LLNM, NM
+from kbjax.models import KBM, LKBM, LLNM, NM, AbstractPredictionModel
 from kbjax.systems import get_system
 
 from .report import cell, error_columns, table_head, table_row
+
+if TYPE_CHECKING:
+    from kbjax.systems.base import ControlAffineSystem
 
 __all__ = ["FITTED", "MODEL_ORDER", "PAPER_TABLE_II", "calibrated_params", "default_models", "derivative_maxima",
            "openloop_json", "openloop_table", "order_sweep", "output_derivatives", "run_openloop", "sweep_table",
@@ -60,13 +66,15 @@ PAPER_TABLE_II = {
 }
 
 
-def calibrated_params(system, param_ranges=None):
+def calibrated_params(system: "ControlAffineSystem", param_ranges: Mapping[str, tuple[float, float]] | None = None
+                      ) -> Any:
     """Parameters at the midpoint of `param_ranges` (the training distribution's by default)."""
     ranges = system.training_param_ranges() if param_ranges is None else param_ranges
     return system.make_params(**{k: 0.5 * (float(lo) + float(hi)) for k, (lo, hi) in ranges.items()})
 
 
-def default_models(kbm, param_ranges=None, fitted=None):
+def default_models(kbm: KBM, param_ranges: Mapping[str, tuple[float, float]] | None = None,
+                   fitted: Mapping[str, float] | None = None) -> dict[str, AbstractPredictionModel]:
     """The study's rows `{name: model}`: KBM, LKBM, NM, LLNM, the calibrated nominal model and,
     given `fitted` (`{name: value}` of every parameter, e.g. `fit_params(...).global_params()`),
     the fitted nominal model."""
@@ -79,7 +87,9 @@ def default_models(kbm, param_ranges=None, fitted=None):
     return models
 
 
-def run_openloop(kbm, n=1000, steps=20, seed=1, param_ranges=None, fitted=None):
+def run_openloop(kbm: KBM, n: int = 1000, steps: int = 20, seed: int = 1,
+                 param_ranges: Mapping[str, tuple[float, float]] | None = None,
+                 fitted: Mapping[str, float] | None = None) -> OpenLoopResult:
     """Table II / Fig. 2 for the identified model `kbm` on `n` fresh trajectories of `steps` steps.
 
     `param_ranges` is the training distribution of the plant parameters (the system's default
@@ -91,7 +101,7 @@ def run_openloop(kbm, n=1000, steps=20, seed=1, param_ranges=None, fitted=None):
     return compare(system, default_models(kbm, param_ranges, fitted), data)
 
 
-def target_checks(mean):
+def target_checks(mean: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
     """The issue's targets on `mean` (`{model: {key: float}}`)."""
     keys = [k for k, *_ in ERRORS]
     order = ("KBM", "LKBM", "NM", "LLNM")
@@ -111,7 +121,8 @@ def target_checks(mean):
 
 
 @eqx.filter_jit
-def output_derivatives(system, x, u, params, order):
+def output_derivatives(system: "ControlAffineSystem", x: ArrayLike, u: ArrayLike, params: Any, order: int
+                       ) -> jax.Array:
     """`(order+1, n_y, *batch)`: d^n h/dt^n along dx/dt = F(x, u; p) with `u` held, n = 0..order."""
     field = lambda x: system.dynamics(x, u, params)  # noqa: E731
     levels = lambda x: system.output(x)[None]  # noqa: E731
@@ -124,7 +135,7 @@ def output_derivatives(system, x, u, params, order):
     return levels(x)
 
 
-def derivative_maxima(system, data, order):
+def derivative_maxima(system: "ControlAffineSystem", data: Dataset, order: int) -> dict[str, np.ndarray]:
     """`{key: (order+1,)}`: the largest norm of d^n/dt^n of each error's outputs, n = 0..order,
     over the states and applied inputs of `data` (the true plant, each trajectory its params)."""
     K, S = data.u.shape[:2]
@@ -135,7 +146,8 @@ def derivative_maxima(system, data, order):
     return {key: np.linalg.norm(d[:, idx], axis=1).max(axis=-1) for key, idx in error_indices(system).items()}
 
 
-def truncation_bounds(maxima, rho, steps, dt):
+def truncation_bounds(maxima: Mapping[str, np.ndarray], rho: int, steps: int, dt: float
+                      ) -> dict[str, dict[str, np.ndarray]]:
     """Bounds `{"taylor"|"printed": {key: (steps,)}}` (1e-4 units) at k = 1..steps for order `rho`.
 
     `maxima` from `derivative_maxima` with order >= rho + 2 (see the module docstring).
@@ -145,7 +157,8 @@ def truncation_bounds(maxima, rho, steps, dt):
             for name, p in (("taylor", rho + 2), ("printed", rho + 1))}
 
 
-def order_sweep(train, test, orders=(0, 1, 2, 3), progress=False):
+def order_sweep(train: Dataset, test: Dataset, orders: Sequence[int] = (0, 1, 2, 3), progress: bool = False
+                ) -> dict[str, Any]:
     """KBMs of each order in `orders` identified from `train`, evaluated on `test` (`Dataset`s).
 
     Returns a JSON-ready dict: per order `N`, identification time, mean and per-step errors of
@@ -175,7 +188,7 @@ def order_sweep(train, test, orders=(0, 1, 2, 3), progress=False):
 # --- reports -----------------------------------------------------------------------------------
 
 
-def openloop_table(result, config):
+def openloop_table(result: OpenLoopResult, config: Mapping[str, Any]) -> str:
     """Markdown report: Table II layout, ours beside the paper's, and the targets."""
     mean, checks = result.mean, target_checks(result.mean)
     lines = [
@@ -207,7 +220,7 @@ def openloop_table(result, config):
     return "".join(lines)
 
 
-def openloop_json(result, config):
+def openloop_json(result: OpenLoopResult, config: Mapping[str, Any]) -> dict[str, Any]:
     """JSON-ready dict of every figure of the study."""
     return {
         "config": config,
@@ -220,7 +233,7 @@ def openloop_json(result, config):
     }
 
 
-def sweep_table(sweep, floor=None):
+def sweep_table(sweep: Mapping[str, Any], floor: Mapping[str, float] | None = None) -> str:
     """Markdown report of `order_sweep`'s result; `floor` the calibrated nominal's mean errors."""
     keys = [k for k, *_ in ERRORS]
     lines = [

@@ -4,6 +4,7 @@ Every report a study writes ends with `kbjax.provenance.versions_markdown()` (it
 carries `versions()` under `"versions"` (its JSON), so a result names the code that made it.
 """
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from kbjax.evaluation import ERRORS
@@ -14,12 +15,12 @@ __all__ = ["cell", "error_columns", "table_head", "table_row", "with_versions", 
            "write_markdown"]
 
 
-def table_row(cells) -> str:
+def table_row(cells: Iterable[str]) -> str:
     """One Markdown table row `| a | b |` of the strings `cells` (no newline)."""
     return "| " + " | ".join(cells) + " |"
 
 
-def table_head(columns) -> str:
+def table_head(columns: Sequence[str]) -> str:
     """The header row of `columns` and the separator line below it (no final newline)."""
     return table_row(columns) + "\n" + "|---" * len(columns) + "|"
 

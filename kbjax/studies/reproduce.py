@@ -30,9 +30,12 @@ timing section and the JSON.
 """
 
 import contextlib
+import os
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from kbjax.checkpoint import load_model, save_model
 from kbjax.dataset import generate_dataset
@@ -49,6 +52,9 @@ from .figures import plot_error_propagation, plot_reference, save_figure
 from .openloop import MODEL_ORDER, PAPER_TABLE_II, calibrated_params, openloop_json, openloop_table, run_openloop
 from .report import cell, error_columns, table_head, table_row, with_versions, write_json_report, write_markdown
 from .tracking import PAPER_TABLE_III, run_tracking_study, write_study
+
+if TYPE_CHECKING:
+    from kbjax.planning import Reference
 
 __all__ = ["COST_COLUMNS", "DEFAULT_MODEL", "DT", "FULL_SIZES", "LMPC_IS_NMPC", "QUICK_SIZES", "QUICK_TRACK_STEPS",
            "RHO", "SCENARIO", "TRACKING_COLUMNS", "reproduce", "summary_tables"]
@@ -101,7 +107,9 @@ def _sizes(quick, overrides):
     return sizes
 
 
-def reproduce(out_dir, seed=0, quick=False, progress=True, *, model=None, reference=None, **sizes):
+def reproduce(out_dir: str | os.PathLike, seed: int = 0, quick: bool = False, progress: bool = True, *,
+              model: str | os.PathLike | None = None, reference: "Reference | None" = None, **sizes: int | None
+              ) -> dict[str, Any]:
     """Run the study (module docstring) and write its files to `out_dir`.
 
     **Arguments:**
@@ -218,7 +226,8 @@ def _plan(out):
     return reference
 
 
-def summary_tables(openloop, tracking, config, scope):
+def summary_tables(openloop: Mapping[str, Mapping[str, float]], tracking: Mapping[str, Mapping[str, Any]],
+                   config: Mapping[str, Any], scope: str) -> str:
     """Markdown of Tables II and III (ours, the paper's in parentheses): no timings."""
     keys = [k for k, *_ in ERRORS]
     lines = [f"# kbjax reproduce ({config['mode']})", "",

@@ -22,11 +22,15 @@ applied, computed from the arrays (not trusting the controller's clipping).
 
 import dataclasses
 import math
+import os
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import jax
 import numpy as np
+from jax.typing import ArrayLike
 
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import Batched, Sequential, Track, run
@@ -36,6 +40,13 @@ from kbjax.mpc.problem import MPCConfig
 from kbjax.systems import TractorTrailer
 
 from .report import write_json_report, write_markdown
+
+if TYPE_CHECKING:
+    from kbjax.models import KBM
+    from kbjax.montecarlo import MonteCarloResult
+    from kbjax.montecarlo.partial import PartialRun
+    from kbjax.planning import Reference
+    from kbjax.systems.base import ControlAffineSystem
 
 __all__ = ["BACKENDS", "COMBINED", "CONDITIONS", "CONTROLLERS", "ERRORS", "SUCCESS_TARGET", "checks", "Condition",
            "condition_row", "input_checks", "robustness_markdown", "RobustnessConfig", "run_robustness",
@@ -86,7 +97,7 @@ CONTROLLERS = ("kbmpc", "lmpc", "nmpc")
 ERRORS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1")
 
 
-def input_checks(system, *inputs):
+def input_checks(system: "ControlAffineSystem", *inputs: ArrayLike) -> tuple[int, float]:
     """`(non-finite entries, largest violation of system.input_bounds over the finite ones)`
     of the input arrays `inputs` (`(..., m)` each)."""
     u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
@@ -100,7 +111,8 @@ def input_checks(system, *inputs):
     return nonfinite, violation
 
 
-def condition_row(condition, controller, mc, system):
+def condition_row(condition: str, controller: str, mc: "MonteCarloResult", system: "ControlAffineSystem"
+                  ) -> dict[str, Any]:
     """One row of the study (JSON-ready) from a `MonteCarloResult`."""
     r, m = mc.result, mc.metrics
     nonfinite, violation = input_checks(system, r.u, r.u_plant)
@@ -156,8 +168,9 @@ class RobustnessConfig:
                 raise InvalidInputError(f"{name} must be a positive integer, got {k!r}")
 
 
-def run_robustness(reference, model, settings: RobustnessConfig = RobustnessConfig(),
-                   config: MPCConfig | None = None, progress=None, on_run=None, partial=None) -> dict:
+def run_robustness(reference: "Reference", model: "KBM | None", settings: RobustnessConfig = RobustnessConfig(),
+                   config: MPCConfig | None = None, progress: Callable[[int], object] | None = None,
+                   on_run: Callable[[str, str], object] | None = None, partial: "PartialRun | None" = None) -> dict:
     """Run the study `settings` (a `RobustnessConfig`) on `reference` (a `planning.Reference`),
     K-BMPC with the `KBM` `model` (None if K-BMPC does not run); `config` (`MPCConfig`, the
     paper's if omitted; NMPC iterates it to convergence, `nmpc_config`); the chunk is capped at
@@ -197,7 +210,7 @@ def run_robustness(reference, model, settings: RobustnessConfig = RobustnessConf
                      "nmpc_episodes": int(nmpc_episodes), "wall_s": time.perf_counter() - start}}
 
 
-def checks(rows):
+def checks(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """The study's figures: no non-finite input and no input-bound violation in any episode;
     K-BMPC's success rate in `COMBINED` (if it ran) against `SUCCESS_TARGET`."""
     out = {"nonfinite_inputs": int(sum(r["nonfinite_inputs"] for r in rows)),
@@ -212,7 +225,7 @@ def checks(rows):
     return out
 
 
-def robustness_markdown(study):
+def robustness_markdown(study: Mapping[str, Any]) -> str:
     """The study as Markdown: one table row per condition and controller (mean errors with
     their p95 over the episodes in parentheses), then the checks."""
     info, c = study["info"], study["checks"]
@@ -241,7 +254,7 @@ def robustness_markdown(study):
     return "\n".join(lines) + "\n"
 
 
-def write_robustness(study, out_dir):
+def write_robustness(study: Mapping[str, Any], out_dir: str | os.PathLike) -> None:
     """Write `robustness.json` and `robustness.md` into `out_dir` (created), atomically."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -32,20 +32,26 @@ weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-
 """
 
 import dataclasses
+import os
 import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from kbjax.closed_loop import run_closed_loop
+from kbjax.closed_loop import ClosedLoopResult, run_closed_loop
 from kbjax.dataset import generate_dataset
 from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
-from kbjax.models import LKBM, LLNM, NM
+from kbjax.models import KBM, LKBM, LLNM, NM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
 from kbjax.mpc.controllers import nmpc_config
 from kbjax.systems import get_system
 
 from .openloop import calibrated_params
+
+if TYPE_CHECKING:
+    from kbjax.systems.base import ControlAffineSystem
 
 __all__ = ["SETTINGS", "StudySettings", "SystemStudyResult", "closed_loop_table", "open_loop_table", "reference",
            "run_system_study", "write_system_study"]
@@ -93,7 +99,7 @@ class SystemStudyResult:
     markdown: str
 
 
-def reference(system, settings: StudySettings) -> np.ndarray:
+def reference(system: "ControlAffineSystem", settings: StudySettings) -> np.ndarray:
     """The transfer of the module docstring, `(T, n_y)` sampled every `settings.dt`; each output
     `name` of `settings.goal` has its rate in the output `name + "dot"` (the outputs are the
     state for both systems, so it is also the reference state)."""
@@ -118,7 +124,7 @@ def _errors(system, positions, y_true, y_pred):
             "e_theta": float(np.abs(diff[..., names.index("theta")]).mean())}
 
 
-def open_loop_table(kbm, positions, n=200, steps=20, seed=1) -> dict:
+def open_loop_table(kbm: KBM, positions: Sequence[str], n: int = 200, steps: int = 20, seed: int = 1) -> dict:
     """`{model: {"e_position", "e_theta"}}` of KBM, LKBM, NM and LLNM on `n` fresh trajectories
     of `steps` steps (module docstring, item 2)."""
     system, dt = kbm.lifting.system, kbm.dt
@@ -130,7 +136,8 @@ def open_loop_table(kbm, positions, n=200, steps=20, seed=1) -> dict:
             for label, model in models.items()}
 
 
-def closed_loop_table(kbm, settings: StudySettings, params=None):
+def closed_loop_table(kbm: KBM, settings: StudySettings, params: Any = None
+                      ) -> tuple[dict[str, dict[str, Any]], dict[str, ClosedLoopResult]]:
     """`({controller: metrics}, {controller: ClosedLoopResult})` of K-BMPC (the KBM `kbm`),
     nominal NMPC and nominal LMPC tracking `reference` against the plant `params` (the
     midpoint of the training ranges if omitted); module docstring, item 3."""
@@ -192,7 +199,7 @@ def run_system_study(name: str, train: int = 2000, test: int = 200, steps: int =
     return SystemStudyResult(openloop, closed_loop, runs, info, _markdown(name, info, openloop, closed_loop))
 
 
-def write_system_study(study: SystemStudyResult, out_dir) -> list:
+def write_system_study(study: SystemStudyResult, out_dir: str | os.PathLike) -> list:
     """Write `study` to `out_dir`: `summary.md` (both tables) and `systems_study.json`; returns the paths."""
     from pathlib import Path
 

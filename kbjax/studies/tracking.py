@@ -9,16 +9,25 @@ cost, eq. 14's stage cost evaluated on the plant's actual outputs and inputs,
 with its own model (a nominal model believes it tracks perfectly), the realized one is not.
 """
 
+import os
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from jax.typing import ArrayLike
 
-from kbjax.closed_loop import LoopOptions, run_closed_loop
+from kbjax.closed_loop import ClosedLoopResult, LoopOptions, run_closed_loop
 from kbjax.mpc.controllers import kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.problem import MPCConfig
 
 from .figures import plot_tracking
 from .report import cell, table_head, table_row, write_json_report, write_markdown
+
+if TYPE_CHECKING:
+    from kbjax.models import KBM
+    from kbjax.planning import Reference
+    from kbjax.systems.base import ControlAffineSystem
 
 __all__ = ["COLUMNS", "PAPER_TABLE_III", "ROWS", "realized_cost", "realized_stage_costs", "run_tracking_study",
            "target_checks", "tracking_table", "write_study"]
@@ -32,19 +41,21 @@ ROWS = ("K-BMPC", "NMPC", "LMPC", "oracle NMPC")
 COLUMNS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1")
 
 
-def realized_stage_costs(result, config):
+def realized_stage_costs(result: ClosedLoopResult, config: MPCConfig) -> np.ndarray:
     """`(T-1,)`: `(y - y_ref)' Q (y - y_ref) + u' R u` at each step of the plant's trajectory."""
     err = result.y[1:] - result.y_ref[1:]
     Q, R = np.asarray(config.Q), np.asarray(config.R)
     return np.einsum("ti,ij,tj->t", err, Q, err) + np.einsum("ti,ij,tj->t", result.u, R, result.u)
 
 
-def realized_cost(result, config):
+def realized_cost(result: ClosedLoopResult, config: MPCConfig) -> float:
     """The mean of `realized_stage_costs`."""
     return float(np.mean(realized_stage_costs(result, config)))
 
 
-def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None, progress=False, steps=None):
+def run_tracking_study(reference: "Reference", kbm: "KBM", system: "ControlAffineSystem", mu: float = 0.98,
+                       kappa: float = 0.94, config: MPCConfig | None = None, progress: bool = False,
+                       steps: int | None = None) -> dict[str, ClosedLoopResult]:
     """Run the four controllers on `reference` (a `kbjax.planning.Reference`) against the plant
     with `mu`, `kappa`; `config` (the paper's if omitted) for K-BMPC and LMPC, its horizon and
     weights iterated to convergence (`nmpc_config`) for the two NMPCs. `steps`: run only the
@@ -69,7 +80,8 @@ def run_tracking_study(reference, kbm, system, mu=0.98, kappa=0.94, config=None,
     return results
 
 
-def tracking_table(results, title="Closed-loop tracking (paper Table III)"):
+def tracking_table(results: Mapping[str, ClosedLoopResult], title: str = "Closed-loop tracking (paper Table III)"
+                   ) -> str:
     """Markdown: Table III's columns (ours, paper's in parentheses), then cost and solve time."""
     lines = [f"# {title}", "",
              table_head(["controller", "e_x0y0 (m)", "e_x1y1 (m)", "e_theta0 (rad)", "e_theta1 (rad)",
@@ -85,7 +97,7 @@ def tracking_table(results, title="Closed-loop tracking (paper Table III)"):
     return "\n".join(lines) + "\n"
 
 
-def target_checks(results):
+def target_checks(results: Mapping[str, ClosedLoopResult]) -> dict[str, Any]:
     """The issue's closed-loop targets, as booleans with the numbers behind them."""
     kb, nm, lm = (results[r].metrics for r in ("K-BMPC", "NMPC", "LMPC"))
     return {
@@ -98,7 +110,8 @@ def target_checks(results):
     }
 
 
-def write_study(results, out_dir, walls=None, footprint=None):
+def write_study(results: Mapping[str, ClosedLoopResult], out_dir: str | os.PathLike, walls: ArrayLike | None = None,
+                footprint: ArrayLike | None = None) -> str:
     """Write `table.md`, `tracking.json` and the figures `path.png`, `errors.png`, `inputs.png`,
     `cost_time.png` into `out_dir` (each atomically)."""
     out = Path(out_dir)
