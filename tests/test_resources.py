@@ -38,12 +38,18 @@ def _strict_loads(text):
     return json.loads(text, parse_constant=refuse)
 
 
+def _mem_available():
+    with open("/proc/meminfo") as fh:
+        return next(int(line.split()[1]) * 1024 for line in fh if line.startswith("MemAvailable:"))
+
+
 def test_available_memory_is_at_most_memavailable_and_the_address_space_limit():
+    # MemAvailable moves while other processes run: compare with the largest of a read before
+    # and one after (the estimate read it in between).
+    before = _mem_available()
     available = resources.available_memory()
     assert available is not None and available > 0
-    with open("/proc/meminfo") as fh:
-        mem = next(int(line.split()[1]) * 1024 for line in fh if line.startswith("MemAvailable:"))
-    assert available <= mem
+    assert available <= max(before, _mem_available())
     code = ("import resource; resource.setrlimit(resource.RLIMIT_AS, (3 * 10**9, resource.getrlimit("
             "resource.RLIMIT_AS)[1])); from kbjax.resources import available_memory; print(available_memory())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
