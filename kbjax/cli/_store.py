@@ -2,9 +2,13 @@
 
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from ._types import UsageError, nonnegative_int, positive_int
 from ._workers import local_workers
+
+if TYPE_CHECKING:
+    import argparse
 
 DTYPE_CHOICES = ("float64", "float32")
 
@@ -45,7 +49,7 @@ def check_npz_options(args):
         raise UsageError(f"{', '.join(used)}: only for a chunked store (--out NAME.zarr), not {args.out!r}")
 
 
-def check_process_options(args):
+def check_process_options(args: "argparse.Namespace") -> None:
     """Refuse inconsistent multi-process options of a store."""
     if (args.num_processes is None) != (args.process_id is None):
         raise UsageError("--num-processes and --process-id go together")
@@ -119,7 +123,7 @@ def _write_in_processes(path, chunks, processes, progress):
         write_chunks(path, range(0, chunks, processes), progress=progress)
 
 
-def worker_main():
+def worker_main() -> None:
     """A worker of `_write_in_processes`: `argv = [path, "--coordinator", ADDRESS,
     "--num-processes", N, "--process-id", P]` (as `local_workers` starts it)."""
     from ..errors import KbjaxError

@@ -2,13 +2,16 @@
 `package.module:Class`, imported from the current directory or `sys.path` and built with its
 defaults. The parser checks only the form (no jax at `--help`); `resolve_system` imports."""
 
-import importlib
 import os
 import re
 import sys
+from typing import TYPE_CHECKING
 
 from ._names import SYSTEM_NAMES
 from ._types import UsageError
+
+if TYPE_CHECKING:
+    from ..systems.base import ControlAffineSystem
 
 __all__ = ["SYSTEM_HELP", "resolve_system", "system_spec"]
 
@@ -25,20 +28,18 @@ def system_spec(text: str) -> str:
     raise argparse.ArgumentTypeError(f"expected {SYSTEM_HELP}, got {text!r}")
 
 
-def resolve_system(spec: str):
+def resolve_system(spec: str) -> "ControlAffineSystem":
     """The system `spec` names, default-constructed; `UsageError` (exit 2) naming the class if
     it cannot be imported, is not a kbjax system, or cannot be built without arguments."""
     from ..systems import ControlAffineSystem, get_system
+    from ..systems.identity import load_class_path
 
     if spec in SYSTEM_NAMES:
         return get_system(spec)
-    module_name, _, qualname = spec.partition(":")
     if os.getcwd() not in sys.path and "" not in sys.path:
         sys.path.insert(0, os.getcwd())
     try:
-        obj = importlib.import_module(module_name)
-        for part in qualname.split("."):
-            obj = getattr(obj, part)
+        obj = load_class_path(spec)
     except Exception as err:  # a user's module may fail to import in any way
         raise UsageError(f"--system {spec}: cannot import it ({type(err).__name__}: {err})") from None
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):

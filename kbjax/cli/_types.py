@@ -4,9 +4,13 @@ import argparse
 import math
 import re
 import sys
+from typing import TYPE_CHECKING
 
 from ..errors import InvalidInputError
 from ..resources import DT_RANGE, MAX_HORIZON, MAX_ORDER
+
+if TYPE_CHECKING:
+    from ..mpc import MPCConfig
 
 
 class UsageError(InvalidInputError):
@@ -38,12 +42,12 @@ horizon = _number(int, 0, True, f"a horizon in [1, {MAX_HORIZON}] steps", MAX_HO
 _positive_moves = _number(int, 0, True, "'auto', 'full' or a positive number of input moves")
 
 
-def moves(text):
+def moves(text: str) -> str | int:
     """`--moves`: `auto`, `full` or a positive number of input moves (`MPCConfig.moves`)."""
     return text if text in ("auto", "full") else _positive_moves(text)
 
 
-def mpc_config(horizon, moves):
+def mpc_config(horizon: int, moves: str | int) -> "MPCConfig":
     """`MPCConfig(horizon=horizon, moves=moves)`; moves that do not fit the horizon are a usage error."""
     from ..mpc import MPCConfig
 

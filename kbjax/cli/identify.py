@@ -109,7 +109,7 @@ def _add_parts(eqs, parts, n, poll_s=0.1):
     return eqs
 
 
-def worker_main():
+def worker_main() -> None:
     """A worker of `_identify_in_processes`: `argv = [data, parts_dir, order, chunk, system,
     "--coordinator", ADDRESS, "--num-processes", N, "--process-id", P]` (as `local_workers`
     starts it); writes the sums of part `P` of `N` to `parts_dir/partP.npz`."""

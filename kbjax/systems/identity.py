@@ -22,7 +22,8 @@ import numpy as np
 from ..errors import InvalidInputError
 from .base import ControlAffineSystem
 
-__all__ = ["SystemIdentityError", "check_fingerprint", "describe", "fingerprint", "import_path", "probe_states",
+__all__ = ["SystemIdentityError", "check_fingerprint", "describe", "fingerprint", "import_path", "load_class_path",
+           "probe_states",
            "rebuild"]
 
 N_PROBES, PROBE_SEED, PROBE_SHRINK = 8, 20261217, 0.5
@@ -84,16 +85,23 @@ def describe(system: ControlAffineSystem) -> dict[str, Any]:
     return {"class": import_path(system), "fields": _fields(system), "fingerprint": fingerprint(system)}
 
 
+def load_class_path(path: str) -> Any:
+    """The object `path = "package.module:QualName"` names: the module imported and the dotted
+    name looked up in it. Whatever the import raises propagates (the callers word it)."""
+    module_name, _, qualname = path.partition(":")
+    obj = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
 def rebuild(description: dict[str, Any]) -> ControlAffineSystem:
     """The system `describe` recorded: its class imported and constructed with its fields.
     `SystemIdentityError` naming the class if it cannot be imported or constructed; the
     fingerprint is checked by `check_fingerprint`, not here."""
     path = description["class"]
-    module_name, _, qualname = path.partition(":")
     try:
-        obj = importlib.import_module(module_name)
-        for part in qualname.split("."):
-            obj = getattr(obj, part)
+        obj = load_class_path(path)
     except (ImportError, AttributeError) as err:
         raise SystemIdentityError(f"cannot import the system class {path} ({type(err).__name__}: {err}); "
                                   "make it importable, or pass the system itself (load_model(path, system=...))"
