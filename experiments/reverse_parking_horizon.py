@@ -21,15 +21,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from kbjax.montecarlo.study import HEADING_TOL, POSITION_TOL
 
 from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
+from kbjax.montecarlo import Track
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import load_reference, plan
 from kbjax.systems import TractorTrailer
 
+POSITION_TOL, HEADING_TOL = Track._field_defaults["position_tol"], Track._field_defaults["heading_tol"]  # `kbjax montecarlo`'s success test
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
 
 
