@@ -61,6 +61,7 @@ from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..models import NM, AbstractLiftedModel
+from ..relifted import ReliftedKBM
 from ..resources import check_fits, condensed_qp_bytes, step_program_bytes
 from ..systems.base import ControlAffineSystem, LinearConstraints
 from ..validation import check_array
@@ -82,12 +83,17 @@ from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import OSQPBackend, OSQPSettings
 from .precision import check_precision, clipped_float64, in_precision, to_float32
-from .problem import Constraints, MPCConfig, constraints_from_system
+from .problem import FULL_RESOLUTION_UP_TO, Constraints, MPCConfig, constraints_from_system
 from .qp import QPStatus, accepted
 
 __all__ = ["AbstractController", "MPCProblem", "MPCState", "StepInfo", "IterativeMPC", "build_qp", "objective",
            "apply_increment", "estimate_defect", "shift_estimate", "restart_if_broken", "step_qp", "kbmpc",
-           "lmpc", "nmpc", "nmpc_config", "NMPC_OSQP_SETTINGS", "NMPC_ITERATIONS", "CONTROLLERS"]
+           "lmpc", "nmpc", "nmpc_config", "LONG_HORIZON", "NMPC_OSQP_SETTINGS", "NMPC_ITERATIONS", "CONTROLLERS"]
+
+
+# Beyond this many steps (the paper's horizon) `kbmpc` predicts with the re-lifted KBM by default;
+# the same bound as full resolution (`problem.FULL_RESOLUTION_UP_TO`): one long-look-ahead default.
+LONG_HORIZON = FULL_RESOLUTION_UP_TO
 
 
 class AbstractController(abc.ABC):
@@ -309,6 +315,10 @@ class IterativeMPC(AbstractController):
       nominal model), `None` no check.
     - `precision`: `"float64"` (default) or, for a KBM, `"float32"`: the jitted linearization,
       condensing and update in float32 (`kbjax.mpc.precision`); OSQP solves in float64.
+
+    **Attributes** (besides `AbstractController`'s): `n_moves` (input moves over the horizon),
+    `prediction` (how the model predicts: its class name; `kbmpc` says `"lifted"` or
+    `"re-lifted"`).
     """
 
     def __init__(self, model: AbstractLiftedModel, system: ControlAffineSystem, config: MPCConfig | None = None,
@@ -355,6 +365,7 @@ class IterativeMPC(AbstractController):
         self._sizes = (system.n_x, system.n_y)
         self._stop = (config.tol, config.defect_tol, config.iter_max, config.max_step_time)
         self.n_moves = moves
+        self.prediction = type(model).__name__
         n = n_variables(self.horizon, self.m, blocks)
         self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
                                             jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
@@ -363,7 +374,7 @@ class IterativeMPC(AbstractController):
         blocks = self.config.blocks
         resolution = "full resolution" if blocks is None else f"move blocks {list(blocks)}"
         return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, moves={self.n_moves} "
-                f"({resolution}), precision={self.precision!r})")
+                f"({resolution}), prediction={self.prediction!r}, precision={self.precision!r})")
 
     def with_timings(self, timings: Callable[[str, float], None]) -> "IterativeMPC":
         """This controller (sharing its OSQP workspace) reporting each stage of a step to
@@ -495,13 +506,38 @@ class IterativeMPC(AbstractController):
 
 def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constraints: Constraints | None = None,
           osqp_settings: OSQPSettings | None = None, domain: str | LinearConstraints | None = "model",
-          precision: str = "float64") -> IterativeMPC:
-    """K-BMPC (Algorithm 1) with the identified `KBM` `model`; the paper's tuning by default;
-    `domain` (the model's training domain) and `precision` as in `IterativeMPC`."""
-    if not (isinstance(model, AbstractLiftedModel) and model.identified_model() is model):
-        raise InvalidInputError(f"model must be a KBM, got {type(model).__name__}")
-    return IterativeMPC(model, model.lifting.system, config, constraints, osqp_settings, name="kbmpc",
-                        domain=domain, precision=precision)
+          precision: str = "float64", relift: bool | None = None) -> IterativeMPC:
+    """K-BMPC (Algorithm 1) with the identified `KBM` `model` (or a `ReliftedKBM` of one); the
+    paper's tuning by default; `domain` (the model's training domain) and `precision` as in
+    `IterativeMPC`.
+
+    `relift`: predict with `kbjax.relifted.ReliftedKBM(model)`, the KBM whose predicted state is
+    lifted again at every step (a model of the `n_x` states, linearized like LMPC's); `False`
+    the paper's prediction in the lifted space; `None` (default) re-lifted when the horizon is
+    longer than `LONG_HORIZON` steps (the paper's 20: beyond about 3 s the lifted prediction of
+    the tractor-trailer's KBM is worse than the nominal model's, the re-lifted one stays close
+    to a calibrated model's). The controller's `prediction` says which (`"lifted"` or
+    `"re-lifted"`). A re-lifted K-BMPC runs in float64 only.
+    """
+    if isinstance(model, ReliftedKBM):
+        if relift is False:
+            raise InvalidInputError("relift=False asks for the lifted prediction, but model is a ReliftedKBM: "
+                                    "pass its KBM (model.kbm) instead")
+        relifted = model
+    elif isinstance(model, AbstractLiftedModel) and model.identified_model() is model:
+        config = MPCConfig() if config is None else config
+        if relift is None:
+            relift = config.horizon > LONG_HORIZON
+        relifted = ReliftedKBM(model) if relift else None
+    else:
+        raise InvalidInputError(f"model must be a KBM or a ReliftedKBM, got {type(model).__name__}")
+    if relifted is not None and precision != "float64":
+        raise InvalidInputError(f"precision {precision!r}: the re-lifted K-BMPC (relift=True, the default beyond "
+                                f"{LONG_HORIZON} steps) runs in float64; pass relift=False for the lifted one")
+    controller = IterativeMPC(model if relifted is None else relifted, model.system, config, constraints,
+                              osqp_settings, name="kbmpc", domain=domain, precision=precision)
+    controller.prediction = "lifted" if relifted is None else "re-lifted"
+    return controller
 
 
 def lmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None = None,

@@ -74,7 +74,7 @@ def training_domain(model: "AbstractPredictionModel") -> LinearConstraints | Non
     (`G: (n_d, n_x)`, each row scaled to a largest entry of 1, named after its combination of
     states); `None` for a model without a derivative `Lifting` (its lifting has no data set's
     domain to leave) or when every row is a symmetry. Computed once per system."""
-    lifting = getattr(model, "lifting", None)
+    lifting = getattr(model.identified_model(), "lifting", None)
     return _domain(lifting.system) if isinstance(lifting, Lifting) else None
 
 
