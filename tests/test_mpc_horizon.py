@@ -40,7 +40,7 @@ from kbjax.mpc.condense import (
     state_sensitivities,
 )
 from kbjax.mpc.controllers import apply_increment, build_qp
-from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, move_blocks
+from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, LONG_TERMINAL_WEIGHT, TERMINAL_WEIGHT, move_blocks
 from kbjax.planning import save_reference
 
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
@@ -158,6 +158,17 @@ def test_default_parametrization_by_horizon():
     assert move_blocks(7, 3) == (1, 3, 3) and move_blocks(5, (2, 3)) == (2, 3)
     ctrl = controller(stable_kbm(), BLOCKS)
     assert "moves=3" in repr(ctrl) and "[1, 3, 6]" in repr(ctrl)
+
+
+def test_default_terminal_weight_by_horizon():
+    """`Q_N = 10 Q` up to `FULL_RESOLUTION_UP_TO` steps (the paper's), `100 Q` beyond; a given
+    `Q_N` is kept at any horizon."""
+    Q = np.diag(MPCConfig().Q)
+    for horizon, weight in ((1, TERMINAL_WEIGHT), (FULL_RESOLUTION_UP_TO, TERMINAL_WEIGHT),
+                            (FULL_RESOLUTION_UP_TO + 1, LONG_TERMINAL_WEIGHT), (80, LONG_TERMINAL_WEIGHT)):
+        np.testing.assert_array_equal(MPCConfig(horizon=horizon).Q_N, np.diag(weight * Q))
+    assert (TERMINAL_WEIGHT, LONG_TERMINAL_WEIGHT) == (10.0, 100.0)
+    np.testing.assert_array_equal(MPCConfig(horizon=80, Q_N=3 * Q).Q_N, np.diag(3 * Q))
 
 
 @pytest.mark.parametrize("kwargs", [

@@ -26,8 +26,13 @@ constraint rows). The default (`moves="auto"`) is full resolution up to `FULL_RE
 steps and `DEFAULT_MOVES` moves beyond (`move_blocks`: single-step blocks first, then equal
 longer blocks); `moves="full"` (or `None`) is full resolution at any horizon.
 
-Terminal cost: `Q_N` weighs the last predicted output (`J`'s `e_Np' Q_N e_Np`), `10 Q` by default;
-it must be symmetric positive semidefinite.
+Terminal cost: `Q_N` weighs the last predicted output (`J`'s `e_Np' Q_N e_Np`); it must be
+symmetric positive semidefinite. By default `TERMINAL_WEIGHT Q = 10 Q` up to `FULL_RESOLUTION_UP_TO`
+steps (the paper's) and `LONG_TERMINAL_WEIGHT Q = 100 Q` beyond: a long window reaches past the end
+of a manoeuvre onto its goal, and with `10 Q` the tractor-trailer's K-BMPC at N_p = 80 stopped a
+plant whose slip differs from the model's 0.31-0.36 m short of the reverse-parking slot (3 of 32
+Monte Carlo episodes, final trailer error), with `100 Q` 0.008-0.009 m from it
+(`experiments/reverse_parking_horizon.py`; README, "Long look-ahead").
 
 Soft output constraints (`MPCConfig.soft_output_weight`): each output row at each stage gets a
 free slack `e` (`lower <= E y_k + e <= upper`) whose cost `rho |e| + sigma e^2` is added to J.
@@ -55,7 +60,8 @@ from ..validation import check_positive
 if TYPE_CHECKING:
     from ..systems.base import ControlAffineSystem, LinearConstraints
 
-__all__ = ["PAPER_Q", "PAPER_R", "FULL_RESOLUTION_UP_TO", "DEFAULT_MOVES", "MPCConfig", "Constraints",
+__all__ = ["PAPER_Q", "PAPER_R", "FULL_RESOLUTION_UP_TO", "DEFAULT_MOVES", "TERMINAL_WEIGHT", "LONG_TERMINAL_WEIGHT",
+           "MPCConfig", "Constraints",
            "constraints_from_system", "move_blocks"]
 
 # The paper's tuning (section V-B) for the tractor-trailer's output
@@ -68,6 +74,10 @@ PAPER_R = (0.01, 1.0)
 # `DEFAULT_MOVES` moves beyond it.
 FULL_RESOLUTION_UP_TO = 20
 DEFAULT_MOVES = 10
+# The default terminal weight `Q_N` as a multiple of `Q`: up to `FULL_RESOLUTION_UP_TO` steps, and
+# beyond (module docstring, "Terminal cost").
+TERMINAL_WEIGHT = 10.0
+LONG_TERMINAL_WEIGHT = 100.0
 
 
 def move_blocks(horizon: int, moves: str | int | Sequence[int] | None = "auto") -> tuple[int, ...] | None:
@@ -132,7 +142,8 @@ class MPCConfig(eqx.Module):
     **Fields:** `horizon` N_p (steps, >= 1; past the reference's end the window repeats its last
     sample, module docstring); `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (the terminal
     weight on the last predicted output; each given as a matrix or its diagonal, `Q` and `Q_N`
-    positive semidefinite, `R` definite; `Q_N = 10 Q` if omitted); `moves` the input
+    positive semidefinite, `R` definite; if `Q_N` is omitted, `10 Q` up to 20 steps and `100 Q`
+    beyond, module docstring); `moves` the input
     parametrization (`move_blocks`: `"auto"` default, `"full"`, a number of moves or block
     lengths), resolved into `blocks` (the block lengths, `None` at full resolution) and
     `n_moves` (`n_b`, the QP's variables per input); `iter_max` the cap on QP iterations per
@@ -179,7 +190,11 @@ class MPCConfig(eqx.Module):
         self.blocks = move_blocks(self.horizon, moves)
         self.Q = _weight("Q", Q, definite=False)
         self.R = _weight("R", R, definite=True)
-        self.Q_N = 10.0 * self.Q if Q_N is None else _weight("Q_N", Q_N, definite=False)
+        if Q_N is None:
+            long = self.horizon > FULL_RESOLUTION_UP_TO
+            self.Q_N = (LONG_TERMINAL_WEIGHT if long else TERMINAL_WEIGHT) * self.Q
+        else:
+            self.Q_N = _weight("Q_N", Q_N, definite=False)
         if self.Q_N.shape != self.Q.shape:
             raise InvalidInputError(f"Q_N must have the shape of Q {self.Q.shape}, got {self.Q_N.shape}")
         self.iter_max = check_positive("iter_max", iter_max, integer=True)
