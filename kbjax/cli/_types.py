@@ -61,6 +61,27 @@ MOVES_HELP = ("input moves over the horizon (move blocking, kbjax.mpc.problem): 
               "to 20 steps, 10 moves beyond), full, or a number <= --horizon")
 
 
+def add_relift_option(parser: argparse.ArgumentParser) -> None:
+    """`--relift / --no-relift` (`kbmpc(relift=...)`); not given: `None`, the rule by horizon."""
+    parser.add_argument("--relift", action=argparse.BooleanOptionalAction, default=None,
+                        help="kbmpc: predict with the re-lifted KBM (kbjax.relifted: the predicted state lifted "
+                        "again at every step) or, with --no-relift, in the lifted space (the paper's K-BMPC); "
+                        "default: lifted up to 20 steps, re-lifted beyond")
+
+
+def check_relift(relift: bool | None, horizon: int, runs_kbmpc: bool, precision: str = "float64") -> None:
+    """The usage errors of `--relift / --no-relift` (`relift`): given when K-BMPC does not run
+    (`runs_kbmpc`); `precision` float32 with the re-lifted K-BMPC at `horizon` steps."""
+    from ..mpc.controllers import LONG_HORIZON, predicts_relifted
+
+    if relift is not None and not runs_kbmpc:
+        raise UsageError(f"{'--relift' if relift else '--no-relift'} applies to kbmpc only")
+    if runs_kbmpc and precision == "float32" and predicts_relifted(horizon, relift):
+        how = "--relift" if relift else f"the default beyond {LONG_HORIZON} steps, here --horizon {horizon}"
+        raise UsageError(f"--precision float32: the re-lifted K-BMPC ({how}) runs in float64 only; pass --no-relift "
+                         "for the lifted K-BMPC in float32")
+
+
 sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s",
                         DT_RANGE[1])
 

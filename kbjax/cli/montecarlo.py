@@ -13,6 +13,8 @@ from ._output import emit
 from ._types import (
     MOVES_HELP,
     UsageError,
+    add_relift_option,
+    check_relift,
     horizon,
     moves,
     mpc_config,
@@ -52,6 +54,7 @@ def add_parser(sub):
                    help=f"prediction horizon N_p of the controller in steps (default 20, the paper's; at most "
                    f"{MAX_HORIZON}; past the reference's end its windows repeat its last sample)")
     p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
+    add_relift_option(p)
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
@@ -112,6 +115,7 @@ def _check_args(args):
     if args.precision == "float32" and (args.backend != "jax" or args.controller != "kbmpc"):
         raise UsageError("--precision float32 applies to --controller kbmpc with --backend jax "
                          "(the OSQP controllers and LMPC run in float64)")
+    check_relift(args.relift, args.horizon, args.controller == "kbmpc", args.precision)
     if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
         raise UsageError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:
@@ -159,7 +163,7 @@ def _run(args):
         model = load_tractor_kbm(args.model, ref.dt)
     config = mpc_config(args.horizon, args.moves)
     if args.controller == "kbmpc":
-        controller = kbmpc(model, config)
+        controller = kbmpc(model, config, relift=args.relift)
     elif args.controller == "kbmpc-adaptive":
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
@@ -190,7 +194,7 @@ def _run(args):
     if not main:
         return
     mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon,
-                   moves=controller.n_moves)
+                   moves=controller.n_moves, prediction=controller.prediction)
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
@@ -226,5 +230,5 @@ def _description(args, steps, randomization):
             "controller": args.controller, "backend": args.backend, "seed": args.seed,
             "randomization": randomization.as_dict(), "episodes": args.episodes, "steps": steps,
             "chunk": _engine(args).chunk, "segment": args.segment, "precision": args.precision,
-            "horizon": args.horizon, "moves": args.moves,
+            "horizon": args.horizon, "moves": args.moves, "relift": args.relift,
             "devices": jax.device_count(), "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None}

@@ -9,7 +9,16 @@ from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
 from ._names import CONDITION_NAMES, ROBUSTNESS_CONTROLLERS
 from ._output import emit
-from ._types import MOVES_HELP, horizon, moves, mpc_config, nonnegative_int, positive_int
+from ._types import (
+    MOVES_HELP,
+    add_relift_option,
+    check_relift,
+    horizon,
+    moves,
+    mpc_config,
+    nonnegative_int,
+    positive_int,
+)
 
 
 def add_parser(sub):
@@ -45,6 +54,7 @@ def add_parser(sub):
     p.add_argument("--horizon", type=horizon, default=20,
                    help=f"prediction horizon N_p (default 20, the paper's; at most {MAX_HORIZON})")
     p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
+    add_relift_option(p)
     p.add_argument("--resume", action="store_true",
                    help="continue the interrupted study in --out (its finished chunks, OUT/partial): the same "
                    "results as an uninterrupted one; refused if the options say another study")
@@ -55,6 +65,7 @@ def add_parser(sub):
 def run(args):
     from ..io import check_output_dir
 
+    check_relift(args.relift, args.horizon, "kbmpc" in args.controllers)
     out = check_output_dir(args.out)
     from ..montecarlo.partial import PartialRun, file_digest
     from ..planning import load_reference
@@ -79,12 +90,13 @@ def run(args):
     description = {"command": "robustness", "reference": file_digest(args.reference), "model": model_digest,
                    "conditions": conditions, "controllers": controllers, "episodes": args.episodes,
                    "nmpc_episodes": args.nmpc_episodes, "seed": args.seed, "backend": args.backend, "steps": steps,
-                   "horizon": args.horizon, "moves": args.moves, "devices": jax.device_count()}
+                   "horizon": args.horizon, "moves": args.moves, "relift": args.relift,
+                   "devices": jax.device_count()}
     partial = PartialRun(Path(out) / "partial", description, args.resume)
     bar = Progress(len(conditions) * per_condition * steps, "robustness", "step", not args.quiet)
     try:
         settings = RobustnessConfig(tuple(conditions), tuple(controllers), args.episodes, args.nmpc_episodes,
-                                    args.seed, args.backend, steps)
+                                    args.seed, args.backend, steps, relift=args.relift)
         study = run_robustness(ref, model, settings, mpc_config(args.horizon, args.moves), progress=bar.update,
                                on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"), partial=partial)
     except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note

@@ -11,7 +11,9 @@ from ._output import emit
 from ._types import (
     MOVES_HELP,
     UsageError,
+    add_relift_option,
     check_plot_path,
+    check_relift,
     horizon,
     moves,
     mpc_config,
@@ -53,6 +55,7 @@ def add_parser(sub):
     p.add_argument("--precision", choices=("float64", "float32"), default="float64",
                    help="kbmpc: the arithmetic of its jitted linearization, condensing and update (default "
                    "float64; float32 is faster on a CPU, see kbjax.mpc.precision); OSQP solves in float64")
+    add_relift_option(p)
     p.add_argument("--family-n", type=positive_int, default=5000,
                    help="kbmpc-adaptive: trajectories its parametric family is identified on (default 5000)")
     p.add_argument("--out", required=True, help="output .json file")
@@ -74,6 +77,7 @@ def _check_args(args):
         raise UsageError("--oracle applies to lmpc and nmpc only")
     if args.precision == "float32" and args.controller != "kbmpc":
         raise UsageError(f"--precision float32 applies to --controller kbmpc only, not {args.controller}")
+    check_relift(args.relift, args.horizon, args.controller == "kbmpc", args.precision)
     if args.plot is not None:
         check_plot_path(args.plot)
 
@@ -97,7 +101,7 @@ def run(args):
     params, values = draw_params(system, args.seed, mu=args.mu, kappa=args.kappa)
     config = mpc_config(args.horizon, args.moves)
     if args.controller == "kbmpc":
-        controller = kbmpc(model, config, precision=args.precision)
+        controller = kbmpc(model, config, precision=args.precision, relift=args.relift)
     elif args.controller == "kbmpc-adaptive":
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
@@ -112,7 +116,8 @@ def run(args):
     m = result.metrics
     summary = {**m, "controller": args.controller, "oracle": bool(args.oracle), "plant": values,
                "reference": str(args.reference), "scenario": ref.scenario, "model": args.model,
-               "horizon": controller.horizon, "moves": controller.n_moves, "dt": ref.dt, "precision": args.precision,
+               "horizon": controller.horizon, "moves": controller.n_moves, "prediction": controller.prediction,
+               "dt": ref.dt, "precision": args.precision,
                "versions": versions()}
     if args.controller == "kbmpc-adaptive":
         states = controller.estimator.run(result.x, result.u)

@@ -88,12 +88,19 @@ from .qp import QPStatus, accepted
 
 __all__ = ["AbstractController", "MPCProblem", "MPCState", "StepInfo", "IterativeMPC", "build_qp", "objective",
            "apply_increment", "estimate_defect", "shift_estimate", "restart_if_broken", "step_qp", "kbmpc",
-           "lmpc", "nmpc", "nmpc_config", "LONG_HORIZON", "NMPC_OSQP_SETTINGS", "NMPC_ITERATIONS", "CONTROLLERS"]
+           "lmpc", "nmpc", "nmpc_config", "LONG_HORIZON", "predicts_relifted", "NMPC_OSQP_SETTINGS", "NMPC_ITERATIONS",
+           "CONTROLLERS"]
 
 
 # Beyond this many steps (the paper's horizon) `kbmpc` predicts with the re-lifted KBM by default;
 # the same bound as full resolution (`problem.FULL_RESOLUTION_UP_TO`): one long-look-ahead default.
 LONG_HORIZON = FULL_RESOLUTION_UP_TO
+
+
+def predicts_relifted(horizon: int, relift: bool | None = None) -> bool:
+    """Whether `kbmpc` with a `KBM`, `horizon` steps and `relift` predicts with the re-lifted
+    KBM: `relift` if given, else `horizon > LONG_HORIZON` (the default rule)."""
+    return horizon > LONG_HORIZON if relift is None else bool(relift)
 
 
 class AbstractController(abc.ABC):
@@ -526,9 +533,7 @@ def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constrain
         relifted = model
     elif isinstance(model, AbstractLiftedModel) and model.identified_model() is model:
         config = MPCConfig() if config is None else config
-        if relift is None:
-            relift = config.horizon > LONG_HORIZON
-        relifted = ReliftedKBM(model) if relift else None
+        relifted = ReliftedKBM(model) if predicts_relifted(config.horizon, relift) else None
     else:
         raise InvalidInputError(f"model must be a KBM or a ReliftedKBM, got {type(model).__name__}")
     if relifted is not None and precision != "float64":

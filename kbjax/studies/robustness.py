@@ -128,8 +128,8 @@ def condition_row(condition: str, controller: str, mc: "MonteCarloResult", syste
     return row
 
 
-def _controllers(names, model, system, dt, config):
-    make = {"kbmpc": lambda: kbmpc(model, config), "lmpc": lambda: lmpc(system, dt, config),
+def _controllers(names, model, system, dt, config, relift):
+    make = {"kbmpc": lambda: kbmpc(model, config, relift=relift), "lmpc": lambda: lmpc(system, dt, config),
             "nmpc": lambda: nmpc(system, dt, nmpc_config(config))}
     return {name: make[name]() for name in names}
 
@@ -140,8 +140,8 @@ class RobustnessConfig:
     `controllers` (of `CONTROLLERS`); K-BMPC and LMPC on the `backend` (`"jax"`: batched, with
     `chunk` and `segment` of `montecarlo.Batched`; `"osqp"`: `montecarlo.Sequential`) for `episodes`
     episodes, NMPC on the sequential OSQP backend for `nmpc_episodes`; the first `steps` samples
-    of the reference (all if None); episodes seeded by `seed`. Checked at construction
-    (`InvalidInputError`)."""
+    of the reference (all if None); episodes seeded by `seed`; K-BMPC's prediction `relift`
+    (`kbmpc`'s: None the rule by horizon). Checked at construction (`InvalidInputError`)."""
 
     conditions: tuple[str, ...] | None = None
     controllers: tuple[str, ...] = CONTROLLERS
@@ -152,6 +152,7 @@ class RobustnessConfig:
     steps: int | None = None
     chunk: int = 64
     segment: int = 100
+    relift: bool | None = None
 
     def __post_init__(self):
         for name in [] if self.conditions is None else self.conditions:
@@ -188,7 +189,7 @@ def run_robustness(reference: "Reference", model: "KBM | None", settings: Robust
     if model is not None and abs(model.dt - reference.dt) > 1e-12:
         raise InvalidInputError(f"model: its dt {model.dt} s differs from the reference's {reference.dt} s")
     system = model.lifting.system if model is not None else TractorTrailer()
-    made = _controllers(controllers, model, system, reference.dt, config)
+    made = _controllers(controllers, model, system, reference.dt, config, settings.relift)
     chunk = max(1, min(int(settings.chunk), -(-int(episodes) // len(jax.devices()))))
     start = time.perf_counter()
     rows = []
@@ -207,7 +208,9 @@ def run_robustness(reference: "Reference", model: "KBM | None", settings: Robust
                                "randomization": CONDITIONS[n].randomization.as_dict()} for n in names},
             "info": {"scenario": reference.scenario, "steps": int(len(reference.y) - 1 if steps is None else steps),
                      "dt": float(reference.dt), "seed": int(seed), "backend": backend, "episodes": int(episodes),
-                     "nmpc_episodes": int(nmpc_episodes), "wall_s": time.perf_counter() - start}}
+                     "nmpc_episodes": int(nmpc_episodes), "wall_s": time.perf_counter() - start,
+                     **({"prediction": made["kbmpc"].prediction, "moves": made["kbmpc"].n_moves}
+                        if "kbmpc" in made else {})}}
 
 
 def checks(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
