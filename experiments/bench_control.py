@@ -10,7 +10,10 @@ keeps jax, OSQP and the CasADi solvers from spreading over cores differently.
 At each `--horizons` N_p (default 20), each controller tracks the reference (the planned
 `--scenario`, `reverse_parking` by default, or the `--reference` file) against the RK4 plant
 with mu = 0.98, kappa = 0.94, as `kbjax track` does. The controllers: `kbmpc` (the shipped
-model), `kbmpc_float32`, `lmpc`, `nmpc` (ours, SQP), `ipopt_nmpc` and `fatrop_nmpc` (the same
+model, `kbmpc`'s default at each horizon: the lifted KBM up to 20 steps, the re-lifted one
+beyond, `kbjax.relifted`), `kbmpc_lifted` (horizons beyond 20 only: `relift=False`, the lifted
+KBM, for comparison), `kbmpc_float32` (the lifted KBM in float32: the re-lifted one runs in
+float64 only), `lmpc`, `nmpc` (ours, SQP), `ipopt_nmpc` and `fatrop_nmpc` (the same
 multiple-shooting NLP by CasADi + IPOPT and by CasADi + fatrop with structure detection,
 `kbjax.mpc.ipopt_nmpc`), all warm-started from the previous step's shifted plan. The step time is the wall
 time of the whole controller step (`closed_loop.run_closed_loop`), compilation excluded, and
@@ -18,7 +21,8 @@ its process CPU time (`step_cpu_ms`, less sensitive to other jobs on a shared ma
 K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each step into
 
 - `qp_build`: the jitted linearization and condensing, lifting included;
-- `lifting`: the lifting alone, timed separately on the same states (a part of `qp_build`);
+- `lifting`: the lifting alone, timed separately on the same states (a part of `qp_build`; the
+  re-lifted K-BMPC lifts at every stage of the horizon, this is one lifting);
 - `osqp`: the OSQP solves (update of the numbers, refactorization, ADMM);
 - `update`: the jitted increment, defect, cost and shift;
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
@@ -27,14 +31,17 @@ The instrumented calls wait for their results, so the split's total is a little 
 plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its parametric
 family built from 5000 trajectories first, as `kbjax track` does) is timed as well.
 K-BMPC, LMPC and NMPC use `MPCConfig`'s default input parametrization at each horizon (full
-resolution up to 20 steps, move blocking beyond: `kbjax.mpc.problem`; `moves` in each entry);
-with `--full-resolution` also `kbmpc_full` and `lmpc_full` (full resolution at every horizon),
-and `*_blocked_vs_full` gives the relative differences of their tracking errors (the default's
-over full resolution's, minus 1). `--controllers` runs only those named (the ratios that need
-an absent one are left out).
-K-BMPC runs twice, in float64 and with `precision="float32"` (`kbjax.mpc.precision`);
+resolution up to 20 steps, move blocking beyond: `kbjax.mpc.problem`; `moves` in each entry and
+in each controller's, with its `prediction`: `"lifted"`/`"re-lifted"` for K-BMPC, the model's
+class for the others); with `--full-resolution` also `kbmpc_full` (its default prediction:
+re-lifted beyond 20 steps) and `lmpc_full` (full resolution at every horizon), and
+`*_blocked_vs_full` gives the relative differences of their tracking errors (the default's over
+full resolution's, minus 1). `--controllers` runs only those named (the ratios that need an
+absent one are left out).
+K-BMPC with the lifted KBM runs in float64 and with `precision="float32"` (`kbjax.mpc.precision`);
 `kbmpc_float32_vs_float64` gives the relative differences of the two closed loops' metrics and
-the largest differences of their states and inputs. Prints one JSON object with one entry
+the largest differences of their states and inputs (against `kbmpc` up to 20 steps, against
+`kbmpc_lifted` beyond). Prints one JSON object with one entry
 per horizon under `horizons` (`"20"`, ...); `kbmpc*_speedup_vs_*` are ratios of the medians,
 and `kbmpc_step_ratio_*` (`fatrop_nmpc_step_ratio_*`) the median step at each horizon over
 the first one's.
@@ -53,6 +60,7 @@ from kbjax.checkpoint import load_model
 from kbjax.closed_loop import run_closed_loop
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.adaptive import kbmpc_adaptive
+from kbjax.mpc.controllers import LONG_HORIZON
 from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import SCENARIOS, load_reference, plan
 from kbjax.systems import TractorTrailer
@@ -110,6 +118,7 @@ def split(controller, system, ref, params, steps):
     ms = {key: 1e3 * np.asarray(v[1:]) for key, v in per_step.items()}  # [0]: the compiling call
     ms["python"] = ms["total"] - sum(ms[key] for key in PARTS)
     model = controller.problem.model
+    model = model if model.identified_model() is None else model.identified_model()  # a ReliftedKBM's KBM
     lift = jax.jit(lambda model, x: model.lift(x))
     lift(model, result.x[0]).block_until_ready()
     lift_ms = []
@@ -128,7 +137,8 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
     full = MPCConfig(horizon=horizon, moves="full")
     make = {
         "kbmpc": lambda: kbmpc(kbm, config),
-        "kbmpc_float32": lambda: kbmpc(kbm, config, precision="float32"),
+        **({"kbmpc_lifted": lambda: kbmpc(kbm, config, relift=False)} if horizon > LONG_HORIZON else {}),
+        "kbmpc_float32": lambda: kbmpc(kbm, config, precision="float32", relift=False),
         "lmpc": lambda: lmpc(system, ref.dt, config),
         "nmpc": lambda: nmpc(system, ref.dt, nmpc_config(config)),
         "ipopt_nmpc": lambda: IpoptNMPC(system, ref.dt, config),
@@ -151,7 +161,7 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
         result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
         m = result.metrics
         out[name] = {"step_ms": distribution(result.solve_ms), "step_cpu_ms": distribution(cpu_ms[2:]),
-                     **{key: m[key] for key in ACCURACY}}
+                     **parametrization(controller), **{key: m[key] for key in ACCURACY}}
         results[name] = result
     for name in ("kbmpc", "lmpc"):
         if name in results and f"{name}_full" in results:
@@ -159,11 +169,12 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
                                               for key in ACCURACY[:4]}
     # float32 K-BMPC against float64 (`kbjax.mpc.precision`): the metrics' relative differences
     # and the largest difference of the closed loops' states and inputs.
-    if "kbmpc" in results and "kbmpc_float32" in results:
-        out["kbmpc_float32_vs_float64"] = float32_vs_float64(results["kbmpc"], results["kbmpc_float32"])
+    lifted = "kbmpc_lifted" if horizon > LONG_HORIZON else "kbmpc"
+    if lifted in results and "kbmpc_float32" in results:
+        out["kbmpc_float32_vs_float64"] = float32_vs_float64(results[lifted], results["kbmpc_float32"])
     if args.split_steps > 0:
         steps = min(args.split_steps, args.steps or len(ref.y) - 1)
-        for name in ("kbmpc", "kbmpc_float32", "lmpc"):
+        for name in ("kbmpc", "kbmpc_lifted", "kbmpc_float32", "lmpc"):
             if name in make:
                 out[name]["split_median_ms"] = split(make[name](), system, ref, params, steps)
     for clock in ("step_ms", "step_cpu_ms"):
@@ -173,6 +184,13 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
                     out[f"{kb}_speedup_vs_{other}_{clock}"] = out[other][clock]["median"] / out[kb][clock]["median"]
     out["load_avg_1min_end"] = os.getloadavg()[0]
     return out
+
+
+def parametrization(controller):
+    """`prediction` (`IterativeMPC.prediction`; `"nominal"` for the CasADi NMPCs) and `moves`
+    (input moves over the horizon) of `controller`."""
+    return {"prediction": getattr(controller, "prediction", "nominal"),
+            "moves": getattr(controller, "n_moves", controller.horizon)}
 
 
 def float32_vs_float64(ref64, ref32):

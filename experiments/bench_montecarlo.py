@@ -19,6 +19,13 @@ samples, and `agreement` reports, per precision, the largest relative difference
 per-episode metric from the OSQP run and from the float64 batched run (`episode_metrics`),
 the largest state difference, and the success flags that differ.
 
+With `--horizons H ...` (e.g. `--horizons 20 80`) the run times instead the batched engine at
+each look-ahead N_p = H with `kbmpc`'s default parametrization there (the lifted KBM at full
+resolution up to 20 steps, the re-lifted KBM with 10 input moves beyond), `--horizon-episodes`
+episodes (default 32, one batch) for `--steps` samples: `horizons[H]` holds its
+episode-steps/s, compilation, `prediction` and `moves`, and `episode_steps_ratio_LAST_over_FIRST`
+the rate at the last horizon over the first's (issue 21: at least 0.3 for 80 over 20).
+
 Prints one JSON object (also `--out`). Run: `python experiments/bench_montecarlo.py` (about
 10 minutes on 2 CPU cores: each batch size compiles its own scan).
 """
@@ -41,6 +48,8 @@ def main():
     parser.add_argument("--precision", nargs="+", choices=("float64", "float32"), default=["float64"])
     parser.add_argument("--agreement", type=int, default=0, metavar="K")
     parser.add_argument("--processes", type=int, default=1)
+    parser.add_argument("--horizons", type=int, nargs="+", help="time the batched engine at these N_p instead")
+    parser.add_argument("--horizon-episodes", type=int, default=32)
     parser.add_argument("--out")
     parser.add_argument("--coordinator")  # set for the worker processes of --processes
     parser.add_argument("--num-processes", type=int)
@@ -77,6 +86,9 @@ def bench(args, distributed):
     result = {"device": str(jax.devices()[0]), "devices": n_dev, "processes": jax.process_count(),
               "machine": platform.processor() or platform.machine(),
               "reference": args.reference, "steps": args.steps}
+    if args.horizons:
+        result.update(by_horizon(args, model, ref, n_dev))
+        return report(args, result)
     for precision in args.precision:
         mpc = BatchedMPC.from_controller(controller, precision=precision)
         key = "jax" if args.precision == ["float64"] else f"jax[{precision}]"
@@ -103,11 +115,44 @@ def bench(args, distributed):
                       "qp_failures": int(r.failures.sum())}
     best = max(v["episode_steps_per_second"] for k in result if k.startswith("jax") for v in result[k].values())
     result["jax_best_over_osqp"] = best / result["osqp"]["episode_steps_per_second"]
+    report(args, result)
+
+
+def report(args, result):
+    """Print `result` as JSON (process 0 only), and write it to `--out`."""
+    import jax
+
+    if jax.process_index() != 0:
+        return
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
         with open(args.out, "w") as f:
             f.write(text + "\n")
+
+
+def by_horizon(args, model, ref, n_dev):
+    """The batched engine's rate at each `--horizons` N_p with `kbmpc`'s default there (module
+    docstring): `{"horizons": {H: ...}, "episode_steps_ratio_LAST_over_FIRST": ...}`."""
+    from kbjax.montecarlo import Batched, BatchedMPC, draw_episodes, run_batched
+    from kbjax.mpc import MPCConfig, kbmpc
+
+    system, episodes = model.lifting.system, args.horizon_episodes
+    table = draw_episodes(system, ref.x0, episodes, seed=0)
+    out = {"horizon_episodes": episodes, "horizons": {}}
+    for horizon in args.horizons:
+        controller = kbmpc(model, MPCConfig(horizon=horizon))
+        r = run_batched(BatchedMPC.from_controller(controller), system, ref.y, ref.dt, table, args.steps,
+                        Batched(chunk=max(episodes // n_dev, 1), segment=args.segment))
+        out["horizons"][str(horizon)] = {
+            "episode_steps_per_second": episodes * args.steps / (r.wall_s - r.compile_s), "compile_s": r.compile_s,
+            "prediction": controller.prediction, "moves": controller.n_moves,
+            "mean_iterations": float(r.iterations.mean()), "mean_qp_iterations": float(r.qp_iterations.mean()),
+            "qp_failures": int(r.failures.sum())}
+        print("horizon", horizon, out["horizons"][str(horizon)], file=sys.stderr, flush=True)
+    first, last = (out["horizons"][str(h)]["episode_steps_per_second"] for h in (args.horizons[0], args.horizons[-1]))
+    out[f"episode_steps_ratio_{args.horizons[-1]}_over_{args.horizons[0]}"] = last / first
+    return out
 
 
 def agreement(args, controller, system, ref, n_dev):

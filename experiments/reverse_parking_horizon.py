@@ -8,10 +8,13 @@ RK4 plant with mu = 0.98, kappa = 0.94, as `kbjax track` does, from the referenc
 moved sideways (+y, across the lane: the vehicle starts heading +x) by each `--offsets` value
 (m), at each `--horizons` N_p. An episode parks (`success`) when the last sample is within
 `kbjax montecarlo`'s tolerances of the reference's last sample (0.3 m for the tractor and the
-trailer, 0.1 rad for both headings). Controllers: `kbmpc` (the shipped model), `lmpc`, `nmpc`
-(ours, SQP), `ipopt_nmpc`, `fatrop_nmpc` (CasADi). Prints one JSON object:
-`runs[controller][N_p][offset]` with the final errors (m, rad), `success`, the tracking error
-`e_x1y1`, QP failures and the median step (ms).
+trailer, 0.1 rad for both headings). Controllers: `kbmpc` (the shipped model in `kbmpc`'s
+default parametrization at each N_p: the lifted KBM at full resolution up to 20 steps, the
+re-lifted KBM, `kbjax.relifted`, with 10 input moves beyond), `lmpc`, `nmpc` (ours, SQP),
+`ipopt_nmpc`, `fatrop_nmpc` (CasADi); ours in `MPCConfig`'s default parametrization as well.
+Prints one JSON object: `runs[controller][N_p][offset]` with the final errors (m, rad),
+`success`, the tracking error `e_x1y1`, QP failures, the median step (ms) and, for ours, the
+`prediction` and the input `moves`.
 """
 
 import argparse
@@ -30,7 +33,8 @@ from kbjax.mpc.ipopt_nmpc import IpoptNMPC
 from kbjax.planning import load_reference, plan
 from kbjax.systems import TractorTrailer
 
-POSITION_TOL, HEADING_TOL = Track._field_defaults["position_tol"], Track._field_defaults["heading_tol"]  # `kbjax montecarlo`'s success test
+# `kbjax montecarlo`'s success test
+POSITION_TOL, HEADING_TOL = Track._field_defaults["position_tol"], Track._field_defaults["heading_tol"]
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
 
 
@@ -81,6 +85,8 @@ def main():
                 out["runs"].setdefault(name, {}).setdefault(str(horizon), {})[str(offset)] = {
                     **final_errors(result.y, ref.y), "e_x1y1": m["e_x1y1"], "qp_failures": m["qp_failures"],
                     "median_step_ms": float(np.median(result.solve_ms)),
+                    **({"prediction": controller.prediction, "moves": controller.n_moves}
+                       if hasattr(controller, "prediction") else {}),
                     "wall_s": round(time.perf_counter() - start, 1)}
     out["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=1))
