@@ -152,7 +152,7 @@ def test_first_qp_linearization_is_the_finite_difference_of_the_relifted_step(pe
     assert np.max(np.abs(lin.B[1] - lin.B[0])) > 1e-6  # the bilinear term makes B depend on the state
 
 
-@pytest.mark.slow  # compiling the batched loop of the re-lifted tractor-trailer KBM takes about a minute
+@pytest.mark.slow  # compiling the batched loop of the re-lifted tractor-trailer KBM: a minute or more
 def test_batched_relifted_kbmpc_agrees_with_the_sequential_engine(shipped_kbm, tractor):
     """`montecarlo`'s jax engine with the default long-look-ahead K-BMPC (N_p = 21: re-lifted,
     10 moves, as at 80): the same trajectories as the OSQP controller, one episode at a time, to
