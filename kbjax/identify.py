@@ -34,17 +34,55 @@ from .validation import check_positive
 __all__ = ["Share", "identify", "nominal_system", "normal_equations"]
 
 
-@eqx.filter_jit
-def _chunk_sums(lifting, x, u, valid, mask):
-    """Sums of one chunk of trajectories `x: (C, S+1, n_x)`, `u: (C, S, m)`, with the used steps
-    `valid: (C, S)` and the real trajectories `mask: (C,)` (0/1); the last sum counts the pairs."""
-    C, S1, n_x = x.shape
-    z = lifting.lift(x.reshape(-1, n_x).T).reshape(-1, C, S1)  # (N, C, S+1)
-    w = (valid * mask[:, None]).reshape(-1)
+LIFT_BATCH = 100
+"""Trajectories lifted and multiplied out at once inside a chunk's jitted call: the lifting's
+intermediates for ~4,000 states stay in the CPU's cache (chunks of 1,000 trajectories lifted at
+once took 2.5-3x the CPU time per trajectory)."""
+
+
+def _sub_batches(C: int, target: int) -> tuple[int, int]:
+    """`(k, size)`: `k` sub-batches of `size <= target` rows covering `C` rows (`k size >= C`,
+    fewer than `k` rows to spare)."""
+    k = -(-C // target)
+    return k, -(-C // k)
+
+
+def _batch_sums(lifting, x, u, w):
+    """`(G, R, T, pairs)` of trajectories `x: (c, S+1, n_x)`, `u: (c, S, m)` with the pair
+    weights `w: (c, S)` (0/1: used step of a real trajectory)."""
+    c, S1, n_x = x.shape
+    z = lifting.lift(x.reshape(-1, n_x).T).reshape(-1, c, S1)  # (N, c, S+1)
+    w = w.reshape(-1)
     z_now = z[:, :, :-1].reshape(z.shape[0], -1)
     z_next = z[:, :, 1:].reshape(z.shape[0], -1) * w
     phi = regressors(z_now, jnp.moveaxis(u, 2, 0).reshape(u.shape[2], -1)) * w
     return phi @ phi.T, phi @ z_next.T, z_next @ z_next.T, jnp.sum(w)
+
+
+@eqx.filter_jit
+def _chunk_sums(lifting, x, u, valid, mask, batch):
+    """Sums of one chunk of trajectories `x: (C, S+1, n_x)`, `u: (C, S, m)`, with the used steps
+    `valid: (C, S)` and the real trajectories `mask: (C,)` (0/1); the last sum counts the pairs.
+    The chunk is taken at most `batch` trajectories at a time (`lax.scan`, float64 sums); rows
+    added to fill the last sub-batch repeat the first trajectory with weight 0."""
+    C = x.shape[0]
+    k, size = _sub_batches(C, batch)
+    w = valid * mask[:, None]
+    if k * size > C:
+        fill = k * size - C
+        x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (fill, *x.shape[1:]))])
+        u = jnp.concatenate([u, jnp.broadcast_to(u[:1], (fill, *u.shape[1:]))])
+        w = jnp.concatenate([w, jnp.zeros((fill, w.shape[1]), w.dtype)])
+    batches = tuple(a.reshape(k, size, *a.shape[1:]) for a in (x, u, w))
+    if k == 1:
+        return _batch_sums(lifting, *(a[0] for a in batches))
+
+    def add(sums, batch):
+        return tuple(s + p for s, p in zip(sums, _batch_sums(lifting, *batch), strict=True)), None
+
+    start = jax.eval_shape(lambda: _batch_sums(lifting, *(a[0] for a in batches)))
+    sums, _ = jax.lax.scan(add, tuple(jnp.zeros(s.shape, s.dtype) for s in start), batches)
+    return sums
 
 
 def nominal_system(data: Dataset | StoredDataset, nominal: ControlAffineSystem | None = None) -> ControlAffineSystem:
@@ -136,7 +174,8 @@ def _normal_equations(data, system, rho, chunk, n_prune_samples, progress, part)
     n_blocks = -(-len(block_rows(data.n_trajectories, chunk, part)) // chunk)
     blocks = iterate(_step_blocks(data, chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks)
     sums, _ = accumulate(lambda x, u, valid, mask: _chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u),
-                                                               jnp.asarray(valid), jnp.asarray(mask)), blocks, chunk)
+                                                               jnp.asarray(valid), jnp.asarray(mask), LIFT_BATCH),
+                         blocks, chunk)
     if sums is not None:
         eqs.add(sums[:3], int(sums[3]))
     return lifting, eqs, t1 - t0, time.perf_counter() - t1

@@ -3,6 +3,7 @@ lifting + `fit_bilinear` on the pairs, and the tractor-trailer KBM beats the nom
 
 import dataclasses
 import json
+import sys
 from typing import ClassVar
 
 import jax
@@ -76,6 +77,18 @@ def test_identify_does_not_depend_on_the_chunk_size(pendulum_data, pendulum_iden
     for name in ("A", "B", "H"):
         ref = np.asarray(getattr(a, name))
         np.testing.assert_allclose(getattr(b, name), ref, rtol=0, atol=1e-10 * np.max(np.abs(ref)))
+
+
+def test_a_chunk_taken_in_sub_batches_is_the_chunk_taken_at_once(pendulum_data, pendulum_identified, monkeypatch):
+    """Chunks of 25 lifted 4 trajectories at a time (7 sub-batches, the last one filled up with
+    3 rows of weight 0) give the model of chunks lifted whole."""
+    monkeypatch.setattr(sys.modules["kbjax.identify"], "LIFT_BATCH", 4)
+    a, report = identify(pendulum_data, rho=1, chunk=25)
+    b, want = pendulum_identified
+    assert report["n_samples"] == want["n_samples"] == 60 * 8
+    for name in ("A", "B", "H"):
+        ref = np.asarray(getattr(b, name))
+        np.testing.assert_allclose(getattr(a, name), ref, rtol=0, atol=1e-10 * np.max(np.abs(ref)))
 
 
 def test_identify_needs_a_nominal_system_for_data_of_an_unknown_one(pendulum_data):
