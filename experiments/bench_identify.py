@@ -14,9 +14,19 @@ Prints one JSON object:
 
 Usage: python experiments/bench_identify.py [--data data/train.npz] [--naive-samples 512]
 (the data set is generated if the file does not exist).
+
+    python experiments/bench_identify.py --stages data.zarr [--trajectories 20000] [--chunk 1000]
+
+prints instead the CPU time (process time: other jobs on a shared machine do not count) per
+trajectory of each stage of `identify` on the first trajectories of a data set, after
+compilation: `read_us` (the chunks read, decompressed and cast to float64: `blocks`), `lift_us`
+(the lifting of every state of a chunk), `chunk_sums_us` (lift + regressors + Gram, as
+`identify` does it: `LIFT_BATCH` trajectories at a time) and `chunk_sums_whole_us` (the same
+with the whole chunk at once).
 """
 
 import argparse
+import importlib
 import json
 import os
 import resource
@@ -29,8 +39,10 @@ import numpy as np
 import kbjax  # noqa: F401  (float64)
 from kbjax.dataset import generate_dataset, load_dataset, save_dataset
 from kbjax.identify import identify
-from kbjax.lifting import raw_observables
+from kbjax.lifting import build_lifting, raw_observables
 from kbjax.systems import TractorTrailer
+
+identify_module = importlib.import_module("kbjax.identify")  # the name `kbjax.identify` is the function
 
 
 def naive_functions(system, observables):
@@ -51,11 +63,48 @@ def naive_functions(system, observables):
     return [build(o.base, o.word) for o in observables]
 
 
+def cpu_us_per_trajectory(work, n):
+    """Process CPU time of `work()` in microseconds per trajectory of `n`."""
+    start = time.process_time()
+    work()
+    return round(1e6 * (time.process_time() - start) / n, 1)
+
+
+def stage_profile(path, trajectories, chunk):
+    """`{stage: CPU us per trajectory}` of `identify`'s stages on the first `trajectories` of `path`."""
+    data = load_dataset(path)
+    system = identify_module.nominal_system(data)
+    lifting = build_lifting(system, 2, samples=identify_module._pruning_samples(data, 2000))
+    n = min(trajectories, data.n_trajectories) // chunk * chunk
+    blocks = []
+    read_us = cpu_us_per_trajectory(lambda: blocks.extend(b for b, _ in zip(data.blocks(chunk), range(n // chunk))), n)
+    valid, mask = jnp.ones((chunk, data.steps)), jnp.ones(chunk)
+    lift = jax.jit(lambda x: lifting.lift(x.reshape(-1, x.shape[-1]).T))
+
+    def sums(batch):
+        return lambda x, u: identify_module._chunk_sums(lifting, x, u, valid, mask, batch)
+
+    stages = {"lift_us": lambda x, u: lift(x), "chunk_sums_us": sums(identify_module.LIFT_BATCH),
+              "chunk_sums_whole_us": sums(chunk)}
+    result = {"trajectories": n, "chunk": chunk, "steps": data.steps, "N": lifting.N,
+              "lift_batch": identify_module.LIFT_BATCH, "read_us": read_us}
+    for name, fn in stages.items():
+        jax.block_until_ready(fn(*blocks[0]))  # compiled before it is timed
+        result[name] = cpu_us_per_trajectory(lambda fn=fn: [jax.block_until_ready(fn(x, u)) for x, u in blocks], n)
+    return result
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="data/train.npz")
     ap.add_argument("--naive-samples", type=int, default=512)
+    ap.add_argument("--stages", metavar="DATA", help="profile identify's stages on this data set instead")
+    ap.add_argument("--trajectories", type=int, default=20_000, help="trajectories --stages profiles")
+    ap.add_argument("--chunk", type=int, default=1000, help="trajectories per chunk for --stages")
     args = ap.parse_args()
+    if args.stages:
+        print(json.dumps(stage_profile(args.stages, args.trajectories, args.chunk)))
+        return
     system = TractorTrailer()
     if not os.path.exists(args.data):
         os.makedirs(os.path.dirname(args.data) or ".", exist_ok=True)
