@@ -8,9 +8,10 @@ or with `--fit-nominal` at the values `kbjax.fit_params` fits globally to that d
 `kbjax.relifted.ReliftedKBM` predicts with it, lifting the predicted state again at every step.
 NM is always the paper's nominal model (mu = kappa = 1). Prints ONE JSON object:
 
-- `by_length_e_x0y0_m`: tractor position error (m) on 200 trajectories of 80 steps (seed 1,
-  plant mu ~ U[0.97, 0.99], kappa = 0.94) at prediction lengths 10, 20, 40, 60, 80: `at_step`
-  the mean over trajectories at that step, `median_at_step` the median, and the ratios to NM's;
+- `by_length_1e-4`: the errors (1e-4 m / rad) on 200 trajectories of 80 steps (seed 1, plant
+  mu ~ U[0.97, 0.99], kappa = 0.94) after 10, 20, 40, 60, 80 steps, `mean` and `median` over the
+  trajectories and their ratios to NM's (`kbjax.studies.openloop.by_length_json`, what
+  `kbjax openloop-study` reports for a checkpoint);
 - `table_ii_1e-4`: the four Table II errors (1e-4 m / rad) on 200 trajectories of 20 steps,
   seed 1 (the data of `kbjax.studies.openloop.run_openloop(kbm, n=200, steps=20, seed=1)`);
 - `targets`: issue 21's figures for the re-lifted KBM (ratio at 80 steps <= 0.5, each Table II
@@ -45,8 +46,6 @@ import argparse
 import json
 import time
 
-import numpy as np
-
 from kbjax.checkpoint import load_model, save_model
 from kbjax.dataset import generate_dataset
 from kbjax.evaluation import compare
@@ -55,21 +54,10 @@ from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.relifted import ReliftedKBM
 from kbjax.shipped import shipped_model_path
-from kbjax.studies.openloop import calibrated_params
+from kbjax.studies.openloop import LENGTHS, RELIFTED, by_length_json, calibrated_params
 from kbjax.systems import get_system, with_nominal
 
-LENGTHS = (10, 20, 40, 60, 80)
 SHIPPED_TABLE_II = {"e_x0y0": 15.00, "e_x1y1": 12.95, "e_theta0": 7.87, "e_theta1": 1.88}  # 1e-4, issue 21
-
-
-def by_length(errors):
-    """`{model: {"at_step", "median_at_step": {k: m}}}` of the tractor position errors `(M, S)` in 1e-4 m."""
-    out = {}
-    for name, errs in errors.items():
-        e = errs["e_x0y0"] / 1e4
-        out[name] = {"at_step": {k: float(e[:, k - 1].mean()) for k in LENGTHS},
-                     "median_at_step": {k: float(np.median(e[:, k - 1])) for k in LENGTHS}}
-    return out
 
 
 def main(argv=None):
@@ -99,23 +87,21 @@ def main(argv=None):
         del data
     fit_s = time.perf_counter() - t0
 
-    models = {"KBM": kbm, "KBM_relifted": ReliftedKBM(kbm), "NM": NM(system, dt),
-              "calibrated_nominal": NM(system, dt, calibrated_params(system))}
-    lengths = by_length(compare(system, models, generate_dataset(system, 200, max(LENGTHS), dt, seed=1)).errors)
-    for name in ("KBM", "KBM_relifted", "calibrated_nominal"):
-        lengths[f"{name}/NM"] = {kind: {k: lengths[name][kind][k] / lengths["NM"][kind][k] for k in LENGTHS}
-                                 for kind in ("at_step", "median_at_step")}
+    # NM is the paper's nominal model even where the lifting was built on another one.
+    models = {"KBM": kbm, RELIFTED: ReliftedKBM(kbm), "NM": NM(system, dt),
+              "calibrated nominal": NM(system, dt, calibrated_params(system))}
+    lengths = by_length_json(compare(system, models, generate_dataset(system, 200, max(LENGTHS), dt, seed=1)))
     table = compare(system, models, generate_dataset(system, 200, 20, dt, seed=1)).mean
-    relifted = table["KBM_relifted"]
-    ratio80 = lengths["KBM_relifted/NM"]["at_step"][80]
+    relifted = table[RELIFTED]
+    ratio80 = lengths["ratio_to_NM"]["mean"][RELIFTED]["e_x0y0"][80]
     targets = {"ratio_at_80<=0.5": [ratio80, ratio80 <= 0.5],
                "theta0<=3e-4": [relifted["e_theta0"], relifted["e_theta0"] <= 3.0],
                **{f"{k}<=shipped": [relifted[k], relifted[k] <= v] for k, v in SHIPPED_TABLE_II.items()}}
 
     save_model(args.out, kbm, info={"relifted_model": vars(args)})
     print(json.dumps({
-        "by_length_e_x0y0_m": lengths,
-        "table_ii_1e-4": {name: {k: round(v, 3) for k, v in table[name].items()} for name in models},
+        "by_length_1e-4": lengths,
+        "table_ii_1e-4": {name: {k: round(v, 3) for k, v in errs.items()} for name, errs in table.items()},
         "targets": targets,
         "all_targets_met": all(ok for _, ok in targets.values()),
         "fit_s": round(fit_s, 1),

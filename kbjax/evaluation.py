@@ -4,11 +4,13 @@ Each model predicts the outputs of test trajectories from the first state and th
 sequence, never seeing the plant again. Errors, on steps k = 1..S, in units of 1e-4 (m or rad):
 `e_x0y0`, `e_x1y1` are the Euclidean distances of the tractor and trailer positions, `e_theta0`,
 `e_theta1` the absolute heading errors (`ERRORS`; a system needs the outputs they combine).
+`OpenLoopResult.mean` averages them over trajectories and steps (Table II), `per_step` over
+trajectories, and `at_lengths` gives their mean and median after given prediction lengths.
 """
 
 import dataclasses
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import equinox as eqx
@@ -24,8 +26,8 @@ if TYPE_CHECKING:
     from .dataset import Dataset
     from .systems.base import ControlAffineSystem
 
-__all__ = ["ERRORS", "POSITION_ERRORS", "SCALE", "OpenLoopResult", "compare", "error_indices", "predict_batch",
-           "prediction_errors"]
+__all__ = ["ERRORS", "POSITION_ERRORS", "SCALE", "OpenLoopResult", "check_lengths", "compare", "error_indices",
+           "predict_batch", "prediction_errors"]
 
 # (key, output names combined, description, unit); values are reported in units of 1e-4.
 ERRORS = (
@@ -51,6 +53,21 @@ def predict_batch(model: AbstractPredictionModel, x0: ArrayLike, us: ArrayLike) 
     y = np.asarray(_predict_batch(model, jnp.asarray(x0), jnp.asarray(us)))
     check_predictions(y)
     return y
+
+
+def check_lengths(lengths: Sequence[int], steps: int | None = None) -> tuple[int, ...]:
+    """The prediction lengths `lengths` sorted, without repeats, after checking each is an integer
+    in `[1, steps]` (`steps` the test trajectories' steps; no upper bound if None);
+    `InvalidInputError` otherwise."""
+    lengths = list(lengths)
+    if not lengths:
+        raise InvalidInputError("lengths must name at least one prediction length")
+    for k in lengths:
+        if isinstance(k, bool) or not hasattr(k, "__index__") or k < 1:
+            raise InvalidInputError(f"prediction lengths must be positive integers (steps), got {k!r}")
+        if steps is not None and k > steps:
+            raise InvalidInputError(f"prediction length {k} is longer than the test trajectories ({steps} steps)")
+    return tuple(sorted({int(k) for k in lengths}))
 
 
 def error_indices(system: "ControlAffineSystem") -> dict[str, list[int]]:
@@ -91,6 +108,15 @@ class OpenLoopResult:
     def mean(self) -> dict[str, dict[str, float]]:
         """Mean over trajectories and steps: `{model: {key: float}}` (Table II)."""
         return {m: {k: float(e.mean()) for k, e in errs.items()} for m, errs in self.errors.items()}
+
+    def at_lengths(self, lengths: Sequence[int]) -> dict[str, dict[str, dict[str, dict[int, float]]]]:
+        """Errors after each prediction length k of `lengths` (steps, `check_lengths` against the
+        test set's S): `{"mean"|"median": {model: {key: {k: float}}}}`, the mean and the median
+        over trajectories of the error at step k (1e-4 units)."""
+        lengths = check_lengths(lengths, self.y_true.shape[1] - 1)
+        return {name: {m: {key: {k: float(stat(e[:, k - 1])) for k in lengths} for key, e in errs.items()}
+                       for m, errs in self.errors.items()}
+                for name, stat in (("mean", np.mean), ("median", np.median))}
 
 
 def compare(system: "ControlAffineSystem", models: Mapping[str, AbstractPredictionModel], data: "Dataset"

@@ -102,7 +102,8 @@ def test_predict_rejects_unreadable_files_and_options(capsys, tmp_path, checkpoi
 def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
     out = tmp_path / "results" / "openloop"
     status, stdout, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--n", 6, "--steps", 4,
-                                  "--seed", 1, "--orders", 0, "--train-n", 16, "--fit-n", 16, "--out", out)
+                                  "--seed", 1, "--orders", 0, "--train-n", 16, "--fit-n", 16, "--lengths", 5, 2, 5,
+                                  "--lengths-n", 3, "--out", out)
     assert status == 0, err
     files = {"table.md", "openloop.json", "error_propagation.png", "order_sweep.md", "order_sweep.png"}
     assert {p.name for p in out.iterdir()} == files  # no temporary files left
@@ -114,7 +115,14 @@ def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
                                                  "kappa": pytest.approx(0.94, abs=0.01)}
     assert report["config"]["calibrated_params"] == {"mu": pytest.approx(0.98), "kappa": pytest.approx(0.94)}
     assert report["order_sweep"]["train_trajectories"] == 16 and list(report["order_sweep"]["orders"]) == ["0"]
+    by_length = report["by_length"]
+    assert by_length["lengths"] == [2, 5] and (by_length["n"], by_length["steps"]) == (3, 5)
+    assert list(by_length["mean"]) == ["KBM", "KBM (re-lifted)", "NM", "calibrated nominal"]
+    assert by_length["ratio_to_NM"]["mean"]["NM"]["e_x0y0"] == {"2": 1.0, "5": 1.0}
+    relifted = by_length["ratio_to_NM"]["mean"]["KBM (re-lifted)"]["e_x0y0"]["5"]
+    assert "after 5 steps / NM's: KBM " in stdout and f"KBM (re-lifted) {relifted:.3f}" in stdout
     table = (out / "table.md").read_text()
+    assert "## Errors by prediction length" in table and "| model | 2 steps (0.1 s) | 5 steps (0.25 s) |" in table
     for name in [*MODEL_ORDER, FITTED]:
         assert f"| {name} |" in table
     assert stdout.count("\n") == 1 and stdout.startswith(f"wrote {out}/ (table.md, openloop.json")
@@ -134,6 +142,10 @@ def test_evaluate_rejects_the_training_seed_and_bad_orders(capsys, tmp_path, che
     status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--orders", "1,x", "--out", out)
     assert status == 2
     assert_one_error_line(err, "--orders")
+    for bad in ("0", "-3", "1001", "x"):
+        status, _, err = run_cli(capsys, "openloop-study", "--model", checkpoint[0], "--lengths", 10, bad, "--out", out)
+        assert status == 2, bad
+        assert_one_error_line(err, "--lengths", "prediction length in [1, 1000]")
     assert not out.exists()
 
 

@@ -7,20 +7,26 @@ import numpy as np
 import pytest
 
 from kbjax.dataset import generate_dataset
-from kbjax.evaluation import compare, predict_batch
+from kbjax.errors import InvalidInputError
+from kbjax.evaluation import check_lengths, compare, predict_batch
 from kbjax.fit_params import fit_params
 from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.simulate import rollout
 from kbjax.studies.openloop import (
     FITTED,
+    LENGTH_MODELS,
     MODEL_ORDER,
+    RELIFTED,
+    by_length_json,
+    by_length_table,
     default_models,
     derivative_maxima,
     openloop_json,
     openloop_table,
     order_sweep,
     output_derivatives,
+    run_by_length,
     sweep_table,
     target_checks,
     truncation_bounds,
@@ -120,6 +126,60 @@ def test_kbm_rows_equal_a_numpy_bilinear_rollout(kbm, result, test_set):
     np.testing.assert_allclose(result.y_pred["KBM"], np.stack(ys, axis=1), rtol=1e-10, atol=1e-10)
     with pytest.raises(ValueError, match="x0 must be"):
         predict_batch(kbm, test_set.x[:3, 0], test_set.u[:2])
+
+
+def test_relifted_row_equals_a_numpy_relifted_rollout(kbm, result, test_set):
+    """Each step: lift the state, one bilinear step in numpy, read the state back from its rows."""
+    A, B, H = (np.asarray(a) for a in (kbm.A, kbm.B, kbm.H))
+    lift = jax.jit(lambda x: kbm.lift(x.T).T)  # (M, n_x) -> (M, N), the lifting is tested elsewhere
+    x = test_set.x[:, 0]
+    ys = [outputs_np(x)]
+    for k in range(test_set.steps):
+        z, u = np.asarray(lift(x)), test_set.u[:, k]
+        x = (z @ A.T + u @ B.T + np.einsum("mj,jnk,mk->mn", u, H, z))[:, :6]
+        ys.append(outputs_np(x))
+    np.testing.assert_allclose(result.y_pred[RELIFTED], np.stack(ys, axis=1), rtol=1e-9, atol=1e-9)
+    assert not np.allclose(result.y_pred[RELIFTED], result.y_pred["KBM"], rtol=0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def by_length(kbm):
+    return by_length_json(run_by_length(kbm, (8, 2, 5, 2), n=12, seed=1), (5, 8, 2))
+
+
+def test_by_length_equals_each_length_predicted_alone(tractor, kbm, by_length):
+    """Reference: each model predicts only the first k steps of the same trajectories, errors in numpy."""
+    assert by_length["lengths"] == [2, 5, 8] and by_length["n"] == 12 and by_length["steps"] == 8
+    assert list(by_length["mean"]) == list(LENGTH_MODELS)
+    data = generate_dataset(tractor, 12, 8, DT, seed=1)
+    truth = outputs_np(data.x)
+    models = default_models(kbm)
+    for name in LENGTH_MODELS:
+        for k in (2, 5, 8):
+            y = predict_batch(models[name], data.x[:, 0], data.u[:, :k])[:, -1]
+            e = 1e4 * np.hypot(*(y - truth[:, k])[:, :2].T)
+            assert by_length["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean(), rel=1e-9)
+            assert by_length["median"][name]["e_x0y0"][k] == pytest.approx(np.median(e), rel=1e-9)
+            e_th1 = 1e4 * np.abs(y - truth[:, k])[:, 3]
+            assert by_length["mean"][name]["e_theta1"][k] == pytest.approx(e_th1.mean(), rel=1e-9)
+            nm = by_length["mean"]["NM"]["e_x0y0"][k]
+            assert by_length["ratio_to_NM"]["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean() / nm, rel=1e-9)
+    table = by_length_table(by_length)
+    assert "| model | 2 steps (0.1 s) | 5 steps (0.25 s) | 8 steps (0.4 s) |" in table
+    kbm_row = by_length["mean"]["KBM"]["e_x0y0"]
+    assert f"| KBM | {kbm_row[2]:.2f} ({by_length['ratio_to_NM']['mean']['KBM']['e_x0y0'][2]:.3f}) |" in table
+    assert "| NM | " in table and "(1.000) |" in table
+
+
+def test_lengths_must_lie_within_the_trajectories(result):
+    assert check_lengths([8, 1, 8]) == (1, 8)
+    for bad, words in (([], "at least one"), ([0], "positive integers"), ([3, -1], "positive integers"),
+                       ([2.5], "positive integers"), ([True], "positive integers")):
+        with pytest.raises(InvalidInputError, match=words):
+            check_lengths(bad, 8)
+    with pytest.raises(InvalidInputError, match=r"length 9 is longer than the test trajectories \(8 steps\)"):
+        result.at_lengths([4, 9])
+    assert result.at_lengths([8])["mean"]["NM"]["e_x0y0"][8] == pytest.approx(result.per_step["NM"]["e_x0y0"][7])
 
 
 def test_target_checks():

@@ -7,11 +7,16 @@ import re
 import pytest
 from helpers import X0, planner_like_reference
 
+from kbjax.checkpoint import load_model
 from kbjax.cli import main
 from kbjax.closed_loop import run_closed_loop
+from kbjax.dataset import generate_dataset
 from kbjax.errors import InvalidInputError
+from kbjax.evaluation import compare
+from kbjax.models import NM
 from kbjax.mpc import MPCConfig, lmpc
-from kbjax.studies.openloop import MODEL_ORDER, PAPER_TABLE_II
+from kbjax.relifted import ReliftedKBM
+from kbjax.studies.openloop import LENGTHS, MODEL_ORDER, PAPER_TABLE_II, RELIFTED
 from kbjax.studies.reproduce import DEFAULT_MODEL, LMPC_IS_NMPC, reproduce, summary_tables
 from kbjax.studies.tracking import PAPER_TABLE_III, ROWS
 
@@ -77,7 +82,7 @@ def test_tables_match_the_json_and_the_paper(runs):
     openloop = json.loads((dirs[0] / "openloop" / "openloop.json").read_text())["mean"]
     tracking = json.loads((dirs[0] / "tracking" / "tracking.json").read_text())
     table_ii = rows(a["tables"], "Table II")
-    assert list(table_ii) == ["KBM", "LKBM", "NM", "LLNM", "calibrated nominal"]
+    assert list(table_ii) == ["KBM", RELIFTED, "LKBM", "NM", "LLNM", "calibrated nominal"]
     for model, cells in table_ii.items():
         for key, cell in zip(("e_x0y0", "e_x1y1", "e_theta0", "e_theta1"), cells):
             ours, paper = re.fullmatch(r"([\d.]+) \((.+)\)", cell).groups()
@@ -99,6 +104,27 @@ def test_tables_match_the_json_and_the_paper(runs):
     model = json.loads((dirs[0] / "model" / "kbjax.json").read_text())
     assert model["info"]["data_seed"] == 3 and model["N"] == a["config"]["N"]
     assert a["config"]["seed"] == 4 and a["sizes"]["n_test"] == TINY["n_test"]
+
+
+@pytest.mark.slow
+def test_relifted_rows_are_the_relifted_kbm_on_the_same_trajectories(runs, tractor):
+    dirs, (full, quick, _) = runs
+    kbm, meta = load_model(dirs[0] / "model")
+    ranges = {k: tuple(v) for k, v in meta["info"]["data_param_ranges"].items()}
+    seed, n, dt = full["config"]["seed"], TINY["n_test"], kbm.dt
+    models = {"relifted": ReliftedKBM(kbm), "NM": NM(tractor, dt)}
+    short = compare(tractor, models, generate_dataset(tractor, n, TINY["test_steps"], dt, seed, param_ranges=ranges))
+    assert full["openloop"][RELIFTED] == pytest.approx(short.mean["relifted"], rel=1e-12)
+    assert full["openloop"]["NM"] == pytest.approx(short.mean["NM"], rel=1e-12)
+    assert rows(full["tables"], "Table II")[RELIFTED] == [f"{v:.2f} (-)" for v in short.mean["relifted"].values()]
+    long = compare(tractor, models, generate_dataset(tractor, n, max(LENGTHS), dt, seed, param_ranges=ranges))
+    printed = rows(full["tables"], "Open-loop errors by prediction length")
+    assert list(printed) == ["KBM", RELIFTED, "NM", "calibrated nominal"]
+    for i, k in enumerate(LENGTHS):
+        e, nm = long.errors["relifted"]["e_x0y0"][:, k - 1].mean(), long.errors["NM"]["e_x0y0"][:, k - 1].mean()
+        assert full["by_length"]["mean"][RELIFTED]["e_x0y0"][k] == pytest.approx(e, rel=1e-12)
+        assert printed[RELIFTED][i] == f"{e:.2f} ({e / nm:.3f})"
+    assert quick["by_length"] == full["by_length"]
 
 
 @pytest.mark.slow

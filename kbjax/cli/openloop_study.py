@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..progress import add_quiet_option
-from ..resources import MAX_ORDER
+from ..resources import MAX_HORIZON, MAX_ORDER
 from ._output import emit
 from ._types import nonnegative_int, positive_int
 
@@ -22,6 +22,16 @@ def _orders(text):
     return orders
 
 
+def _length(text):
+    try:
+        length = int(text)
+    except ValueError:
+        length = 0
+    if not 1 <= length <= MAX_HORIZON:
+        raise argparse.ArgumentTypeError(f"expected a prediction length in [1, {MAX_HORIZON}] steps, got {text!r}")
+    return length
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "openloop-study",
@@ -31,7 +41,10 @@ def add_parser(sub):
         "model (RK4 with the global mu, kappa fitted through the simulator to the first --fit-n "
         "trajectories of the checkpoint's training set, regenerated from its recorded seed, or read "
         "from a `kbjax fit-params` report with --fitted), and write table.md, "
-        "openloop.json and error_propagation.png to DIR. With --orders, also identify KBMs of those "
+        "openloop.json and error_propagation.png to DIR; table.md and openloop.json also hold the errors "
+        "after each of --lengths prediction steps of KBM, the re-lifted KBM, NM and the calibrated nominal "
+        "model, and their ratios to NM's, on --lengths-n fresh trajectories (same seed) as long as the "
+        "longest length. With --orders, also identify KBMs of those "
         "derivative orders from --train-n trajectories drawn like the checkpoint's training set (its "
         "recorded seed and steps) and write order_sweep.md and order_sweep.png.",
     )
@@ -39,6 +52,10 @@ def add_parser(sub):
     p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
     p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
     p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
+    p.add_argument("--lengths", type=_length, nargs="+", default=None, metavar="STEPS",
+                   help="prediction lengths of the by-length errors (default 10 20 40 60 80)")
+    p.add_argument("--lengths-n", type=positive_int, default=200,
+                   help="test trajectories of the by-length errors (default 200)")
     p.add_argument("--orders", type=_orders, default=None,
                    help=f"derivative orders to sweep, e.g. 0,1,2,3 (each at most {MAX_ORDER})")
     p.add_argument("--train-n", type=positive_int, default=10_000,
@@ -77,10 +94,14 @@ def run(args):
     from ..io import check_output_dir
     from ..studies.figures import plot_error_propagation, plot_order_sweep
     from ..studies.openloop import (
+        LENGTHS,
+        by_length_json,
+        by_length_table,
         calibrated_params,
         openloop_json,
         openloop_table,
         order_sweep,
+        run_by_length,
         run_openloop,
         sweep_table,
     )
@@ -103,6 +124,7 @@ def run(args):
         return generate_dataset(system, n, info.get("data_steps", 40), kbm.dt,
                                 train_seed if train_seed is not None else 0, param_ranges=ranges)
 
+    lengths = sorted(set(LENGTHS if args.lengths is None else args.lengths))
     cal = calibrated_params(system, ranges)
     fitted, fitted_source = _fitted_params(args, system, train)
     result = run_openloop(kbm, args.n, args.steps, args.seed, ranges, fitted)
@@ -110,9 +132,10 @@ def run(args):
               "n": args.n, "steps": args.steps, "seed": args.seed, "train_seed": train_seed,
               "train_trajectories": info.get("data_trajectories"), "param_ranges": ranges,
               "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names},
-              "fitted_params": fitted, "fitted_source": fitted_source}
-    report = openloop_json(result, config)
-    table = openloop_table(result, config)
+              "fitted_params": fitted, "fitted_source": fitted_source, "lengths": lengths, "lengths_n": args.lengths_n}
+    by_length = by_length_json(run_by_length(kbm, lengths, args.lengths_n, args.seed, ranges), lengths)
+    report = openloop_json(result, config) | {"by_length": by_length}
+    table = openloop_table(result, config) + "\n## Errors by prediction length\n\n" + by_length_table(by_length)
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
     written = ["table.md", "openloop.json", "error_propagation.png"]
     if args.orders is not None:
@@ -126,6 +149,9 @@ def run(args):
     write_json_report(out / "openloop.json", report)
     seconds = time.perf_counter() - start
     means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
+    longest = lengths[-1]
+    ratios = ", ".join(f"{name} {r['e_x0y0'][longest]:.3f}" for name, r in by_length["ratio_to_NM"]["mean"].items())
     emit(args, f"wrote {out}/ ({', '.join(written)}): {args.n} trajectories x {args.steps} steps, mean e_x0y0 "
-         f"(1e-4 m): {means} ({seconds:.1f} s)",
-         {"out": str(out), "files": written, "mean": result.mean, "config": config, "time_s": seconds})
+         f"(1e-4 m): {means}; e_x0y0 after {longest} steps / NM's: {ratios} ({seconds:.1f} s)",
+         {"out": str(out), "files": written, "mean": result.mean, "by_length": by_length, "config": config,
+          "time_s": seconds})

@@ -10,13 +10,20 @@ distances of the tractor and trailer positions, `e_theta0`, `e_theta1` absolute 
 Table II's numbers are their means over all trajectories and steps; Fig. 2 shows the mean over
 trajectories at each step.
 
-Rows: KBM, LKBM, NM, LLNM (see `kbjax.models`), and the *calibrated nominal* model, RK4 with
+Rows: KBM, the re-lifted KBM (`kbjax.relifted.ReliftedKBM`: the KBM lifting its predicted state
+again at every step; for systems whose states are all outputs), LKBM, NM, LLNM (see
+`kbjax.models`), and the *calibrated nominal* model, RK4 with
 the midpoint of the training distribution's parameter ranges (mu = 0.98, kappa = 0.94). It
 knows everything but each trajectory's own mu, which the initial state does not reveal, so its
 error approximates the floor of any model that predicts from the state and inputs alone.
 With `fitted` (`{name: value}`) the study adds the *fitted nominal* row: RK4 with one global
 value of each parameter fitted to the training trajectories through the simulator
 (`kbjax.fit_params`), the calibrated nominal model without knowledge of the parameter ranges.
+
+Errors by prediction length (`run_by_length`, `by_length_json`, `by_length_table`): KBM, the
+re-lifted KBM, NM and the calibrated nominal model on fresh trajectories as long as the longest
+length (default `LENGTHS`, 10 to 80 steps: 4 s of the tractor-trailer), the mean and median over
+trajectories of the error at each length, and each model's ratio to NM's.
 
 Model error vs derivative order (`order_sweep`): KBMs of order rho identified from one training
 set, against the Taylor truncation bound of section III-C. A lifting of order rho holds the time
@@ -41,10 +48,11 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from kbjax.dataset import Dataset, generate_dataset
-from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, OpenLoopResult, compare, error_indices
+from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, OpenLoopResult, check_lengths, compare, error_indices
 from kbjax.fit_params import fitted_nominal
 from kbjax.identify import identify
 from kbjax.models import KBM, LKBM, LLNM, NM, AbstractPredictionModel
+from kbjax.relifted import ReliftedKBM
 from kbjax.systems import get_system
 
 from .report import cell, error_columns, table_head, table_row
@@ -52,12 +60,16 @@ from .report import cell, error_columns, table_head, table_row
 if TYPE_CHECKING:
     from kbjax.systems.base import ControlAffineSystem
 
-__all__ = ["FITTED", "MODEL_ORDER", "PAPER_TABLE_II", "calibrated_params", "default_models", "derivative_maxima",
-           "openloop_json", "openloop_table", "order_sweep", "output_derivatives", "run_openloop", "sweep_table",
+__all__ = ["FITTED", "LENGTHS", "LENGTH_MODELS", "MODEL_ORDER", "PAPER_TABLE_II", "RELIFTED", "by_length_json",
+           "by_length_table", "calibrated_params", "default_models", "derivative_maxima", "openloop_json",
+           "openloop_table", "order_sweep", "output_derivatives", "run_by_length", "run_openloop", "sweep_table",
            "target_checks", "truncation_bounds"]
 
-MODEL_ORDER = ("KBM", "LKBM", "NM", "LLNM", "calibrated nominal")
+RELIFTED = "KBM (re-lifted)"
+MODEL_ORDER = ("KBM", RELIFTED, "LKBM", "NM", "LLNM", "calibrated nominal")
 FITTED = "fitted nominal"
+LENGTHS = (10, 20, 40, 60, 80)
+LENGTH_MODELS = ("KBM", RELIFTED, "NM", "calibrated nominal")
 PAPER_TABLE_II = {
     "KBM": {"e_x0y0": 6.12, "e_x1y1": 6.94, "e_theta0": 7.18, "e_theta1": 1.24},
     "LKBM": {"e_x0y0": 9.48, "e_x1y1": 12.18, "e_theta0": 16.35, "e_theta1": 2.78},
@@ -75,13 +87,17 @@ def calibrated_params(system: "ControlAffineSystem", param_ranges: Mapping[str, 
 
 def default_models(kbm: KBM, param_ranges: Mapping[str, tuple[float, float]] | None = None,
                    fitted: Mapping[str, float] | None = None) -> dict[str, AbstractPredictionModel]:
-    """The study's rows `{name: model}`: KBM, LKBM, NM, LLNM, the calibrated nominal model and,
-    given `fitted` (`{name: value}` of every parameter, e.g. `fit_params(...).global_params()`),
-    the fitted nominal model."""
+    """The study's rows `{name: model}` (`MODEL_ORDER`): KBM, the re-lifted KBM (where the
+    system's states are all outputs, `kbjax.relifted.state_rows`), LKBM, NM, LLNM, the calibrated
+    nominal model and, given `fitted` (`{name: value}` of every parameter, e.g.
+    `fit_params(...).global_params()`), the fitted nominal model."""
     system, dt = kbm.lifting.system, kbm.dt
     nm = NM(system, dt)
-    models = {"KBM": kbm, "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm),
-              "calibrated nominal": NM(system, dt, calibrated_params(system, param_ranges))}
+    models = {"KBM": kbm}
+    if all(name in system.output_names for name in system.state_names):
+        models[RELIFTED] = ReliftedKBM(kbm)
+    models |= {"LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm),
+               "calibrated nominal": NM(system, dt, calibrated_params(system, param_ranges))}
     if fitted is not None:
         models[FITTED] = fitted_nominal(system, dt, fitted)
     return models
@@ -99,6 +115,44 @@ def run_openloop(kbm: KBM, n: int = 1000, steps: int = 20, seed: int = 1,
     system = kbm.lifting.system
     data = generate_dataset(system, n, steps, kbm.dt, seed, param_ranges=param_ranges)
     return compare(system, default_models(kbm, param_ranges, fitted), data)
+
+
+def run_by_length(kbm: KBM, lengths: Sequence[int] = LENGTHS, n: int = 200, seed: int = 1,
+                  param_ranges: Mapping[str, tuple[float, float]] | None = None) -> OpenLoopResult:
+    """The `LENGTH_MODELS` rows of `default_models` on `n` fresh trajectories of `max(lengths)`
+    steps (drawn like `run_openloop`'s); `InvalidInputError` for a length < 1."""
+    lengths = check_lengths(lengths)
+    system = kbm.lifting.system
+    data = generate_dataset(system, n, lengths[-1], kbm.dt, seed, param_ranges=param_ranges)
+    models = default_models(kbm, param_ranges)
+    return compare(system, {name: models[name] for name in LENGTH_MODELS if name in models}, data)
+
+
+def by_length_json(result: OpenLoopResult, lengths: Sequence[int] = LENGTHS, reference: str = "NM"
+                   ) -> dict[str, Any]:
+    """JSON-ready errors of `result` at each prediction length (`OpenLoopResult.at_lengths`, 1e-4
+    units, keyed by the length in steps) and their ratios to the `reference` model's:
+    `{"lengths", "n", "steps", "dt", "mean", "median", "ratio_to_<reference>": {"mean", "median"}}`."""
+    stats = result.at_lengths(lengths)
+    ratios = {name: {m: {key: {k: v / by[reference][key][k] for k, v in per_k.items()} for key, per_k in errs.items()}
+                     for m, errs in by.items()}
+              for name, by in stats.items()}
+    return {"lengths": list(check_lengths(lengths)), "n": result.y_true.shape[0], "steps": result.y_true.shape[1] - 1,
+            "dt": float(result.data.dt), **stats, f"ratio_to_{reference}": ratios}
+
+
+def by_length_table(report: Mapping[str, Any], key: str = "e_x0y0", reference: str = "NM") -> str:
+    """Markdown of `by_length_json`'s `report`: the mean error `key` after each length, each
+    model's ratio to `reference`'s in parentheses (no heading)."""
+    lengths, dt = report["lengths"], report["dt"]
+    ratios = report[f"ratio_to_{reference}"]["mean"]
+    label = next(f"{what} {k} (1e-4 {unit})" for k, _, what, unit in ERRORS if k == key)
+    lines = [f"{label}: mean over {report['n']} fresh trajectories of {report['steps']} steps of the error "
+             f"after each prediction length; in parentheses the ratio to {reference}'s.", "",
+             table_head(["model", *(f"{k} steps ({k * dt:g} s)" for k in lengths)])]
+    for model, errs in report["mean"].items():
+        lines.append(table_row([model, *(f"{errs[key][k]:.2f} ({ratios[model][key][k]:.3f})" for k in lengths)]))
+    return "\n".join(lines) + "\n"
 
 
 def target_checks(mean: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
@@ -201,6 +255,8 @@ def openloop_table(result: OpenLoopResult, config: Mapping[str, Any]) -> str:
     for name in mean:
         paper = PAPER_TABLE_II.get(name, {})
         lines.append(table_row([name, *(cell(mean[name][key], paper.get(key), 2) for key, *_ in ERRORS)]) + "\n")
+    if RELIFTED in mean:
+        lines.append(f"\n{RELIFTED}: the KBM lifting its predicted state again at every step (`kbjax.relifted`).\n")
     cal = config["calibrated_params"]
     lines.append(f"\nCalibrated nominal: RK4 with {', '.join(f'{k} = {v:g}' for k, v in cal.items())} "
                  "(training distribution's midpoint): the floor of a model that does not know each "

@@ -6,7 +6,8 @@ Stages, each timed:
    0.05 s from `seed`), kept in memory, not written;
 2. `identify`: the KBM of order rho = 2 (`kbjax.identify`), saved to `out_dir/model`;
 3. `openloop`: the open-loop study (Table II, Fig. 2; `kbjax.studies.openloop`) on 1000 fresh
-   trajectories x 20 steps from the seed `seed + 1`;
+   trajectories x 20 steps from the seed `seed + 1`, and the tractor position errors after 10 to
+   80 steps (`kbjax.studies.openloop.LENGTHS`) on as many fresh trajectories of 80 steps;
 4. `plan`: the perpendicular-parking reference (80 s, `kbjax.planning`);
 5. `tracking`: the tracking study (Table III, Fig. 3-4; `kbjax.studies.tracking`): K-BMPC, NMPC,
    LMPC and the oracle NMPC against the plant with mu = 0.98, kappa = 0.94.
@@ -49,7 +50,19 @@ from kbjax.systems import TractorTrailer
 from kbjax.validation import check_positive
 
 from .figures import plot_error_propagation, plot_reference, save_figure
-from .openloop import MODEL_ORDER, PAPER_TABLE_II, calibrated_params, openloop_json, openloop_table, run_openloop
+from .openloop import (
+    LENGTHS,
+    MODEL_ORDER,
+    PAPER_TABLE_II,
+    RELIFTED,
+    by_length_json,
+    by_length_table,
+    calibrated_params,
+    openloop_json,
+    openloop_table,
+    run_by_length,
+    run_openloop,
+)
 from .report import cell, error_columns, table_head, table_row, with_versions, write_json_report, write_markdown
 from .tracking import PAPER_TABLE_III, run_tracking_study, write_study
 
@@ -163,8 +176,9 @@ def reproduce(out_dir: str | os.PathLike, seed: int = 0, quick: bool = False, pr
     ranges = {k: tuple(v) for k, v in ranges.items()}
     test_seed = seed + 1 if seed + 1 != train_seed else seed + 2
 
-    with stage("openloop", f"{sizes['n_test']} trajectories x {sizes['test_steps']} steps, seed {test_seed}"):
-        openloop, config = _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out / "openloop")
+    with stage("openloop", f"{sizes['n_test']} trajectories x {sizes['test_steps']} and x {LENGTHS[-1]} steps, "
+               f"seed {test_seed}"):
+        openloop, by_length, config = _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out / "openloop")
         files += [out / "openloop" / f for f in ("table.md", "openloop.json", "error_propagation.png")]
 
     with stage("plan", f"the {SCENARIO} reference" if reference is None else "skipped: reference given"):
@@ -187,20 +201,22 @@ def reproduce(out_dir: str | os.PathLike, seed: int = 0, quick: bool = False, pr
         "scenario": reference.scenario, "steps": steps, "reference_steps": full_steps,
         "plant": next(iter(results.values())).params, "plan_report": reference.report}}
     tracking = {row: r.metrics for row, r in results.items()}
-    tables = summary_tables(openloop, tracking, config, scope)
+    tables = summary_tables(openloop, tracking, config, scope, by_length)
     timing = with_versions(_timing(tracking, stage.seconds))
     write_text(out / "summary.md", tables + "\n" + timing)
     payload = {"config": config, "sizes": sizes, "stage_s": stage.seconds,
-               "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II},
+               "openloop": {"mean": openloop, "paper_table_II": PAPER_TABLE_II, "by_length": by_length},
                "tracking": {"metrics": tracking, "paper_table_III": PAPER_TABLE_III}}
     write_json_report(out / "reproduce.json", payload)
     files += [out / "summary.md", out / "reproduce.json"]
     return {"tables": tables, "timing": timing, "stage_s": stage.seconds, "openloop": openloop,
-            "tracking": tracking, "files": [str(f) for f in files], "sizes": sizes, "config": config}
+            "by_length": by_length, "tracking": tracking, "files": [str(f) for f in files], "sizes": sizes,
+            "config": config}
 
 
 def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
-    """The open-loop stage: its files in `out`; returns the means and the study's config."""
+    """The open-loop stage: its files in `out`; returns the means, the errors by prediction length
+    (`by_length_json`) and the study's config."""
     system = kbm.lifting.system
     out.mkdir(parents=True, exist_ok=True)
     result = run_openloop(kbm, sizes["n_test"], sizes["test_steps"], test_seed, ranges)
@@ -208,10 +224,12 @@ def _openloop(kbm, sizes, test_seed, ranges, model_name, train_seed, out):
     config = {"model": model_name, "rho": kbm.lifting.rho, "N": kbm.lifting.N, "dt": kbm.dt,
               "n": sizes["n_test"], "steps": sizes["test_steps"], "seed": test_seed, "train_seed": train_seed,
               "param_ranges": ranges, "calibrated_params": {k: float(getattr(cal, k)) for k in system.param_names}}
-    write_markdown(out / "table.md", openloop_table(result, config))
-    write_json_report(out / "openloop.json", openloop_json(result, config))
+    by_length = by_length_json(run_by_length(kbm, LENGTHS, sizes["n_test"], test_seed, ranges))
+    write_markdown(out / "table.md", openloop_table(result, config) + "\n## Errors by prediction length\n\n"
+                   + by_length_table(by_length))
+    write_json_report(out / "openloop.json", openloop_json(result, config) | {"by_length": by_length})
     plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
-    return result.mean, config
+    return result.mean, by_length, config
 
 
 def _plan(out):
@@ -227,8 +245,9 @@ def _plan(out):
 
 
 def summary_tables(openloop: Mapping[str, Mapping[str, float]], tracking: Mapping[str, Mapping[str, Any]],
-                   config: Mapping[str, Any], scope: str) -> str:
-    """Markdown of Tables II and III (ours, the paper's in parentheses): no timings."""
+                   config: Mapping[str, Any], scope: str, by_length: Mapping[str, Any] | None = None) -> str:
+    """Markdown of Tables II and III (ours, the paper's in parentheses) and, given `by_length`
+    (`kbjax.studies.openloop.by_length_json`), the errors by prediction length: no timings."""
     keys = [k for k, *_ in ERRORS]
     lines = [f"# kbjax reproduce ({config['mode']})", "",
              f"Model `{config['model']}`: KBM of order rho = {config['rho']}, N = {config['N']} lifted states, "
@@ -242,7 +261,11 @@ def summary_tables(openloop: Mapping[str, Mapping[str, float]], tracking: Mappin
         lines.append(table_row([name, *(cell(openloop[name][k], paper.get(k), 2) for k in keys)]))
     cal = ", ".join(f"{k} = {v:g}" for k, v in config["calibrated_params"].items())
     lines += ["", f"Calibrated nominal: RK4 with {cal}, the floor of a model that cannot know each "
-              "trajectory's mu (not in the paper).", ""]
+              "trajectory's mu (not in the paper).", "",
+              f"{RELIFTED}: the same KBM lifting its predicted state again at every step (`kbjax.relifted`, "
+              "not in the paper).", ""]
+    if by_length is not None:
+        lines += ["## Open-loop errors by prediction length", "", by_length_table(by_length)]
 
     track = config["tracking"]
     plant = ", ".join(f"{k} = {v:g}" for k, v in track["plant"].items())
