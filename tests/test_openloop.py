@@ -143,31 +143,38 @@ def test_relifted_row_equals_a_numpy_relifted_rollout(kbm, result, test_set):
 
 
 @pytest.fixture(scope="module")
-def by_length(kbm):
-    return by_length_json(run_by_length(kbm, (8, 2, 5, 2), n=12, seed=1), (5, 8, 2))
+def by_length(kbm, test_set):
+    """The by-length study on the test set's trajectories (the same draw: its compiled predictions)."""
+    result = run_by_length(kbm, (8, 2, 5, 2), n=test_set.n_trajectories, seed=1)
+    return result, by_length_json(result, (5, 8, 2))
 
 
-def test_by_length_equals_each_length_predicted_alone(tractor, kbm, by_length):
-    """Reference: each model predicts only the first k steps of the same trajectories, errors in numpy."""
-    assert by_length["lengths"] == [2, 5, 8] and by_length["n"] == 12 and by_length["steps"] == 8
-    assert list(by_length["mean"]) == list(LENGTH_MODELS)
-    data = generate_dataset(tractor, 12, 8, DT, seed=1)
-    truth = outputs_np(data.x)
+def test_by_length_equals_each_length_predicted_alone(kbm, test_set, by_length):
+    """Reference: the errors at step k in numpy, from the longest predictions and (k = 5) from each
+    model predicting only the first k steps."""
+    result, report = by_length
+    assert report["lengths"] == [2, 5, 8] and report["n"] == 24 and report["steps"] == 8
+    assert list(report["mean"]) == list(LENGTH_MODELS)
+    np.testing.assert_array_equal(result.data.x, test_set.x)
+    truth = outputs_np(test_set.x)
     models = default_models(kbm)
     for name in LENGTH_MODELS:
         for k in (2, 5, 8):
-            y = predict_batch(models[name], data.x[:, 0], data.u[:, :k])[:, -1]
+            y = result.y_pred[name][:, k]
+            if k == 5:
+                alone = predict_batch(models[name], test_set.x[:, 0], test_set.u[:, :k])[:, -1]
+                np.testing.assert_allclose(alone, y, rtol=1e-12, atol=1e-12)
             e = 1e4 * np.hypot(*(y - truth[:, k])[:, :2].T)
-            assert by_length["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean(), rel=1e-9)
-            assert by_length["median"][name]["e_x0y0"][k] == pytest.approx(np.median(e), rel=1e-9)
+            assert report["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean(), rel=1e-9)
+            assert report["median"][name]["e_x0y0"][k] == pytest.approx(np.median(e), rel=1e-9)
             e_th1 = 1e4 * np.abs(y - truth[:, k])[:, 3]
-            assert by_length["mean"][name]["e_theta1"][k] == pytest.approx(e_th1.mean(), rel=1e-9)
-            nm = by_length["mean"]["NM"]["e_x0y0"][k]
-            assert by_length["ratio_to_NM"]["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean() / nm, rel=1e-9)
-    table = by_length_table(by_length)
+            assert report["mean"][name]["e_theta1"][k] == pytest.approx(e_th1.mean(), rel=1e-9)
+            nm = 1e4 * np.hypot(*(result.y_pred["NM"][:, k] - truth[:, k])[:, :2].T).mean()
+            assert report["ratio_to_NM"]["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean() / nm, rel=1e-9)
+    table = by_length_table(report)
     assert "| model | 2 steps (0.1 s) | 5 steps (0.25 s) | 8 steps (0.4 s) |" in table
-    kbm_row = by_length["mean"]["KBM"]["e_x0y0"]
-    assert f"| KBM | {kbm_row[2]:.2f} ({by_length['ratio_to_NM']['mean']['KBM']['e_x0y0'][2]:.3f}) |" in table
+    kbm_row = report["mean"]["KBM"]["e_x0y0"]
+    assert f"| KBM | {kbm_row[2]:.2f} ({report['ratio_to_NM']['mean']['KBM']['e_x0y0'][2]:.3f}) |" in table
     assert "| NM | " in table and "(1.000) |" in table
 
 
