@@ -7,20 +7,26 @@ import numpy as np
 import pytest
 
 from kbjax.dataset import generate_dataset
-from kbjax.evaluation import compare, predict_batch
+from kbjax.errors import InvalidInputError
+from kbjax.evaluation import check_lengths, compare, predict_batch
 from kbjax.fit_params import fit_params
 from kbjax.identify import identify
 from kbjax.models import NM
 from kbjax.simulate import rollout
 from kbjax.studies.openloop import (
     FITTED,
+    LENGTH_MODELS,
     MODEL_ORDER,
+    RELIFTED,
+    by_length_json,
+    by_length_table,
     default_models,
     derivative_maxima,
     openloop_json,
     openloop_table,
     order_sweep,
     output_derivatives,
+    run_by_length,
     sweep_table,
     target_checks,
     truncation_bounds,
@@ -120,6 +126,67 @@ def test_kbm_rows_equal_a_numpy_bilinear_rollout(kbm, result, test_set):
     np.testing.assert_allclose(result.y_pred["KBM"], np.stack(ys, axis=1), rtol=1e-10, atol=1e-10)
     with pytest.raises(ValueError, match="x0 must be"):
         predict_batch(kbm, test_set.x[:3, 0], test_set.u[:2])
+
+
+def test_relifted_row_equals_a_numpy_relifted_rollout(kbm, result, test_set):
+    """Each step: lift the state, one bilinear step in numpy, read the state back from its rows."""
+    A, B, H = (np.asarray(a) for a in (kbm.A, kbm.B, kbm.H))
+    lift = jax.jit(lambda x: kbm.lift(x.T).T)  # (M, n_x) -> (M, N), the lifting is tested elsewhere
+    x = test_set.x[:, 0]
+    ys = [outputs_np(x)]
+    for k in range(test_set.steps):
+        z, u = np.asarray(lift(x)), test_set.u[:, k]
+        x = (z @ A.T + u @ B.T + np.einsum("mj,jnk,mk->mn", u, H, z))[:, :6]
+        ys.append(outputs_np(x))
+    np.testing.assert_allclose(result.y_pred[RELIFTED], np.stack(ys, axis=1), rtol=1e-9, atol=1e-9)
+    assert not np.allclose(result.y_pred[RELIFTED], result.y_pred["KBM"], rtol=0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def by_length(kbm, test_set):
+    """The by-length study on the test set's trajectories (the same draw: its compiled predictions)."""
+    result = run_by_length(kbm, (8, 2, 5, 2), n=test_set.n_trajectories, seed=1)
+    return result, by_length_json(result, (5, 8, 2))
+
+
+def test_by_length_equals_each_length_predicted_alone(kbm, test_set, by_length):
+    """Reference: the errors at step k in numpy, from the longest predictions and (k = 5) from each
+    model predicting only the first k steps."""
+    result, report = by_length
+    assert report["lengths"] == [2, 5, 8] and report["n"] == 24 and report["steps"] == 8
+    assert list(report["mean"]) == list(LENGTH_MODELS)
+    np.testing.assert_array_equal(result.data.x, test_set.x)
+    truth = outputs_np(test_set.x)
+    models = default_models(kbm)
+    for name in LENGTH_MODELS:
+        for k in (2, 5, 8):
+            y = result.y_pred[name][:, k]
+            if k == 5:
+                alone = predict_batch(models[name], test_set.x[:, 0], test_set.u[:, :k])[:, -1]
+                np.testing.assert_allclose(alone, y, rtol=1e-12, atol=1e-12)
+            e = 1e4 * np.hypot(*(y - truth[:, k])[:, :2].T)
+            assert report["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean(), rel=1e-9)
+            assert report["median"][name]["e_x0y0"][k] == pytest.approx(np.median(e), rel=1e-9)
+            e_th1 = 1e4 * np.abs(y - truth[:, k])[:, 3]
+            assert report["mean"][name]["e_theta1"][k] == pytest.approx(e_th1.mean(), rel=1e-9)
+            nm = 1e4 * np.hypot(*(result.y_pred["NM"][:, k] - truth[:, k])[:, :2].T).mean()
+            assert report["ratio_to_NM"]["mean"][name]["e_x0y0"][k] == pytest.approx(e.mean() / nm, rel=1e-9)
+    table = by_length_table(report)
+    assert "| model | 2 steps (0.1 s) | 5 steps (0.25 s) | 8 steps (0.4 s) |" in table
+    kbm_row = report["mean"]["KBM"]["e_x0y0"]
+    assert f"| KBM | {kbm_row[2]:.2f} ({report['ratio_to_NM']['mean']['KBM']['e_x0y0'][2]:.3f}) |" in table
+    assert "| NM | " in table and "(1.000) |" in table
+
+
+def test_lengths_must_lie_within_the_trajectories(result):
+    assert check_lengths([8, 1, 8]) == (1, 8)
+    for bad, words in (([], "at least one"), ([0], "positive integers"), ([3, -1], "positive integers"),
+                       ([2.5], "positive integers"), ([True], "positive integers")):
+        with pytest.raises(InvalidInputError, match=words):
+            check_lengths(bad, 8)
+    with pytest.raises(InvalidInputError, match=r"length 9 is longer than the test trajectories \(8 steps\)"):
+        result.at_lengths([4, 9])
+    assert result.at_lengths([8])["mean"]["NM"]["e_x0y0"][8] == pytest.approx(result.per_step["NM"]["e_x0y0"][7])
 
 
 def test_target_checks():
