@@ -7,11 +7,12 @@ For each system: `--train` trajectories of `--train-steps` RK4 steps from `gener
 0; each trajectory its own plant parameters, uniform in `system.training_param_ranges()`, i.e.
 5-15 % off the nominal model), a KBM of order `--rho` identified from them (`identify`), and
 `--test` fresh trajectories of `--steps` steps from the same distribution (seed 1). Each model of
-`kbjax.studies.openloop.default_models` (KBM, LKBM, NM, LLNM, calibrated nominal) predicts the outputs from the
-first state and the whole input sequence. Errors are means over trajectories and steps 1..S:
+`kbjax.studies.openloop.default_models` (KBM, LKBM, NM, LLNM, calibrated nominal) and the KBM re-lifted every
+step ("KBM (re-lifted)", `kbjax.relifted.ReliftedKBM`) predicts the outputs from the first state and the whole
+input sequence. Errors are means over trajectories and steps 1..S:
 `e_position` the Euclidean distance of the position outputs (quadrotor x, z in m; cart-pole p in
-m), `e_theta` the absolute angle error (rad). `KBM/NM_position` is the ratio the issue asks to be
-<= 0.5. Prints one JSON object.
+m), `e_theta` the absolute angle error (rad). `KBM/NM_position` (and `KBM (re-lifted)/NM_position`) is
+the ratio the issue asks to be <= 0.5. Prints one JSON object.
 """
 
 import argparse
@@ -23,6 +24,7 @@ import numpy as np
 from kbjax.dataset import generate_dataset
 from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
+from kbjax.relifted import ReliftedKBM
 from kbjax.studies.openloop import default_models
 from kbjax.systems import get_system
 
@@ -49,11 +51,12 @@ def study(name, n_train, train_steps, n_test, steps, dt, rho):
     test = generate_dataset(system, n_test, steps, dt, seed=1)
     y_true = np.asarray(system.output(test.x.reshape(-1, system.n_x).T)).T.reshape(*test.x.shape[:2], -1)
     mean = {label: errors(system, y_true, predict_batch(model, test.x[:, 0], test.u))
-            for label, model in default_models(kbm).items()}
+            for label, model in {**default_models(kbm), "KBM (re-lifted)": ReliftedKBM(kbm)}.items()}
     return {"train": n_train, "train_steps": train_steps, "test": n_test, "steps": steps, "dt": dt,
             "rho": rho, "N": report["N"], "generate_s": generate_s, "identify_s": identify_s,
             "param_ranges": system.training_param_ranges(), "mean": mean,
             "KBM/NM_position": mean["KBM"]["e_position"] / mean["NM"]["e_position"],
+            "KBM (re-lifted)/NM_position": mean["KBM (re-lifted)"]["e_position"] / mean["NM"]["e_position"],
             "KBM/NM_theta": mean["KBM"]["e_theta"] / mean["NM"]["e_theta"]}
 
 

@@ -7,15 +7,18 @@ For a system of `SETTINGS` (the planar quadrotor, the cart-pole) `run_system_stu
    5-15 % off the nominal model) and identifies a KBM of order `rho` on the nominal model
    (`dt`, `train_steps`, `rho` and the MPC's tuning per system in `SETTINGS`);
 2. **open loop** (as Table II): `test` fresh trajectories of `steps` steps from the same
-   distribution (seed `seed + 1`), predicted by KBM, LKBM, NM and LLNM from the first state
-   and the whole input sequence; `e_position` is the mean over trajectories and steps 1..S of
-   the Euclidean distance of the position outputs (quadrotor `x, z`; cart-pole `p`; m),
+   distribution (seed `seed + 1`), predicted by the KBM, the KBM re-lifted every step
+   (`kbjax.relifted.ReliftedKBM`, row "KBM (re-lifted)"), LKBM, NM and LLNM from the first
+   state and the whole input sequence; `e_position` is the mean over trajectories and steps
+   1..S of the Euclidean distance of the position outputs (quadrotor `x, z`; cart-pole `p`; m),
    `e_theta` of the absolute angle error (rad);
-3. **closed loop**: K-BMPC with the identified KBM, NMPC and LMPC on the nominal model, all
+3. **closed loop**: K-BMPC with the identified KBM (lifted or re-lifted prediction:
+   `StudySettings.relift`), NMPC and LMPC on the nominal model, all
    with the same horizon and weights (`StudySettings`), track a smooth transfer (`reference`)
    of the plant at the midpoint of the training ranges (the mismatched plant). Per
    controller: `e_position` (mean position error, m), `e_theta` (mean |theta error|, rad),
-   `final_e_position` (m, last sample), `mean_stage_cost`, `qp_failures`, `solve_ms_median`.
+   `final_e_position` (m, last sample), `mean_stage_cost`, `qp_failures`, `solve_ms_median`;
+   K-BMPC's also its `prediction` ("lifted" or "re-lifted").
 
 The references (`reference`): from rest at the origin, a quintic transfer of the positions
 (quadrotor `x: 0 -> 1 m`, `z: 0 -> 0.5 m`; cart-pole `p: 0 -> 0.5 m`) over `transfer_s`, then
@@ -29,6 +32,21 @@ without letting the pole fall; at 0.3 s the cart ran to the end of its track), a
 4 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
 beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's error), and
 weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-2 per N^2.
+
+K-BMPC's prediction (`relift`, passed to `kbmpc`; both horizons exceed `LONG_HORIZON` = 20, where
+`kbmpc` would re-lift by default) is chosen per system by the closed-loop error, measured with
+`experiments/systems_study.py` (2000 training trajectories, seed 0). Cart-pole, horizon 25:
+K-BMPC/NMPC position error 0.98 lifted, 1.08 re-lifted (and a 10 times slower step), so lifted.
+Quadrotor, horizon 25: 0.52 lifted, 0.48 re-lifted (the same median step), so re-lifted.
+
+Measured and not shipped, for the cart-pole (K-BMPC/NMPC position error, lifted / re-lifted;
+NMPC and LMPC always with the same horizon and weights): a horizon of 50 steps, with which NMPC
+settles the cart (its error 0.027 -> 0.005 m): 11 / 1.48; a viscous cart friction the nominal
+model lacks (training plants 0.5-1 N s/m; open-loop KBM/NM 0.20): 1.62 / 1.62 at horizon 25,
+20 / 3.9 at 50; training data nearer the tracking regime (forces within 2 N, |theta| <= 0.4
+rad, rates within 1): 5.8 / 1.09 at 25, diverged / 1.11 at 50 (with friction 3.3 / 1.18 and
+153 / 2.2). The KBM's open-loop gain over the nominal model did not carry over to tracking on
+the cart-pole in any of these.
 """
 
 import dataclasses
@@ -46,6 +64,7 @@ from kbjax.identify import identify
 from kbjax.models import KBM, LKBM, LLNM, NM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
 from kbjax.mpc.controllers import nmpc_config
+from kbjax.relifted import ReliftedKBM
 from kbjax.systems import get_system
 
 from .openloop import calibrated_params
@@ -62,7 +81,9 @@ class StudySettings:
     """One system's study: `positions` (the output names of the position error), the sampling
     time `dt` (s), the transfer `goal` (`{output name: final value}`), `transfer_s` and `hold_s`
     (s), the MPC `horizon` (samples), the diagonals of `Q: (n_y,)` and `R: (m,)`, the KBM's
-    order `rho` and the training trajectories' length `train_steps` (samples)."""
+    order `rho`, the training trajectories' length `train_steps` (samples) and `relift`: whether
+    K-BMPC predicts with the re-lifted KBM (`kbjax.relifted.ReliftedKBM`, `kbmpc(relift=...)`)
+    or with the lifted one, chosen per system by measurement (module docstring)."""
 
     positions: tuple[str, ...]
     dt: float
@@ -74,15 +95,16 @@ class StudySettings:
     R: tuple[float, ...]
     rho: int = 2
     train_steps: int = 20
+    relift: bool = False
 
 
 SETTINGS = {
     "planar_quadrotor": StudySettings(("x", "z"), 0.02, {"x": 1.0, "z": 0.5}, 3.0, 1.0, 25,
-                                      (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4)),
+                                      (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4), relift=True),
     "cart_pole": StudySettings(("p",), 0.02, {"p": 0.5}, 3.0, 1.0, 25,
-                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=4, train_steps=25),
+                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=4, train_steps=25, relift=False),
 }
-OPENLOOP_MODELS = ("KBM", "LKBM", "NM", "LLNM")
+OPENLOOP_MODELS = ("KBM", "KBM (re-lifted)", "LKBM", "NM", "LLNM")
 CONTROLLERS = ("kbmpc", "nmpc", "lmpc")
 
 
@@ -125,11 +147,12 @@ def _errors(system, positions, y_true, y_pred):
 
 
 def open_loop_table(kbm: KBM, positions: Sequence[str], n: int = 200, steps: int = 20, seed: int = 1) -> dict:
-    """`{model: {"e_position", "e_theta"}}` of KBM, LKBM, NM and LLNM on `n` fresh trajectories
-    of `steps` steps (module docstring, item 2)."""
+    """`{model: {"e_position", "e_theta"}}` of the models `OPENLOOP_MODELS` (the KBM, the KBM
+    re-lifted every step, LKBM, NM and LLNM) on `n` fresh trajectories of `steps` steps (module
+    docstring, item 2)."""
     system, dt = kbm.lifting.system, kbm.dt
     nm = NM(system, dt)
-    models = {"KBM": kbm, "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm)}
+    models = {"KBM": kbm, "KBM (re-lifted)": ReliftedKBM(kbm), "LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm)}
     test = generate_dataset(system, n, steps, dt, seed=seed)
     y_true = np.asarray(system.output(test.x.reshape(-1, system.n_x).T)).T.reshape(*test.x.shape[:2], -1)
     return {label: _errors(system, positions, y_true, predict_batch(model, test.x[:, 0], test.u))
@@ -144,7 +167,7 @@ def closed_loop_table(kbm: KBM, settings: StudySettings, params: Any = None
     system, dt = kbm.lifting.system, kbm.dt
     params = calibrated_params(system) if params is None else params
     config = MPCConfig(horizon=settings.horizon, Q=list(settings.Q), R=list(settings.R))
-    controllers = {"kbmpc": kbmpc(kbm, config), "nmpc": nmpc(system, dt, nmpc_config(config)),
+    controllers = {"kbmpc": kbmpc(kbm, config, relift=settings.relift), "nmpc": nmpc(system, dt, nmpc_config(config)),
                    "lmpc": lmpc(system, dt, config)}
     y_ref = reference(system, settings)
     names = list(system.output_names)
@@ -159,6 +182,7 @@ def closed_loop_table(kbm: KBM, settings: StudySettings, params: Any = None
                         "final_e_position": float(distance[-1]),
                         **{k: run.metrics[k] for k in ("mean_stage_cost", "qp_failures", "solve_ms_median")}}
         runs[label] = run
+    table["kbmpc"]["prediction"] = controllers["kbmpc"].prediction
     return table, runs
 
 
@@ -166,8 +190,10 @@ def _markdown(name, info, openloop, closed_loop):
     lines = [f"## {name}: open loop ({info['test']} trajectories of {info['steps']} steps, dt {info['dt']} s)", "",
              "| model | e_position (m) | e_theta (rad) |", "|---|---|---|"]
     lines += [f"| {k} | {v['e_position']:.4g} | {v['e_theta']:.4g} |" for k, v in openloop.items()]
-    lines += ["", f"KBM/NM position: {info['KBM/NM_position']:.3f}", "",
-              f"## {name}: closed loop (horizon {info['horizon']}, plant {info['plant']})", "",
+    lines += ["", f"KBM/NM position: {info['KBM/NM_position']:.3f}; "
+              f"KBM (re-lifted)/NM position: {info['KBM (re-lifted)/NM_position']:.3f}", "",
+              f"## {name}: closed loop (horizon {info['horizon']}, K-BMPC's prediction {info['kbmpc_prediction']}, "
+              f"plant {info['plant']})", "",
               "| controller | e_position (m) | e_theta (rad) | final e_position (m) | stage cost | QP failures "
               "| solve ms (median) |", "|---|---|---|---|---|---|---|"]
     lines += [f"| {k} | {v['e_position']:.4g} | {v['e_theta']:.4g} | {v['final_e_position']:.4g} | "
@@ -192,9 +218,11 @@ def run_system_study(name: str, train: int = 2000, test: int = 200, steps: int =
     closed_loop, runs = closed_loop_table(kbm, settings, plant)
     info = {"system": name, "train": train, "train_steps": train_steps, "test": test, "steps": steps,
             "dt": settings.dt, "rho": rho, "N": report["N"], "horizon": settings.horizon,
-            "Q": list(settings.Q), "R": list(settings.R), "seed": seed, "identify_s": identify_s,
+            "Q": list(settings.Q), "R": list(settings.R), "kbmpc_prediction": closed_loop["kbmpc"]["prediction"],
+            "seed": seed, "identify_s": identify_s,
             "plant": {k: float(getattr(plant, k)) for k in system.param_names},
             "KBM/NM_position": openloop["KBM"]["e_position"] / openloop["NM"]["e_position"],
+            "KBM (re-lifted)/NM_position": openloop["KBM (re-lifted)"]["e_position"] / openloop["NM"]["e_position"],
             "KBMPC/NMPC_position": closed_loop["kbmpc"]["e_position"] / closed_loop["nmpc"]["e_position"]}
     return SystemStudyResult(openloop, closed_loop, runs, info, _markdown(name, info, openloop, closed_loop))
 
