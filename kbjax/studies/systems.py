@@ -36,7 +36,8 @@ weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-
 K-BMPC's prediction (`relift`, passed to `kbmpc`; both horizons exceed `LONG_HORIZON` = 20, where
 `kbmpc` would re-lift by default) is chosen per system by the closed-loop error, measured with
 `experiments/systems_study.py` (2000 training trajectories, seed 0). Cart-pole, horizon 25:
-K-BMPC/NMPC position error 0.98 lifted, 1.08 re-lifted (and a 10 times slower step), so lifted.
+K-BMPC/NMPC position error 0.98 lifted, 1.08 re-lifted (and a 10 times slower step), so lifted;
+with seed 1 the lifted one gives 1.007: on the cart-pole K-BMPC ties NMPC, it does not beat it.
 Quadrotor, horizon 25: 0.52 lifted, 0.48 re-lifted (the same median step), so re-lifted.
 
 Measured and not shipped, for the cart-pole (K-BMPC/NMPC position error, lifted / re-lifted;
