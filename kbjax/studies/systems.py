@@ -24,14 +24,16 @@ The references (`reference`): from rest at the origin, a quintic transfer of the
 (quadrotor `x: 0 -> 1 m`, `z: 0 -> 0.5 m`; cart-pole `p: 0 -> 0.5 m`) over `transfer_s`, then
 held for `hold_s`, the angles and angular rates 0 and the velocities the transfer's own.
 
-Tuning (`SETTINGS`): the quadrotor samples every 0.02 s with a horizon of 25 steps (0.5 s, the
-time its thrusts take to tilt it and move it sideways); the stage cost weighs its thrusts
-absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the cost pull them below its weight. The
-cart-pole samples every 0.02 s with 25 steps (0.5 s, long enough to bring the cart back
-without letting the pole fall; at 0.3 s the cart ran to the end of its track), a KBM of order
-4 trained on trajectories as long as the horizon (order 2 on 20 steps extrapolated badly
-beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's error), and
-weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-2 per N^2.
+Tuning (`SETTINGS`; the terminal weight is `10 Q`, `mpc.problem.TERMINAL_WEIGHT`, at every horizon:
+`MPCConfig`'s `100 Q` beyond 20 steps was chosen on the tractor-trailer): the quadrotor samples
+every 0.02 s with a horizon of 25 steps (0.5 s, the time its thrusts take to tilt it and move it
+sideways); the stage cost weighs its thrusts absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the
+cost pull them below its weight. The cart-pole samples every 0.02 s with 25 steps (0.5 s, long
+enough to bring the cart back without letting the pole fall; at 0.3 s the cart ran to the end of its
+track), a KBM of order 4 trained on trajectories as long as the horizon (order 2 on 20 steps
+extrapolated badly beyond them and K-BMPC lost the pole; order 3 tracked with 1.6 times NMPC's
+error), and weighs the cart's position and the pole's angle 10, their rates 1, the force 1e-2 per
+N^2.
 
 K-BMPC's prediction (`relift`, passed to `kbmpc`; both horizons exceed `LONG_HORIZON` = 20, where
 `kbmpc` would re-lift by default) is chosen per system by the closed-loop error, measured with
@@ -65,6 +67,7 @@ from kbjax.identify import identify
 from kbjax.models import KBM, LKBM, LLNM, NM
 from kbjax.mpc import MPCConfig, kbmpc, lmpc, nmpc
 from kbjax.mpc.controllers import nmpc_config
+from kbjax.mpc.problem import TERMINAL_WEIGHT
 from kbjax.relifted import ReliftedKBM
 from kbjax.systems import get_system
 
@@ -167,7 +170,8 @@ def closed_loop_table(kbm: KBM, settings: StudySettings, params: Any = None
     midpoint of the training ranges if omitted); module docstring, item 3."""
     system, dt = kbm.lifting.system, kbm.dt
     params = calibrated_params(system) if params is None else params
-    config = MPCConfig(horizon=settings.horizon, Q=list(settings.Q), R=list(settings.R))
+    Q = np.diag(np.asarray(settings.Q, np.float64))
+    config = MPCConfig(horizon=settings.horizon, Q=Q, R=list(settings.R), Q_N=TERMINAL_WEIGHT * Q)
     controllers = {"kbmpc": kbmpc(kbm, config, relift=settings.relift), "nmpc": nmpc(system, dt, nmpc_config(config)),
                    "lmpc": lmpc(system, dt, config)}
     y_ref = reference(system, settings)
