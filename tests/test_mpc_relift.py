@@ -23,6 +23,7 @@ from kbjax.montecarlo import Batched, BatchedMPC, Randomization, Track, draw_epi
 from kbjax.mpc import IterativeMPC, MPCConfig, kbmpc
 from kbjax.mpc.controllers import LONG_HORIZON, predicts_relifted
 from kbjax.mpc.domain import OutOfDomainWarning, training_domain
+from kbjax.mpc.jax_qp import JaxQPSettings
 from kbjax.mpc.linearize import linearize
 from kbjax.planning import save_reference
 from kbjax.relifted import ReliftedKBM
@@ -155,18 +156,21 @@ def test_first_qp_linearization_is_the_finite_difference_of_the_relifted_step(pe
 @pytest.mark.slow  # compiling the batched loop of the re-lifted tractor-trailer KBM: a minute or more
 def test_batched_relifted_kbmpc_agrees_with_the_sequential_engine(shipped_kbm, tractor):
     """`montecarlo`'s jax engine with the default long-look-ahead K-BMPC (N_p = 21: re-lifted,
-    10 moves, as at 80): the same trajectories as the OSQP controller, one episode at a time, to
-    the QP tolerance."""
+    10 moves, terminal weight 100 Q, as at 80): the same trajectories as the OSQP controller, one
+    episode at a time, both QP solvers at tolerances 1e-9 (at the engines' default 1e-5 the two
+    ADMM solutions of these QPs differ by up to 7e-4 in tan(phi) over the 6 steps)."""
     steps = 6
     reference = planner_like_reference(tractor, X0, 8)
-    controller = kbmpc(shipped_kbm, MPCConfig(horizon=LONG_HORIZON + 1))
+    tight = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000}
+    controller = kbmpc(shipped_kbm, MPCConfig(horizon=LONG_HORIZON + 1), osqp_settings=tight)
     assert controller.prediction == "re-lifted"
     randomization = Randomization(position_offset=0.05, heading_offset=0.01)
     table = draw_episodes(tractor, reference.x0, 2, seed=3, randomization=randomization)
-    batch = run_batched(BatchedMPC.from_controller(controller), tractor, reference.y, reference.dt, table, steps,
-                        Batched(chunk=2, segment=steps))
+    batched = BatchedMPC.from_controller(controller, JaxQPSettings(**tight, check_every=5, adaptive_rho_interval=25,
+                                                                   scaling=2))
+    batch = run_batched(batched, tractor, reference.y, reference.dt, table, steps, Batched(chunk=2, segment=steps))
     seq = run_sequential(controller, tractor, reference.y, reference.dt, table, steps)
-    np.testing.assert_allclose(batch.x, seq.x, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(batch.x, seq.x, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(batch.failures, seq.failures)
     assert np.sum(batch.failures) == 0 and np.max(np.abs(batch.x[:, -1] - batch.x[:, 0])) > 0.02
     with pytest.raises(InvalidInputError, match="float64"):
