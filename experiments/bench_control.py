@@ -52,6 +52,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -186,14 +187,14 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
     return out
 
 
-def parametrization(controller):
+def parametrization(controller: Any) -> dict[str, Any]:
     """`prediction` (`IterativeMPC.prediction`; `"nominal"` for the CasADi NMPCs) and `moves`
     (input moves over the horizon) of `controller`."""
     return {"prediction": getattr(controller, "prediction", "nominal"),
             "moves": getattr(controller, "n_moves", controller.horizon)}
 
 
-def float32_vs_float64(ref64, ref32):
+def float32_vs_float64(ref64: Any, ref32: Any) -> dict[str, Any]:
     """The relative differences of the float32 and float64 K-BMPC closed loops' metrics and the
     largest differences of their states and inputs."""
     return {

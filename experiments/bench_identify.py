@@ -31,6 +31,7 @@ import json
 import os
 import resource
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -63,14 +64,14 @@ def naive_functions(system, observables):
     return [build(o.base, o.word) for o in observables]
 
 
-def cpu_us_per_trajectory(work, n):
+def cpu_us_per_trajectory(work: Callable[[], object], n: int) -> float:
     """Process CPU time of `work()` in microseconds per trajectory of `n`."""
     start = time.process_time()
     work()
     return round(1e6 * (time.process_time() - start) / n, 1)
 
 
-def stage_profile(path, trajectories, chunk):
+def stage_profile(path: str, trajectories: int, chunk: int) -> dict[str, float]:
     """`{stage: CPU us per trajectory}` of `identify`'s stages on the first `trajectories` of `path`."""
     data = load_dataset(path)
     system = identify_module.nominal_system(data)

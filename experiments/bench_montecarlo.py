@@ -35,6 +35,7 @@ import json
 import platform
 import sys
 import time
+from typing import Any
 
 
 def main():
@@ -118,7 +119,7 @@ def bench(args, distributed):
     report(args, result)
 
 
-def report(args, result):
+def report(args: argparse.Namespace, result: dict[str, Any]) -> None:
     """Print `result` as JSON (process 0 only), and write it to `--out`."""
     import jax
 
@@ -131,7 +132,7 @@ def report(args, result):
             f.write(text + "\n")
 
 
-def by_horizon(args, model, ref, n_dev):
+def by_horizon(args: argparse.Namespace, model: Any, ref: Any, n_dev: int) -> dict[str, Any]:
     """The batched engine's rate at each `--horizons` N_p with `kbmpc`'s default there (module
     docstring): `{"horizons": {H: ...}, "episode_steps_ratio_LAST_over_FIRST": ...}`."""
     from kbjax.montecarlo import Batched, BatchedMPC, draw_episodes, run_batched

@@ -42,7 +42,7 @@ from kbjax.systems import get_system
 LENGTHS = (10, 20, 40, 60, 80)
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rho", type=int, default=2)
     p.add_argument("--edmd-trajectories", type=int, default=50_000)

@@ -60,7 +60,7 @@ from kbjax.systems import get_system, with_nominal
 SHIPPED_TABLE_II = {"e_x0y0": 15.00, "e_x1y1": 12.95, "e_theta0": 7.87, "e_theta1": 1.88}  # 1e-4, issue 21
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--edmd-trajectories", type=int, default=0, help="0: the shipped checkpoint")
     p.add_argument("--edmd-steps", type=int, default=40)

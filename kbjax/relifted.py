@@ -26,14 +26,20 @@ from .errors import InvalidInputError
 from .models import KBM, AbstractLiftedModel
 from .systems.base import ControlAffineSystem
 
-__all__ = ["ReliftedKBM", "state_rows"]
+__all__ = ["ReliftedKBM", "missing_states", "state_rows"]
+
+
+def missing_states(system: ControlAffineSystem) -> list[str]:
+    """The states of `system` that are not among its outputs (a KBM of it can be re-lifted only
+    if there are none)."""
+    return [name for name in system.state_names if name not in system.output_names]
 
 
 def state_rows(system: ControlAffineSystem) -> tuple[int, ...]:
     """`(n_x,)` indices of the outputs of `system` named like its states, in state order (the
     rows of a KBM's lifted state `z[:n_y] = h(x)` that hold `x`); `InvalidInputError` if a state
-    is not an output."""
-    missing = [name for name in system.state_names if name not in system.output_names]
+    is not an output (`missing_states`)."""
+    missing = missing_states(system)
     if missing:
         raise InvalidInputError(f"system {system.name!r}: the re-lifted KBM reads the state from the outputs, and "
                                 f"the states {missing} are not among its outputs {list(system.output_names)}")

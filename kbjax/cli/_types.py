@@ -39,6 +39,7 @@ positive_float = _number(float, 0.0, True, "a positive finite number")
 nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
 order = _number(int, 0, False, f"an integer order in [0, {MAX_ORDER}]", MAX_ORDER)
 horizon = _number(int, 0, True, f"a horizon in [1, {MAX_HORIZON}] steps", MAX_HORIZON)
+prediction_length = _number(int, 0, True, f"a prediction length in [1, {MAX_HORIZON}] steps", MAX_HORIZON)
 _positive_moves = _number(int, 0, True, "'auto', 'full' or a positive number of input moves")
 
 

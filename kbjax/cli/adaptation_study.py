@@ -1,5 +1,6 @@
 """`kbjax adaptation-study`: K-BMPC, adaptive K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants."""
 
+import argparse
 import time
 from pathlib import Path
 
@@ -9,7 +10,7 @@ from ._output import emit
 from ._types import UsageError, nonnegative_int, positive_float, positive_int
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "adaptation-study",
         help="adaptive K-BMPC against K-BMPC, NMPC, LMPC and the oracle NMPC over seeded plants",
@@ -35,7 +36,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..errors import InvalidInputError
     from ..mpc import MPCConfig
     from ..parametric import build_family

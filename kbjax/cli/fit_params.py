@@ -20,7 +20,7 @@ def _mode(text):
         return name, mode
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "fit-params",
         help="fit the physical parameters (global, and per trajectory) through the RK4 simulator",
@@ -46,7 +46,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..dataset import load_dataset
     from ..fit_params import MODES, GaussNewtonSettings, fit_params, summarize
     from ..io import check_writable, save_npz, write_json

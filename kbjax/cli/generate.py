@@ -1,5 +1,6 @@
 """`kbjax generate`: the identification data set (see `kbjax.dataset` for the distribution)."""
 
+import argparse
 import time
 
 from ..progress import add_quiet_option
@@ -10,7 +11,7 @@ from ._systems import SYSTEM_HELP, resolve_system, system_spec
 from ._types import nonnegative_int, positive_int, sampling_time
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "generate",
         help="generate the identification data set (RK4 rollouts from random states and inputs)",
@@ -35,7 +36,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     if is_store_path(args.out):
         info = run_store(args)
         share = "" if "process_id" not in info else \

@@ -1,5 +1,6 @@
 """`kbjax identify`: derivative lifting + bilinear EDMD on a data set, saved as a checkpoint."""
 
+import argparse
 import os
 import sys
 import tempfile
@@ -13,7 +14,7 @@ from ._systems import SYSTEM_HELP, resolve_system, system_spec
 from ._types import nonnegative_float, order, positive_int
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "identify",
         help="identify a Koopman bilinear model (derivative lifting + bilinear EDMD)",
@@ -41,7 +42,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..checkpoint import check_checkpoint_path, save_model
     from ..dataset import load_dataset
     from ..identify import identify

@@ -1,5 +1,6 @@
 """`kbjax montecarlo`: randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC (`kbjax.montecarlo`)."""
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ from ._types import (
 )
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "montecarlo",
         help="run many randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC and summarize them",
@@ -131,7 +132,7 @@ def _check_args(args):
     check_writable(out / "summary.json" if out.is_dir() else out)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     _check_args(args)
     if args.local_processes > 1:
         from ._workers import local_workers, without_option

@@ -7,9 +7,9 @@ from pathlib import Path
 
 from ..errors import InvalidInputError
 from ..progress import add_quiet_option
-from ..resources import MAX_HORIZON, MAX_ORDER
+from ..resources import MAX_ORDER
 from ._output import emit
-from ._types import nonnegative_int, positive_int
+from ._types import nonnegative_int, positive_int, prediction_length
 
 
 def _orders(text):
@@ -22,17 +22,7 @@ def _orders(text):
     return orders
 
 
-def _length(text):
-    try:
-        length = int(text)
-    except ValueError:
-        length = 0
-    if not 1 <= length <= MAX_HORIZON:
-        raise argparse.ArgumentTypeError(f"expected a prediction length in [1, {MAX_HORIZON}] steps, got {text!r}")
-    return length
-
-
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "openloop-study",
         help="open-loop prediction study of a model (paper Table II and Fig. 2)",
@@ -52,7 +42,7 @@ def add_parser(sub):
     p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
     p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
     p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
-    p.add_argument("--lengths", type=_length, nargs="+", default=None, metavar="STEPS",
+    p.add_argument("--lengths", type=prediction_length, nargs="+", default=None, metavar="STEPS",
                    help="prediction lengths of the by-length errors (default 10 20 40 60 80)")
     p.add_argument("--lengths-n", type=positive_int, default=200,
                    help="test trajectories of the by-length errors (default 200)")
@@ -88,7 +78,7 @@ def _fitted_params(args, system, train):
     return values, f"`kbjax fit-params` report {args.fitted}"
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
     from ..io import check_output_dir

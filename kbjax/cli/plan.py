@@ -1,5 +1,6 @@
 """`kbjax plan`: plan a reference trajectory (see `kbjax.planning`) and save it as .npz."""
 
+import argparse
 from pathlib import Path
 
 from ..errors import KbjaxError
@@ -8,7 +9,7 @@ from ._output import emit
 from ._types import check_plot_path
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "plan",
         help="plan a reference trajectory (multiple shooting at 0.5 s, resampled to 0.05 s)",
@@ -24,7 +25,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..io import atomic_path, check_writable
     from ..planning import plan, save_reference
 

@@ -1,12 +1,14 @@
 """`kbjax predict`: open-loop predictions of a model from initial states and input sequences."""
 
+import argparse
+
 from ..errors import DataFileError, InvalidInputError
 from ._output import emit
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "predict",
         help="predict outputs open-loop from initial states and input sequences",
@@ -55,7 +57,7 @@ def build_predictor(name, kbm):
     return {"kbm": kbm, "lkbm": LKBM(kbm), "nm": nm, "llnm": LLNM(nm)}[name]
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..checkpoint import load_model
     from ..evaluation import predict_batch
     from ..io import check_writable, save_npz

@@ -1,5 +1,6 @@
 """`kbjax reproduce`: the whole study, data to Tables II and III and the figures (`kbjax.studies.reproduce`)."""
 
+import argparse
 import time
 
 from ..progress import add_quiet_option
@@ -9,7 +10,7 @@ from ._types import UsageError, nonnegative_int
 LITERATURE_SYSTEMS = ("cart_pole", "planar_quadrotor")
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "reproduce",
         help="the whole study: data, identification, open-loop study, planning, tracking (Tables II-III)",
@@ -32,7 +33,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     if args.system is not None:
         return _run_system(args)
     from ..studies.reproduce import reproduce

@@ -1,6 +1,7 @@
 """`kbjax robustness`: K-BMPC, LMPC and NMPC under pose noise, input delay, dead zone, initial-pose
 error and slip outside the training range (`kbjax.studies.robustness`)."""
 
+import argparse
 from pathlib import Path
 
 from ..errors import InvalidInputError
@@ -21,7 +22,7 @@ from ._types import (
 )
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "robustness",
         help="seeded closed-loop episodes of K-BMPC, LMPC and NMPC under measurement noise, input delay, "
@@ -62,7 +63,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..io import check_output_dir
 
     check_relift(args.relift, args.horizon, "kbmpc" in args.controllers)

@@ -1,5 +1,6 @@
 """`kbjax track`: closed-loop tracking of a reference by K-BMPC, LMPC or NMPC (`kbjax.closed_loop`)."""
 
+import argparse
 from pathlib import Path
 
 from ..errors import RunFailedError
@@ -25,7 +26,7 @@ from ._types import (
 CONTROLLER_NAMES = ("kbmpc", "kbmpc-adaptive", "lmpc", "nmpc")
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "track",
         help="track a reference in closed loop with K-BMPC, LMPC or NMPC and write the metrics",
@@ -82,7 +83,7 @@ def _check_args(args):
         check_plot_path(args.plot)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     _check_args(args)
     from ..closed_loop import LoopOptions, draw_params, run_closed_loop
     from ..io import atomic_path, write_json

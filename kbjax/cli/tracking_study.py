@@ -1,5 +1,6 @@
 """`kbjax tracking-study`: the closed-loop tracking study (paper Table III, Fig. 3-4)."""
 
+import argparse
 import time
 
 from ..progress import add_quiet_option
@@ -8,7 +9,7 @@ from ._output import emit
 from ._types import positive_float, positive_int
 
 
-def add_parser(sub):
+def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "tracking-study",
         help="closed-loop tracking study: K-BMPC, NMPC, LMPC and the oracle NMPC on one reference",
@@ -27,7 +28,7 @@ def add_parser(sub):
     p.set_defaults(run=run)
 
 
-def run(args):
+def run(args: argparse.Namespace) -> None:
     from ..checkpoint import load_model
     from ..io import check_output_dir
     from ..mpc import MPCConfig

@@ -52,7 +52,7 @@ from kbjax.evaluation import ERRORS, POSITION_ERRORS, SCALE, OpenLoopResult, che
 from kbjax.fit_params import fitted_nominal
 from kbjax.identify import identify
 from kbjax.models import KBM, LKBM, LLNM, NM, AbstractPredictionModel
-from kbjax.relifted import ReliftedKBM
+from kbjax.relifted import ReliftedKBM, missing_states
 from kbjax.systems import get_system
 
 from .report import cell, error_columns, table_head, table_row
@@ -88,13 +88,13 @@ def calibrated_params(system: "ControlAffineSystem", param_ranges: Mapping[str, 
 def default_models(kbm: KBM, param_ranges: Mapping[str, tuple[float, float]] | None = None,
                    fitted: Mapping[str, float] | None = None) -> dict[str, AbstractPredictionModel]:
     """The study's rows `{name: model}` (`MODEL_ORDER`): KBM, the re-lifted KBM (where the
-    system's states are all outputs, `kbjax.relifted.state_rows`), LKBM, NM, LLNM, the calibrated
+    system's states are all outputs, `kbjax.relifted.missing_states`), LKBM, NM, LLNM, the calibrated
     nominal model and, given `fitted` (`{name: value}` of every parameter, e.g.
     `fit_params(...).global_params()`), the fitted nominal model."""
     system, dt = kbm.lifting.system, kbm.dt
     nm = NM(system, dt)
     models = {"KBM": kbm}
-    if all(name in system.output_names for name in system.state_names):
+    if not missing_states(system):
         models[RELIFTED] = ReliftedKBM(kbm)
     models |= {"LKBM": LKBM(kbm), "NM": nm, "LLNM": LLNM(nm),
                "calibrated nominal": NM(system, dt, calibrated_params(system, param_ranges))}
@@ -133,11 +133,12 @@ def by_length_json(result: OpenLoopResult, lengths: Sequence[int] = LENGTHS, ref
     """JSON-ready errors of `result` at each prediction length (`OpenLoopResult.at_lengths`, 1e-4
     units, keyed by the length in steps) and their ratios to the `reference` model's:
     `{"lengths", "n", "steps", "dt", "mean", "median", "ratio_to_<reference>": {"mean", "median"}}`."""
+    lengths = check_lengths(lengths)
     stats = result.at_lengths(lengths)
     ratios = {name: {m: {key: {k: v / by[reference][key][k] for k, v in per_k.items()} for key, per_k in errs.items()}
                      for m, errs in by.items()}
               for name, by in stats.items()}
-    return {"lengths": list(check_lengths(lengths)), "n": result.y_true.shape[0], "steps": result.y_true.shape[1] - 1,
+    return {"lengths": list(lengths), "n": result.y_true.shape[0], "steps": result.y_true.shape[1] - 1,
             "dt": float(result.data.dt), **stats, f"ratio_to_{reference}": ratios}
 
 
