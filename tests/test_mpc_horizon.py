@@ -40,6 +40,7 @@ from kbjax.mpc.condense import (
     state_sensitivities,
 )
 from kbjax.mpc.controllers import apply_increment, build_qp
+from kbjax.cli._types import MOVES_HELP
 from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, LONG_TERMINAL_WEIGHT, TERMINAL_WEIGHT, move_blocks
 from kbjax.planning import save_reference
 
@@ -158,6 +159,7 @@ def test_default_parametrization_by_horizon():
     assert move_blocks(7, 3) == (1, 3, 3) and move_blocks(5, (2, 3)) == (2, 3)
     ctrl = controller(stable_kbm(), BLOCKS)
     assert "moves=3" in repr(ctrl) and "[1, 3, 6]" in repr(ctrl)
+    assert f"to {FULL_RESOLUTION_UP_TO} steps, {DEFAULT_MOVES} moves beyond" in MOVES_HELP  # the CLI's help says it
 
 
 def test_default_terminal_weight_by_horizon():

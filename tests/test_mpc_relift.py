@@ -25,6 +25,7 @@ from kbjax.mpc.controllers import LONG_HORIZON, predicts_relifted
 from kbjax.mpc.domain import OutOfDomainWarning, training_domain
 from kbjax.mpc.jax_qp import JaxQPSettings
 from kbjax.mpc.linearize import linearize
+from kbjax.mpc.problem import DEFAULT_MOVES
 from kbjax.planning import save_reference
 from kbjax.relifted import ReliftedKBM
 from kbjax.systems import Pendulum
@@ -67,7 +68,7 @@ def test_default_prediction_by_horizon(pendulum_kbm, horizon, relifted):
     assert f"prediction={ctrl.prediction!r}" in repr(ctrl)
     assert isinstance(ctrl.problem.model, ReliftedKBM) is relifted
     np.testing.assert_array_equal(ctrl.problem.model.identified_model().A, pendulum_kbm.A)
-    assert ctrl.n_moves == (horizon if horizon <= 20 else 10)
+    assert ctrl.n_moves == (horizon if horizon <= 20 else DEFAULT_MOVES)
 
 
 def test_forced_both_ways_and_a_relifted_kbm_passed_directly(pendulum_kbm):
@@ -156,7 +157,7 @@ def test_first_qp_linearization_is_the_finite_difference_of_the_relifted_step(pe
 @pytest.mark.slow  # compiling the batched loop of the re-lifted tractor-trailer KBM: a minute or more
 def test_batched_relifted_kbmpc_agrees_with_the_sequential_engine(shipped_kbm, tractor):
     """`montecarlo`'s jax engine with the default long-look-ahead K-BMPC (N_p = 21: re-lifted,
-    10 moves, terminal weight 100 Q, as at 80): the same trajectories as the OSQP controller, one
+    `DEFAULT_MOVES` moves, terminal weight 100 Q, as at 80): the same trajectories as the OSQP controller, one
     episode at a time, both QP solvers at tolerances 1e-9 (at the engines' default 1e-5 the two
     ADMM solutions of these QPs differ by up to 7e-4 in tan(phi) over the 6 steps)."""
     steps = 6
@@ -191,7 +192,7 @@ def test_cli_track_states_the_prediction(tmp_path, tractor, capsys, flag, predic
                            CHECKPOINT, "--mu", 0.98, "--horizon", 21, *([flag] if flag else []), "--out", out)
     assert code == 0, err
     result = json.loads(out.read_text())
-    assert result["prediction"] == prediction and result["moves"] == 10 and result["horizon"] == 21
+    assert result["prediction"] == prediction and result["moves"] == DEFAULT_MOVES and result["horizon"] == 21
 
 
 KBMPC_OPTIONS = ["--controller", "kbmpc", "--model", CHECKPOINT]
@@ -225,7 +226,7 @@ def test_cli_montecarlo_states_the_prediction(tmp_path, tractor, capsys):
                            "--out", out)
     assert code == 0, err
     s = json.loads((out / "summary.json").read_text())
-    assert s["prediction"] == "re-lifted" and s["moves"] == 10 and s["horizon"] == 21
+    assert s["prediction"] == "re-lifted" and s["moves"] == DEFAULT_MOVES and s["horizon"] == 21
 
 
 def test_cli_robustness_states_the_prediction(tmp_path, tractor, capsys):
@@ -235,13 +236,13 @@ def test_cli_robustness_states_the_prediction(tmp_path, tractor, capsys):
                            "--no-relift", "--model", CHECKPOINT, "--out", out)
     assert code == 0, err
     info = json.loads((out / "robustness.json").read_text())["info"]
-    assert info["prediction"] == "lifted" and info["moves"] == 10
+    assert info["prediction"] == "lifted" and info["moves"] == DEFAULT_MOVES
 
 
 @pytest.mark.slow
 def test_long_look_ahead_parks_from_a_lateral_offset_and_the_papers_horizon_does_not(shipped_kbm, tractor):
     """The planned reverse-parking reference from a 7 cm lateral offset (plant mu 0.98, kappa
-    0.94): the default K-BMPC at N_p = 80 (re-lifted, 10 moves) ends within `kbjax montecarlo`'s
+    0.94): the default K-BMPC at N_p = 80 (re-lifted, `DEFAULT_MOVES` moves) ends within `kbjax montecarlo`'s
     tolerances, the paper's N_p = 20 (lifted) misses the slot."""
     from kbjax.planning import plan
 

@@ -59,7 +59,7 @@ def mpc_config(horizon: int, moves: str | int) -> "MPCConfig":
 
 
 MOVES_HELP = ("input moves over the horizon (move blocking, kbjax.mpc.problem): auto (default: full resolution up "
-              "to 20 steps, 10 moves beyond), full, or a number <= --horizon")
+              "to 20 steps, 12 moves beyond), full, or a number <= --horizon")
 
 
 def add_relift_option(parser: argparse.ArgumentParser) -> None:

@@ -73,7 +73,7 @@ PAPER_R = (0.01, 1.0)
 # The default input parametrization (`move_blocks`): full resolution up to this horizon, and
 # `DEFAULT_MOVES` moves beyond it.
 FULL_RESOLUTION_UP_TO = 20
-DEFAULT_MOVES = 10
+DEFAULT_MOVES = 12
 # The default terminal weight `Q_N` as a multiple of `Q`: up to `FULL_RESOLUTION_UP_TO` steps, and
 # beyond (module docstring, "Terminal cost").
 TERMINAL_WEIGHT = 10.0

@@ -24,8 +24,10 @@ The references (`reference`): from rest at the origin, a quintic transfer of the
 (quadrotor `x: 0 -> 1 m`, `z: 0 -> 0.5 m`; cart-pole `p: 0 -> 0.5 m`) over `transfer_s`, then
 held for `hold_s`, the angles and angular rates 0 and the velocities the transfer's own.
 
-Tuning (`SETTINGS`; the terminal weight is `10 Q`, `mpc.problem.TERMINAL_WEIGHT`, at every horizon:
-`MPCConfig`'s `100 Q` beyond 20 steps was chosen on the tractor-trailer): the quadrotor samples
+Tuning (`SETTINGS`; the terminal weight is `10 Q`, `mpc.problem.TERMINAL_WEIGHT`, at every horizon, and
+the input moves `StudySettings.moves`, 10 over the 25 steps: `MPCConfig`'s defaults beyond 20 steps,
+`100 Q` and 12 moves, were chosen on the tractor-trailer's 80 steps after these studies were
+measured): the quadrotor samples
 every 0.02 s with a horizon of 25 steps (0.5 s, the time its thrusts take to tilt it and move it
 sideways); the stage cost weighs its thrusts absolutely (`u^T R u`), so `R` is tiny (1e-4) lest the
 cost pull them below its weight. The cart-pole samples every 0.02 s with 25 steps (0.5 s, long
@@ -85,9 +87,10 @@ class StudySettings:
     """One system's study: `positions` (the output names of the position error), the sampling
     time `dt` (s), the transfer `goal` (`{output name: final value}`), `transfer_s` and `hold_s`
     (s), the MPC `horizon` (samples), the diagonals of `Q: (n_y,)` and `R: (m,)`, the KBM's
-    order `rho`, the training trajectories' length `train_steps` (samples) and `relift`: whether
+    order `rho`, the training trajectories' length `train_steps` (samples), `relift`: whether
     K-BMPC predicts with the re-lifted KBM (`kbjax.relifted.ReliftedKBM`, `kbmpc(relift=...)`)
-    or with the lifted one, chosen per system by measurement (module docstring)."""
+    or with the lifted one, chosen per system by measurement (module docstring), and `moves`,
+    the three controllers' input parametrization (`MPCConfig.moves`)."""
 
     positions: tuple[str, ...]
     dt: float
@@ -100,6 +103,7 @@ class StudySettings:
     rho: int = 2
     train_steps: int = 20
     relift: bool = False
+    moves: str | int = 10
 
 
 SETTINGS = {
@@ -171,7 +175,8 @@ def closed_loop_table(kbm: KBM, settings: StudySettings, params: Any = None
     system, dt = kbm.lifting.system, kbm.dt
     params = calibrated_params(system) if params is None else params
     Q = np.diag(np.asarray(settings.Q, np.float64))
-    config = MPCConfig(horizon=settings.horizon, Q=Q, R=list(settings.R), Q_N=TERMINAL_WEIGHT * Q)
+    config = MPCConfig(horizon=settings.horizon, Q=Q, R=list(settings.R), Q_N=TERMINAL_WEIGHT * Q,
+                       moves=settings.moves)
     controllers = {"kbmpc": kbmpc(kbm, config, relift=settings.relift), "nmpc": nmpc(system, dt, nmpc_config(config)),
                    "lmpc": lmpc(system, dt, config)}
     y_ref = reference(system, settings)
