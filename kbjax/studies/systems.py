@@ -40,8 +40,9 @@ N^2.
 K-BMPC's prediction (`relift`, passed to `kbmpc`; both horizons exceed `LONG_HORIZON` = 20, where
 `kbmpc` would re-lift by default) is chosen per system by the closed-loop error, measured with
 `experiments/systems_study.py` (2000 training trajectories, seed 0). Cart-pole, horizon 25:
-K-BMPC/NMPC position error 0.98 lifted, 1.08 re-lifted (and a 10 times slower step), so lifted;
-with seed 1 the lifted one gives 1.007: on the cart-pole K-BMPC ties NMPC, it does not beat it.
+K-BMPC/NMPC position error 0.99 lifted, 1.08 re-lifted (and a 10 times slower step), so lifted;
+with seeds 0 / 1 / 2 the lifted one gives 0.991 / 1.008 / 1.016: on the cart-pole K-BMPC ties
+NMPC, it does not beat it (below: why).
 Quadrotor, horizon 25: 0.52 lifted, 0.48 re-lifted (the same median step), so re-lifted.
 
 Measured and not shipped, for the cart-pole (K-BMPC/NMPC position error, lifted / re-lifted;
@@ -52,6 +53,34 @@ model lacks (training plants 0.5-1 N s/m; open-loop KBM/NM 0.20): 1.62 / 1.62 at
 rad, rates within 1): 5.8 / 1.09 at 25, diverged / 1.11 at 50 (with friction 3.3 / 1.18 and
 153 / 2.2). The KBM's open-loop gain over the nominal model did not carry over to tracking on
 the cart-pole in any of these.
+
+Why the cart-pole's K-BMPC cannot beat NMPC on the position error here: a more accurate model tracks
+the cart *worse*. The oracle, NMPC on the plant's true parameters (what a perfect identification
+would give), has 1.11 times nominal NMPC's position error with the shipped settings (plant at the
+midpoint; 1.17 at the upper end of the training ranges, 0.23 kg and 0.46 m), and 1.02-1.69 in all
+134 runs without QP failures over these variants: horizons 10-50; the terminal weight 10 Q or the
+nominal model's LQR cost-to-go at the upright (NMPC's error 0.027 -> 0.0075 m; at horizon 40 the
+oracle's 1.02-1.11); Q's angle weight 0.1-100, rate weights 0.1-10, R 1e-3-1; transfers of 0.5 or 1
+m over 0.75-3 s, to and back; sinusoids of 0.1-0.3 m at 0.5-1.5 Hz. Its realized stage cost is above
+NMPC's too in 50 of the 74 where it was recorded (0.92-3.4 times). The oracle wins only where NMPC fails QPs (a 1 Hz
+sinusoid with rate weights 0.1: 0.17-0.31, 16-110 failures) or where Q weighs the position alone and
+the pole falls (0.72-0.78, mean angle error 3 rad). The sign is the pole length's: with the plant's
+pole longer than the nominal one nominal NMPC tracks better (length +50 %: oracle 1.51; mass +50 %:
+1.06; 15 % lighter and shorter: 0.86). Along the oracle's tracking run, the re-lifted KBM predicts
+the cart over 25 steps 7 times closer to the plant than the nominal model (1.8e-4 vs 1.2e-3 m; the
+lifted KBM 2.1e-3, better up to 10 steps) and its K-BMPC tracks like the oracle (1.08 vs 1.11).
+
+Measured for issue 20's closed-loop figure and not shipped (K-BMPC/NMPC position error, seeds
+0 / 1 / 2 where three are given, else seed 0; lifted unless said; LMPC/NMPC 1.000 in every one): full
+resolution (`moves="full"`) 0.989 / 0.950 / 0.993; full resolution re-lifted 1.076; 10 moves
+re-lifted 1.077; lifted at horizons 30 / 35 / 40: 3.24 / 7.05 / 15.3 (the oracle 1.14 / 1.16 /
+1.15), re-lifted at 35 1.116; the plant at the upper end of the training ranges 1.003 / 1.024 /
+1.021 (oracle 1.17); training plants 5-15 % lighter and shorter (the sign on which the oracle wins,
+0.90): open-loop KBM/NM 2.31 (re-lifted 2.05), K-BMPC 1.57; a cart friction of 0.5-1 N s/m the
+nominal model lacks (oracle 0.78, 0.77 with the LQR terminal cost): K-BMPC 1.62 (3.09 with it),
+re-lifted 1.615 (2.43). With the friction, along the oracle's run the KBM's 25-step cart prediction
+is 10 times closer than the nominal model's, its pole angle's 0.047 rad off (the run's largest angle
+is 0.03 rad).
 """
 
 import dataclasses
