@@ -62,13 +62,14 @@ midpoint; 1.17 at the upper end of the training ranges, 0.23 kg and 0.46 m), and
 nominal model's LQR cost-to-go at the upright (NMPC's error 0.027 -> 0.0075 m; at horizon 40 the
 oracle's 1.02-1.11); Q's angle weight 0.1-100, rate weights 0.1-10, R 1e-3-1; transfers of 0.5 or 1
 m over 0.75-3 s, to and back; sinusoids of 0.1-0.3 m at 0.5-1.5 Hz. Its realized stage cost is above
-NMPC's too in 50 of the 74 where it was recorded (0.92-3.4 times). The oracle wins only where NMPC fails QPs (a 1 Hz
-sinusoid with rate weights 0.1: 0.17-0.31, 16-110 failures) or where Q weighs the position alone and
-the pole falls (0.72-0.78, mean angle error 3 rad). The sign is the pole length's: with the plant's
-pole longer than the nominal one nominal NMPC tracks better (length +50 %: oracle 1.51; mass +50 %:
-1.06; 15 % lighter and shorter: 0.86). Along the oracle's tracking run, the re-lifted KBM predicts
-the cart over 25 steps 7 times closer to the plant than the nominal model (1.8e-4 vs 1.2e-3 m; the
-lifted KBM 2.1e-3, better up to 10 steps) and its K-BMPC tracks like the oracle (1.08 vs 1.11).
+NMPC's too in 50 of the 74 where it was recorded (0.92-3.4 times). The oracle wins only where NMPC
+fails QPs (a 1 Hz sinusoid with rate weights 0.1: 0.17-0.31, 16-110 failures) or where Q weighs the
+position alone and the pole falls (0.72-0.78, mean angle error 3 rad). The sign is the pole
+length's: with the plant's pole longer than the nominal one nominal NMPC tracks better (length +50
+%: oracle 1.51; mass +50 %: 1.06; 15 % lighter and shorter: 0.86). Along the oracle's tracking run,
+the re-lifted KBM predicts the cart over 25 steps 7 times closer to the plant than the nominal model
+(1.8e-4 vs 1.2e-3 m; the lifted KBM 2.1e-3, better up to 10 steps) and its K-BMPC tracks like the
+oracle (1.08 vs 1.11).
 
 Measured for issue 20's closed-loop figure and not shipped (K-BMPC/NMPC position error, seeds
 0 / 1 / 2 where three are given, else seed 0; lifted unless said; LMPC/NMPC 1.000 in every one): full
