@@ -26,6 +26,7 @@ from helpers import (
     window,
 )
 
+from kbjax.cli._types import MOVES_HELP
 from kbjax.closed_loop import reference_window
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import batched
@@ -40,7 +41,6 @@ from kbjax.mpc.condense import (
     state_sensitivities,
 )
 from kbjax.mpc.controllers import apply_increment, build_qp
-from kbjax.cli._types import MOVES_HELP
 from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, LONG_TERMINAL_WEIGHT, TERMINAL_WEIGHT, move_blocks
 from kbjax.planning import save_reference
 

@@ -24,7 +24,10 @@ Input parametrization (`MPCConfig.moves`, move blocking): the input increment `d
 resolution problem evaluated on the held increments (every stage keeps its own tracking term and
 constraint rows). The default (`moves="auto"`) is full resolution up to `FULL_RESOLUTION_UP_TO`
 steps and `DEFAULT_MOVES` moves beyond (`move_blocks`: single-step blocks first, then equal
-longer blocks); `moves="full"` (or `None`) is full resolution at any horizon.
+longer blocks); `moves="full"` (or `None`) is full resolution at any horizon. With 12 moves the
+tractor-trailer's K-BMPC at N_p = 80 tracks both parking references within 3 % of full resolution
+(with 10, the 80 s parking reference 13-16 % worse) at a third of its step time
+(`experiments/bench_control.py --full-resolution`; README, "Long look-ahead").
 
 Terminal cost: `Q_N` weighs the last predicted output (`J`'s `e_Np' Q_N e_Np`); it must be
 symmetric positive semidefinite. By default `TERMINAL_WEIGHT Q = 10 Q` up to `FULL_RESOLUTION_UP_TO`
