@@ -28,7 +28,7 @@ def test_reference_is_a_smooth_transfer_from_rest_to_rest(name):
 @pytest.mark.slow
 def test_a_small_quadrotor_study_gives_both_tables():
     settings = dataclasses.replace(SETTINGS["planar_quadrotor"], goal={"x": 0.1, "z": 0.05}, transfer_s=1.0,
-                                   hold_s=0.0, horizon=5, train_steps=10, relift=True)
+                                   hold_s=0.0, horizon=5, train_steps=10, relift=True, moves="auto")
     study = run_system_study("planar_quadrotor", train=200, test=20, steps=10, settings=settings)
     assert tuple(study.openloop) == OPENLOOP_MODELS
     # relift=True asked for the re-lifted prediction at a horizon where kbmpc's default is the lifted one
