@@ -21,8 +21,8 @@ the largest state difference, and the success flags that differ.
 
 With `--horizons H ...` (e.g. `--horizons 20 80`) the run times instead the batched engine at
 each look-ahead N_p = H with `kbmpc`'s default parametrization there (the lifted KBM at full
-resolution up to 20 steps, the re-lifted KBM with `DEFAULT_MOVES` (12) input moves beyond), `--horizon-episodes`
-episodes (default 32, one batch) for `--steps` samples: `horizons[H]` holds its
+resolution up to 20 steps, the re-lifted KBM with `DEFAULT_MOVES` (12) input moves beyond),
+`--horizon-episodes` episodes (default 32, one batch) for `--steps` samples: `horizons[H]` holds its
 episode-steps/s, compilation, `prediction` and `moves`, and `episode_steps_ratio_LAST_over_FIRST`
 the rate at the last horizon over the first's (issue 21: at least 0.3 for 80 over 20).
 

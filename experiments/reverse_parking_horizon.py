@@ -10,8 +10,9 @@ moved sideways (+y, across the lane: the vehicle starts heading +x) by each `--o
 `kbjax montecarlo`'s tolerances of the reference's last sample (0.3 m for the tractor and the
 trailer, 0.1 rad for both headings). Controllers: `kbmpc` (the shipped model in `kbmpc`'s
 default parametrization at each N_p: the lifted KBM at full resolution up to 20 steps, the
-re-lifted KBM, `kbjax.relifted`, with `DEFAULT_MOVES` (12) input moves beyond), `lmpc`, `nmpc` (ours, SQP),
-`ipopt_nmpc`, `fatrop_nmpc` (CasADi); ours in `MPCConfig`'s default parametrization as well.
+re-lifted KBM, `kbjax.relifted`, with `DEFAULT_MOVES` (12) input moves beyond), `lmpc`, `nmpc`
+(ours, SQP), `ipopt_nmpc`, `fatrop_nmpc` (CasADi); ours in `MPCConfig`'s default parametrization as
+well.
 Prints one JSON object: `runs[controller][N_p][offset]` with the final errors (m, rad),
 `success`, the tracking error `e_x1y1`, QP failures, the median step (ms) and, for ours, the
 `prediction` and the input `moves`.
