@@ -22,7 +22,10 @@ iterations are those of `IterativeMPC._run`, vectorized:
 
 Move blocking (`MPCConfig.moves`, `kbjax.mpc.problem`): the controller's `MPCProblem.blocks`
 parametrize the batch's QPs as they do `IterativeMPC`'s (`n_b m` variables), so a long look-ahead
-costs about `N_p n_b` instead of `N_p^2` per QP build.
+costs about `N_p n_b` instead of `N_p^2` per QP build. The input rows a block repeats are merged
+into one row each before the ADMM (`kbjax.mpc.row_merge`, `BatchedMPC.row_groups`: the same
+solution with fewer rows, 264 instead of 400 at 80 steps and 12 moves); the duals kept for the
+warm start stay in `condense`'s layout.
 
 Not batched: soft output constraints (`MPCConfig.soft_output_weight`; `BatchedMPC` refuses
 them) and the wall-time bound `max_step_time`.
@@ -67,6 +70,7 @@ from ..mpc.jax_qp import JaxQPSettings, WarmStart, solve_qp_batch
 from ..mpc.linearize import linearize
 from ..mpc.precision import check_precision, clipped_float64, in_precision, to_float32, to_float64
 from ..mpc.qp import QPStatus, accepted
+from ..mpc.row_merge import merge, repeated_row_groups, spread_duals
 from ..simulate import rk4_step
 from ..systems.base import ControlAffineSystem
 from .disturbances import plant_input
@@ -86,7 +90,9 @@ class BatchedMPC(eqx.Module):
     """An `IterativeMPC` as the data of the batched loop: its `MPCProblem`, the ADMM
     `qp_settings` (`JaxQPSettings`), and, static, `horizon`, `iter_max`, `tol`, `defect_tol`
     (`MPCConfig`'s), `name`, `precision` (module docstring);
-    `dual_order: (n_c,)` the gather that shifts the duals one stage (`dual_shift_order`)."""
+    `dual_order: (n_c,)` the gather that shifts the duals one stage (`dual_shift_order`);
+    `row_groups` (static) the merged row of each QP row (`row_merge.repeated_row_groups`; `None`
+    when no row repeats)."""
 
     problem: object
     qp_settings: JaxQPSettings
@@ -97,6 +103,7 @@ class BatchedMPC(eqx.Module):
     defect_tol: float | None = eqx.field(static=True)
     name: str = eqx.field(static=True)
     precision: str = eqx.field(static=True, default="float64")
+    row_groups: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
     @classmethod
     def from_controller(cls, controller: IterativeMPC, qp_settings: JaxQPSettings = DEFAULT_QP_SETTINGS,
@@ -110,8 +117,9 @@ class BatchedMPC(eqx.Module):
         check_precision(precision, controller.problem.model, controller.name)
         order = dual_shift_order(controller.problem.constraints, controller.horizon)
         cfg = controller.config
+        groups = repeated_row_groups(controller.problem.constraints, controller.horizon, controller.problem.blocks)
         return cls(controller.problem, qp_settings, jnp.asarray(order), controller.horizon,
-                   cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name, precision)
+                   cfg.iter_max, float(cfg.tol), cfg.defect_tol, controller.name, precision, groups)
 
 
 class ControllerState(NamedTuple):
@@ -186,16 +194,25 @@ def controller_step(mpc: BatchedMPC, state: ControllerState, x: jax.Array,
 
 def _iterate(mpc, state, x, z0, y_ref):
     """`controller_step` from the lifted `z0: (B, N)` of `x`, in the arrays' precision."""
-    problem, s = mpc.problem, mpc.qp_settings
+    problem, s, groups = mpc.problem, mpc.qp_settings, mpc.row_groups
     batch = x.shape[0]
     qp_at = jax.vmap(_qp_at, (None, 0, 0, None, 0, 0))
     apply = jax.vmap(_apply, (None, 0, 0, 0, 0))
     defect_of = jax.vmap(estimate_defect, (None, 0, 0, 0))
 
+    def solve(qp, y_dual, rho):
+        if groups is None:
+            sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, WarmStart(jnp.zeros_like(qp.q), y_dual, rho), s)
+            return sol, sol.y
+        merged, y_merged = jax.vmap(lambda qp, y: merge(qp, y, groups))(qp, y_dual)
+        sol = solve_qp_batch(merged.P, merged.q, merged.A, merged.l, merged.u,
+                             WarmStart(jnp.zeros_like(qp.q), y_merged, rho), s)
+        return sol, jax.vmap(lambda qp, merged, y: spread_duals(qp, merged, y, groups))(qp, merged, sol.y)
+
     def body(c):
         qp, lin = qp_at(problem, x, z0, y_ref, c.z_hat, c.u_hat)
-        sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, WarmStart(jnp.zeros_like(qp.q), c.y_dual, c.rho), s)
-        finite = jnp.all(jnp.isfinite(sol.x), axis=1) & jnp.all(jnp.isfinite(sol.y), axis=1)
+        sol, y = solve(qp, c.y_dual, c.rho)
+        finite = jnp.all(jnp.isfinite(sol.x), axis=1) & jnp.all(jnp.isfinite(y), axis=1)
         ok = c.active & accepted(sol.status) & finite
         du = jnp.where(ok[:, None], sol.x, 0.0)
         z_new, u_new = apply(problem, lin, c.z_hat, c.u_hat, du)
@@ -205,7 +222,7 @@ def _iterate(mpc, state, x, z0, y_ref):
             converged |= defect_of(problem, z0, z_new, u_new) < mpc.defect_tol
         return _Iteration(
             jnp.where(_bcast(ok, z_new), z_new, c.z_hat), jnp.where(_bcast(ok, u_new), u_new, c.u_hat),
-            jnp.where(ok[:, None], sol.y, c.y_dual), jnp.where(c.active, sol.rho, c.rho),
+            jnp.where(ok[:, None], y, c.y_dual), jnp.where(c.active, sol.rho, c.rho),
             ok & ~converged & (iterations < mpc.iter_max), iterations, c.failures + (c.active & ~ok),
             c.inaccurate + (ok & (sol.status == QPStatus.SOLVED_INACCURATE)),
             c.qp_iterations + jnp.where(c.active, sol.iterations, 0))
