@@ -18,14 +18,15 @@ from helpers import CHECKPOINT, X0, planner_like_reference
 from kbjax.closed_loop import reference_window
 from kbjax.mpc import MPCConfig, kbmpc
 from kbjax.mpc.condense import QP
-from kbjax.mpc.controllers import build_qp
+from kbjax.mpc.controllers import IterativeMPC, build_qp
 from kbjax.mpc.row_merge import merge, repeated_row_groups, spread_duals
+from kbjax.systems import TractorTrailer
 
 HORIZON, MOVES = 12, 4
 
 
 @pytest.fixture(scope="module")
-def blocked_qp(tractor):
+def blocked_qp(tractor: TractorTrailer) -> tuple[IterativeMPC, QP]:
     if not (CHECKPOINT / "kbjax.json").is_file():
         pytest.skip("the default checkpoint is not in this checkout")
     from kbjax.checkpoint import load_model

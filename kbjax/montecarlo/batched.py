@@ -200,13 +200,12 @@ def _iterate(mpc, state, x, z0, y_ref):
     apply = jax.vmap(_apply, (None, 0, 0, 0, 0))
     defect_of = jax.vmap(estimate_defect, (None, 0, 0, 0))
 
-    def solve(qp, y_dual, rho):
-        if groups is None:
-            sol = solve_qp_batch(qp.P, qp.q, qp.A, qp.l, qp.u, WarmStart(jnp.zeros_like(qp.q), y_dual, rho), s)
-            return sol, sol.y
-        merged, y_merged = jax.vmap(lambda qp, y: merge(qp, y, groups))(qp, y_dual)
+    def solve(qp, y_dual, rho):  # the solution and its duals in `condense`'s rows
+        merged, y0 = (qp, y_dual) if groups is None else jax.vmap(lambda qp, y: merge(qp, y, groups))(qp, y_dual)
         sol = solve_qp_batch(merged.P, merged.q, merged.A, merged.l, merged.u,
-                             WarmStart(jnp.zeros_like(qp.q), y_merged, rho), s)
+                             WarmStart(jnp.zeros_like(qp.q), y0, rho), s)
+        if groups is None:
+            return sol, sol.y
         return sol, jax.vmap(lambda qp, merged, y: spread_duals(qp, merged, y, groups))(qp, merged, sol.y)
 
     def body(c):

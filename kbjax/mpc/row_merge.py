@@ -42,22 +42,19 @@ def repeated_row_groups(constraints: "Constraints", horizon: int,
     block = stage_blocks(horizon, blocks)
     keys = [("in", int(block[k]) if input_only[r] else (k,), r) for k in range(horizon) for r in range(n_in)]
     keys += [("out", i) for i in range(constraints.n_output_rows * horizon)]
-    index: dict = {}
+    index: dict[tuple, int] = {}
     groups = tuple(index.setdefault(key, len(index)) for key in keys)
     return None if len(index) == len(groups) else groups
-
-
-def _firsts(groups):
-    return np.unique(np.asarray(groups), return_index=True)[1]
 
 
 def merge(qp: QP, y: jax.Array, groups: tuple[int, ...]) -> tuple[QP, jax.Array]:
     """The merged QP of one problem (module docstring) and its dual warm start: the sum of
     each group's duals `y: (n_c,)`. Returns `(QP with (n_g, n) rows, (n_g,))`."""
-    g, n_g = jnp.asarray(groups), len(_firsts(groups))
+    firsts = np.unique(np.asarray(groups), return_index=True)[1]  # a group's first row, by group
+    g, n_g = jnp.asarray(groups), len(firsts)
     lower = jax.ops.segment_max(qp.l, g, n_g)
     upper = jax.ops.segment_min(qp.u, g, n_g)
-    return QP(qp.P, qp.q, qp.A[_firsts(groups)], lower, upper), jax.ops.segment_sum(y, g, n_g)
+    return QP(qp.P, qp.q, qp.A[firsts], lower, upper), jax.ops.segment_sum(y, g, n_g)
 
 
 def spread_duals(qp: QP, merged: QP, y: jax.Array, groups: tuple[int, ...]) -> jax.Array:
