@@ -5,7 +5,7 @@
         [--full-resolution]
 
 Run it pinned to one core (`taskset -c 0`): every controller here is sequential, and pinning
-keeps jax, OSQP and the CasADi solvers from spreading over cores differently.
+keeps jax, the QP solvers and the CasADi solvers from spreading over cores differently.
 
 At each `--horizons` N_p (default 20), each controller tracks the reference (the planned
 `--scenario`, `reverse_parking` by default, or the `--reference` file) against the RK4 plant
@@ -23,7 +23,8 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
 - `qp_build`: the jitted linearization and condensing, lifting included;
 - `lifting`: the lifting alone, timed separately on the same states (a part of `qp_build`; the
   re-lifted K-BMPC lifts at every stage of the horizon, this is one lifting);
-- `osqp`: the OSQP solves (update of the numbers, refactorization, ADMM);
+- `qp_solve`: the QP solves by the controller's backend (`qp_backend` in each entry: DAQP by
+  default; OSQP's include the update of its numbers, the refactorization and the ADMM);
 - `update`: the jitted increment, defect, cost and shift;
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
 
@@ -67,7 +68,7 @@ from kbjax.planning import SCENARIOS, load_reference, plan
 from kbjax.systems import TractorTrailer
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "tractor_trailer_rho2"
-PARTS = ("qp_build", "osqp", "update")
+PARTS = ("qp_build", "qp_solve", "update")
 ACCURACY = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_cost", "mean_stage_cost", "max_constraint_violation",
             "mean_iterations", "qp_failures")
 
@@ -96,7 +97,7 @@ def split(controller, system, ref, params, steps):
     through the controller's public hook (`IterativeMPC.with_timings`)."""
     per_step = {key: [] for key in (*PARTS, "total")}
     totals = dict.fromkeys(PARTS, 0.0)
-    stage_part = {"qp_build": "qp_build", "solve": "osqp", "update": "update"}
+    stage_part = {"qp_build": "qp_build", "solve": "qp_solve", "update": "update"}
 
     def timings(stage, seconds):
         totals[stage_part[stage]] += seconds
@@ -188,10 +189,13 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
 
 
 def parametrization(controller: Any) -> dict[str, Any]:
-    """`prediction` (`IterativeMPC.prediction`; `"nominal"` for the CasADi NMPCs) and `moves`
-    (input moves over the horizon) of `controller`."""
+    """`prediction` (`IterativeMPC.prediction`; `"nominal"` for the CasADi NMPCs), `moves`
+    (input moves over the horizon) and `qp_backend` (the class of an `IterativeMPC`'s QP
+    backend; `"casadi"` for the CasADi NMPCs) of `controller`."""
+    backend = getattr(controller, "backend", None)
     return {"prediction": getattr(controller, "prediction", "nominal"),
-            "moves": getattr(controller, "n_moves", controller.horizon)}
+            "moves": getattr(controller, "n_moves", controller.horizon),
+            "qp_backend": "casadi" if backend is None else type(backend).__name__}
 
 
 def float32_vs_float64(ref64: Any, ref32: Any) -> dict[str, Any]:

@@ -9,7 +9,8 @@ randomized as `kbjax montecarlo` does (seed 0), in one run:
   `compile_s` is the compilation of its scan (apart from the rate), `episode_steps_per_second`
   the rate after it. `--processes N` runs it as N processes on this machine (a jax.distributed
   run on localhost, `B / N` episodes each; one XLA CPU process keeps about one core busy);
-- `osqp`: the episodes one after another with the OSQP controller (`run_sequential`),
+- `osqp`: the episodes one after another with the controller solving with OSQP (`run_sequential`,
+  `qp_backend=OSQPBackend`: the algorithm the batched engine's JAX ADMM reproduces),
   `--osqp-episodes` of them for `--steps` samples (its compilation apart too).
 
 `--precision` (default `float64`; several allowed) sets the batched controller's arithmetic
@@ -76,13 +77,13 @@ def bench(args, distributed):
     import kbjax  # noqa: F401  (float64)
     from kbjax.checkpoint import load_model
     from kbjax.montecarlo import Batched, BatchedMPC, draw_episodes, run_batched, run_sequential
-    from kbjax.mpc import kbmpc
+    from kbjax.mpc import OSQPBackend, kbmpc
     from kbjax.planning import load_reference
     from kbjax.systems import TractorTrailer
 
     ref = load_reference(args.reference)
     model, _ = load_model(args.model, TractorTrailer())
-    system, controller = model.lifting.system, kbmpc(model)
+    system, controller = model.lifting.system, kbmpc(model, qp_backend=OSQPBackend)
     n_dev = len(jax.devices())
     result = {"device": str(jax.devices()[0]), "devices": n_dev, "processes": jax.process_count(),
               "machine": platform.processor() or platform.machine(),

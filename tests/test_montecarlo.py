@@ -38,7 +38,7 @@ from kbjax.montecarlo import (
     run_batched,
     run_sequential,
 )
-from kbjax.mpc import MPCConfig, jax_qp, kbmpc, lmpc
+from kbjax.mpc import MPCConfig, OSQPBackend, jax_qp, kbmpc, lmpc
 from kbjax.mpc.controllers import apply_increment, build_qp
 from kbjax.mpc.jax_qp import WarmStart, solve_qp, solve_qp_batch
 from kbjax.planning import save_reference
@@ -63,7 +63,8 @@ def reference(tractor):
 
 @pytest.fixture(scope="module")
 def controller(model):
-    return kbmpc(model, MPCConfig(horizon=HORIZON))
+    """K-BMPC solving with OSQP, the algorithm the batched engine's JAX ADMM reproduces."""
+    return kbmpc(model, MPCConfig(horizon=HORIZON), qp_backend=OSQPBackend)
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ import kbjax
 from kbjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("jax", "jaxlib", "numpy", "equinox", "optax", "orbax", "scipy", "matplotlib", "osqp", "tqdm")
+HEAVY = ("jax", "jaxlib", "numpy", "equinox", "optax", "orbax", "scipy", "matplotlib", "osqp", "daqp", "tqdm")
 
 
 def _python(code, cwd=None):

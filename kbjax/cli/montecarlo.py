@@ -36,8 +36,9 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
         "episodes.npz (per-episode results), histograms.png, trajectories.png, metrics.png into --out. The jax "
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
-        "OSQP controller of `kbjax track` (the only backend for kbmpc-adaptive, whose model changes at "
-        "every step). A study in which every step's QP failed writes its files and then exits with an error.",
+        "controller of `kbjax track`, its QPs solved by OSQP (the only backend for kbmpc-adaptive, whose "
+        "model changes at every step). A study in which every step's QP failed writes its files and then "
+        "exits with an error.",
     )
     p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
     p.add_argument("--controller", required=True, choices=("kbmpc", "kbmpc-adaptive", "lmpc"),
@@ -154,7 +155,7 @@ def _run(args):
 
     from ..montecarlo import Randomization, Track, run
     from ..montecarlo.partial import PartialRun
-    from ..mpc import kbmpc, lmpc
+    from ..mpc import OSQPBackend, kbmpc, lmpc
     from ..planning import load_reference
     from ..studies.montecarlo_study import write_study
     from ..systems import TractorTrailer
@@ -163,16 +164,17 @@ def _run(args):
     if args.controller in KBM_CONTROLLERS:
         model = load_tractor_kbm(args.model, ref.dt)
     config = mpc_config(args.horizon, args.moves)
+    qp = OSQPBackend if args.backend == "osqp" else None  # the batched engine has its own solver
     if args.controller == "kbmpc":
-        controller = kbmpc(model, config, relift=args.relift)
+        controller = kbmpc(model, config, relift=args.relift, qp_backend=qp)
     elif args.controller == "kbmpc-adaptive":
         from ..mpc.adaptive import kbmpc_adaptive
         from ..parametric import build_family
 
         family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=not args.quiet)
-        controller = kbmpc_adaptive(family, config)
+        controller = kbmpc_adaptive(family, config, qp_backend=qp)
     else:
-        controller = lmpc(TractorTrailer(), ref.dt, config)
+        controller = lmpc(TractorTrailer(), ref.dt, config, qp_backend=qp)
     randomization = Randomization(tuple(args.mu_range), tuple(args.kappa_range), args.position_offset,
                                   args.heading_offset, None if args.noise_std is None else tuple(args.noise_std))
     steps = len(ref.y) - 1 if args.steps is None else args.steps

@@ -124,4 +124,4 @@ class Sequential(AbstractEngine):
                                             track.n_steps, progress)
 
     def info(self) -> dict:
-        return {"backend": "osqp", "devices": ["cpu (OSQP)"], "chunk": self.chunk}
+        return {"backend": "osqp", "devices": ["cpu (sequential)"], "chunk": self.chunk}

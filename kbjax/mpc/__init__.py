@@ -3,10 +3,10 @@
 Notation as in `kbjax`: `N_p` horizon, `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` the estimate the
 problem is linearized along, `du: (N_p m,)` the stacked input increment of the QP. The data
 flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` (dense QP) ->
-`osqp_backend` (solve; `qp` the backend interface, result and status that `jax_qp` shares) ->
-`controllers` (Algorithm 1, LMPC, NMPC; `adaptive` the adaptive K-BMPC); `domain` the training domain
-a KBM controller checks its states against; `precision` the float precision of a controller's
-jitted arithmetic (float64, or float32 for K-BMPC).
+`daqp_backend` or `osqp_backend` (solve; `qp` the backend interface, result and status that
+`jax_qp` shares) -> `controllers` (Algorithm 1, LMPC, NMPC; `adaptive` the adaptive K-BMPC);
+`domain` the training domain a KBM controller checks its states against; `precision` the float
+precision of a controller's jitted arithmetic (float64, or float32 for K-BMPC).
 """
 
 from .condense import QP as QP
@@ -26,6 +26,7 @@ from .controllers import kbmpc as kbmpc
 from .controllers import lmpc as lmpc
 from .controllers import nmpc as nmpc
 from .controllers import nmpc_config as nmpc_config
+from .daqp_backend import DAQPBackend as DAQPBackend
 from .domain import OutOfDomainWarning as OutOfDomainWarning
 from .domain import training_domain as training_domain
 from .linearize import Linearization as Linearization
@@ -42,6 +43,6 @@ from .qp import QPStatus as QPStatus
 
 __all__ = ["QP", "Sensitivities", "condense", "constraint_pattern", "dual_shift_order", "soften",
            "state_sensitivities", "linear_rollout", "CONTROLLERS", "AbstractController", "IterativeMPC", "MPCState",
-           "StepInfo", "kbmpc", "lmpc", "nmpc", "nmpc_config", "OutOfDomainWarning", "training_domain",
+           "StepInfo", "kbmpc", "lmpc", "nmpc", "nmpc_config", "DAQPBackend", "OutOfDomainWarning", "training_domain",
            "Linearization", "linearize", "step_jacobians", "OSQPBackend", "OSQPSettings", "Constraints", "MPCConfig",
            "constraints_from_system", "AbstractQPBackend", "QPSolution", "QPStatus"]

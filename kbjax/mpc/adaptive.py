@@ -17,11 +17,12 @@ step's first QP.
 
 The controller state `AdaptiveState` holds the MPC state, the estimator state (the parameter
 estimate) and the last transition's start; the step's model is a function of that state alone
-and lives only in the step's local variables. Only the sequential OSQP driver runs it: the
+and lives only in the step's local variables. Only the sequential driver runs it: the
 batched loop of `kbjax.montecarlo` takes a fixed `MPCProblem`.
 """
 
 import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -33,6 +34,7 @@ from ..parametric import ParametricKBM, as_family
 from .controllers import IterativeMPC, MPCState, StepInfo, step_qp
 from .osqp_backend import OSQPSettings
 from .problem import Constraints, MPCConfig
+from .qp import AbstractQPBackend
 
 __all__ = ["AdaptiveState", "AdaptiveKBMPC", "kbmpc_adaptive"]
 
@@ -69,14 +71,14 @@ def _with_matrices(leaves, matrix_index, matrices):
 
 class AdaptiveKBMPC(IterativeMPC):
     """K-BMPC with the KBM of `family` (a `ParametricKBM`) at the online estimate of `estimator`
-    (a `ParamEstimator` of the family's parameters); `config`, `constraints`, `osqp_settings`
-    as for `IterativeMPC`. `offline` is the family at the estimator's prior."""
+    (a `ParamEstimator` of the family's parameters); `config`, `constraints`, `osqp_settings`,
+    `qp_backend` as for `IterativeMPC`. `offline` is the family at the estimator's prior."""
 
     adapts_model = True
 
     def __init__(self, family: ParametricKBM, estimator: ParamEstimator, config: MPCConfig | None = None,
                  constraints: Constraints | None = None, osqp_settings: OSQPSettings | None = None,
-                 name: str = "kbmpc-adaptive") -> None:
+                 name: str = "kbmpc-adaptive", qp_backend: Callable[..., AbstractQPBackend] | None = None) -> None:
         as_family(family)
         if not isinstance(estimator, ParamEstimator):
             raise InvalidInputError(f"estimator must be a kbjax.estimator.ParamEstimator, "
@@ -87,7 +89,7 @@ class AdaptiveKBMPC(IterativeMPC):
                                     f"{family.names}, dt {family.dt})")
         self.family, self.estimator = family, estimator
         self.offline = family.at(estimator.prior)
-        super().__init__(self.offline, family.system, config, constraints, osqp_settings, name)
+        super().__init__(self.offline, family.system, config, constraints, osqp_settings, name, qp_backend=qp_backend)
         # `IterativeMPC`'s jitted calls take the problem as its flat leaves: a step's leaves are
         # the offline ones with the member's A, B, H (same shapes and treedef, so nothing
         # recompiles); `problem` keeps the offline model.
@@ -133,12 +135,15 @@ class AdaptiveKBMPC(IterativeMPC):
 
 
 def kbmpc_adaptive(family: ParametricKBM, config: MPCConfig | None = None, constraints: Constraints | None = None,
-                   osqp_settings: OSQPSettings | None = None, **estimator_options: Any) -> AdaptiveKBMPC:
+                   osqp_settings: OSQPSettings | None = None,
+                   qp_backend: Callable[..., AbstractQPBackend] | None = None,
+                   **estimator_options: Any) -> AdaptiveKBMPC:
     """Adaptive K-BMPC with `family` (a `ParametricKBM`) and a `ParamEstimator` of its
     parameters, bounded by its identification box, with `estimator_options` (`prior`,
-    `prior_std`, `noise_std`, `forgetting`, `max_step`, `min_information`)."""
+    `prior_std`, `noise_std`, `forgetting`, `max_step`, `min_information`); `osqp_settings` and
+    `qp_backend` as for `IterativeMPC`."""
     as_family(family)
     low, high = np.array(family.box).T
     estimator = ParamEstimator(family.system, family.dt, family.names, fixed=dict(family.fixed), low=low, high=high,
                                **estimator_options)
-    return AdaptiveKBMPC(family, estimator, config, constraints, osqp_settings)
+    return AdaptiveKBMPC(family, estimator, config, constraints, osqp_settings, qp_backend=qp_backend)

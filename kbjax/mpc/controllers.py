@@ -23,12 +23,15 @@ The three controllers differ only in the prediction model and the iteration limi
 
 Every controller is an `AbstractController`: its state (for `IterativeMPC` the `MPCState`,
 estimate and the QP's dual warm start) is an explicit value, `init(x0, u0) -> state`,
-`step(state, x, y_ref) -> (u, state, info)`. The OSQP workspace (`AbstractQPBackend`) is the
-one stateful part. A QP that OSQP does not solve (infeasible, iteration limit, non-finite
-data) ends the step's iterations: the controller keeps the estimate it had (at the first
-iteration, the shifted previous plan), applies its first input clipped to the bounds, and
-counts the failure in `info`; `restart_if_broken` is what then happens to a broken estimate
-(the fallback policy the batched loop of `kbjax.montecarlo` shares).
+`step(state, x, y_ref) -> (u, state, info)`. The QP backend's workspace (`AbstractQPBackend`)
+is the one stateful part. The QPs are solved by DAQP (`daqp_backend`, a dense active-set
+solver: exact, and at these sizes several times faster than OSQP) unless OSQP is asked for
+(`qp_backend=OSQPBackend`, or `osqp_settings`; NMPC solves with OSQP). A QP that the backend
+does not solve (infeasible, iteration limit, non-finite data) ends the step's iterations: the
+controller keeps the estimate it had (at the first iteration, the shifted previous plan),
+applies its first input clipped to the bounds, and counts the failure in `info`;
+`restart_if_broken` is what then happens to a broken estimate (the fallback policy the batched
+loop of `kbjax.montecarlo` shares).
 
 Safety (`MPCConfig`, `IterativeMPC`): with `soft_output_weight` the output rows are soft
 (`condense.soften`), so a plant pushed outside the constraint set leaves the QP feasible; the
@@ -79,12 +82,13 @@ from .condense import (
     soften,
     state_sensitivities,
 )
+from .daqp_backend import DAQPBackend
 from .domain import outside_test, training_domain, warn_outside
 from .linearize import linearize
 from .osqp_backend import OSQPBackend, OSQPSettings
 from .precision import check_precision, clipped_float64, in_precision, to_float32
 from .problem import FULL_RESOLUTION_UP_TO, Constraints, MPCConfig, constraints_from_system
-from .qp import QPStatus, accepted
+from .qp import AbstractQPBackend, QPStatus, accepted
 
 __all__ = ["AbstractController", "MPCProblem", "MPCState", "StepInfo", "IterativeMPC", "build_qp", "objective",
            "apply_increment", "estimate_defect", "shift_estimate", "restart_if_broken", "step_qp", "kbmpc",
@@ -315,13 +319,17 @@ class IterativeMPC(AbstractController):
     - `system`: the plant's `ControlAffineSystem` (sizes, input limits, default constraints).
     - `config`: `MPCConfig` (the paper's tuning if omitted).
     - `constraints`: `Constraints` (from `system` if omitted).
-    - `osqp_settings`: `OSQPSettings` overriding `osqp_backend.DEFAULT_OSQP_SETTINGS`.
+    - `osqp_settings`: `OSQPSettings` overriding `osqp_backend.DEFAULT_OSQP_SETTINGS`; given,
+      the QPs are solved with OSQP (`qp_backend` `None` or `OSQPBackend`).
     - `name`: a label.
     - `domain`: the states the model is trusted on, `LinearConstraints` on the state; `"model"`
       (default) the model's training domain (`domain.training_domain`: a KBM's; none for the
       nominal model), `None` no check.
     - `precision`: `"float64"` (default) or, for a KBM, `"float32"`: the jitted linearization,
-      condensing and update in float32 (`kbjax.mpc.precision`); OSQP solves in float64.
+      condensing and update in float32 (`kbjax.mpc.precision`); the QP is solved in float64.
+    - `qp_backend`: the class (or factory `(n, A_pattern, P_pattern, **settings) ->
+      AbstractQPBackend`) of the QP solver; `None` (default): `DAQPBackend`, or `OSQPBackend`
+      when `osqp_settings` is given. The controller's `backend` is its instance.
 
     **Attributes** (besides `AbstractController`'s): `n_moves` (input moves over the horizon),
     `prediction` (how the model predicts: its class name; `kbmpc` says `"lifted"` or
@@ -331,7 +339,7 @@ class IterativeMPC(AbstractController):
     def __init__(self, model: AbstractLiftedModel, system: ControlAffineSystem, config: MPCConfig | None = None,
                  constraints: Constraints | None = None, osqp_settings: OSQPSettings | None = None,
                  name: str = "mpc", domain: str | LinearConstraints | None = "model",
-                 precision: str = "float64") -> None:
+                 precision: str = "float64", qp_backend: Callable[..., AbstractQPBackend] | None = None) -> None:
         config = MPCConfig() if config is None else config
         constraints = constraints_from_system(system) if constraints is None else constraints
         if not isinstance(config, MPCConfig):
@@ -356,9 +364,15 @@ class IterativeMPC(AbstractController):
                    condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
                                       soft, moves) + step_program_bytes(self.horizon, N, self.m, moves))
         pattern = constraint_pattern(constraints, self.horizon, soft=soft, blocks=blocks)
-        self.backend = OSQPBackend(pattern.shape[1], pattern,
-                                   hessian_pattern(constraints, self.horizon, self.m, soft=soft, blocks=blocks),
-                                   **(osqp_settings or {}))
+        if qp_backend is None:
+            qp_backend = DAQPBackend if osqp_settings is None else OSQPBackend
+        elif osqp_settings is not None and qp_backend is not OSQPBackend:
+            raise InvalidInputError(f"osqp_settings apply to OSQPBackend, but qp_backend is {qp_backend!r}")
+        self.backend = qp_backend(pattern.shape[1], pattern,
+                                  hessian_pattern(constraints, self.horizon, self.m, soft=soft, blocks=blocks),
+                                  **(osqp_settings or {}))
+        if not isinstance(self.backend, AbstractQPBackend):
+            raise InvalidInputError(f"qp_backend must make an AbstractQPBackend, got {type(self.backend).__name__}")
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
         self._n_s = n_slacks(constraints, self.horizon) if soft else 0
         self._dual_order = dual_shift_order(constraints, self.horizon, soft)
@@ -402,7 +416,7 @@ class IterativeMPC(AbstractController):
         return out
 
     def reset(self) -> None:
-        """Forget the adapted step size of the OSQP workspace (`OSQPBackend.reset`)."""
+        """Reset the QP backend's workspace (`OSQPBackend.reset` forgets OSQP's adapted step size)."""
         self.backend.reset()
 
     def init(self, x0: np.ndarray, u0: np.ndarray | None = None) -> MPCState:
@@ -513,10 +527,11 @@ class IterativeMPC(AbstractController):
 
 def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constraints: Constraints | None = None,
           osqp_settings: OSQPSettings | None = None, domain: str | LinearConstraints | None = "model",
-          precision: str = "float64", relift: bool | None = None) -> IterativeMPC:
+          precision: str = "float64", relift: bool | None = None,
+          qp_backend: Callable[..., AbstractQPBackend] | None = None) -> IterativeMPC:
     """K-BMPC (Algorithm 1) with the identified `KBM` `model` (or a `ReliftedKBM` of one); the
-    paper's tuning by default; `domain` (the model's training domain) and `precision` as in
-    `IterativeMPC`.
+    paper's tuning by default; `domain` (the model's training domain), `precision` and
+    `qp_backend` (DAQP by default, OSQP with `osqp_settings`) as in `IterativeMPC`.
 
     `relift`: predict with `kbjax.relifted.ReliftedKBM(model)`, the KBM whose predicted state is
     lifted again at every step (a model of the `n_x` states, linearized like LMPC's); `False`
@@ -540,17 +555,19 @@ def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constrain
         raise InvalidInputError(f"precision {precision!r}: the re-lifted K-BMPC (relift=True, the default beyond "
                                 f"{LONG_HORIZON} steps) runs in float64; pass relift=False for the lifted one")
     controller = IterativeMPC(model if relifted is None else relifted, model.system, config, constraints,
-                              osqp_settings, name="kbmpc", domain=domain, precision=precision)
+                              osqp_settings, name="kbmpc", domain=domain, precision=precision, qp_backend=qp_backend)
     controller.prediction = "lifted" if relifted is None else "re-lifted"
     return controller
 
 
 def lmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None = None,
          constraints: Constraints | None = None, params: Any = None,
-         osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
-    """LMPC: the nominal RK4 model (or `params`) iteratively linearized like K-BMPC."""
+         osqp_settings: OSQPSettings | None = None,
+         qp_backend: Callable[..., AbstractQPBackend] | None = None) -> IterativeMPC:
+    """LMPC: the nominal RK4 model (or `params`) iteratively linearized like K-BMPC (its QP
+    backend chosen the same way, `IterativeMPC`)."""
     return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, osqp_settings,
-                        name="lmpc")
+                        name="lmpc", qp_backend=qp_backend)
 
 
 def _nominal_model(system, dt, params):
@@ -584,7 +601,8 @@ def nmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None
          osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """NMPC: the nominal model (or `params`, e.g. the plant's true ones for an oracle) solved to
     convergence by SQP; `config` defaults to `nmpc_config()` (the paper's weights, iterated to
-    convergence); a given `config` is used as it is."""
+    convergence); a given `config` is used as it is. Its QPs are solved by OSQP to
+    `NMPC_OSQP_SETTINGS` (the solver its agreement with CasADi + IPOPT was measured with)."""
     config = nmpc_config() if config is None else config
     settings = {**NMPC_OSQP_SETTINGS, **(osqp_settings or {})}
     return IterativeMPC(_nominal_model(system, dt, params), system, config, constraints, settings, name="nmpc")

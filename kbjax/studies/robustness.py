@@ -35,7 +35,7 @@ from jax.typing import ArrayLike
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import Batched, Sequential, Track, run
 from kbjax.montecarlo.episodes import Randomization
-from kbjax.mpc import kbmpc, lmpc, nmpc, nmpc_config
+from kbjax.mpc import OSQPBackend, kbmpc, lmpc, nmpc, nmpc_config
 from kbjax.mpc.problem import MPCConfig
 from kbjax.systems import TractorTrailer
 
@@ -128,8 +128,12 @@ def condition_row(condition: str, controller: str, mc: "MonteCarloResult", syste
     return row
 
 
-def _controllers(names, model, system, dt, config, relift):
-    make = {"kbmpc": lambda: kbmpc(model, config, relift=relift), "lmpc": lambda: lmpc(system, dt, config),
+def _controllers(names, model, system, dt, config, relift, backend):
+    """The controllers `names`; with the `"osqp"` backend K-BMPC and LMPC solve with OSQP (else
+    with their default, DAQP: the batched engine does not use it)."""
+    qp = OSQPBackend if backend == "osqp" else None
+    make = {"kbmpc": lambda: kbmpc(model, config, relift=relift, qp_backend=qp),
+            "lmpc": lambda: lmpc(system, dt, config, qp_backend=qp),
             "nmpc": lambda: nmpc(system, dt, nmpc_config(config))}
     return {name: make[name]() for name in names}
 
@@ -189,7 +193,7 @@ def run_robustness(reference: "Reference", model: "KBM | None", settings: Robust
     if model is not None and abs(model.dt - reference.dt) > 1e-12:
         raise InvalidInputError(f"model: its dt {model.dt} s differs from the reference's {reference.dt} s")
     system = model.lifting.system if model is not None else TractorTrailer()
-    made = _controllers(controllers, model, system, reference.dt, config, settings.relift)
+    made = _controllers(controllers, model, system, reference.dt, config, settings.relift, backend)
     chunk = max(1, min(int(settings.chunk), -(-int(episodes) // len(jax.devices()))))
     start = time.perf_counter()
     rows = []
