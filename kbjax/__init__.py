@@ -28,6 +28,14 @@ kbjax sets it at that one moment only, so you can opt out after `import kbjax` w
 and `os.environ.pop("JAX_ENABLE_X64")` for child processes; kbjax's results are then not
 supported (its tests and tables are float64).
 
+CPU programs run inline: importing kbjax with jax already imported, or importing `kbjax.mpc`,
+turns off JAX's asynchronous dispatch on the CPU (`jax_cpu_enable_async_dispatch = False`)
+unless `KBJAX_ASYNC_DISPATCH=1` is in the environment. A controller step waits for each of its
+small jitted calls, and handing each to a worker thread costs more than the call itself: about
+30 us a call on one pinned core, 6 % of a K-BMPC step (`experiments/bench_control.py`). JAX reads
+the flag when it creates its CPU client (its first computation), so it applies only if that is
+later; import `kbjax.mpc` before computing to have it (`kbjax.cpu_dispatch`).
+
 The shipped model, `shipped_model_path()`, is package data: found the same way from any
 working directory, in an editable install and in an installed wheel.
 """
@@ -36,6 +44,8 @@ import os
 import sys
 import types
 from importlib import import_module
+
+from . import cpu_dispatch as _cpu_dispatch
 
 __version__ = "0.1.0"
 
@@ -49,6 +59,7 @@ def _enable_x64() -> None:
 
 
 _enable_x64()
+_cpu_dispatch.run_cpu_programs_inline()
 
 # name -> the module that defines it (or that it is: `_MODULES`); each loads on first access.
 _LAZY = {

@@ -74,6 +74,19 @@ print(jax.numpy.zeros(1).dtype)
     assert _python(code).split() == ["float64", "None", "float32"]
 
 
+@pytest.mark.parametrize("imports", ["import jax, kbjax", "import kbjax.mpc, jax", "import kbjax, jax, kbjax.mpc"])
+def test_cpu_programs_run_inline_unless_the_user_chose(imports):
+    """What `help(kbjax)` says: importing kbjax after jax, or kbjax.mpc, turns off jax's
+    asynchronous CPU dispatch; `KBJAX_ASYNC_DISPATCH=1` keeps it."""
+    code = f"{imports}; print(jax.config.read('jax_cpu_enable_async_dispatch'))"
+    env = {k: v for k, v in os.environ.items() if k != "KBJAX_ASYNC_DISPATCH"}
+    for chosen, expected in ((None, "False"), ("1", "True")):
+        run_env = {**env, "PYTHONPATH": str(ROOT), **({} if chosen is None else {"KBJAX_ASYNC_DISPATCH": chosen})}
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False, env=run_env)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == expected, (chosen, done.stdout)
+
+
 ENTRY_POINTS = {"simulate": "kbjax.simulate", "generate_dataset": "kbjax.dataset", "identify": "kbjax.identify",
                 "KBM": "kbjax.models", "plan": "kbjax.planning", "kbmpc": "kbjax.mpc",
                 "run_closed_loop": "kbjax.closed_loop"}
