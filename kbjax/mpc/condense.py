@@ -145,7 +145,8 @@ def state_sensitivities(lin: Linearization, stage_product: StageProduct | None =
     rows = lin.C.shape[0] if output_rows and lin.leading_output else N
     times_A = _stage_product(lin, stage_product)
     Zw = lin.dz0[:, None]  # columns du_0 .. du_{k-1} (the moves begun), then w_k
-    Z, w = [jnp.zeros((rows, n), lin.dz0.dtype)], [lin.dz0[:rows]]
+    # Each stage's columns are written into Z in place (one buffer, not a padded copy per stage).
+    Z, w = jnp.zeros((horizon + 1, rows, n), lin.dz0.dtype), [lin.dz0[:rows]]
     for k, starts in enumerate(block_starts(horizon, blocks)):
         p = times_A(k, Zw)
         if starts:
@@ -153,9 +154,9 @@ def state_sensitivities(lin: Linearization, stage_product: StageProduct | None =
         else:
             Zw = jnp.concatenate([p[:, : -1 - m], p[:, -1 - m : -1] + lin.B[k], p[:, -1:] + lin.c[k][:, None]],
                                  axis=1)
-        Z.append(jnp.pad(Zw[:rows, :-1], ((0, 0), (0, n - Zw.shape[1] + 1))))
+        Z = Z.at[k + 1, :, : Zw.shape[1] - 1].set(Zw[:rows, :-1])
         w.append(Zw[:rows, -1])
-    return Sensitivities(jnp.stack(Z), jnp.stack(w))
+    return Sensitivities(Z, jnp.stack(w))
 
 
 def linear_rollout(lin: Linearization, du: jax.Array, stage_product: StageProduct | None = None) -> jax.Array:
