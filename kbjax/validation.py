@@ -75,6 +75,11 @@ def check_array(name: str, value: object, shape: tuple[int | None, ...], *, fini
 
     `shape` is a tuple whose entries are ints (must match) or None (any size).
     """
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape:
+        # the common case of a controller step, checked with the fewest numpy calls
+        if finite and not np.isfinite(value).all():
+            check_finite(name, value, axes)
+        return value
     arr = as_real_array(name, value)
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
