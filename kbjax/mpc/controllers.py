@@ -262,7 +262,8 @@ _restart_if_broken = jax.jit(restart_if_broken)
 
 # The jitted parts of a step take the `MPCProblem` as its flat leaves and a static treedef:
 # flattening the equinox modules of the model on every call would cost more than the linear
-# algebra of a QP.
+# algebra of a QP. For the same reason they hand the `Sensitivities` on as the tuple `(Z, w)`
+# (an equinox module costs about 10 us more to return or to pass than a tuple of its arrays).
 
 
 def step_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
@@ -278,7 +279,8 @@ def step_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Arra
 def _qp(treedef, precision, leaves, x, y_ref, z_hat, u_hat):
     """`step_qp` of the problem with these leaves (the QP dense: OSQP's CSC gather is done in
     numpy, `OSQPBackend`)."""
-    return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
+    packed, sens, z0 = step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
+    return packed, (sens.Z, sens.w), z0
 
 
 def _increment_step(problem, z0, y_ref, z_hat, u_hat, sens, du):
@@ -292,13 +294,14 @@ def _increment_step(problem, z0, y_ref, z_hat, u_hat, sens, du):
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _update(treedef, precision, leaves, z0, y_ref, z_hat, u_hat, sens, du):
-    """Apply the increment (eq. 18): the new estimate, the estimate shifted for the next step
-    (eq. 19), and `[u, cost, defect]: (m + 2,)` float64, its first input (clipped to the
-    physical limits; 0, clipped, where it is not finite), cost (eq. 14) and defect in one array
-    (each array read on the host costs a transfer); the estimates in `precision`."""
+    """Apply the increment (eq. 18) with `sens = (Z, w)` (`Sensitivities`): the new estimate,
+    the estimate shifted for the next step (eq. 19), and `[u, cost, defect]: (m + 2,)` float64,
+    its first input (clipped to the physical limits; 0, clipped, where it is not finite), cost
+    (eq. 14) and defect in one array (each array read on the host costs a transfer); the
+    estimates in `precision`."""
     problem = jax.tree.unflatten(treedef, leaves)
     estimate, shifted, u, scalars = in_precision(precision, _increment_step, problem, z0, y_ref, z_hat, u_hat,
-                                                 sens, du)
+                                                 Sensitivities(*sens), du)
     u = clipped_float64(u, problem.u_min, problem.u_max)
     return estimate, shifted, jnp.concatenate([u, scalars.astype(jnp.float64)])
 
@@ -388,8 +391,7 @@ class IterativeMPC(AbstractController):
         self.n_moves = moves
         self.prediction = type(model).__name__
         n = n_variables(self.horizon, self.m, blocks)
-        self._no_increment = (Sensitivities(jnp.zeros((self.horizon + 1, N, n)),
-                                            jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
+        self._no_increment = ((jnp.zeros((self.horizon + 1, N, n)), jnp.zeros((self.horizon + 1, N))), jnp.zeros(n))
 
     def __repr__(self) -> str:
         blocks = self.config.blocks
@@ -505,14 +507,14 @@ class IterativeMPC(AbstractController):
         return u, MPCState(z_hat, u_hat, y), info, model_state
 
     def _first_qp(self, model_state, x, y_ref, z_hat, u_hat):
-        """The step's first `_qp` call, `(packed QP, Sensitivities, lifted x)` (`step_qp`), with
+        """The step's first `_qp` call, `(packed QP, (Z, w) of the Sensitivities, lifted x)`, with
         the problem leaves the step's later calls use and the model state after it (the model
         is fixed here: `self._leaves`, `None`)."""
         return self._timed("qp_build", _qp, self._treedef, self.precision, self._leaves, x, y_ref, z_hat,
                            u_hat), self._leaves, None
 
     def _check_state(self, state):
-        shapes = self._no_increment[0].w.shape, (self.horizon, self.m), (self.backend.n_c,)
+        shapes = self._no_increment[0][1].shape, (self.horizon, self.m), (self.backend.n_c,)
         if not (isinstance(state, MPCState)
                 and (np.shape(state.z_hat), np.shape(state.u_hat), np.shape(state.y_dual)) == shapes):
             got = (tuple(np.shape(getattr(state, k, None)) for k in ("z_hat", "u_hat", "y_dual"))
