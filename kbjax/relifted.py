@@ -81,8 +81,21 @@ class ReliftedKBM(AbstractLiftedModel):
     def lift(self, x: jax.Array) -> jax.Array:
         return x
 
+    def state_rows_of(self) -> tuple[jax.Array, jax.Array]:
+        """`(G: (n_x, (m+1) N), B: (n_x, m))`: the rows `S` of `[A | H_1 | .. | H_m]` and of `B`,
+        the only rows of the KBM a step needs."""
+        kbm, rows = self.kbm, np.asarray(self.rows)
+        return jnp.concatenate([kbm.A[rows], *kbm.H[:, rows]], axis=1), kbm.B[rows]
+
     def step(self, x: jax.Array, u: jax.Array) -> jax.Array:
-        return self.kbm.step(self.kbm.lift(x), u)[np.asarray(self.rows)]
+        return _relifted_step(self.kbm.lift, *self.state_rows_of(), x, u)
+
+    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
+        """The states `(S, n_x)` after each step from `z0: (n_x,)` under `us: (S, m)`, rolled
+        (`lax.scan`), the state rows of the KBM taken once."""
+        G, B = self.state_rows_of()
+        step = lambda x, u: (_relifted_step(self.kbm.lift, G, B, x, u),) * 2  # noqa: E731
+        return jax.lax.scan(step, z0, us)[1]
 
     def output(self, x: jax.Array) -> jax.Array:
         return self.kbm.system.output(x)
@@ -100,3 +113,10 @@ class ReliftedKBM(AbstractLiftedModel):
 
         A, B, f = jax.vmap(stage)(z_hat[:-1], u_hat)
         return A, B, f - z_hat[1:]
+
+
+def _relifted_step(lift, G: jax.Array, B: jax.Array, x: jax.Array, u: jax.Array) -> jax.Array:
+    """`S (A psi + B u + sum_j u_j H_j psi)` with `psi = lift(x)` from the state rows
+    `(G, B)` (`ReliftedKBM.state_rows_of`): one product of `n_x` rows."""
+    psi = lift(x)
+    return G @ jnp.concatenate([psi, *(u[j] * psi for j in range(u.shape[0]))]) + B @ u
