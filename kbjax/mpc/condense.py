@@ -196,7 +196,6 @@ def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: j
     Q, R, Q_N = weights
     horizon, m = u_hat.shape
     n = n_variables(horizon, m, blocks)
-    T = move_matrix(horizon, m, blocks)
     if lin.leading_output:  # C = [I, 0]: a slice, not a product
         n_y = lin.C.shape[0]
         S, y_lin = sens.Z[:, :n_y], lin.y_hat + sens.w[:, :n_y]
@@ -212,22 +211,20 @@ def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: j
     WS = jnp.concatenate([jnp.einsum("ab,kbd->kad", Q, S[1:-1]), (Q_N @ S[-1])[None]])
     We = jnp.concatenate([e[:-1] @ Q, (e[-1] @ Q_N)[None]])
     S_flat, WS_flat = S[1:].reshape(horizon * n_y, n), WS.reshape(horizon * n_y, n)
-    R_bar = jnp.kron(jnp.eye(horizon), R)
-    u_flat = u_hat.reshape(-1)
-    R_u = R_bar @ u_flat
-    J0 = jnp.sum(e * We) + u_flat @ R_bar @ u_flat
-    if T is not None:
-        T = jnp.asarray(T, R.dtype)
-        R_bar, R_u = T.T @ R_bar @ T, T.T @ R_u
+    # The input weight R_bar = I (x) R and the input rows' selection I (x) F in the variables:
+    # with move blocks (du = T dv, T = M (x) I), T' R_bar T = (M'M) (x) R = diag(block lengths) (x) R
+    # and (I (x) F) T = M (x) F, formed without the (N_p m)-square products.
+    M = np.eye(horizon) if blocks is None else np.eye(len(blocks))[stage_blocks(horizon, blocks)]
+    Ru = u_hat @ R.T  # (N_p, m): R u_k
+    J0 = jnp.sum(e * We) + jnp.sum(u_hat * Ru)
+    R_bar = jnp.kron(jnp.asarray(np.diag(M.sum(axis=0)), R.dtype), R)
     P = 2.0 * (S_flat.T @ WS_flat + R_bar)
-    q = 2.0 * (S_flat.T @ We.reshape(-1) + R_u)
+    q = 2.0 * (S_flat.T @ We.reshape(-1) + (jnp.asarray(M.T, Ru.dtype) @ Ru).reshape(-1))
 
     n_in = constraints.n_input_rows
     E_in, F_in, E_out = constraints.E[:n_in], constraints.F[:n_in], constraints.E[n_in:]
     # Input rows at k = 0..N_p-1: E S_k + F (selecting du_k); offsets E y_lin_k + F u_hat_k.
-    F_sel = jnp.einsum("kj,rm->krjm", jnp.eye(horizon), F_in).reshape(horizon * n_in, horizon * m)
-    if T is not None:
-        F_sel = F_sel @ T
+    F_sel = jnp.kron(jnp.asarray(M, F_in.dtype), F_in)
     A_in = jnp.einsum("ry,kyd->krd", E_in, S[:-1]).reshape(-1, n) + F_sel
     off_in = y_lin[:-1] @ E_in.T + u_hat @ F_in.T
     # Output rows at k = 1..N_p.
