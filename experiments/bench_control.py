@@ -2,7 +2,7 @@
 
     taskset -c 0 python experiments/bench_control.py [--horizons 20 40 80] [--scenario reverse_parking]
         [--reference REF.npz] [--steps S] [--split-steps 400] [--adaptive] [--controllers kbmpc lmpc ...]
-        [--full-resolution]
+        [--full-resolution] [--rounds R]
 
 Run it pinned to one core (`taskset -c 0`): every controller here is sequential, and pinning
 keeps jax, the QP solvers and the CasADi solvers from spreading over cores differently.
@@ -27,6 +27,11 @@ K-BMPC and LMPC a second, instrumented run of `--split-steps` steps splits each 
   default; OSQP's include the update of its numbers, the refactorization and the ADMM);
 - `update`: the jitted increment, defect, cost and shift;
 - `python`: the rest of the step (the driver's Python, argument checks, conversions).
+
+With `--rounds R` every closed loop runs R times, round after round over all horizons and
+controllers, every other round in reverse order, and each entry's step times are those of all
+rounds (`time_rounds`): the machine's speed drifts within minutes, and the ratios between
+horizons and controllers should not depend on which of them ran in a slow minute.
 
 The instrumented calls wait for their results, so the split's total is a little above the
 plain run's. With `--adaptive` the adaptive K-BMPC (`kbjax.mpc.adaptive`, its parametric
@@ -133,8 +138,8 @@ def split(controller, system, ref, params, steps):
     return out
 
 
-def bench_horizon(horizon, system, ref, params, kbm, args):
-    """The JSON entry of one horizon N_p (module docstring)."""
+def controllers_at(horizon, system, ref, kbm, args):
+    """`{name: build}`: the controllers timed at look-ahead `horizon` (module docstring)."""
     config = MPCConfig(horizon=horizon)
     full = MPCConfig(horizon=horizon, moves="full")
     make = {
@@ -156,13 +161,43 @@ def bench_horizon(horizon, system, ref, params, kbm, args):
         make["kbmpc_adaptive"] = lambda: kbmpc_adaptive(family, config)
     if args.controllers:
         make = {name: build for name, build in make.items() if name in args.controllers}
-    out, results = {"load_avg_1min_start": os.getloadavg()[0], "moves": config.n_moves}, {}
-    for name, build in make.items():
-        controller = build()
-        cpu_ms = record_cpu_time(controller)
-        result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
+    return make
+
+
+def time_rounds(runs, system, ref, params, args):
+    """Run every closed loop of `runs` (`{(horizon, name): build}`) `args.rounds` times, the
+    rounds in alternating order (the second one backwards); returns `{(horizon, name):
+    (controller, last result, step ms of all rounds, step CPU ms of all rounds, load averages)}`.
+
+    On a shared machine whose speed drifts within minutes, one closed loop after the other
+    would give each horizon and controller a different share of the slow and the fast periods;
+    alternating rounds give them about the same. Every round is the same closed loop (the
+    controllers are deterministic), so the metrics are the last round's."""
+    timed = {key: [build(), None, [], [], []] for key, build in runs.items()}
+    order = list(timed)
+    for round_ in range(args.rounds):
+        for key in order if round_ % 2 == 0 else order[::-1]:
+            entry = timed[key]
+            controller = entry[0]
+            cpu_ms = record_cpu_time(controller)
+            entry[4].append(os.getloadavg()[0])
+            result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
+            del controller.step  # the instance attribute `record_cpu_time` set
+            entry[1] = result
+            entry[2].extend(result.solve_ms)
+            entry[3].extend(cpu_ms[2:])
+    return {key: tuple(entry) for key, entry in timed.items()}
+
+
+def horizon_entry(horizon, timed, make, system, ref, params, args):
+    """The JSON entry of one horizon N_p (module docstring) from its closed loops `timed`
+    (`time_rounds`, keyed by controller name)."""
+    config = MPCConfig(horizon=horizon)
+    loads = [load for entry in timed.values() for load in entry[4]]
+    out, results = {"load_avg_1min_start": loads[0], "moves": config.n_moves}, {}
+    for name, (controller, result, step_ms, cpu_ms, _) in timed.items():
         m = result.metrics
-        out[name] = {"step_ms": distribution(result.solve_ms), "step_cpu_ms": distribution(cpu_ms[2:]),
+        out[name] = {"step_ms": distribution(step_ms), "step_cpu_ms": distribution(cpu_ms),
                      **parametrization(controller), **{key: m[key] for key in ACCURACY}}
         results[name] = result
     for name in ("kbmpc", "lmpc"):
@@ -220,9 +255,16 @@ def main():
     parser.add_argument("--full-resolution", action="store_true",
                         help="also run K-BMPC and LMPC at full resolution (kbmpc_full, lmpc_full)")
     parser.add_argument("--controllers", nargs="+", help="run only these controllers (default: all)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="times each closed loop runs, in alternating order over all horizons and controllers "
+                             "(default 1; the step times of all rounds are pooled)")
     args = parser.parse_args()
     if min(args.horizons) < 1:
         parser.error(f"--horizons must be >= 1, got {args.horizons}")
+    if len(set(args.horizons)) < len(args.horizons):
+        parser.error(f"--horizons must differ, got {args.horizons}")
+    if args.rounds < 1:
+        parser.error(f"--rounds must be >= 1, got {args.rounds}")
     system = TractorTrailer()
     start = time.perf_counter()
     ref = load_reference(args.reference) if args.reference else plan(SCENARIOS[args.scenario])
@@ -230,9 +272,14 @@ def main():
     params = system.make_params(mu=0.98, kappa=0.94)
     kbm, _ = load_model(CHECKPOINT, system)
     out = {"reference": args.reference or f"planned {args.scenario}", "plan_s": round(plan_s, 2),
-           "steps": args.steps or len(ref.y) - 1, "affinity": sorted(os.sched_getaffinity(0)), "horizons": {}}
-    for horizon in args.horizons:
-        out["horizons"][str(horizon)] = bench_horizon(horizon, system, ref, params, kbm, args)
+           "steps": args.steps or len(ref.y) - 1, "rounds": args.rounds, "affinity": sorted(os.sched_getaffinity(0)),
+           "horizons": {}}
+    makes = {horizon: controllers_at(horizon, system, ref, kbm, args) for horizon in args.horizons}
+    timed = time_rounds({(horizon, name): build for horizon, make in makes.items() for name, build in make.items()},
+                        system, ref, params, args)
+    for horizon, make in makes.items():
+        entry = {name: timed[horizon, name] for name in make}
+        out["horizons"][str(horizon)] = horizon_entry(horizon, entry, make, system, ref, params, args)
     first = out["horizons"][str(args.horizons[0])]
     for horizon in args.horizons[1:]:
         entry = out["horizons"][str(horizon)]
