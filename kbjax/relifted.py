@@ -102,16 +102,19 @@ class ReliftedKBM(AbstractLiftedModel):
 
     def linearize_dynamics(self, z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The stage Jacobians and defects along `(z_hat: (N_p+1, n_x), u_hat: (N_p, m))` in closed
-        form (module docstring): `(A: (N_p, n_x, n_x), B: (N_p, n_x, m), c: (N_p, n_x))`."""
+        form (module docstring): `(A: (N_p, n_x, n_x), B: (N_p, n_x, m), c: (N_p, n_x))`. The
+        lifting and its Jacobian are evaluated on all stages at once (the lifting takes a batch
+        of states, `(n_x, N_p)`), one tangent per state component."""
         kbm, rows = self.kbm, np.asarray(self.rows)
         A_s, B_s, H_s = kbm.A[rows], kbm.B[rows], kbm.H[:, rows]
-
-        def stage(x, u):
-            psi, J = kbm.lift(x), jax.jacfwd(kbm.lift)(x)
-            A_u = A_s + jnp.einsum("j,jnk->nk", u, H_s)
-            return A_u @ J, B_s + jnp.einsum("jnk,k->nj", H_s, psi), A_u @ psi + B_s @ u
-
-        A, B, f = jax.vmap(stage)(z_hat[:-1], u_hat)
+        x = z_hat[:-1].T
+        psi, lift_tangent = jax.linearize(kbm.lift, x)  # psi: (N, N_p)
+        unit = lambda i: jnp.zeros_like(x).at[i].set(1.0)  # noqa: E731
+        J = jax.vmap(lambda i: lift_tangent(unit(i)))(jnp.arange(x.shape[0]))  # (n_x, N, N_p): d psi / d x_i
+        A_u = A_s + jnp.einsum("kj,jnl->knl", u_hat, H_s)  # (N_p, n_x, N)
+        A = jnp.einsum("knl,ilk->kni", A_u, J)
+        B = B_s + jnp.einsum("jnl,lk->knj", H_s, psi)
+        f = jnp.einsum("knl,lk->kn", A_u, psi) + u_hat @ B_s.T
         return A, B, f - z_hat[1:]
 
 
