@@ -54,6 +54,7 @@ the first one's.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -164,42 +165,52 @@ def controllers_at(horizon, system, ref, kbm, args):
     return make
 
 
+@dataclasses.dataclass
+class ClosedLoops:
+    """One controller's closed loops over the rounds (`time_rounds`): the metrics are the last
+    round's `result`, the times those of all rounds."""
+
+    controller: Any
+    result: Any = None
+    step_ms: list[float] = dataclasses.field(default_factory=list)
+    cpu_ms: list[float] = dataclasses.field(default_factory=list)
+    loads: list[float] = dataclasses.field(default_factory=list)
+
+
 def time_rounds(runs, system, ref, params, args):
     """Run every closed loop of `runs` (`{(horizon, name): build}`) `args.rounds` times, the
     rounds in alternating order (the second one backwards); returns `{(horizon, name):
-    (controller, last result, step ms of all rounds, step CPU ms of all rounds, load averages)}`.
+    ClosedLoops}`.
 
     On a shared machine whose speed drifts within minutes, one closed loop after the other
     would give each horizon and controller a different share of the slow and the fast periods;
     alternating rounds give them about the same. Every round is the same closed loop (the
     controllers are deterministic), so the metrics are the last round's."""
-    timed = {key: [build(), None, [], [], []] for key, build in runs.items()}
+    timed = {key: ClosedLoops(build()) for key, build in runs.items()}
     order = list(timed)
     for round_ in range(args.rounds):
         for key in order if round_ % 2 == 0 else order[::-1]:
-            entry = timed[key]
-            controller = entry[0]
-            cpu_ms = record_cpu_time(controller)
-            entry[4].append(os.getloadavg()[0])
-            result = run_closed_loop(controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
-            del controller.step  # the instance attribute `record_cpu_time` set
-            entry[1] = result
-            entry[2].extend(result.solve_ms)
-            entry[3].extend(cpu_ms[2:])
-    return {key: tuple(entry) for key, entry in timed.items()}
+            loops = timed[key]
+            cpu_ms = record_cpu_time(loops.controller)
+            loops.loads.append(os.getloadavg()[0])
+            loops.result = run_closed_loop(loops.controller, system, ref.y, ref.x0, params, ref.dt, steps=args.steps)
+            del loops.controller.step  # the instance attribute `record_cpu_time` set
+            loops.step_ms.extend(loops.result.solve_ms)
+            loops.cpu_ms.extend(cpu_ms[2:])
+    return timed
 
 
 def horizon_entry(horizon, timed, make, system, ref, params, args):
     """The JSON entry of one horizon N_p (module docstring) from its closed loops `timed`
     (`time_rounds`, keyed by controller name)."""
     config = MPCConfig(horizon=horizon)
-    loads = [load for entry in timed.values() for load in entry[4]]
+    loads = [load for loops in timed.values() for load in loops.loads]
     out, results = {"load_avg_1min_start": loads[0], "moves": config.n_moves}, {}
-    for name, (controller, result, step_ms, cpu_ms, _) in timed.items():
-        m = result.metrics
-        out[name] = {"step_ms": distribution(step_ms), "step_cpu_ms": distribution(cpu_ms),
-                     **parametrization(controller), **{key: m[key] for key in ACCURACY}}
-        results[name] = result
+    for name, loops in timed.items():
+        m = loops.result.metrics
+        out[name] = {"step_ms": distribution(loops.step_ms), "step_cpu_ms": distribution(loops.cpu_ms),
+                     **parametrization(loops.controller), **{key: m[key] for key in ACCURACY}}
+        results[name] = loops.result
     for name in ("kbmpc", "lmpc"):
         if name in results and f"{name}_full" in results:
             out[f"{name}_blocked_vs_full"] = {key: results[name].metrics[key] / results[f"{name}_full"].metrics[key] - 1

@@ -109,8 +109,8 @@ class ReliftedKBM(AbstractLiftedModel):
         A_s, B_s, H_s = kbm.A[rows], kbm.B[rows], kbm.H[:, rows]
         x = z_hat[:-1].T
         psi, lift_tangent = jax.linearize(kbm.lift, x)  # psi: (N, N_p)
-        unit = lambda i: jnp.zeros_like(x).at[i].set(1.0)  # noqa: E731
-        J = jax.vmap(lambda i: lift_tangent(unit(i)))(jnp.arange(x.shape[0]))  # (n_x, N, N_p): d psi / d x_i
+        units = jnp.broadcast_to(jnp.eye(x.shape[0], dtype=x.dtype)[:, :, None], (x.shape[0], *x.shape))
+        J = jax.vmap(lift_tangent)(units)  # (n_x, N, N_p): d psi / d x_i
         A_u = A_s + jnp.einsum("kj,jnl->knl", u_hat, H_s)  # (N_p, n_x, N)
         A = jnp.einsum("knl,ilk->kni", A_u, J)
         B = B_s + jnp.einsum("jnl,lk->knj", H_s, psi)

@@ -52,15 +52,13 @@ class AdaptiveState(NamedTuple):
 def _adapt_qp(adapt_treedef, adapt_leaves, treedef, matrix_index, leaves, estimate, x_prev, u_prev, x, y_ref,
               z_hat, u_hat):
     """The estimate after the transition, the matrices `(A, B, H)` of its KBM, and `step_qp`
-    with that KBM (its `Sensitivities` as `(Z, w)`, as `IterativeMPC`'s calls hand them on), in
-    one call (a jitted call's overhead is a sizeable part of a step)."""
+    with that KBM, in one call (a jitted call's overhead is a sizeable part of a step)."""
     family, estimator = jax.tree.unflatten(adapt_treedef, adapt_leaves)
     estimate = estimator.update(estimate, x_prev, u_prev, x)
     model = family.at(estimator.model_params(estimate))
     matrices = (model.A, model.B, model.H)
     problem = jax.tree.unflatten(treedef, _with_matrices(leaves, matrix_index, matrices))
-    packed, sens, z0 = step_qp(problem, x, y_ref, z_hat, u_hat)
-    return estimate, matrices, (packed, (sens.Z, sens.w), z0)
+    return estimate, matrices, step_qp(problem, x, y_ref, z_hat, u_hat)
 
 
 def _with_matrices(leaves, matrix_index, matrices):

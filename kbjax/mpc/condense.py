@@ -45,7 +45,7 @@ if TYPE_CHECKING:
     from .problem import Constraints
 
 __all__ = ["QP", "Sensitivities", "Weights", "StageProduct", "state_sensitivities", "linear_rollout", "condense",
-           "n_slacks", "n_variables", "block_starts", "stage_blocks", "move_matrix", "expand_moves", "soften",
+           "n_slacks", "n_variables", "block_starts", "stage_blocks", "block_matrix", "expand_moves", "soften",
            "hessian_pattern", "dual_shift_order", "constraint_pattern"]
 
 StageProduct = Callable[[int, jax.Array], jax.Array]
@@ -104,12 +104,12 @@ def stage_blocks(horizon: int, blocks: tuple[int, ...] | None = None) -> np.ndar
     return np.cumsum(block_starts(horizon, blocks)) - 1
 
 
-def move_matrix(horizon: int, m: int, blocks: tuple[int, ...] | None = None) -> np.ndarray | None:
-    """`T: (N_p m, n_b m)`, `du = T dv` (module docstring); `None` at full resolution."""
+def block_matrix(horizon: int, blocks: tuple[int, ...] | None = None) -> np.ndarray:
+    """`M: (N_p, n_b)`, the 0/1 map of each stage to its block (`du = (M kron I_m) dv`, module
+    docstring); the identity at full resolution."""
     if blocks is None:
-        return None
-    M = np.eye(len(blocks))[stage_blocks(horizon, blocks)]
-    return np.kron(M, np.eye(m))
+        return np.eye(horizon)
+    return np.eye(len(blocks))[stage_blocks(horizon, blocks)]
 
 
 def expand_moves(blocks: tuple[int, ...] | None, dv: jax.Array, horizon: int, m: int) -> jax.Array:
@@ -214,7 +214,7 @@ def condense(lin: Linearization, sens: Sensitivities, u_hat: jax.Array, y_ref: j
     # The input weight R_bar = I (x) R and the input rows' selection I (x) F in the variables:
     # with move blocks (du = T dv, T = M (x) I), T' R_bar T = (M'M) (x) R = diag(block lengths) (x) R
     # and (I (x) F) T = M (x) F, formed without the (N_p m)-square products.
-    M = np.eye(horizon) if blocks is None else np.eye(len(blocks))[stage_blocks(horizon, blocks)]
+    M = block_matrix(horizon, blocks)
     Ru = u_hat @ R.T  # (N_p, m): R u_k
     J0 = jnp.sum(e * We) + jnp.sum(u_hat * Ru)
     R_bar = jnp.kron(jnp.asarray(np.diag(M.sum(axis=0)), R.dtype), R)

@@ -267,20 +267,19 @@ _restart_if_broken = jax.jit(restart_if_broken)
 
 
 def step_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
-            precision: str = "float64") -> tuple[jax.Array, Sensitivities, jax.Array]:
-    """What a step's QP call returns: `(QP.packed data, Sensitivities, lifted x)` (`build_qp`),
-    `x` lifted in float64 and the rest in `precision` (`kbjax.mpc.precision`)."""
+            precision: str = "float64") -> tuple[jax.Array, tuple[jax.Array, jax.Array], jax.Array]:
+    """What a step's QP call returns: `(QP.packed data, (Z, w) of the Sensitivities, lifted x)`
+    (`build_qp`), `x` lifted in float64 and the rest in `precision` (`kbjax.mpc.precision`)."""
     z0 = problem.model.lift(x)
     qp, _, sens = in_precision(precision, build_qp, problem, x, y_ref, z_hat, u_hat, z0)
-    return qp.packed(), sens, z0
+    return qp.packed(), (sens.Z, sens.w), z0
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _qp(treedef, precision, leaves, x, y_ref, z_hat, u_hat):
     """`step_qp` of the problem with these leaves (the QP dense: OSQP's CSC gather is done in
     numpy, `OSQPBackend`)."""
-    packed, sens, z0 = step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
-    return packed, (sens.Z, sens.w), z0
+    return step_qp(jax.tree.unflatten(treedef, leaves), x, y_ref, z_hat, u_hat, precision)
 
 
 def _increment_step(problem, z0, y_ref, z_hat, u_hat, sens, du):
