@@ -109,9 +109,8 @@ class AbstractLiftedModel(AbstractPredictionModel):
     `output(z) -> y: (n_y,)`; `rollout` and `predict` follow from them.
 
     The methods a controller calls along an estimate `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)`
-    (`kbjax.mpc.linearize`) have generic defaults (`jax.jacfwd`, `lax.scan`) that a model with
-    structure overrides: `linearize_dynamics`, `linearize_output`, `stage_product`,
-    `states_after`.
+    (`kbjax.mpc.linearize`) have generic defaults (`jax.jacfwd`) that a model with
+    structure overrides: `linearize_dynamics`, `linearize_output`, `stage_product`.
     """
 
     @abc.abstractmethod
@@ -156,13 +155,6 @@ class AbstractLiftedModel(AbstractPredictionModel):
         """`f(k, M) = A_k M` for the stage `k` of the linearization `lin` (`kbjax.mpc.linearize.
         Linearization`) along `u_hat: (N_p, m)` and `M: (N, w)`."""
         return lambda k, M: lin.A[k] @ M
-
-    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
-        """The lifted states `(S, N)` after each step from `z0: (N,)` under `us: (S, m)` (a
-        controller's defect test). Rolled (`lax.scan`): unrolled, a nonlinear step's program
-        per stage makes compilation long."""
-        _, zs = jax.lax.scan(lambda z, u: (self.step(z, u),) * 2, z0, us)
-        return zs
 
 
 class KBM(AbstractLiftedModel):
@@ -226,18 +218,6 @@ class KBM(AbstractLiftedModel):
             return GM[0] + sum(u_hat[k, j] * GM[1 + j] for j in range(m))
 
         return product
-
-    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
-        """Unrolled (a step's few small products cost less than a `lax.scan` iteration on CPU),
-        each step one product `[A | H_1 | .. | H_m] [z; u_1 z; ..; u_m z]`, the `B u` terms of all
-        steps in one product beforehand: about half the operations of `step`'s three products."""
-        G = jnp.concatenate([self.A, *self.H], axis=1)
-        Bu = us @ self.B.T
-        z, zs = z0, []
-        for k in range(us.shape[0]):
-            z = G @ jnp.concatenate([z, *(us[k, j] * z for j in range(us.shape[1]))]) + Bu[k]
-            zs.append(z)
-        return jnp.stack(zs)
 
     def linearize_at(self, z0: jax.Array, u0: jax.Array) -> "AffineModel":
         """The LKBM of this model at `(z0, u0)`."""

@@ -90,13 +90,6 @@ class ReliftedKBM(AbstractLiftedModel):
     def step(self, x: jax.Array, u: jax.Array) -> jax.Array:
         return _relifted_step(self.kbm.lift, *self.state_rows_of(), x, u)
 
-    def states_after(self, z0: jax.Array, us: jax.Array) -> jax.Array:
-        """The states `(S, n_x)` after each step from `z0: (n_x,)` under `us: (S, m)`, rolled
-        (`lax.scan`), the state rows of the KBM taken once."""
-        G, B = self.state_rows_of()
-        step = lambda x, u: (_relifted_step(self.kbm.lift, G, B, x, u),) * 2  # noqa: E731
-        return jax.lax.scan(step, z0, us)[1]
-
     def output(self, x: jax.Array) -> jax.Array:
         return self.kbm.system.output(x)
 

@@ -68,33 +68,67 @@ def numpy_rollout(model, x, us):
 
 
 def test_kbm_rollout_matches_numpy():
-    """The defect's rollout (`KBM.states_after`: one stacked product a step) against
-    `KBM.step`'s equation in numpy, for three inputs, jitted and not."""
+    """`KBM.rollout` against `KBM.step`'s equation in numpy, for three inputs, jitted and not."""
     kbm = random_kbm(n=5, m=3, seed=2)
     rng = np.random.default_rng(2)
     z0, us = rng.normal(size=5), 0.3 * rng.normal(size=(7, 3))
-    expected = numpy_rollout(kbm, z0, us)[1:]
-    states_after = type(kbm).states_after
-    for rollout in (states_after, jax.jit(states_after)):
-        np.testing.assert_allclose(rollout(kbm, jnp.asarray(z0), jnp.asarray(us)), expected, rtol=1e-12, atol=1e-12)
+    expected = numpy_rollout(kbm, z0, us)
+    rollout = type(kbm).rollout
+    for fn in (rollout, jax.jit(rollout)):
+        np.testing.assert_allclose(fn(kbm, jnp.asarray(z0), jnp.asarray(us)), expected, rtol=1e-12, atol=1e-12)
+
+
+def numpy_stage_residuals(model, x, z_hat, us):
+    """`|z_hat[k+1] - step(z_k, u_k)|` with `z_0 = x` and `z_k = z_hat[k]` beyond, and
+    `|z_hat[0] - x|`: `(N_p + 1, N)`, in numpy."""
+    A, B, H = (np.asarray(a) for a in (model.A, model.B, model.H))
+    starts = np.concatenate([np.asarray(x)[None], z_hat[1:-1]])
+    predicted = starts @ A.T + us @ B.T + np.einsum("kj,jnl,kl->kn", us, H, starts)
+    return np.abs(np.concatenate([(z_hat[0] - x)[None], z_hat[1:] - predicted]))
 
 
 def test_defect_test_stops_at_a_trajectory_of_the_model(model):
-    """With `defect_tol`, the iterations stop once the estimate is a trajectory of the model
-    to that tolerance: `info.defect` is the distance to an independent rollout of the plan."""
+    """With `defect_tol`, the iterations stop once every stage of the estimate follows from the
+    one before by the model to that tolerance: `info.defect` is the largest of the stage
+    residuals computed independently in numpy (C = I here), and the plan's rollout is close."""
     controller = bilinear_controller(model, defect_tol=1e-3)
     z_ref, _ = bilinear_reference(model, 20, seed=1)
     x = z_ref[0] + 0.05
     plan, info = controller.solve(controller.init(x), x, window(z_ref, 0))
-    rollout = numpy_rollout(model, x, np.asarray(plan.u_hat))
-    deviation = np.max(np.abs(rollout - np.asarray(plan.z_hat)))  # C = I here
+    z_hat, u_hat = np.asarray(plan.z_hat), np.asarray(plan.u_hat)
+    residuals = numpy_stage_residuals(model, x, z_hat, u_hat)
     assert info.converged and info.step_norm > controller.config.tol
-    assert info.defect < 1e-3
-    assert info.defect == pytest.approx(deviation, rel=1e-9, abs=1e-14)
+    assert 0 < info.defect < 1e-3
+    assert info.defect == pytest.approx(residuals.max(), rel=1e-9, abs=1e-14)
+    assert np.max(np.abs(numpy_rollout(model, x, u_hat) - z_hat)) < 2e-2
     # Without the defect test the same problem takes more QPs, to a plan within the tolerance.
     strict, info_strict = bilinear_controller(model).solve(controller.init(x), x, window(z_ref, 0))
     assert info_strict.iterations > info.iterations
     np.testing.assert_allclose(plan.z_hat, strict.z_hat, atol=2e-2)
+
+
+def test_estimate_defect_is_the_largest_stage_residual(model):
+    """`estimate_defect` of the model's own rollout is 0 (to rounding); of an estimate built
+    stage by stage as the model's step plus `delta` in one output, it is `delta` (each stage's
+    residual), as numpy computes it, while the estimate's distance from the rollout adds the
+    residuals up over the stages; jit and no jit agree."""
+    controller = bilinear_controller(model, defect_tol=1e-3)
+    rng = np.random.default_rng(3)
+    x, us = rng.normal(size=N), 0.2 * rng.normal(size=(HORIZON, M))
+    rollout = numpy_rollout(model, x, us)
+    delta = 1e-4 * np.eye(N)[2]
+    shot = [x]
+    for k in range(HORIZON):
+        shot.append(numpy_rollout(model, shot[-1], us[k : k + 1])[1] + delta)
+    shot = np.array(shot)
+    defect = controllers_module.estimate_defect
+    for fn in (defect, jax.jit(defect)):
+        on_rollout = fn(controller.problem, jnp.asarray(x), jnp.asarray(rollout), jnp.asarray(us))
+        assert float(on_rollout) < 1e-12
+        got = float(fn(controller.problem, jnp.asarray(x), jnp.asarray(shot), jnp.asarray(us)))
+        assert got == pytest.approx(numpy_stage_residuals(model, x, shot, us).max(), rel=1e-9)
+        assert got == pytest.approx(1e-4, rel=1e-6)
+    assert np.max(np.abs(shot - rollout)) > 3e-4
 
 
 def test_infeasible_qp_falls_back_to_the_shifted_plan(model):

@@ -69,9 +69,9 @@ def test_prediction_is_the_kbm_step_from_the_lifted_prediction(reordered_kbm):
             expected[i, k + 1] = np.asarray(output(jnp.asarray(x)))
     predicted = predict_batch(ReliftedKBM(kbm), x0, us)
     np.testing.assert_allclose(predicted, expected, rtol=1e-10, atol=1e-12)
-    rollout = jax.jit(lambda x, u: ReliftedKBM(kbm).states_after(x, u))  # the controllers' defect test
+    rollout = jax.jit(lambda x, u: ReliftedKBM(kbm).rollout(x, u))
     for i in range(2):
-        np.testing.assert_allclose(rollout(x0[i], us[i]), expected[i, 1:][:, [2, 1]], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(rollout(x0[i], us[i]), expected[i][:, [2, 1]], rtol=1e-10, atol=1e-12)
     assert np.max(np.abs(predicted - predict_batch(kbm, x0, us))) > 1e-9  # not the KBM's own prediction
 
 

@@ -6,7 +6,8 @@ One step from the measured state `x` and the reference window `y_ref: (N_p, n_y)
    into a QP in the input increment `du` (`linearize`, `condense`; one jitted call);
 2. solve it (OSQP), update `u_hat += du*`, `z_hat += dz*` (eq. 18), and repeat from 1 until
    the estimate has converged (`MPCConfig`: `max |du*| < tol`, or the estimate is a trajectory
-   of the model to `defect_tol`) or `iter_max` QPs;
+   of the model to `defect_tol`: every stage follows from the one before by the model,
+   `estimate_defect`) or `iter_max` QPs;
 3. apply `u_hat_0`, clipped to the physical input limits, and shift the estimate (eq. 19).
 
 A step of K-BMPC that converges at its first QP is two jitted calls and one OSQP solve. With
@@ -229,13 +230,20 @@ def apply_increment(sens: Sensitivities, z_hat: jax.Array, u_hat: jax.Array, du:
 
 
 def estimate_defect(problem: MPCProblem, z0: jax.Array, z_hat: jax.Array, u_hat: jax.Array) -> jax.Array:
-    """How far the estimate is from a trajectory of the model: the largest absolute difference
-    between the outputs of `z_hat: (N_p+1, N)` and of the model's rollout of `u_hat: (N_p, m)`
-    from the lifted measured state `z0: (N,)` (`MPCConfig.defect_tol`)."""
+    """How far the estimate is from a trajectory of the model: the largest absolute difference,
+    over the stages, between the outputs of `z_hat[k+1]` and of the model's step from
+    `z_hat[k]` under `u_hat[k]` (`z_hat: (N_p+1, N)`, `u_hat: (N_p, m)`; from the lifted
+    measured state `z0: (N,)` at `k = 0`), and between those of `z_hat[0]` and `z0`
+    (`MPCConfig.defect_tol`). These are the dynamics residuals of the multiple-shooting problem
+    the iteration linearizes (the defects of `linearize`): zero exactly when the estimate is
+    the model's rollout of `u_hat` from `z0`. The stages are independent, so it is one batched
+    step, not a rollout (`AbstractLiftedModel.rollout`) of `N_p` steps in sequence, each of which re-lifts its
+    state for a `ReliftedKBM`."""
     model = problem.model
-    zs = model.states_after(z0, u_hat)
     output = jax.vmap(model.output)
-    return jnp.max(jnp.abs(output(z_hat) - output(jnp.concatenate([z0[None], zs]))))
+    predicted = jax.vmap(model.step)(jnp.concatenate([z0[None], z_hat[1:-1]]), u_hat)
+    start = jnp.max(jnp.abs(model.output(z_hat[0]) - model.output(z0)))
+    return jnp.maximum(start, jnp.max(jnp.abs(output(z_hat[1:]) - output(predicted))))
 
 
 def shift_estimate(z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array]:

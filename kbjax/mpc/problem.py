@@ -155,10 +155,12 @@ class MPCConfig(eqx.Module):
     - `tol`: the input increment is small, `max |du| < tol`;
     - `defect_tol` (`None` disables it): the estimate has become a trajectory of the model,
       which is what the paper iterates for ("make z_hat approach z"): after the update, the
-      outputs of the estimate and of the model's rollout of `u_hat` from the measured state
-      differ by less than `defect_tol` at every stage (m, rad, ...; the output's own units).
-      Without it a step needs a second QP only to confirm that the first one's increment
-      was already the answer.
+      outputs of each stage of the estimate and of the model's step from the stage before
+      (from the measured state at the first) differ by less than `defect_tol` (m, rad, ...;
+      the output's own units; `controllers.estimate_defect`: the dynamics residuals, as an
+      SQP solver's stopping test measures them, not the deviation of a rollout, which the
+      residuals of all earlier stages add to). Without it a step needs a second QP only to
+      confirm that the first one's increment was already the answer.
 
     Safety settings (module docstring; `None` disables each):
 
