@@ -88,7 +88,11 @@ class ReliftedKBM(AbstractLiftedModel):
         return jnp.concatenate([kbm.A[rows], *kbm.H[:, rows]], axis=1), kbm.B[rows]
 
     def step(self, x: jax.Array, u: jax.Array) -> jax.Array:
-        return _relifted_step(self.kbm.lift, *self.state_rows_of(), x, u)
+        """`S (A psi + B u + sum_j u_j H_j psi)` with `psi = lift(x)`: one product of the `n_x`
+        state rows (`state_rows_of`)."""
+        G, B = self.state_rows_of()
+        psi = self.kbm.lift(x)
+        return G @ jnp.concatenate([psi, *(u[j] * psi for j in range(u.shape[0]))]) + B @ u
 
     def output(self, x: jax.Array) -> jax.Array:
         return self.kbm.system.output(x)
@@ -110,9 +114,3 @@ class ReliftedKBM(AbstractLiftedModel):
         f = jnp.einsum("knl,lk->kn", A_u, psi) + u_hat @ B_s.T
         return A, B, f - z_hat[1:]
 
-
-def _relifted_step(lift, G: jax.Array, B: jax.Array, x: jax.Array, u: jax.Array) -> jax.Array:
-    """`S (A psi + B u + sum_j u_j H_j psi)` with `psi = lift(x)` from the state rows
-    `(G, B)` (`ReliftedKBM.state_rows_of`): one product of `n_x` rows."""
-    psi = lift(x)
-    return G @ jnp.concatenate([psi, *(u[j] * psi for j in range(u.shape[0]))]) + B @ u

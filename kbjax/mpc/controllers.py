@@ -237,13 +237,12 @@ def estimate_defect(problem: MPCProblem, z0: jax.Array, z_hat: jax.Array, u_hat:
     (`MPCConfig.defect_tol`). These are the dynamics residuals of the multiple-shooting problem
     the iteration linearizes (the defects of `linearize`): zero exactly when the estimate is
     the model's rollout of `u_hat` from `z0`. The stages are independent, so it is one batched
-    step, not a rollout (`AbstractLiftedModel.rollout`) of `N_p` steps in sequence, each of which re-lifts its
-    state for a `ReliftedKBM`."""
+    step, not a rollout (`AbstractLiftedModel.rollout`) of `N_p` steps in sequence, each of
+    which re-lifts its state for a `ReliftedKBM`."""
     model = problem.model
-    output = jax.vmap(model.output)
     predicted = jax.vmap(model.step)(jnp.concatenate([z0[None], z_hat[1:-1]]), u_hat)
-    start = jnp.max(jnp.abs(model.output(z_hat[0]) - model.output(z0)))
-    return jnp.maximum(start, jnp.max(jnp.abs(output(z_hat[1:]) - output(predicted))))
+    output = jax.vmap(model.output)
+    return jnp.max(jnp.abs(output(z_hat) - output(jnp.concatenate([z0[None], predicted]))))
 
 
 def shift_estimate(z_hat: jax.Array, u_hat: jax.Array) -> tuple[jax.Array, jax.Array]:
