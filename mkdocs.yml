@@ -3,6 +3,10 @@ site_description: Koopman bilinear identification and K-BMPC in JAX
 repo_name: kbjax
 docs_dir: docs
 strict: true
+exclude_docs: |
+  *.py
+hooks:
+  - docs/gen_pages.py
 
 theme:
   name: material
@@ -22,11 +26,9 @@ nav:
   - Concepts: concepts.md
   - Command line: cli.md
   - Bring your own system: own-system.md
-  - Notebooks:
-      - Simulate and generate: notebooks/01_simulate_and_generate.ipynb
-      - Lifting and identification: notebooks/02_lifting_and_identification.ipynb
-      - K-BMPC parking: notebooks/03_kbmpc_parking.ipynb
-      - Monte Carlo: notebooks/04_montecarlo.ipynb
+  - Notebooks: []  # filled from the notebooks/ folder by docs/gen_pages.py
+  - Results: results.md
+  - Benchmarks: benchmarks.md
   - API reference:
       - api/index.md
       - Systems and simulation: api/systems.md

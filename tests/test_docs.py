@@ -1,4 +1,7 @@
-"""The documentation site: every public module has an API page, and `mkdocs build --strict` passes.
+"""The documentation site: every public module has an API page, `mkdocs build --strict` passes,
+and what `docs/gen_pages.py` fills in cannot drift: the home page lists the registered systems, the
+navigation every notebook, and every number on the Results and Benchmarks pages is one of the JSON
+file in `docs/results/` that its section names.
 
 Public modules are the `.py` files under `kbjax/` with no `_`-prefixed part, outside `kbjax/cli`;
 their public names are the functions and classes they define (and the public methods of those
@@ -9,6 +12,7 @@ modules.
 
 import ast
 import importlib.util
+import json
 import pathlib
 import re
 import subprocess
@@ -133,5 +137,134 @@ def test_mkdocs_build_strict_renders_every_public_name(tmp_path):
     absent = [f"{module}.{name}" for module, path in public_modules().items() for name in public_names(path)
               if f"{module}.{name}" not in rendered]
     assert not absent, f"public names missing from the built API reference: {absent}"
-    for page in ["getting-started", "concepts", "cli", "own-system", "notebooks/03_kbmpc_parking"]:
+    for page in ["getting-started", "concepts", "cli", "own-system", "results", "benchmarks",
+                 *(f"notebooks/{p.stem}" for p in (ROOT / "notebooks").glob("*.ipynb"))]:
         assert (site / page / "index.html").is_file(), f"page {page} was not built"
+
+
+# --- the pages docs/gen_pages.py fills in (mkdocs' hook): the registry, the notebooks, the results
+
+def _gen_pages():
+    spec = importlib.util.spec_from_file_location("gen_pages", DOCS / "gen_pages.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+NUMBER = re.compile(r"(?<![\w.])\d+(?:\.\d+)?(?:e-?\d+)?(?!\.?\w)")
+MARKER_LINE = re.compile(r"^<!-- kbjax:(\S+)(?: (\S+))? -->$", re.MULTILINE)
+RESULT_PAGES = ["results.md", "benchmarks.md"]
+# The captions kbjax.studies.reproduce writes under its tables: the unit and the paper's eq. 14.
+CAPTION_NUMBERS = {"1e-4", "14"}
+
+
+def _json_numbers(path):
+    """The numbers of a JSON file: its values (float) and the number tokens of its strings (text)."""
+    values, tokens = [], set()
+
+    def walk(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                tokens.update(NUMBER.findall(str(key)))
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+        elif isinstance(node, bool) or node is None:
+            pass
+        elif isinstance(node, int | float):
+            values.append(float(node))
+        else:
+            tokens.update(NUMBER.findall(node))
+
+    walk(json.loads(path.read_text()))
+    return values, tokens
+
+
+def untraceable(text, json_paths, allowed=frozenset()):
+    """The number tokens of `text` that are neither in the strings of the JSON files `json_paths`
+    nor one of their values printed to the token's digits (nor in `allowed`)."""
+    values, tokens = [], set(allowed)
+    for path in json_paths:
+        v, t = _json_numbers(path)
+        values += v
+        tokens |= t
+    printed = {}
+    missing = []
+    for token in NUMBER.findall(text):
+        if token in tokens:
+            continue
+        if "e" in token:
+            missing.append(token)
+            continue
+        digits = len(token.split(".")[1]) if "." in token else 0
+        if digits not in printed:
+            printed[digits] = {f"{v:.{digits}f}" for v in values}
+        if token not in printed[digits]:
+            missing.append(token)
+    return missing
+
+
+def test_every_number_on_the_results_pages_comes_from_the_json_file_its_section_names():
+    gen = _gen_pages()
+    for name in RESULT_PAGES:
+        page = (DOCS / name).read_text()
+        markers = MARKER_LINE.findall(page)
+        assert markers, f"{name} names no results file"
+        prose = MARKER_LINE.sub("", page)
+        assert not NUMBER.findall(prose), f"{name}: numbers written by hand: {NUMBER.findall(prose)}"
+        for kind, file in markers:
+            path = DOCS / "results" / file
+            assert path.is_file(), f"{name} names {file}, which is not in docs/results/"
+            section = gen.render_page(f"<!-- kbjax:{kind} {file} -->")
+            assert NUMBER.findall(section), f"{name}: the {file} section shows no numbers"
+            missing = untraceable(section, [path], CAPTION_NUMBERS)
+            assert not missing, f"{name}: numbers of the {file} section not in {file}: {missing}"
+
+
+def test_every_results_file_is_shown_and_every_record_says_where_it_came_from():
+    shown = {file for page in RESULT_PAGES for _, file in MARKER_LINE.findall((DOCS / page).read_text())}
+    files = {p.name for p in (DOCS / "results").glob("*.json")}
+    assert files == shown, f"results files on no page: {sorted(files - shown)}"
+    for file in files:
+        data = json.loads((DOCS / "results" / file).read_text())
+        if "versions" in data:  # written by a kbjax command, which records the machine
+            assert {"platform", "device"} <= set(data["versions"]), file
+            continue
+        for key in ("title", "command", "date", "machine", "source", "tables", "notes"):
+            assert data.get(key) is not None, f"{file} has no {key}"
+        assert re.fullmatch(r"\d{4}-\d{2}-\d{2}", data["date"]), f"{file}: date {data['date']!r}"
+
+
+def test_the_traceability_check_can_fail(tmp_path):
+    record = tmp_path / "r.json"
+    record.write_text(json.dumps({"value": 0.012345, "note": "took 52.4 s on 2 cores"}))
+    assert untraceable("0.0123 and 52.4 s, 2 cores, at 80.", [record]) == ["80"]
+    assert untraceable("0.0124 and x0y0, float64, 0.5deg", [record]) == ["0.0124"]
+
+
+def test_the_home_page_lists_every_registered_system(monkeypatch):
+    from kbjax.systems import SYSTEMS, LinearSystem
+
+    gen = _gen_pages()
+    page = gen.render_page((DOCS / "index.md").read_text())
+    for name, cls in SYSTEMS.items():
+        assert f"`{name}` (`kbjax.systems.{cls.__name__}`)" in page, name
+    assert "kbjax:systems" not in page
+    monkeypatch.setitem(SYSTEMS, "linear", LinearSystem)
+    assert "`linear` (`kbjax.systems.LinearSystem`)" in gen.render_page((DOCS / "index.md").read_text())
+
+
+def test_the_navigation_lists_every_notebook(tmp_path):
+    gen = _gen_pages()
+    text = (ROOT / "mkdocs.yml").read_text()
+    assert "  - docs/gen_pages.py" in text and re.search(r"^  - Notebooks: \[\]", text, re.MULTILINE)
+    assert not re.search(r"notebooks/\S*\.ipynb", text), "mkdocs.yml names a notebook; the hook lists the folder"
+    nav = gen.with_notebooks(["index.md", {"Notebooks": []}, {"Results": "results.md"}])
+    listed = {path for entry in nav[1]["Notebooks"] for path in entry.values()}
+    assert listed == {f"notebooks/{p.name}" for p in (ROOT / "notebooks").glob("*.ipynb")}
+    assert {"Your own system": "notebooks/05_your_own_system.ipynb"} in nav[1]["Notebooks"]
+    assert nav[0] == "index.md" and nav[2] == {"Results": "results.md"}
+    extra = tmp_path / "99_new.ipynb"
+    extra.write_text(json.dumps({"cells": [{"cell_type": "markdown", "source": ["# 99. A new one\n"]}]}))
+    assert gen.notebook_nav(tmp_path) == [{"A new one": "notebooks/99_new.ipynb"}]
