@@ -1,5 +1,6 @@
-"""The README's "Your own system" example runs as written (a smaller data set) and identifies a
-model that predicts its own training trajectory better than the zero-input guess."""
+"""The README's Python example runs as written: a user's own system (a Duffing oscillator,
+registered nowhere) identified, then tracked by K-BMPC in closed loop against a plant whose
+parameter the controller does not know, much closer than staying at rest would."""
 
 from pathlib import Path
 
@@ -8,14 +9,12 @@ import numpy as np
 README = Path(__file__).parent.parent / "README.md"
 
 
-def test_readme_own_system_example_runs():
+def test_readme_python_example_runs_as_written():
     text = README.read_text()
-    code = text.split("## Your own system, data and reference")[1].split("```python")[1].split("```")[0]
-    assert "n=2000" in code
+    code = text.split("## Your own system, in Python")[1].split("```python")[1].split("```")[0]
     scope: dict = {}
-    exec(compile(code.replace("n=2000", "n=200"), "README.md", "exec"), scope)
-    kbm, data = scope["kbm"], scope["data"]
+    exec(compile(code, "README.md", "exec"), scope)
+    kbm, result, y_ref = scope["kbm"], scope["result"], scope["y_ref"]
     assert type(kbm.lifting.system).__name__ == "Duffing"
-    y = np.asarray(kbm.predict(data.x[0, 0], data.u[0]))
-    error = np.abs(y - data.x[0]).max()
-    assert error < 0.5 * np.abs(data.x[0] - data.x[0, 0]).max()
+    assert result.y.shape == y_ref.shape and result.metrics["qp_failures"] == 0
+    assert np.abs(result.y - y_ref).mean() < 0.1 * np.abs(y_ref - y_ref[0]).mean()
