@@ -268,3 +268,14 @@ def test_the_navigation_lists_every_notebook(tmp_path):
     extra = tmp_path / "99_new.ipynb"
     extra.write_text(json.dumps({"cells": [{"cell_type": "markdown", "source": ["# 99. A new one\n"]}]}))
     assert gen.notebook_nav(tmp_path) == [{"A new one": "notebooks/99_new.ipynb"}]
+
+
+MEASUREMENT = re.compile(r"\d+(?:\.\d+)? ?(?:ms|s|MB|GB|%)\b|\d+(?:\.\d+)?x\b|times (?:faster|as fast)|episode-steps/s")
+
+
+def test_the_changelog_is_one_line_per_change_without_measurements():
+    lines = (ROOT / "CHANGELOG.md").read_text().splitlines()
+    assert lines[0] == "# Changelog" and any(line.startswith("## ") for line in lines)
+    for number, line in enumerate(lines, 1):
+        assert not line.startswith("  "), f"CHANGELOG.md:{number}: a change continues on a second line"
+        assert not MEASUREMENT.search(line), f"CHANGELOG.md:{number}: a measurement: {line}"
