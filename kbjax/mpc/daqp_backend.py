@@ -6,8 +6,8 @@ dense, has tens of variables and is usually solved with few constraints active, 
 method is built for: each solve factorizes `P` once and adds or drops one constraint per
 iteration, so a step's QP costs tens of microseconds (OSQP: a sparse refactorization and tens
 of ADMM iterations), and its solution is exact up to DAQP's feasibility tolerance instead of
-the ADMM's `eps_abs`. Measured in `experiments/bench_control.py` (README, "Long look-ahead: the
-controller").
+the ADMM's `eps_abs`. Measured in `experiments/bench_control.py` (`docs/benchmarks.md`, "Controller
+step time by horizon").
 
 A solve starts cold: a dual active-set method finds the active set from the unconstrained
 minimizer, which is cheaper here than DAQP's warm start from the previous duals, so `y_warm` is

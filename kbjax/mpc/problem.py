@@ -27,7 +27,7 @@ steps and `DEFAULT_MOVES` moves beyond (`move_blocks`: single-step blocks first,
 longer blocks); `moves="full"` (or `None`) is full resolution at any horizon. With 12 moves the
 tractor-trailer's K-BMPC at N_p = 80 tracks both parking references within 3 % of full resolution
 (with 10, the 80 s parking reference 13-16 % worse) at a third of its step time
-(`experiments/bench_control.py --full-resolution`; README, "Long look-ahead").
+(`experiments/bench_control.py --full-resolution`; `docs/results.md`, "Long look-ahead").
 
 Terminal cost: `Q_N` weighs the last predicted output (`J`'s `e_Np' Q_N e_Np`); it must be
 symmetric positive semidefinite. By default `TERMINAL_WEIGHT Q = 10 Q` up to `FULL_RESOLUTION_UP_TO`
@@ -35,7 +35,7 @@ steps (the paper's) and `LONG_TERMINAL_WEIGHT Q = 100 Q` beyond: a long window r
 of a manoeuvre onto its goal, and with `10 Q` the tractor-trailer's K-BMPC at N_p = 80 stopped a
 plant whose slip differs from the model's 0.31-0.36 m short of the reverse-parking slot (3 of 32
 Monte Carlo episodes, final trailer error), with `100 Q` 0.008-0.009 m from it
-(`experiments/reverse_parking_horizon.py`; README, "Long look-ahead").
+(`experiments/reverse_parking_horizon.py`; `docs/results.md`, "Long look-ahead").
 
 Soft output constraints (`MPCConfig.soft_output_weight`): each output row at each stage gets a
 free slack `e` (`lower <= E y_k + e <= upper`) whose cost `rho |e| + sigma e^2` is added to J.
