@@ -16,9 +16,14 @@ checks it); a rerun of the command, its JSON copied to `docs/results/`, updates 
 
 import json
 import re
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from kbjax.studies.report import table_head, table_row
+from kbjax.studies.reproduce import summary_tables
+from kbjax.systems import SYSTEMS
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
@@ -29,10 +34,6 @@ MARKER = re.compile(r"^<!-- kbjax:(\S+)(?: (\S+))? -->$", re.MULTILINE)
 
 def systems_list() -> str:
     """A Markdown list of the registered systems: `name` (`Class`): its module's first docstring line."""
-    import sys
-
-    from kbjax.systems import SYSTEMS
-
     lines = []
     for name, cls in SYSTEMS.items():
         summary = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
@@ -62,8 +63,7 @@ def with_notebooks(nav: list[Any], folder: Path = NOTEBOOKS) -> list[Any]:
 
 
 def _table(columns: list[str], rows: list[list[str]]) -> list[str]:
-    lines = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
-    return lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return [table_head(columns), *(table_row(str(c) for c in row) for row in rows)]
 
 
 def render_record(data: dict[str, Any]) -> str:
@@ -97,8 +97,6 @@ def _int_keys(tree: Any) -> Any:
 def render_reproduce(data: dict[str, Any]) -> str:
     """`kbjax reproduce`'s tables (`kbjax.studies.reproduce.summary_tables`) from its `reproduce.json`,
     headings one level down."""
-    from kbjax.studies.reproduce import summary_tables
-
     config = data["config"]
     track = config["tracking"]
     steps, total, dt = track["steps"], track["reference_steps"], config["dt"]
