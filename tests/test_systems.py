@@ -286,6 +286,15 @@ class OutputRaises(Pendulum):
         return x @ np.ones((3, 3))  # a shape error inside the user's function
 
 
+class DriftInNumpy(Pendulum):
+    """Runs eagerly, but numpy cannot take the tracers of jit and grad."""
+
+    name = "drift_in_numpy"
+
+    def drift(self, x, params):
+        return np.stack([x[1], -np.sin(x[0]) - params.damping * x[1]])
+
+
 BROKEN = [
     (DriftTooShort(), r"'drift_too_short' \(DriftTooShort\): drift .*returned shape \(1,\)"),
     (InputMatrixFlat(), r"'input_matrix_flat' \(InputMatrixFlat\): input_matrix .*returned shape \(2,\) "
@@ -295,6 +304,8 @@ BROKEN = [
     (DriftNaN(), r"'drift_nan' \(DriftNaN\): drift .*NaN/inf"),
     (InputMatrixInf(), r"'input_matrix_inf' \(InputMatrixInf\): input_matrix .*NaN/inf"),
     (OutputRaises(), r"'output_raises' \(OutputRaises\): output .*raised"),
+    (DriftInNumpy(), r"'drift_in_numpy' \(DriftInNumpy\): drift .*cannot be traced by jax "
+                     r"\(TracerArrayConversionError\).*elementwise on the components: jnp.sin\(x\[0\]\)"),
 ]
 
 

@@ -216,16 +216,29 @@ def _evaluate(system, what, fn, *args):
         raise InvalidInputError(f"system {_label(system)}: {what} raised {type(e).__name__}: {e}") from e
 
 
+def _trace(system, what, fn, *args):
+    """Trace `fn(*args)` as `jit` and `grad` do; an exception becomes an `InvalidInputError`
+    saying how to write the function so that it traces."""
+    try:
+        jax.eval_shape(fn, *args)
+    except Exception as e:  # it ran eagerly: what fails now is tracing
+        raise InvalidInputError(
+            f"system {_label(system)}: {what} cannot be traced by jax ({type(e).__name__}): it calls numpy or "
+            "Python on a jax value (np.sin(x[0]), float(x), if x[0] > 0); write it with jax.numpy, elementwise "
+            "on the components: jnp.sin(x[0]), jnp.stack([...]), jnp.where(x[0] > 0, a, b)") from None
+
+
 def _label(system):
     return f"{getattr(system, 'name', '?')!r} ({type(system).__name__})"
 
 
 def check_system(system: ControlAffineSystem) -> ControlAffineSystem:
     """Evaluate `f`, `g` and `h` of `system` at its nominal parameters on two probe states inside
-    its state box, one at a time and as a batch of 2, eagerly (outside `jit`); raise
-    `InvalidInputError` naming the system and the function if one returns the wrong shape
-    (`f: (n_x, *batch)`, `g: (n_x, m, *batch)` or a constant `(n_x, m)`, `h: (n_y, *batch)`) or a
-    NaN/inf. A system that passed is remembered and not checked again. Returns `system`."""
+    its state box, one at a time and as a batch of 2, eagerly (outside `jit`), then trace them
+    (as `jit` does); raise `InvalidInputError` naming the system and the function if one returns
+    the wrong shape (`f: (n_x, *batch)`, `g: (n_x, m, *batch)` or a constant `(n_x, m)`,
+    `h: (n_y, *batch)`) or a NaN/inf, or cannot be traced (numpy on a jax value). A system that
+    passed is remembered and not checked again. Returns `system`."""
     try:
         if system in _checked:
             return system
@@ -253,6 +266,7 @@ def check_system(system: ControlAffineSystem) -> ControlAffineSystem:
             if not np.all(np.isfinite(value)):
                 raise InvalidInputError(f"system {_label(system)}: {method} ({what}) returned NaN/inf for {where} "
                                         f"= {np.asarray(x).tolist()} at the nominal parameters")
+            _trace(system, f"{method} ({what})", fn, *args)
     if remember:
         _checked.add(system)
     return system
