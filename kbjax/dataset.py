@@ -360,11 +360,13 @@ def load_dataset(path: str | os.PathLike, system: ControlAffineSystem | None = N
     directory) lazily; raise `DataFileError` if it is none of these.
 
     A file names its system; `system`, a system of that name, reads the file of a user's own
-    (unregistered) class; without it the name must be registered (`kbjax.systems.SYSTEMS`)."""
+    (unregistered) class; without it the name must be registered (`kbjax.systems.SYSTEMS`).
+    A store records its system's dynamics too, and is read as `open_store(path, system=system)`
+    does."""
     if str(path).rstrip("/").endswith(".zarr"):
         from .store import open_store
 
-        return open_store(path)
+        return open_store(path, system=system)
     arrays = load_npz(path, "data file")
     if "seed" not in arrays:
         return _load_measured(path, arrays)

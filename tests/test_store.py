@@ -76,7 +76,7 @@ def test_interrupted_run_is_refused_then_resumed_to_the_same_store(tractor, stor
     with pytest.raises(DataFileError, match=r"incomplete: 1 chunks \(2\) of 3 not written"):
         load_dataset(path)
     assert open_store(path, allow_incomplete=True).x[:16].shape == (16, STEPS + 1, tractor.n_x)
-    with pytest.raises(DataFileError, match="NaN"):  # the unwritten chunk is never read as data
+    with pytest.raises(DataFileError, match="chunk 2 of array 'x' is not written"):  # never read as data
         open_store(path, allow_incomplete=True).x[16:]
     with pytest.raises(InvalidInputError, match="exists"):
         create_store(path, spec(tractor))
@@ -184,7 +184,7 @@ def test_damaged_chunk_is_refused_naming_the_array(store, tmp_path):
     chunk.write_bytes(bytes(data))
     opened = open_store(path)
     assert opened.x[:8].shape[0] == 8  # the other chunks still read
-    with pytest.raises(DataFileError, match="array 'x'.*damaged"):
+    with pytest.raises(DataFileError, match="chunk 1 of array 'x'.*damaged"):
         opened.x[8:16]
     with pytest.raises(DataFileError, match="damaged"):
         list(opened.blocks(10))
@@ -193,7 +193,7 @@ def test_damaged_chunk_is_refused_naming_the_array(store, tmp_path):
 def test_deleted_chunk_is_refused(store, tmp_path):
     path = copy_store(store, tmp_path)
     (path / "u" / "c" / "2" / "0" / "0").unlink()
-    with pytest.raises(DataFileError, match="array 'u' holds NaN"):
+    with pytest.raises(DataFileError, match="chunk 2 of array 'u' is missing"):
         identify(open_store(path), rho=1, chunk=10)
 
 
@@ -202,8 +202,12 @@ def test_foreign_or_mismatched_store_is_refused(store, tmp_path):
 
     path = copy_store(store, tmp_path)
     group = zarr.open_group(path, mode="r+")
-    group.attrs["kbjax_dataset"] = {**group.attrs["kbjax_dataset"], "system": "pendulum"}
-    with pytest.raises(DataFileError, match="'x' has shape .* system 'pendulum'"):
+    meta = group.attrs["kbjax_dataset"]
+    group.attrs["kbjax_dataset"] = {**meta, "system": "pendulum"}
+    with pytest.raises(DataFileError, match="system 'pendulum' of class .*TractorTrailer, which is not the registered"):
+        open_store(path)
+    group.attrs["kbjax_dataset"] = {**meta, "n_x": 2}
+    with pytest.raises(DataFileError, match=r"'x' has shape \(24, 5, 6\), but .* needs \(24, 5, 2\)"):
         open_store(path)
     zarr.open_group(tmp_path / "other.zarr", mode="w")
     with pytest.raises(DataFileError, match="not a kbjax data store"):
@@ -228,9 +232,9 @@ def test_full_disk_keeps_the_chunks_written_and_resumes(tractor, store, tmp_path
 
     monkeypatch.setattr(zarr.Array, "__setitem__", fill_disk_in_second_chunk)
     with pytest.raises(DataFileError, match=r"chunk 1 .*the disk is full; the 1 chunks written are kept"):
-        write_chunks(path)
+        write_chunks(path, tractor)
     monkeypatch.setattr(zarr.Array, "__setitem__", real)
-    assert calls[:6] == ["x", "u", "params/kappa", "params/mu", "done", "x"]
+    assert calls[:6] == ["x", "u", "params/mu", "params/kappa", "done", "x"]
     assert write_store(path, spec(tractor), resume=True) is not None
     for got, want in zip(arrays(open_store(path)), arrays(store), strict=True):
         assert np.array_equal(got, want)
@@ -289,11 +293,11 @@ def test_cli_identify_in_two_processes_is_identify_in_one(tractor, tmp_path):
 def test_completion_waits_for_every_chunk(tractor, store, tmp_path):
     path = tmp_path / "half.zarr"
     create_store(path, spec(tractor))
-    write_chunks(path, range(0, 3, 2))  # process 0 of 2; process 1's chunk 1 never comes
+    write_chunks(path, tractor, range(0, 3, 2))  # process 0 of 2; process 1's chunk 1 never comes
     with pytest.raises(DataFileError, match=r"no chunk was written for 0.2 s, 1 chunks \(1\) are missing"):
         kbjax.store.wait_for_chunks(path, stall_s=0.2, poll_s=0.05)
     assert not open_store(path, allow_incomplete=True).meta["complete"]
-    write_chunks(path, [1])
+    write_chunks(path, tractor, [1])
     kbjax.store.wait_for_chunks(path, stall_s=0.2, poll_s=0.05)
     for got, want in zip(arrays(open_store(path)), arrays(store), strict=True):
         assert np.array_equal(got, want)

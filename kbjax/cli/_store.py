@@ -23,8 +23,10 @@ def add_store_options(p):
     p.add_argument("--dtype", choices=DTYPE_CHOICES, default="float64",
                    help="storage type of a .zarr store (float32 halves it; stated in its metadata)")
     p.add_argument("--resume", action="store_true",
-                   help="continue the interrupted .zarr store --out: write only its missing chunks "
-                        "(refused if --n, --steps, --dt, --seed, --system, --chunk or --dtype differ)")
+                   help="continue the interrupted .zarr store --out: write only its missing chunks, and rewrite "
+                        "those that no longer match their markers (damaged, moved or copied in; every written "
+                        "chunk is read to check it); refused if --n, --steps, --dt, --seed, --system, --chunk "
+                        "or --dtype differ")
     p.add_argument("--local-processes", type=positive_int, default=1, metavar="N",
                    help="N processes on this machine write the chunks of a .zarr store, each on its own "
                         "cores (default 1)")
@@ -64,7 +66,7 @@ def check_process_options(args: "argparse.Namespace") -> None:
 def run_store(args) -> dict:
     """Write the store `args.out`; returns what `kbjax generate` reports."""
     from ..errors import DataFileError
-    from ..store import StoreSpec, create_store, finish_store, n_chunks, write_chunks
+    from ..store import StoreSpec, create_store, finish_store, n_chunks, removed_if_unwritten, write_chunks
     from ._systems import resolve_system
 
     check_process_options(args)
@@ -73,21 +75,23 @@ def run_store(args) -> dict:
                      dtype=args.dtype)
     if args.num_processes is not None:
         return _run_one_of_several(args, spec, start)
-    meta = dict(create_store(args.out, spec, args.resume).attrs["kbjax_dataset"])
+    rerun = "rerun the same command" + ("" if args.resume else " with --resume")
     try:
-        if args.local_processes > 1:
-            _write_in_processes(args.out, n_chunks(meta), args.local_processes, progress=not args.quiet)
-        else:
-            write_chunks(args.out, progress=not args.quiet)
+        with removed_if_unwritten(args.out):
+            meta = dict(create_store(args.out, spec, args.resume).attrs["kbjax_dataset"])
+            if args.local_processes > 1:
+                written = _write_in_processes(args.out, spec.system, args.system, n_chunks(meta),
+                                              args.local_processes, progress=not args.quiet)
+            else:
+                written = write_chunks(args.out, spec.system, progress=not args.quiet)
     except KeyboardInterrupt:
-        print(f"kbjax: the chunks written are kept in {args.out}: rerun the same command with --resume "
-              "to write the rest", file=sys.stderr)
+        print(f"kbjax: the chunks written are kept in {args.out}: {rerun} to write the rest", file=sys.stderr)
         raise
     missing = finish_store(args.out)
     if missing:
-        raise DataFileError(f"{args.out!r}: {len(missing)} chunks were not written; rerun with --resume")
+        raise DataFileError(f"{args.out!r}: {len(missing)} chunks were not written; {rerun}")
     return {"time_s": time.perf_counter() - start, "chunks": n_chunks(meta), "dtype": args.dtype,
-            "processes": args.local_processes}
+            "processes": args.local_processes, "chunks_written": written.written, "repaired": written.repaired}
 
 
 def _run_one_of_several(args, spec, start) -> dict:
@@ -105,35 +109,39 @@ def _run_one_of_several(args, spec, start) -> dict:
         wait_for_store(args.out)
     group = create_store(args.out, spec, resume=args.resume or process != 0)
     chunks = n_chunks(group.attrs["kbjax_dataset"])
-    written = write_chunks(args.out, range(process, chunks, processes), progress=not args.quiet)
+    written = write_chunks(args.out, spec.system, range(process, chunks, processes), progress=not args.quiet)
     if process == 0:
         wait_for_chunks(args.out)
     return {"time_s": time.perf_counter() - start, "chunks": chunks, "dtype": args.dtype,
-            "processes": processes, "process_id": process, "chunks_written": written}
+            "processes": processes, "process_id": process, "chunks_written": written.written,
+            "repaired": written.repaired}
 
 
-def _write_in_processes(path, chunks, processes, progress):
-    """Chunks `p, p + processes, ...` written by process `p`: this one (0) and `processes - 1`
-    workers started, pinned and stopped by `local_workers` (which here needs no
-    `jax.distributed`: the processes share nothing but the store, each writing its own chunks)."""
+def _write_in_processes(path, system, system_spec, chunks, processes, progress):
+    """Chunks `p, p + processes, ...` written by process `p`: this one (0), with `system`, and
+    `processes - 1` workers, each building the system from `system_spec` (`--system`), started,
+    pinned and stopped by `local_workers` (which here needs no `jax.distributed`: the processes
+    share nothing but the store, each writing its own chunks). Returns process 0's `Written`."""
     from ..store import write_chunks
 
-    cmd = [sys.executable, "-c", "from kbjax.cli._store import worker_main; worker_main()", str(path)]
+    cmd = [sys.executable, "-c", "from kbjax.cli._store import worker_main; worker_main()", str(path), system_spec]
     with local_workers(cmd, processes):
-        write_chunks(path, range(0, chunks, processes), progress=progress)
+        return write_chunks(path, system, range(0, chunks, processes), progress=progress)
 
 
 def worker_main() -> None:
-    """A worker of `_write_in_processes`: `argv = [path, "--coordinator", ADDRESS,
+    """A worker of `_write_in_processes`: `argv = [path, system, "--coordinator", ADDRESS,
     "--num-processes", N, "--process-id", P]` (as `local_workers` starts it)."""
     from ..errors import KbjaxError
     from ..store import n_chunks, open_store, write_chunks
+    from ._systems import resolve_system
 
-    path, options = sys.argv[1], dict(zip(sys.argv[2::2], sys.argv[3::2]))
+    path, system, options = sys.argv[1], sys.argv[2], dict(zip(sys.argv[3::2], sys.argv[4::2]))
     process, processes = int(options["--process-id"]), int(options["--num-processes"])
     try:
-        chunks = n_chunks(open_store(path, allow_incomplete=True).meta)
-        write_chunks(path, range(process, chunks, processes))
+        plant = resolve_system(system)
+        chunks = n_chunks(open_store(path, allow_incomplete=True, system=plant).meta)
+        write_chunks(path, plant, range(process, chunks, processes))
     except KbjaxError as err:
         print(f"kbjax: error: {err}", file=sys.stderr)
         sys.exit(1)

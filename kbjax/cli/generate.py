@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> None:
         info = run_store(args)
         share = "" if "process_id" not in info else \
             f" (process {info['process_id']} of {info['processes']} wrote {info['chunks_written']})"
+        if info["repaired"]:
+            share += f"; rewrote {len(info['repaired'])} damaged chunks {info['repaired'][:10]}"
         emit(args, f"wrote {args.out}: {args.n} trajectories x {args.steps} steps in {info['chunks']} chunks{share}, "
              f"dt={args.dt} s, seed={args.seed}, {args.dtype} ({info['time_s']:.1f} s)",
              {"out": args.out, "system": args.system, "n": args.n, "steps": args.steps, "dt": args.dt,
