@@ -12,6 +12,11 @@ A checkpoint is a directory:
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
 
+A checkpoint runs no code when it is loaded: `load_model` checks its files (format, shapes,
+checksum) before it builds anything, and imports no module that `kbjax.json` names unless the
+module is imported already or the caller allows it (`allow_import`; `--allow-import` on the
+command line): the checksum shows damage, not who wrote the file.
+
 The directory is assembled beside its destination (`.NAME.PID-HOST.XXXXXXXX.tmp`, see
 `kbjax.io`), given the mode `os.mkdir` would give it (umask respected), and renamed into place;
 an old checkpoint there is first moved aside (the same name plus `.old`) and put back if that
@@ -30,6 +35,7 @@ import shutil
 import sys
 import tempfile
 import threading
+from collections.abc import Collection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -278,9 +284,10 @@ def _restore_interrupted_swap(path):
             os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
 
 
-def _nominal_system(path, meta, system):
-    """The checkpoint's nominal system: `system` if given, else rebuilt from its record (or, in an
-    older checkpoint without one, the registered system of its name); its constants and then its
+def _nominal_system(path, meta, system, allow_import):
+    """The checkpoint's nominal system: `system` if given, else rebuilt from its record (its
+    module imported only as `kbjax.systems.identity.may_import` permits) or, in an older
+    checkpoint without one, the registered system of its name; its constants and then its
     dynamics (against the recorded fingerprint, when there is one) checked."""
     description = meta.get("nominal_system")
     try:
@@ -289,7 +296,7 @@ def _nominal_system(path, meta, system):
         elif not isinstance(description, dict) or not {"class", "fields", "fingerprint"} <= set(description):
             raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json (nominal_system)")
         elif system is None:
-            system = rebuild(description)
+            system = rebuild(description, allow_import)
             if system.name != meta["system"]:
                 raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json: system {meta['system']!r} "
                                       f"but its class {description['class']} is {system.name!r}")
@@ -301,22 +308,9 @@ def _nominal_system(path, meta, system):
         raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
 
 
-def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = None) -> tuple[KBM, dict[str, Any]]:
-    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
-    while the previous checkpoint was moved aside, that checkpoint is moved back first.
-
-    The lifting's system is rebuilt from the recorded class and fields (a user's own class must
-    be importable under the recorded path, or be passed as `system`) and its dynamics checked
-    against the recorded fingerprint; checkpoints written before kbjax recorded these look the
-    system up by name (`kbjax.systems.get_system`).
-
-    Raises `CheckpointError` if the directory is missing or damaged, was written by an
-    incompatible format or for another system (`system`, if given), its system class cannot be
-    imported or has other dynamics than recorded, or its arrays do not match their recorded
-    shapes and checksum.
-    """
-    path = Path(path).absolute()
-    _restore_interrupted_swap(path)
+def _read_meta(path):
+    """`(meta, (rho, n_raw, N, dt, observables))` of the checkpoint `path`'s `kbjax.json`, its
+    fields' types and its format checked."""
     meta_file = path / "kbjax.json"
     if not meta_file.is_file():
         raise CheckpointError(f"{str(path)!r} is not a kbjax checkpoint (no kbjax.json)")
@@ -332,15 +326,12 @@ def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = N
     if type(fmt) is not int or fmt != FORMAT_VERSION:  # not `==`: the string "1" or 1.0 is no format
         kind = "" if type(fmt) is int else f" ({type(fmt).__name__}, not int)"
         raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt!r}{kind}; this kbjax reads {FORMAT_VERSION}")
-    if system is not None and system.name != name:
-        raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
-    system = _nominal_system(path, meta, system)
-    raw = set(raw_observables(system, rho)) if rho >= 0 else set()
-    outputs = tuple(Observable(i, ()) for i in range(system.n_y))
-    if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs
-            and set(observables) <= raw):
-        raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables are "
-                              f"inconsistent for system {name!r} (damaged or edited)")
+    return meta, (rho, n_raw, n_kept, dt, observables)
+
+
+def _read_arrays(path, meta, N):
+    """The checkpoint `path`'s matrices `A (N, N)`, `B (N, m)`, `H (m, N, N)`, their shapes and
+    their checksum (with `meta`'s model fields) checked; `m` is `B`'s."""
     try:
         with ocp.StandardCheckpointer() as ckpt:
             arrays = ckpt.restore(path / "arrays")
@@ -348,14 +339,57 @@ def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = N
         reason = f"{type(err).__name__}: {err}"
         raise CheckpointError(f"checkpoint {str(path)!r}: cannot read its arrays ({reason})") from None
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    N, m = len(observables), system.n_u
-    shapes = {"A": (N, N), "B": (N, m), "H": (m, N, N)}
-    for k, shape in shapes.items():
-        if k not in arrays or arrays[k].shape != shape:
-            raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape {shape}")
+    m = arrays["B"].shape[-1] if "B" in arrays and arrays["B"].ndim == 2 else None
+    for k, shape in {"A": (N, N), "B": (N, m), "H": (m, N, N)}.items():
+        if m is None or k not in arrays or arrays[k].shape != shape:
+            raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape "
+                                  f"{shape if m is not None else '(N, m)'}")
     if _digest(arrays, meta) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {str(path)!r}: arrays or model fields do not match their checksum "
                               "(damaged or edited)")
+    return arrays
+
+
+def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = None, *,
+               allow_import: Collection[str] = ()) -> tuple[KBM, dict[str, Any]]:
+    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
+    while the previous checkpoint was moved aside, that checkpoint is moved back first.
+
+    **Arguments:**
+
+    - `path`: the checkpoint directory.
+    - `system`: the nominal system to rebuild the lifting on, checked against the record;
+      `None` rebuilds the recorded one.
+    - `allow_import`: module names (a package allows its submodules) whose import the checkpoint
+      may cause.
+
+    A checkpoint runs no code on load: its files are checked (format, shapes, checksum) before
+    anything else, and the recorded system class (`"module:Class"`) is rebuilt only from a
+    module that is imported already (kbjax's registered systems are) or named in
+    `allow_import`; a checkpoint of a user's own system loads after `import module`, with
+    `allow_import=["module"]`, or with `system=` its system. The rebuilt system's dynamics are
+    checked against the recorded fingerprint; checkpoints written before kbjax recorded these
+    look the system up by name (`kbjax.systems.get_system`).
+
+    Raises `CheckpointError` if the directory is missing or damaged, was written by an
+    incompatible format or for another system (`system`, if given), its system class is in a
+    module neither imported nor allowed, cannot be imported or has other dynamics than
+    recorded, or its arrays do not match their recorded shapes and checksum.
+    """
+    path = Path(path).absolute()
+    _restore_interrupted_swap(path)
+    meta, (rho, n_raw, n_kept, dt, observables) = _read_meta(path)
+    arrays = _read_arrays(path, meta, len(observables))
+    name = meta["system"]
+    if system is not None and system.name != name:
+        raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
+    system = _nominal_system(path, meta, system, allow_import)
+    raw = set(raw_observables(system, rho)) if rho >= 0 else set()
+    outputs = tuple(Observable(i, ()) for i in range(system.n_y))
+    if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs
+            and set(observables) <= raw and arrays["B"].shape[1] == system.n_u):
+        raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables or its "
+                              f"arrays' shapes are inconsistent for system {name!r} (damaged or edited)")
     lifting = Lifting(system, rho, observables, n_raw)
     model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt)
     return model, meta

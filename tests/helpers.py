@@ -2,18 +2,22 @@
 `conftest.py`), never from one another.
 
 Sections: the session data set's shapes and the numpy reference of eq. (1); running the CLI in
-this process; a planner-like reference; small bilinear models; random QPs shaped like the MPC's;
-random condensed problems; the bilinear controller of the controller tests; EDMD references.
+this process; re-signing an edited checkpoint; a planner-like reference; small bilinear models;
+random QPs shaped like the MPC's; random condensed problems; the bilinear controller of the
+controller tests; EDMD references.
 Constants carry their section's prefix (`QP_`, `CONDENSE_`, `CONTROLLER_`, `EDMD_`); a test
 module may import them under its own short names (`CONDENSE_N_P as N_P`).
 """
 
 import dataclasses
+import hashlib
+import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import osqp
 import scipy.sparse as sp
 
@@ -85,6 +89,26 @@ def assert_one_error_line(err, *words):
     assert len(lines) == 1, err
     for word in words:
         assert word in lines[0], lines[0]
+
+
+# --- checkpoints ---
+
+# The fields of kbjax.json its checksum covers (kbjax.checkpoint's docstring).
+CHECKPOINT_DIGESTED = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system")
+
+
+def resign_checkpoint(path):
+    """Recompute the checksum of the checkpoint `path` after its kbjax.json was edited, as anyone
+    can: what a forged, self-consistent checkpoint looks like to `load_model`."""
+    meta = json.loads((path / "kbjax.json").read_text())
+    with ocp.StandardCheckpointer() as ckpt:
+        arrays = ckpt.restore(path / "arrays")
+    h = hashlib.sha256(json.dumps({k: meta[k] for k in CHECKPOINT_DIGESTED if k in meta}, sort_keys=True).encode())
+    for name in ("A", "B", "H"):
+        a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
+        h.update(name.encode() + str(a.shape).encode() + a.tobytes())
+    meta["sha256"] = h.hexdigest()
+    (path / "kbjax.json").write_text(json.dumps(meta))
 
 
 # --- closed loop: the shipped model and a planner-like reference ---

@@ -160,7 +160,7 @@ EDITS = {
                                                                          m.update(system="no_such_system")),
                                                               "unknown system 'no_such_system'"),
     "wrong N": (lambda m: m.update(N=m["N"] + 1), "inconsistent"),
-    "observable removed": (lambda m: m["observables"].pop(), "inconsistent"),
+    "observable removed": (lambda m: m["observables"].pop(), "A missing or not of shape"),
     "observable not in the raw lifting": (lambda m: m["observables"][-1].__setitem__(0, 99), "inconsistent"),
     "outputs not first": (lambda m: m["observables"].insert(0, m["observables"].pop(8)), "inconsistent"),
     "wrong rho": (lambda m: m.update(rho=1), "inconsistent"),
@@ -170,8 +170,16 @@ EDITS = {
 }
 
 
+# Edits the checksum does not cover, or that break kbjax.json before it is checked.
+UNDIGESTED_EDITS = ("bad JSON", "format version", "dt not a number", "missing key")
+
+
 @pytest.mark.parametrize("edit", list(EDITS))
 def test_edited_metadata_fails(copy, edit):
+    """Each edit is refused by the checksum and, re-signed (`helpers.resign_checkpoint`), by the
+    check it is meant for."""
+    from helpers import resign_checkpoint
+
     if edit == "bad JSON":
         text = (copy / "kbjax.json").read_text()
         (copy / "kbjax.json").write_text(text[: len(text) // 2])
@@ -179,6 +187,10 @@ def test_edited_metadata_fails(copy, edit):
     else:
         change, match = EDITS[edit]
         edit_json(copy, change)
+    if edit not in UNDIGESTED_EDITS:
+        with pytest.raises(CheckpointError, match="do not match their checksum|not of shape"):
+            load_model(copy)
+        resign_checkpoint(copy)
     with pytest.raises(CheckpointError, match=match):
         load_model(copy)
 
@@ -443,3 +455,127 @@ def test_a_checkpoint_gets_the_modes_mkdir_and_open_would_give(tmp_path, tractor
     assert modes == {0o777 & ~umask}
     modes = {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()}
     assert modes == {0o666 & ~umask}
+
+
+# --- a checkpoint runs no code on load ---
+
+FOREIGN_MODULE = '''
+from pathlib import Path
+
+Path(__file__).with_name("ran").write_text("the module ran")
+
+from kbjax.systems import TractorTrailer as _TractorTrailer
+
+
+class TractorTrailer(_TractorTrailer):
+    """The tractor-trailer under another module's name."""
+'''
+
+
+def _rewrapped(model, system, dt):
+    """`model`'s matrices on a lifting of `system` (the same observables), sampled every `dt` s."""
+    from kbjax.lifting import Lifting
+    from kbjax.models import KBM
+
+    lifting = model.lifting
+    return KBM(model.A, model.B, model.H, Lifting(system, lifting.rho, lifting.observables, lifting.n_raw), dt)
+
+
+@pytest.fixture
+def foreign(tmp_path, monkeypatch):
+    """`(checkpoint, marker)`: a checkpoint (dt 0.1 s) whose system class is `evilmod:TractorTrailer`,
+    written while `evilmod` (in the working directory, which is on `sys.path`) was imported and then
+    forgotten; importing `evilmod` again writes `marker`."""
+    import importlib
+    import sys
+
+    (tmp_path / "evilmod.py").write_text(FOREIGN_MODULE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = importlib.import_module("evilmod")
+    save_model(tmp_path / "kbm", _rewrapped(load_model(SHIPPED)[0], module.TractorTrailer(), 0.1))
+    del sys.modules["evilmod"]
+    marker = tmp_path / "ran"
+    marker.unlink()
+    yield tmp_path / "kbm", marker
+    sys.modules.pop("evilmod", None)
+
+
+def test_a_checkpoint_imports_no_module_it_names(foreign):
+    ckpt, marker = foreign
+    with pytest.raises(CheckpointError, match=r"evilmod:TractorTrailer is in the module 'evilmod', which is not "
+                                              r"imported.*allow_import=\['evilmod'\].*--allow-import evilmod"):
+        load_model(ckpt)
+    assert not marker.exists()
+
+
+def test_an_allowed_or_imported_module_loads(foreign):
+    import importlib
+
+    ckpt, marker = foreign
+    model, meta = load_model(ckpt, allow_import=["evilmod"])
+    assert marker.exists() and type(model.lifting.system).__module__ == "evilmod"
+    assert meta["nominal_system"]["class"] == "evilmod:TractorTrailer"
+    marker.unlink()
+    importlib.reload(importlib.import_module("evilmod"))
+    assert type(load_model(ckpt)[0].lifting.system).__module__ == "evilmod"
+
+
+def test_a_damaged_checkpoint_is_refused_before_an_allowed_import(foreign):
+    ckpt, marker = foreign
+    edit_json(ckpt, lambda m: m.update(dt=0.2))
+    with pytest.raises(CheckpointError, match="do not match their checksum"):
+        load_model(ckpt, allow_import=["evilmod"])
+    assert not marker.exists()
+
+
+def test_a_checkpoint_naming_a_standard_module_runs_nothing(tmp_path, monkeypatch, capfd):
+    """`import this` prints the Zen of Python: a checkpoint naming `this:TractorTrailer` must not."""
+    import sys
+
+    monkeypatch.delitem(sys.modules, "this", raising=False)
+    impostor = type("TractorTrailer", (TractorTrailer,), {"__module__": "this"})
+    save_model(tmp_path / "kbm", _rewrapped(load_model(SHIPPED)[0], impostor(), 0.05))
+    with pytest.raises(CheckpointError, match="this:TractorTrailer is in the module 'this', which is not imported"):
+        load_model(tmp_path / "kbm")
+    assert "this" not in sys.modules and capfd.readouterr().out == ""
+
+
+def test_cli_predict_imports_only_an_allowed_module(foreign, capsys, tmp_path):
+    from helpers import assert_one_error_line, run_cli
+
+    ckpt, marker = foreign
+    np.savez(tmp_path / "in.npz", x0=np.zeros((1, 6)), u=np.zeros((1, 3, 2)))
+    argv = ["predict", "--model", ckpt, "--inputs", tmp_path / "in.npz", "--out", tmp_path / "y.npz"]
+    status, _, err = run_cli(capsys, *argv)
+    assert status == 1 and not marker.exists() and not (tmp_path / "y.npz").exists()
+    assert_one_error_line(err, "not imported", "--allow-import evilmod")
+    status, _, err = run_cli(capsys, *argv, "--allow-import", "evilmod")
+    assert status == 0, err
+    assert marker.exists() and np.load(tmp_path / "y.npz")["y"].shape == (1, 4, 8)
+
+
+def test_cli_openloop_study_imports_no_module_it_is_not_allowed(foreign, capsys, tmp_path):
+    from helpers import assert_one_error_line, run_cli
+
+    ckpt, marker = foreign
+    status, _, err = run_cli(capsys, "openloop-study", "--model", ckpt, "--out", tmp_path / "study")
+    assert status == 1 and not marker.exists()
+    assert_one_error_line(err, "not imported", "--allow-import evilmod")
+
+
+@pytest.mark.parametrize("command", ["track", "montecarlo"])
+def test_closed_loop_commands_import_no_module_a_checkpoint_names(foreign, capsys, tmp_path, command):
+    """They load the tractor-trailer KBM given the system: the recorded class is compared, never
+    imported (the checkpoint's dt, 0.1 s, then differs from the reference's)."""
+    from helpers import X0, assert_one_error_line, planner_like_reference, run_cli
+
+    from kbjax.planning.reference import save_reference
+
+    ckpt, marker = foreign
+    save_reference(tmp_path / "ref.npz", planner_like_reference(TractorTrailer(), X0, 2))
+    out = tmp_path / ("r.json" if command == "track" else "mc")
+    status, _, err = run_cli(capsys, command, "--reference", tmp_path / "ref.npz", "--controller", "kbmpc",
+                             "--model", ckpt, "--out", out)
+    assert status == 1 and not marker.exists()
+    assert_one_error_line(err, "dt 0.1 s differs")

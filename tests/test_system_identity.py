@@ -8,6 +8,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import resign_checkpoint
 
 from kbjax.checkpoint import load_model, save_model
 from kbjax.errors import CheckpointError
@@ -80,8 +81,11 @@ def _edit_class(path, new_class):
 def test_class_that_cannot_be_imported_is_refused_naming_it(tmp_path):
     save_model(tmp_path / "m", _kbm(StiffPendulum()))
     _edit_class(tmp_path / "m", "no_such_package.dynamics:Gone")
-    with pytest.raises(CheckpointError, match="cannot import the system class no_such_package.dynamics:Gone"):
+    resign_checkpoint(tmp_path / "m")
+    with pytest.raises(CheckpointError, match="no_such_package.dynamics:Gone is in the module .* not imported"):
         load_model(tmp_path / "m")
+    with pytest.raises(CheckpointError, match="cannot import the system class no_such_package.dynamics:Gone"):
+        load_model(tmp_path / "m", allow_import=["no_such_package"])
 
 
 def test_rebuild_refuses_a_class_that_is_not_a_system():

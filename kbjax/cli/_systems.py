@@ -13,7 +13,7 @@ from ._types import UsageError
 if TYPE_CHECKING:
     from ..systems.base import ControlAffineSystem
 
-__all__ = ["SYSTEM_HELP", "resolve_system", "system_spec"]
+__all__ = ["SYSTEM_HELP", "resolve_system", "search_working_directory", "system_spec"]
 
 _CLASS_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 SYSTEM_HELP = f"one of {', '.join(SYSTEM_NAMES)}, or a class of your own as package.module:Class"
@@ -28,6 +28,13 @@ def system_spec(text: str) -> str:
     raise argparse.ArgumentTypeError(f"expected {SYSTEM_HELP}, got {text!r}")
 
 
+def search_working_directory() -> None:
+    """Put the working directory on `sys.path` (first) unless it is there: a user's module next
+    to their data imports as it does in `python` started there."""
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+
+
 def resolve_system(spec: str) -> "ControlAffineSystem":
     """The system `spec` names, default-constructed; `UsageError` (exit 2) naming the class if
     it cannot be imported, is not a kbjax system, or cannot be built without arguments."""
@@ -36,8 +43,7 @@ def resolve_system(spec: str) -> "ControlAffineSystem":
 
     if spec in SYSTEM_NAMES:
         return get_system(spec)
-    if os.getcwd() not in sys.path and "" not in sys.path:
-        sys.path.insert(0, os.getcwd())
+    search_working_directory()
     try:
         obj = load_class_path(spec)
     except Exception as err:  # a user's module may fail to import in any way

@@ -8,6 +8,7 @@ from pathlib import Path
 from ..errors import InvalidInputError
 from ..progress import add_quiet_option
 from ..resources import MAX_ORDER
+from ._models import add_allow_import_option, load_checkpoint
 from ._output import emit
 from ._types import nonnegative_int, positive_int, prediction_length
 
@@ -39,6 +40,7 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
         "recorded seed and steps) and write order_sweep.md and order_sweep.png.",
     )
     p.add_argument("--model", required=True, help="checkpoint directory written by `kbjax identify`")
+    add_allow_import_option(p)
     p.add_argument("--n", type=positive_int, default=1000, help="test trajectories (default 1000)")
     p.add_argument("--steps", type=positive_int, default=20, help="prediction steps (default 20)")
     p.add_argument("--seed", type=nonnegative_int, default=1, help="test-set seed, not the training seed (default 1)")
@@ -79,7 +81,6 @@ def _fitted_params(args, system, train):
 
 
 def run(args: argparse.Namespace) -> None:
-    from ..checkpoint import load_model
     from ..dataset import generate_dataset
     from ..io import check_output_dir
     from ..studies.figures import plot_error_propagation, plot_order_sweep
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> None:
 
     check_output_dir(args.out)
     start = time.perf_counter()
-    kbm, meta = load_model(args.model)
+    kbm, meta = load_checkpoint(args)
     system, info = kbm.lifting.system, meta.get("info", {})
     train_seed = info.get("data_seed")
     if train_seed is not None and args.seed == train_seed:

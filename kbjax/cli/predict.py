@@ -3,6 +3,7 @@
 import argparse
 
 from ..errors import DataFileError, InvalidInputError
+from ._models import add_allow_import_option, load_checkpoint
 from ._output import emit
 
 PREDICTORS = ("kbm", "lkbm", "nm", "llnm")
@@ -18,6 +19,7 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
         "y (M, S+1, n_y) to an .npz file.",
     )
     p.add_argument("--model", required=True, help="checkpoint directory written by `kbjax identify`")
+    add_allow_import_option(p)
     p.add_argument("--predictor", choices=PREDICTORS, default="kbm", help="model to predict with (default kbm)")
     p.add_argument("--inputs", required=True, help=".npz file with arrays x0 (M, n_x) and u (M, S, m)")
     p.add_argument("--out", required=True, help="output .npz file (array y)")
@@ -58,12 +60,11 @@ def build_predictor(name, kbm):
 
 
 def run(args: argparse.Namespace) -> None:
-    from ..checkpoint import load_model
     from ..evaluation import predict_batch
     from ..io import check_writable, save_npz
 
     check_writable(args.out)
-    kbm, _ = load_model(args.model)
+    kbm, _ = load_checkpoint(args)
     x0, u = read_inputs(args.inputs, kbm.lifting.system)
     y = predict_batch(build_predictor(args.predictor, kbm), x0, u)
     save_npz(args.out, y=y)

@@ -15,6 +15,8 @@ machines and jax versions but not a changed constant or equation.
 
 import dataclasses
 import importlib
+import sys
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
@@ -23,8 +25,7 @@ from ..errors import InvalidInputError
 from .base import ControlAffineSystem
 
 __all__ = ["SystemIdentityError", "check_fingerprint", "describe", "fingerprint", "import_path", "load_class_path",
-           "probe_states",
-           "rebuild"]
+           "may_import", "probe_states", "rebuild"]
 
 N_PROBES, PROBE_SEED, PROBE_SHRINK = 8, 20261217, 0.5
 RTOL, ATOL = 1e-9, 1e-12
@@ -95,17 +96,34 @@ def load_class_path(path: str) -> Any:
     return obj
 
 
-def rebuild(description: dict[str, Any]) -> ControlAffineSystem:
-    """The system `describe` recorded: its class imported and constructed with its fields.
-    `SystemIdentityError` naming the class if it cannot be imported or constructed; the
-    fingerprint is checked by `check_fingerprint`, not here."""
+def may_import(module: str, allow_import: Collection[str]) -> bool:
+    """Whether `rebuild` may look up a class in `module`: it is imported already (as the modules of
+    kbjax's registered systems are, with `kbjax.systems`), or it or a package above it is named
+    in `allow_import` (`"mypkg"` allows `mypkg.dynamics`)."""
+    return module in sys.modules or any(module == name or module.startswith(name + ".") for name in allow_import)
+
+
+def rebuild(description: dict[str, Any], allow_import: Collection[str] = ()) -> ControlAffineSystem:
+    """The system `describe` recorded: its class looked up and constructed with its fields.
+
+    A recorded class names a module, and importing a module runs its code: the module is
+    imported only if `may_import(module, allow_import)`, otherwise `SystemIdentityError` says
+    how to allow it. `SystemIdentityError` naming the class, too, if it cannot be imported or
+    constructed; the fingerprint is checked by `check_fingerprint`, not here."""
     path = description["class"]
+    module = path.partition(":")[0]
+    if not may_import(module, allow_import):
+        raise SystemIdentityError(
+            f"its system class {path} is in the module {module!r}, which is not imported, and loading a checkpoint "
+            f"imports no module it names unless allowed (importing runs the module's code): if you trust it, "
+            f"allow it (load_model(path, allow_import=[{module!r}]); on the command line --allow-import {module}), "
+            "or pass the system itself (load_model(path, system=...))")
     try:
         obj = load_class_path(path)
-    except (ImportError, AttributeError) as err:
+    except Exception as err:  # an allowed module may fail to import in any way
         raise SystemIdentityError(f"cannot import the system class {path} ({type(err).__name__}: {err}); "
-                                  "make it importable, or pass the system itself (load_model(path, system=...))"
-                                  ) from None
+                                  "make it importable (from the working directory or PYTHONPATH), or pass the "
+                                  "system itself (load_model(path, system=...))") from None
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):
         raise SystemIdentityError(f"{path} is not a kbjax ControlAffineSystem class")
     fields = {k: _tuples(v) for k, v in description["fields"].items()}
