@@ -8,7 +8,9 @@ the paper's `psi(x, u) = [psi_x, u (x) [psi_x, 1]]` up to the order of its block
 `K^T = [A, H_1, ..., H_m, B]`. The normal equations `G = sum phi phi^T`, `R = sum phi z+^T`
 are accumulated chunk by chunk under `jit` (memory bounded by one chunk whatever the data set
 size) and solved once in float64, with the columns scaled to unit diagonal (Jacobi) and an
-optional Tikhonov term `ridge * I` on the scaled problem.
+optional Tikhonov term `ridge * I` on the scaled problem. Samples that do not determine the
+model (numerical rank of the scaled problem below D: fewer samples than regressors, repeated
+samples, an input that never moves) are refused rather than fitted.
 """
 
 import dataclasses
@@ -58,12 +60,22 @@ class NormalEquations:
         self.count = int(np.sum(np.asarray(parts["count"])))
 
     def solve(self, ridge: float = 0.0) -> "BilinearFit":
-        """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`."""
+        """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`. `InvalidInputError`
+        if no samples were added, or if the samples do not determine the model and `ridge` does
+        not regularize it (`scaled_ridge_solve`)."""
         if self.count == 0:
             raise InvalidInputError("no samples were accumulated")
         if ridge < 0 or not np.isfinite(ridge):
             raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
-        W, cond = scaled_ridge_solve(self.G, self.R, ridge)
+        try:
+            W, cond = scaled_ridge_solve(self.G, self.R, ridge)
+        except np.linalg.LinAlgError as err:
+            D = len(self.G)
+            few = f" (fewer than {D})" if self.count < D else ""
+            raise InvalidInputError(
+                f"the data set does not determine the model: the {D} regressors [z, u_j z, u] of its {self.count} "
+                f"samples{few} have {err}; give more varied trajectories, or regularize the fit with a ridge > 0 "
+                "(identify(data, ridge=1e-8); kbjax identify --ridge 1e-8)") from None
         sse = np.diag(self.T) - 2 * np.sum(W * self.R, axis=0) + np.sum(W * (self.G @ W), axis=0)
         rms = np.sqrt(np.maximum(sse, 0.0) / self.count)
         target_rms = np.sqrt(np.diag(self.T) / self.count)
@@ -78,12 +90,20 @@ class NormalEquations:
 def scaled_ridge_solve(G: np.ndarray, R: np.ndarray, ridge: float = 0.0) -> tuple[np.ndarray, float]:
     """`(W, condition_number)`: the solution `W: (D, k)` of the normal equations `G W = R`
     (`G: (D, D)`, `R: (D, k)`) solved with the columns scaled to unit diagonal (Jacobi) and
-    `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`. Raises
-    `np.linalg.LinAlgError` if the scaled system is singular."""
+    `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`.
+
+    Raises `np.linalg.LinAlgError`, naming the rank, if the scaled `G + ridge * I` is numerically
+    singular: its rank at `numpy.linalg.matrix_rank`'s tolerance (eigenvalues up to `D eps` times
+    the largest) is below `D`, as for fewer samples than regressors or repeated samples; a ridge
+    too small to lift those eigenvalues above the tolerance does not regularize."""
     d = np.sqrt(np.diag(G))
     d = np.where(d > 0, d, 1.0)
     Gs = G / np.outer(d, d)
     eig = np.linalg.eigvalsh(Gs)
+    shifted = eig + ridge
+    rank = int(np.sum(shifted > len(d) * np.finfo(np.float64).eps * shifted[-1]))
+    if rank < len(d):
+        raise np.linalg.LinAlgError(f"numerical rank {rank}")
     W = np.linalg.solve(Gs + ridge * np.eye(len(d)), R / d[:, None]) / d[:, None]
     return W, float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
 

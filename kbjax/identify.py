@@ -212,7 +212,9 @@ def identify(data: Dataset | StoredDataset, rho: int = 2, ridge: float = 0.0, ch
 
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
-    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory.
+    (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory, and
+    `InvalidInputError` if the data do not determine the model (fewer samples than regressors,
+    or repeated ones: `NormalEquations.solve`) and `ridge` does not regularize it.
     """
     system, chunk, n_prune_samples = _checked(data, nominal, chunk, n_prune_samples)
     if not (isinstance(ridge, int | float | np.floating) and np.isfinite(ridge) and ridge >= 0):
@@ -232,11 +234,7 @@ def identify(data: Dataset | StoredDataset, rho: int = 2, ridge: float = 0.0, ch
     if not (np.all(np.isfinite(eqs.G)) and np.all(np.isfinite(eqs.R))):
         raise InvalidInputError(f"the lifted data set is not finite: its states (largest |x| = "
                                 f"{np.max(np.abs(data.x)):.3g}) are too large for the lifting of order {rho}")
-    try:
-        fit = eqs.solve(ridge)
-    except np.linalg.LinAlgError:
-        raise InvalidInputError("the data set does not determine the model (its normal equations are "
-                                "singular): give more varied trajectories or a ridge > 0") from None
+    fit = eqs.solve(ridge)
     t3 = time.perf_counter()
     model = KBM(jnp.asarray(fit.A), jnp.asarray(fit.B), jnp.asarray(fit.H), lifting, float(data.dt))
     report = {

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from helpers import EDMD_M as M_IN
 from helpers import EDMD_N as N
-from helpers import bilinear_step, lstsq_reference, random_bilinear
+from helpers import bilinear_step, lstsq_reference, paper_design, random_bilinear
 
 from kbjax import InvalidInputError
 from kbjax.edmd import NormalEquations, chunk_sums, fit_bilinear, regressors
@@ -151,3 +151,42 @@ def test_bad_ridge_and_no_samples_raise(noisy_data):
             fit_bilinear(z, u, z_next, ridge=ridge)
     with pytest.raises(InvalidInputError, match="no samples"):
         fit_bilinear(z[:0], u[:0], z_next[:0])
+
+
+D = N + M_IN * N + M_IN
+
+
+def _undetermined(noisy_data, case):
+    z, u, z_next = noisy_data
+    if case == "fewer samples than regressors":
+        return z[:12], u[:12], z_next[:12]
+    if case == "repeated samples":
+        return tuple(np.tile(a[:12], (40, 1)) for a in (z, u, z_next))
+    return z, np.column_stack([u[:, 0], np.full(len(u), 0.5)]), z_next  # u_2 z = z / 2
+
+
+@pytest.mark.parametrize("case", ["fewer samples than regressors", "repeated samples", "an input held constant"])
+def test_samples_that_do_not_determine_the_model_are_refused_unless_regularized(noisy_data, case):
+    """The rank in the refusal is numpy's (an SVD of the paper's regressors); a ridge below the
+    rank tolerance does not count as one, 1e-8 does."""
+    z, u, z_next = _undetermined(noisy_data, case)
+    rank = np.linalg.matrix_rank(paper_design(z, u))
+    assert rank < D
+    with pytest.raises(InvalidInputError, match=rf"does not determine the model: the {D} regressors .* of its "
+                                                rf"{len(z)} samples.* have numerical rank {rank};.*ridge=1e-8.*--ridge"):
+        fit_bilinear(z, u, z_next)
+    with pytest.raises(InvalidInputError, match=f"numerical rank {rank}"):
+        fit_bilinear(z, u, z_next, ridge=1e-30)
+    fit = fit_bilinear(z, u, z_next, ridge=1e-8)
+    assert all(np.all(np.isfinite(a)) for a in (fit.A, fit.B, fit.H))
+
+
+def test_an_ill_conditioned_but_determined_fit_is_kept(noisy_data):
+    """A column scaled by 1e-6 leaves the scaled problem as it was; nearly collinear columns
+    (condition number ~1e10) still determine the model and are fitted as numpy's least squares."""
+    z, u, z_next = noisy_data
+    z = z.copy()
+    z[:, 1] = z[:, 0] + 1e-5 * z[:, 1]
+    fit = fit_bilinear(z, u, z_next)
+    assert 1e8 < fit.condition_number < 1e13
+    assert_fits_equal(fit, lstsq_reference(z, u, z_next), rtol=1e-4)

@@ -195,6 +195,8 @@ def test_tractor_report(tractor_kbm, small_dataset):
     assert report["N"] == N and report["n_raw"] == 554 and report["rho"] == 2
     assert report["n_samples"] == small_dataset.n_trajectories * small_dataset.steps
     assert np.isfinite(report["condition_number"]) and report["condition_number"] > 1
+    D = N + 2 * N + 2  # the rank tolerance of kbjax.edmd.scaled_ridge_solve: D eps of the largest eigenvalue
+    assert report["condition_number"] * D * np.finfo(np.float64).eps < 1e-6, report["condition_number"]
     assert len(report["residual_rms_outputs"]) == 8 and 0 <= report["relative_residual_max"] < 1
     assert model.A.shape == (N, N) and model.B.shape == (N, 2) and model.H.shape == (2, N, N)
     assert model.dt == small_dataset.dt
@@ -240,3 +242,34 @@ def test_cli_identifies_any_npz_of_x_u_dt_given_its_system(pendulum_data, pendul
     printed = json.loads(capsys.readouterr().out)
     _, want = pendulum_identified
     assert (printed["N"], printed["n_samples"]) == (want["N"], want["n_samples"])
+
+
+def test_the_shipped_fit_is_far_from_the_rank_tolerance():
+    """The study's identification (the shipped checkpoint's recorded report) is determined with
+    a margin of more than 1e6 in condition number."""
+    from pathlib import Path
+
+    meta = json.loads((Path(__file__).parents[1] / "checkpoints" / "tractor_trailer_rho2" / "kbjax.json").read_text())
+    report, D = meta["info"]["report"], 3 * meta["N"] + 2
+    assert report["condition_number"] * D * np.finfo(np.float64).eps < 1e-6, report["condition_number"]
+
+
+@pytest.mark.parametrize("case", ["5 samples", "one trajectory repeated 40 times"])
+def test_cli_refuses_data_that_do_not_determine_the_model_naming_ridge(pendulum_data, tmp_path, capsys, case):
+    """Pendulum at rho = 2: N = 6, 13 regressors, of rank 5. Before, both were fitted (exit 0,
+    condition number inf)."""
+    from helpers import assert_one_error_line
+
+    from kbjax.cli import main
+
+    x, u = (pendulum_data.x[:5, :2], pendulum_data.u[:5, :1]) if case == "5 samples" else (
+        np.repeat(pendulum_data.x[:1, :6], 40, 0), np.repeat(pendulum_data.u[:1, :5], 40, 0))
+    path, out = tmp_path / "d.npz", tmp_path / "m"
+    np.savez(path, x=x, u=u, dt=DT)
+    args = ["identify", "--data", str(path), "--system", "pendulum", "--out", str(out), "--quiet"]
+    assert main(args) == 1
+    assert_one_error_line(capsys.readouterr().err, "does not determine the model", "the 13 regressors",
+                          "numerical rank 5", "--ridge", "ridge=")
+    assert not out.exists()
+    assert main([*args, "--ridge", "1e-8"]) == 0 and out.is_dir()
+
