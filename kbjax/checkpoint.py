@@ -8,7 +8,8 @@ A checkpoint is a directory:
   path, constructor fields and a fingerprint of its dynamics (`kbjax.systems.identity`: a
   checkpoint of a user's own system rebuilds that system, and one whose class is missing or whose
   `f`/`g` changed is refused), nominal parameters, `rho`, the kept
-  observables `[[base, [word...]], ...]`, `dt`, the data set's seed and size, the fit report,
+  observables `[[base, [word...]], ...]`, `dt`, what the data spanned (`KBM.data_domain`, when
+  known), the data set's seed and size, the fit report,
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
 
@@ -47,7 +48,7 @@ from . import __version__
 from .errors import CheckpointError, InvalidInputError, OutputError
 from .io import failed_writes_named, output_mode, remove_stale_temporaries, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
-from .models import KBM
+from .models import KBM, DataDomain
 from .systems import get_system
 from .systems.identity import SystemIdentityError, check_fingerprint, describe, rebuild
 
@@ -59,13 +60,14 @@ __all__ = ["FORMAT_VERSION", "check_checkpoint_path", "load_model", "save_model"
 FORMAT_VERSION = 1
 
 
-_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system")
+_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system",
+                    "data_domain")
 
 
 def _digest(arrays, meta):
     """SHA-256 of the matrices and of the fields that define the model (an edited `dt` or a
     swapped observable must not load silently); a field an older checkpoint lacks
-    (`nominal_system`) is left out, so its digest is what it was."""
+    (`nominal_system`, `data_domain`) is left out, so its digest is what it was."""
     h = hashlib.sha256(json.dumps({k: meta[k] for k in _DIGESTED_FIELDS if k in meta}, sort_keys=True).encode())
     for name in ("A", "B", "H"):
         a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
@@ -160,6 +162,8 @@ def save_model(path: str | os.PathLike, model: KBM, info: dict[str, Any] | None 
         "dt": model.dt,
         "info": info or {},
     }
+    if model.data_domain is not None:
+        meta["data_domain"] = model.data_domain.to_json()
     meta["sha256"] = _digest(arrays, meta)
     _write_checkpoint(path, arrays, meta)
     return path
@@ -390,6 +394,11 @@ def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = N
             and set(observables) <= raw and arrays["B"].shape[1] == system.n_u):
         raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables or its "
                               f"arrays' shapes are inconsistent for system {name!r} (damaged or edited)")
+    try:
+        recorded = meta.get("data_domain")
+        data_domain = None if recorded is None else DataDomain.from_json(recorded, system.n_x, system.n_u)
+    except InvalidInputError as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json: {err}") from None
     lifting = Lifting(system, rho, observables, n_raw)
-    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt)
+    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt, data_domain)
     return model, meta

@@ -34,20 +34,33 @@ def regressors(z: ArrayLike, u: ArrayLike) -> jax.Array:
 
 class NormalEquations:
     """Running sums `G = sum phi phi^T (D, D)`, `R = sum phi z+^T (D, N)`, `T = sum z+ z+^T`
-    (for the residuals) and the sample count. Add chunks with `add`, then `solve`."""
+    (for the residuals) and the sample count; and the running range `lower, upper: (n_span,)` of
+    `n_span` coordinates the caller tracks per sample (identify: what its data spanned,
+    `kbjax.models.DataDomain`; `inf, -inf` before any). Add chunks with `add`, then `solve`."""
 
-    def __init__(self, N: int, m: int):
+    def __init__(self, N: int, m: int, n_span: int = 0):
         D = N + m * N + m
         self.N, self.m = N, m
         self.G, self.R, self.T = np.zeros((D, D)), np.zeros((D, N)), np.zeros((N, N))
         self.count = 0
+        self.lower, self.upper = np.full(n_span, np.inf), np.full(n_span, -np.inf)
 
-    def add(self, sums: tuple[ArrayLike, ArrayLike, ArrayLike], count: int) -> None:
+    def add(self, sums: tuple[ArrayLike, ArrayLike, ArrayLike], count: int,
+            span: tuple[ArrayLike, ArrayLike] | None = None) -> None:
+        """Add a chunk's `sums = (G, R, T)` of `count` samples, and the range `span = (lower,
+        upper)` of its tracked coordinates."""
         G, R, T = (np.asarray(s) for s in sums)
         self.G += G
         self.R += R
         self.T += T
         self.count += int(count)
+        if span is not None:
+            self.cover(*span)
+
+    def cover(self, lower: ArrayLike, upper: ArrayLike) -> None:
+        """Widen the tracked range to hold `[lower, upper]` (`(n_span,)` each)."""
+        self.lower = np.minimum(self.lower, np.asarray(lower, np.float64))
+        self.upper = np.maximum(self.upper, np.asarray(upper, np.float64))
 
     def sum_across_processes(self) -> None:
         """Replace the sums by their totals over the processes of a `jax.distributed` run (added
@@ -55,9 +68,11 @@ class NormalEquations:
         from jax.experimental import multihost_utils
 
         parts = multihost_utils.process_allgather(
-            {"G": self.G, "R": self.R, "T": self.T, "count": np.int64(self.count)})
+            {"G": self.G, "R": self.R, "T": self.T, "count": np.int64(self.count), "lower": self.lower,
+             "upper": self.upper})
         self.G, self.R, self.T = (np.sum(np.asarray(parts[k]), axis=0) for k in ("G", "R", "T"))
         self.count = int(np.sum(np.asarray(parts["count"])))
+        self.lower, self.upper = np.min(np.asarray(parts["lower"]), axis=0), np.max(np.asarray(parts["upper"]), axis=0)
 
     def solve(self, ridge: float = 0.0) -> "BilinearFit":
         """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`. `InvalidInputError`

@@ -24,7 +24,8 @@ from .dataset import Dataset, block_rows, check_dataset
 from .edmd import NormalEquations, regressors
 from .errors import InvalidInputError
 from .lifting import Lifting, build_lifting
-from .models import KBM
+from .models import KBM, DataDomain
+from .mpc.domain import declared_domain
 from .progress import iterate
 from .resources import check_fits, edmd_bytes
 from .store import StoredDataset
@@ -170,15 +171,46 @@ def _normal_equations(data, system, rho, chunk, n_prune_samples, progress, part)
     check_fits(f"identify's EDMD (N = {lifting.N}, chunks of {chunk} trajectories of {data.steps} steps)",
                edmd_bytes(lifting.N, system.n_u, chunk, data.steps))
     t1 = time.perf_counter()
-    eqs = NormalEquations(lifting.N, system.n_u)
+    rows = _domain_rows(system)
+    eqs = NormalEquations(lifting.N, system.n_u, len(rows) + system.n_u)
     n_blocks = -(-len(block_rows(data.n_trajectories, chunk, part)) // chunk)
-    blocks = iterate(_step_blocks(data, chunk, part), desc="identify", unit="chunk", enabled=progress, total=n_blocks)
+    blocks = iterate(_spanned(_step_blocks(data, chunk, part), rows, eqs), desc="identify", unit="chunk",
+                     enabled=progress, total=n_blocks)
     sums, _ = accumulate(lambda x, u, valid, mask: _chunk_sums(lifting, jnp.asarray(x), jnp.asarray(u),
                                                                jnp.asarray(valid), jnp.asarray(mask), LIFT_BATCH),
                          blocks, chunk)
     if sums is not None:
         eqs.add(sums[:3], int(sums[3]))
     return lifting, eqs, t1 - t0, time.perf_counter() - t1
+
+
+def _domain_rows(system):
+    """The rows `G: (n_d, n_x)` of `system`'s declared domain, on which `identify` measures what
+    its data spanned (`kbjax.mpc.domain`)."""
+    domain = declared_domain(system)
+    return np.zeros((0, system.n_x)) if domain is None else np.asarray(domain.G, np.float64)
+
+
+def _spanned(blocks, rows, eqs):
+    """The `(x, u, valid)` blocks, each covered in `eqs`'s range first: `rows @ x` over the states
+    of its used pairs, then `u` over its used steps."""
+    for x, u, valid in blocks:
+        used = np.asarray(valid) > 0
+        if used.any():
+            states = np.zeros(used.shape[:1] + (used.shape[1] + 1,), bool)
+            states[:, :-1] |= used
+            states[:, 1:] |= used
+            g, inputs = np.asarray(x, np.float64)[states] @ rows.T, np.asarray(u, np.float64)[used]
+            eqs.cover(np.concatenate([g.min(0), inputs.min(0)]), np.concatenate([g.max(0), inputs.max(0)]))
+        yield x, u, valid
+
+
+def _data_domain(system, eqs):
+    """The `DataDomain` of the range `eqs` tracked (`_spanned`)."""
+    domain, rows = declared_domain(system), _domain_rows(system)
+    lower, upper, n_d = tuple(eqs.lower.tolist()), tuple(eqs.upper.tolist()), len(rows)
+    return DataDomain(tuple(tuple(r) for r in rows.tolist()), lower[:n_d], upper[:n_d],
+                      () if domain is None else domain.names, lower[n_d:], upper[n_d:])
 
 
 def _sum_across_processes(eqs):
@@ -210,6 +242,9 @@ def identify(data: Dataset | StoredDataset, rho: int = 2, ridge: float = 0.0, ch
     every part. Default: in a `jax.distributed` run of `count` processes, this process's part,
     reduced by `NormalEquations.sum_across_processes`; else the whole data set.
 
+    The model records what its data spanned (`KBM.data_domain`: its training domain, on which
+    predictions and controllers warn when they leave it).
+
     Returns `(model, report)`; `report` holds `N`, `n_raw`, the fit's residuals and condition
     number, the number of samples, and the time of each stage in seconds. Raises `ResourceError`
     (`kbjax.resources`) before a lifting or an EDMD chunk that would not fit in memory, and
@@ -236,7 +271,8 @@ def identify(data: Dataset | StoredDataset, rho: int = 2, ridge: float = 0.0, ch
                                 f"{np.max(np.abs(data.x)):.3g}) are too large for the lifting of order {rho}")
     fit = eqs.solve(ridge)
     t3 = time.perf_counter()
-    model = KBM(jnp.asarray(fit.A), jnp.asarray(fit.B), jnp.asarray(fit.H), lifting, float(data.dt))
+    model = KBM(jnp.asarray(fit.A), jnp.asarray(fit.B), jnp.asarray(fit.H), lifting, float(data.dt),
+                _data_domain(system, eqs))
     report = {
         "N": lifting.N, "n_raw": lifting.n_raw, "rho": int(rho), "n_samples": fit.n_samples,
         "condition_number": fit.condition_number,

@@ -28,13 +28,15 @@ All methods work on one sample (`x: (n_x,)`, `z: (N,)`, `u: (m,)`); callers `vma
 Checked predictions. `predict` called on arrays (not traced by `jit`/`vmap`) checks them like
 `kbjax.openloop.predict_batch` does for a batch (`check_prediction_inputs`, `check_predictions`):
 `x0` and `us` must be real, finite and of the model's sizes (`InvalidInputError` otherwise), an
-initial state or an input outside an identified model's training domain (the state domain of
-`kbjax.mpc.domain`, the input box its data set was drawn from) gives an `OutOfDomainWarning`,
+initial state or an input outside an identified model's training domain (`kbjax.mpc.domain`:
+the ranges its identification data spanned, `KBM.data_domain`, or when those are unknown the
+state domain and input box its system declares) gives an `OutOfDomainWarning`,
 and a prediction that is not finite is an `InvalidInputError`. Traced, `predict` is the bare
 computation.
 """
 
 import abc
+import dataclasses
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -51,7 +53,7 @@ from .simulate import rk4_step
 from .systems.base import ControlAffineSystem, LinearConstraints
 from .validation import as_real_array, check_finite, check_positive, first_nonfinite
 
-__all__ = ["AbstractPredictionModel", "AbstractLiftedModel", "KBM", "AffineModel", "LKBM", "NM", "LLNM",
+__all__ = ["AbstractPredictionModel", "AbstractLiftedModel", "DataDomain", "KBM", "AffineModel", "LKBM", "NM", "LLNM",
            "step_jacobians", "check_prediction_inputs", "check_predictions"]
 
 
@@ -157,14 +159,63 @@ class AbstractLiftedModel(AbstractPredictionModel):
         return lambda k, M: lin.A[k] @ M
 
 
+@dataclasses.dataclass(frozen=True)
+class DataDomain:
+    """What the data a `KBM` was identified from spanned: `lower <= G @ x <= upper` over the
+    states of its used pairs, on the rows `G: (n_d, n_x)` (named `names`) of the domain its system
+    declares (`kbjax.mpc.domain`: a symmetry of the lifting stays unbounded), and
+    `u_lower <= u <= u_upper` (`(m,)`) over their inputs. Tuples of floats, so that a `KBM`
+    holding one stays hashable; `to_json` / `from_json` for a checkpoint."""
+
+    G: tuple[tuple[float, ...], ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    names: tuple[str, ...]
+    u_lower: tuple[float, ...]
+    u_upper: tuple[float, ...]
+
+    def states(self) -> LinearConstraints | None:
+        """The state rows as `LinearConstraints` (`None` if there are none)."""
+        if not self.G:
+            return None
+        return LinearConstraints(np.array(self.G), np.array(self.lower), np.array(self.upper), self.names)
+
+    def inputs(self, names: tuple[str, ...]) -> LinearConstraints:
+        """The input ranges as `LinearConstraints` on `u`, rows named `names`."""
+        m = len(self.u_lower)
+        return LinearConstraints(np.eye(m), np.array(self.u_lower), np.array(self.u_upper), tuple(names))
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: [list(r) for r in v] if k == "G" else list(v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, record: Any, n_x: int, m: int) -> "DataDomain":
+        """The `DataDomain` of `to_json`'s `record`, checked to have `n_x` state columns and `m`
+        inputs; `InvalidInputError` otherwise."""
+        try:
+            G = tuple(tuple(float(v) for v in row) for row in record["G"])
+            fields = {k: tuple(float(v) for v in record[k]) for k in ("lower", "upper", "u_lower", "u_upper")}
+            names = tuple(str(n) for n in record["names"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise InvalidInputError(f"data domain {record!r:.200} is not a record of DataDomain ({err})") from None
+        n_d = len(G)
+        if not (all(len(r) == n_x for r in G) and len(names) == n_d and len(fields["lower"]) == n_d
+                and len(fields["upper"]) == n_d and len(fields["u_lower"]) == m and len(fields["u_upper"]) == m):
+            raise InvalidInputError(f"data domain {record!r:.200} does not have {n_x} state columns and {m} inputs")
+        return cls(G, fields["lower"], fields["upper"], names, fields["u_lower"], fields["u_upper"])
+
+
 class KBM(AbstractLiftedModel):
-    """Koopman bilinear model. `A: (N, N)`, `B: (N, m)`, `H: (m, N, N)`; `lifting` maps x to z."""
+    """Koopman bilinear model. `A: (N, N)`, `B: (N, m)`, `H: (m, N, N)`; `lifting` maps x to z.
+    `data_domain`: what its identification data spanned (`DataDomain`; `None` if unknown, then
+    the domain its system declares stands in: `kbjax.mpc.domain.training_domain`)."""
 
     A: jax.Array
     B: jax.Array
     H: jax.Array
     lifting: object = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    data_domain: DataDomain | None = eqx.field(static=True, default=None)
 
     @property
     def system(self) -> ControlAffineSystem:
@@ -349,15 +400,21 @@ def check_prediction_inputs(model: AbstractPredictionModel, x0: ArrayLike,
 def _warn_outside_training(name, kbm, x0, us):
     """The `OutOfDomainWarning` of `check_prediction_inputs`, once per call: the first initial
     state of `x0: (M, n_x)` outside `kbm`'s state domain, or the first input of `us: (M, S, m)`
-    outside its input box, by more than the controllers' `MARGIN` (`kbjax.mpc.domain`)."""
+    outside its input range (its data's, `KBM.data_domain`, else its system's input box), by more
+    than the controllers' `MARGIN` (`kbjax.mpc.domain`)."""
     from .mpc.domain import OutOfDomainWarning, outside_test, training_domain  # mpc imports models
 
     system = kbm.system
-    u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
-    inputs = LinearConstraints(np.eye(system.n_u), u_min, u_max, tuple(system.input_names))
+    if kbm.data_domain is None:
+        u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
+        inputs = LinearConstraints(np.eye(system.n_u), u_min, u_max, tuple(system.input_names))
+    else:
+        inputs = kbm.data_domain.inputs(tuple(system.input_names))
+        u_min, u_max = inputs.lower, inputs.upper
     # Inputs inside the box itself (the usual case) cannot be outside it by the margin: only
     # a batch with some outside the box is tested input by input.
     in_box = not (np.any(us < u_min) or np.any(us > u_max))
+    source = "its system's declared" if kbm.data_domain is None else "its identification data's"
     for what, domain, samples in (("initial state", training_domain(kbm), x0),
                                   ("input", None if in_box else inputs, us.reshape(-1, system.n_u))):
         outside = outside_test(domain)
@@ -368,8 +425,8 @@ def _warn_outside_training(name, kbm, x0, us):
         row = int(np.argmax(np.maximum(domain.lower - g, g - domain.upper)))
         steps = us.shape[1]
         where = f"trajectory {i}" if what == "initial state" else f"trajectory {i // steps}, step {i % steps}"
-        warnings.warn(f"{name}.predict: the {what} of {where} is outside the model's training domain "
-                      f"({domain.names[row]} = {g[row]:.4g}, trained on [{domain.lower[row]:.4g}, "
+        warnings.warn(f"{name}.predict: the {what} of {where} is outside the model's training domain, "
+                      f"{source} ({domain.names[row]} = {g[row]:.4g}, trained on [{domain.lower[row]:.4g}, "
                       f"{domain.upper[row]:.4g}]); its predictions are extrapolated", OutOfDomainWarning,
                       stacklevel=4)
         return

@@ -94,7 +94,8 @@ def assert_one_error_line(err, *words):
 # --- checkpoints ---
 
 # The fields of kbjax.json its checksum covers (kbjax.checkpoint's docstring).
-CHECKPOINT_DIGESTED = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system")
+CHECKPOINT_DIGESTED = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system",
+                       "data_domain")
 
 
 def resign_checkpoint(path):

@@ -579,3 +579,18 @@ def test_closed_loop_commands_import_no_module_a_checkpoint_names(foreign, capsy
                              "--model", ckpt, "--out", out)
     assert status == 1 and not marker.exists()
     assert_one_error_line(err, "dt 0.1 s differs")
+
+
+def test_what_the_data_spanned_survives_a_round_trip_and_is_checked(saved, tractor_kbm, copy):
+    from helpers import resign_checkpoint
+
+    model, _ = tractor_kbm
+    assert model.data_domain is not None and load_model(saved)[0].data_domain == model.data_domain
+    edit_json(copy, lambda m: m["data_domain"]["u_upper"].__setitem__(0, 99.0))
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_model(copy)
+    edit_json(copy, lambda m: m["data_domain"]["u_upper"].pop())
+    resign_checkpoint(copy)
+    with pytest.raises(CheckpointError, match="damaged kbjax.json: data domain .* does not have 6 state columns "
+                                              "and 2 inputs"):
+        load_model(copy)

@@ -273,3 +273,64 @@ def test_cli_refuses_data_that_do_not_determine_the_model_naming_ridge(pendulum_
     assert not out.exists()
     assert main([*args, "--ridge", "1e-8"]) == 0 and out.is_dir()
 
+
+@pytest.fixture(scope="module")
+def strong_inputs_identified(pendulum):
+    """A pendulum identified from measured trajectories driven by twice its declared torque
+    limit (as a real actuator's data may be): inputs up to 2 tau_max, states beyond its box."""
+    rng = np.random.default_rng(5)
+    tau = pendulum.tau_max
+    x0 = rng.uniform(-1, 1, (60, 2))
+    u = rng.uniform(-2 * tau, 2 * tau, (60, 8, 1))
+    x = np.asarray(simulate(pendulum, x0, u, None, DT))
+    data = Dataset.from_arrays(x, u, DT, system=pendulum)
+    return data, identify(data, rho=1)[0]
+
+
+def test_identify_records_what_its_data_spanned(strong_inputs_identified, pendulum):
+    """The recorded ranges are numpy's min and max over the data, on the declared domain's rows."""
+    from kbjax.mpc import training_domain
+    from kbjax.mpc.domain import declared_domain
+
+    data, model = strong_inputs_identified
+    rows = np.asarray(declared_domain(pendulum).G)
+    g = data.x.reshape(-1, 2) @ rows.T
+    recorded = model.data_domain
+    np.testing.assert_array_equal(recorded.G, rows)
+    np.testing.assert_allclose(recorded.lower, g.min(0), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(recorded.upper, g.max(0), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(recorded.u_lower, data.u.reshape(-1, 1).min(0), rtol=0, atol=0)
+    np.testing.assert_allclose(recorded.u_upper, data.u.reshape(-1, 1).max(0), rtol=0, atol=0)
+    np.testing.assert_array_equal(training_domain(model).upper, recorded.upper)
+
+
+def test_predictions_warn_outside_the_datas_range_not_the_declared_box(strong_inputs_identified, pendulum):
+    """Before, inputs the data held (1.5 tau_max) were flagged as outside "the model's training
+    domain", the declared box [-tau_max, tau_max]."""
+    import warnings
+
+    from kbjax.mpc import OutOfDomainWarning
+
+    _, model = strong_inputs_identified
+    tau, x0 = pendulum.tau_max, np.zeros(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OutOfDomainWarning)
+        model.predict(x0, np.full((3, 1), 1.5 * tau))
+    with pytest.warns(OutOfDomainWarning, match=r"the input of trajectory 0, step 0 is outside the model's "
+                                                r"training domain, its identification data's \(tau = "):
+        model.predict(x0, np.full((3, 1), 3 * tau))
+
+
+@pytest.mark.slow
+def test_two_processes_record_what_the_whole_data_set_spanned(strong_inputs_identified, tmp_path):
+    from kbjax.checkpoint import load_model
+    from kbjax.cli import main
+    from kbjax.dataset import save_dataset
+
+    data, model = strong_inputs_identified
+    save_dataset(tmp_path / "d.npz", data)
+    assert main(["identify", "--data", str(tmp_path / "d.npz"), "--order", "1", "--chunk", "20", "--local-processes",
+                 "2", "--out", str(tmp_path / "two"), "--quiet"]) == 0
+    two = load_model(tmp_path / "two")[0].data_domain
+    for name in ("lower", "upper", "u_lower", "u_upper"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(model.data_domain, name), err_msg=name)

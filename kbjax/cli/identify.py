@@ -106,7 +106,7 @@ def _add_parts(eqs, parts, n, poll_s=0.1):
                 raise failed
             time.sleep(poll_s)
         with np.load(_part_file(parts, i)) as part:
-            eqs.add((part["G"], part["R"], part["T"]), int(part["count"]))
+            eqs.add((part["G"], part["R"], part["T"]), int(part["count"]), (part["lower"], part["upper"]))
     return eqs
 
 
@@ -135,5 +135,5 @@ def worker_main() -> None:
         print(f"kbjax: error: {err}", file=sys.stderr)
         sys.exit(1)
     tmp = _part_file(parts, process).with_suffix(".tmp.npz")
-    np.savez(tmp, G=eqs.G, R=eqs.R, T=eqs.T, count=eqs.count)
+    np.savez(tmp, G=eqs.G, R=eqs.R, T=eqs.T, count=eqs.count, lower=eqs.lower, upper=eqs.upper)
     os.replace(tmp, _part_file(parts, process))

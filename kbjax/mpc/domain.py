@@ -1,20 +1,25 @@
 """The state domain an identified model was trained on, and the test that a state is inside it.
 
 A KBM is a regression over the states of its data set; away from them its predictions are
-extrapolation. The data set's initial states are `system.state_from_unit(r)` with `r` uniform
-in the unit cube; when that map is affine, `x = a + M r`, they fill `0 <= M^-1 (x - a) <= 1`:
-one row per coordinate of the cube (tractor-trailer: x0, y0, theta0, the jack-knife angle
-theta0 - theta1, tan phi, v; any other system: its `state_box()` if the map is not affine).
+extrapolation. Its training domain is what its data spanned when that is recorded (a model
+`identify` fitted: `KBM.data_domain`, bounds measured on the rows described below); otherwise
+the domain its system declares (`declared_domain`), which describes a simulated data set.
+
+The declared domain: a simulated data set's initial states are `system.state_from_unit(r)`
+with `r` uniform in the unit cube; when that map is affine, `x = a + M r`, they fill
+`0 <= M^-1 (x - a) <= 1`: one row per coordinate of the cube (tractor-trailer: x0, y0, theta0,
+the jack-knife angle theta0 - theta1, tan phi, v; any other system: its `state_box()` if the
+map is not affine).
 
 A row is left out when moving a state across the whole width of its coordinate (the column of
 `M`) changes the nominal drift and input matrix by nothing and the output by a constant: then
 every Lie derivative is unchanged, so the lifting changes by a constant offset only, and the
 model sees an equivalent state (a symmetry of the lifting: the tractor-trailer's position, and
-its heading over a full turn). What remains is the training domain; for the tractor-trailer
+its heading over a full turn). What remains is the declared domain; for the tractor-trailer
 `|theta0 - theta1| <= pi/3`, `|tan phi| <= tan 0.6`, `|v| <= 1`, whatever the position and
 heading. The data set's trajectories run on from their initial states, so its data covers a
-little more than this: a state outside (by more than `MARGIN` of a row's width) is no longer
-interpolated, not certainly mispredicted.
+little more than this. A state outside a training domain (by more than `MARGIN` of a row's
+width) is no longer interpolated, not certainly mispredicted.
 """
 
 import functools
@@ -28,12 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..lifting import Lifting
-from ..systems.base import LinearConstraints
+from ..systems.base import ControlAffineSystem, LinearConstraints
 
 if TYPE_CHECKING:
     from ..models import AbstractPredictionModel
 
-__all__ = ["MARGIN", "OutOfDomainWarning", "training_domain", "outside_test", "outside", "warn_outside"]
+__all__ = ["MARGIN", "OutOfDomainWarning", "declared_domain", "training_domain", "outside_test", "outside",
+           "warn_outside"]
 
 
 class OutOfDomainWarning(UserWarning):
@@ -72,10 +78,19 @@ def _row_name(g, names):
 def training_domain(model: "AbstractPredictionModel") -> LinearConstraints | None:
     """The training domain of `model` (module docstring) as `LinearConstraints` on the state
     (`G: (n_d, n_x)`, each row scaled to a largest entry of 1, named after its combination of
-    states); `None` for a model without a derivative `Lifting` (its lifting has no data set's
-    domain to leave) or when every row is a symmetry. Computed once per system."""
-    lifting = getattr(model.identified_model(), "lifting", None)
-    return _domain(lifting.system) if isinstance(lifting, Lifting) else None
+    states): its identification data's (`KBM.data_domain`) if recorded, else its system's
+    `declared_domain`; `None` for a model without a derivative `Lifting` (its lifting has no data
+    set's domain to leave) or when every row is a symmetry."""
+    kbm = model.identified_model()
+    if not isinstance(getattr(kbm, "lifting", None), Lifting):
+        return None
+    return declared_domain(kbm.lifting.system) if kbm.data_domain is None else kbm.data_domain.states()
+
+
+def declared_domain(system: ControlAffineSystem) -> LinearConstraints | None:
+    """The domain `system` declares (module docstring) as `LinearConstraints` on the state;
+    `None` when every row is a symmetry. Computed once per system."""
+    return _domain(system)
 
 
 @functools.cache
