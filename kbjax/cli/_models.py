@@ -6,8 +6,9 @@ import argparse
 from ._systems import search_working_directory
 
 ALLOW_IMPORT_HELP = ("let the checkpoint's system class be imported from MODULE (and the modules under it), "
-                     "from the working directory or PYTHONPATH; without it a checkpoint imports no module "
-                     "(importing runs the module's code: allow only modules you trust). Repeatable")
+                     "from the working directory or PYTHONPATH; without it, loading imports no module the "
+                     "checkpoint names (kbjax's own systems need none; importing runs the module's code: allow "
+                     "only modules you trust). Repeatable")
 
 # `--controller` values that run on an identified KBM (and so need `--model`).
 KBM_CONTROLLERS = ("kbmpc", "kbmpc-adaptive")
