@@ -13,7 +13,15 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import X0, assert_one_error_line, bilinear_controller, planner_like_reference, run_cli, stable_kbm
+from helpers import (
+    X0,
+    assert_one_error_line,
+    bilinear_controller,
+    planner_like_reference,
+    resign_checkpoint,
+    run_cli,
+    stable_kbm,
+)
 
 import kbjax.checkpoint
 import kbjax.dataset
@@ -217,6 +225,7 @@ def test_cli_rejects_a_checkpoint_of_another_version_or_system(capsys, tmp_path,
     shutil.copytree(SHIPPED, ckpt)
     meta = json.loads((ckpt / "kbjax.json").read_text())
     (ckpt / "kbjax.json").write_text(json.dumps({**meta, **edit}))
+    resign_checkpoint(ckpt)  # else the checksum, checked first, refuses the edit before what is tested here
     save_npz(tmp_path / "in.npz", x0=np.zeros((1, 6)), u=np.zeros((1, 2, 2)))
     status, _, err = run_cli(capsys, "predict", "--model", str(ckpt), "--inputs", str(tmp_path / "in.npz"),
                              "--out", str(tmp_path / "y.npz"))
