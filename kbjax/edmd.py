@@ -8,7 +8,9 @@ the paper's `psi(x, u) = [psi_x, u (x) [psi_x, 1]]` up to the order of its block
 `K^T = [A, H_1, ..., H_m, B]`. The normal equations `G = sum phi phi^T`, `R = sum phi z+^T`
 are accumulated chunk by chunk under `jit` (memory bounded by one chunk whatever the data set
 size) and solved once in float64, with the columns scaled to unit diagonal (Jacobi) and an
-optional Tikhonov term `ridge * I` on the scaled problem.
+optional Tikhonov term `ridge * I` on the scaled problem. Samples that do not determine the
+model (numerical rank of the scaled problem below D: fewer samples than regressors, repeated
+samples, an input that never moves) are refused rather than fitted.
 """
 
 import dataclasses
@@ -32,20 +34,33 @@ def regressors(z: ArrayLike, u: ArrayLike) -> jax.Array:
 
 class NormalEquations:
     """Running sums `G = sum phi phi^T (D, D)`, `R = sum phi z+^T (D, N)`, `T = sum z+ z+^T`
-    (for the residuals) and the sample count. Add chunks with `add`, then `solve`."""
+    (for the residuals) and the sample count; and the running range `lower, upper: (n_span,)` of
+    `n_span` coordinates the caller tracks per sample (identify: what its data spanned,
+    `kbjax.models.DataDomain`; `inf, -inf` before any). Add chunks with `add`, then `solve`."""
 
-    def __init__(self, N: int, m: int):
+    def __init__(self, N: int, m: int, n_span: int = 0):
         D = N + m * N + m
         self.N, self.m = N, m
         self.G, self.R, self.T = np.zeros((D, D)), np.zeros((D, N)), np.zeros((N, N))
         self.count = 0
+        self.lower, self.upper = np.full(n_span, np.inf), np.full(n_span, -np.inf)
 
-    def add(self, sums: tuple[ArrayLike, ArrayLike, ArrayLike], count: int) -> None:
+    def add(self, sums: tuple[ArrayLike, ArrayLike, ArrayLike], count: int,
+            span: tuple[ArrayLike, ArrayLike] | None = None) -> None:
+        """Add a chunk's `sums = (G, R, T)` of `count` samples, and the range `span = (lower,
+        upper)` of its tracked coordinates."""
         G, R, T = (np.asarray(s) for s in sums)
         self.G += G
         self.R += R
         self.T += T
         self.count += int(count)
+        if span is not None:
+            self.cover(*span)
+
+    def cover(self, lower: ArrayLike, upper: ArrayLike) -> None:
+        """Widen the tracked range to hold `[lower, upper]` (`(n_span,)` each)."""
+        self.lower = np.minimum(self.lower, np.asarray(lower, np.float64))
+        self.upper = np.maximum(self.upper, np.asarray(upper, np.float64))
 
     def sum_across_processes(self) -> None:
         """Replace the sums by their totals over the processes of a `jax.distributed` run (added
@@ -53,17 +68,29 @@ class NormalEquations:
         from jax.experimental import multihost_utils
 
         parts = multihost_utils.process_allgather(
-            {"G": self.G, "R": self.R, "T": self.T, "count": np.int64(self.count)})
+            {"G": self.G, "R": self.R, "T": self.T, "count": np.int64(self.count), "lower": self.lower,
+             "upper": self.upper})
         self.G, self.R, self.T = (np.sum(np.asarray(parts[k]), axis=0) for k in ("G", "R", "T"))
         self.count = int(np.sum(np.asarray(parts["count"])))
+        self.lower, self.upper = np.min(np.asarray(parts["lower"]), axis=0), np.max(np.asarray(parts["upper"]), axis=0)
 
     def solve(self, ridge: float = 0.0) -> "BilinearFit":
-        """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`."""
+        """Solve for `(A, B, H)` and a report of the fit; see `BilinearFit`. `InvalidInputError`
+        if no samples were added, or if the samples do not determine the model and `ridge` does
+        not regularize it (`scaled_ridge_solve`)."""
         if self.count == 0:
             raise InvalidInputError("no samples were accumulated")
         if ridge < 0 or not np.isfinite(ridge):
             raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
-        W, cond = scaled_ridge_solve(self.G, self.R, ridge)
+        try:
+            W, cond = scaled_ridge_solve(self.G, self.R, ridge)
+        except np.linalg.LinAlgError as err:
+            D = len(self.G)
+            few = f" (fewer than {D})" if self.count < D else ""
+            raise InvalidInputError(
+                f"the data set does not determine the model: the {D} regressors [z, u_j z, u] of its {self.count} "
+                f"samples{few} have {err}; give more varied trajectories, or regularize the fit with a ridge > 0 "
+                "(identify(data, ridge=1e-8); kbjax identify --ridge 1e-8)") from None
         sse = np.diag(self.T) - 2 * np.sum(W * self.R, axis=0) + np.sum(W * (self.G @ W), axis=0)
         rms = np.sqrt(np.maximum(sse, 0.0) / self.count)
         target_rms = np.sqrt(np.diag(self.T) / self.count)
@@ -78,12 +105,20 @@ class NormalEquations:
 def scaled_ridge_solve(G: np.ndarray, R: np.ndarray, ridge: float = 0.0) -> tuple[np.ndarray, float]:
     """`(W, condition_number)`: the solution `W: (D, k)` of the normal equations `G W = R`
     (`G: (D, D)`, `R: (D, k)`) solved with the columns scaled to unit diagonal (Jacobi) and
-    `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`. Raises
-    `np.linalg.LinAlgError` if the scaled system is singular."""
+    `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`.
+
+    Raises `np.linalg.LinAlgError`, naming the rank, if the scaled `G + ridge * I` is numerically
+    singular: its rank at `numpy.linalg.matrix_rank`'s tolerance (eigenvalues up to `D eps` times
+    the largest) is below `D`, as for fewer samples than regressors or repeated samples; a ridge
+    too small to lift those eigenvalues above the tolerance does not regularize."""
     d = np.sqrt(np.diag(G))
     d = np.where(d > 0, d, 1.0)
     Gs = G / np.outer(d, d)
     eig = np.linalg.eigvalsh(Gs)
+    shifted = eig + ridge
+    rank = int(np.sum(shifted > len(d) * np.finfo(np.float64).eps * shifted[-1]))
+    if rank < len(d):
+        raise np.linalg.LinAlgError(f"numerical rank {rank}")
     W = np.linalg.solve(Gs + ridge * np.eye(len(d)), R / d[:, None]) / d[:, None]
     return W, float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
 
