@@ -4,9 +4,10 @@ Notation as in `kbjax`: `N_p` horizon, `z_hat: (N_p+1, N)`, `u_hat: (N_p, m)` th
 problem is linearized along, `du: (N_p m,)` the stacked input increment of the QP. The data
 flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` (dense QP) ->
 `daqp_backend` or `osqp_backend` (solve; `qp` the backend interface, result and status that
-`jax_qp` shares) -> `controllers` (Algorithm 1, LMPC, NMPC; `adaptive` the adaptive K-BMPC);
-`domain` the training domain a KBM controller checks its states against; `precision` the float
-precision of a controller's jitted arithmetic (float64, or float32 for K-BMPC).
+`jax_qp` shares, and soft output rows through hard QPs) -> `controllers`
+(Algorithm 1, LMPC, NMPC; `adaptive` the adaptive K-BMPC); `domain` the training domain a KBM
+controller checks its states against; `precision` the float precision of a controller's jitted
+arithmetic (float64, or float32 for K-BMPC).
 """
 
 from ..cpu_dispatch import run_cpu_programs_inline
@@ -39,6 +40,7 @@ from .problem import Constraints as Constraints
 from .problem import MPCConfig as MPCConfig
 from .problem import constraints_from_system as constraints_from_system
 from .qp import AbstractQPBackend as AbstractQPBackend
+from .qp import ExactPenaltyBackend as ExactPenaltyBackend
 from .qp import QPSolution as QPSolution
 from .qp import QPStatus as QPStatus
 
@@ -46,6 +48,7 @@ run_cpu_programs_inline()
 
 __all__ = ["QP", "Sensitivities", "condense", "constraint_pattern", "dual_shift_order", "soften",
            "state_sensitivities", "linear_rollout", "CONTROLLERS", "AbstractController", "IterativeMPC", "MPCState",
-           "StepInfo", "kbmpc", "lmpc", "nmpc", "nmpc_config", "DAQPBackend", "OutOfDomainWarning", "training_domain",
+           "StepInfo", "kbmpc", "lmpc", "nmpc", "nmpc_config", "DAQPBackend", "ExactPenaltyBackend",
+           "OutOfDomainWarning", "training_domain",
            "Linearization", "linearize", "step_jacobians", "OSQPBackend", "OSQPSettings", "Constraints", "MPCConfig",
            "constraints_from_system", "AbstractQPBackend", "QPSolution", "QPStatus"]

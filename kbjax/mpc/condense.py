@@ -46,6 +46,7 @@ if TYPE_CHECKING:
 
 __all__ = ["QP", "Sensitivities", "Weights", "StageProduct", "state_sensitivities", "linear_rollout", "condense",
            "n_slacks", "n_variables", "block_starts", "stage_blocks", "block_matrix", "expand_moves", "soften",
+           "soften_rows",
            "hessian_pattern", "dual_shift_order", "constraint_pattern"]
 
 StageProduct = Callable[[int, jax.Array], jax.Array]
@@ -73,6 +74,15 @@ class QP(eqx.Module):
                   & ~jnp.any(jnp.isnan(self.l)) & ~jnp.any(jnp.isnan(self.u)))
         parts = (self.P.ravel(), self.A.ravel(), self.q, self.l, self.u, finite[None])
         return jnp.concatenate([a.astype(jnp.float64) for a in parts])
+
+    @staticmethod
+    def unpacked(data: np.ndarray, n: int, n_c: int) -> "QP":
+        """The QP of `packed`'s layout `data: (n^2 + n_c n + n + 2 n_c + 1,)` (the flag left
+        out): numpy float64 views of `data` (read-only if `data` is a jax result)."""
+        data = np.asarray(data, np.float64)
+        q_at = n * n + n_c * n
+        return QP(data[: n * n].reshape(n, n), data[q_at : q_at + n], data[n * n : q_at].reshape(n_c, n),
+                  data[q_at + n : q_at + n + n_c], data[q_at + n + n_c : -1])
 
 
 class Sensitivities(eqx.Module):
@@ -248,7 +258,13 @@ def soften(qp: QP, constraints: "Constraints", horizon: int, weight: ArrayLike, 
     """`condense`'s `qp` with soft output rows (module docstring): the cost gains
     `weight (s_plus + s_minus) + quadratic (s_plus^2 + s_minus^2)` summed over the slacks, i.e.
     `rho |e| + sigma e^2` per row and stage (`s_plus s_minus = 0` at a solution)."""
-    n, n_s = qp.P.shape[0], n_slacks(constraints, horizon)
+    return soften_rows(qp, n_slacks(constraints, horizon), weight, quadratic)
+
+
+def soften_rows(qp: QP, n_s: int, weight: ArrayLike, quadratic: ArrayLike) -> QP:
+    """`soften` of the last `n_s` rows of `qp` (`P: (n, n)`, `A: (n_c, n)`): the QP of `n + 2 n_s`
+    variables and `n_c + 2 n_s` rows of the module docstring."""
+    n = qp.P.shape[0]
     hard_rows = qp.A.shape[0]
     first_out = hard_rows - n_s
     eye = jnp.eye(n_s)

@@ -36,7 +36,9 @@ loop of `kbjax.montecarlo` shares).
 
 Safety (`MPCConfig`, `IterativeMPC`): with `soft_output_weight` the output rows are soft
 (`condense.soften`), so a plant pushed outside the constraint set leaves the QP feasible; the
-increment applied is the QP solution's input part and `info.slack` the largest slack. With
+increment applied is the QP solution's input part and `info.slack` the largest slack. DAQP
+solves the soft QP through hard QPs of the increment alone (`qp.ExactPenaltyBackend`: the hard QP
+certified by its duals, or QPs of the violated rows' regions) rather than with the slacks. With
 `max_step_time` no QP is started after that many seconds of the step (`info.time_limited`).
 The applied input is always finite and within the physical limits (a non-finite plan gives the
 input 0, clipped, and the next step starts afresh from `init(x)`). A KBM controller checks each
@@ -89,7 +91,7 @@ from .linearize import linearize
 from .osqp_backend import OSQPBackend, OSQPSettings
 from .precision import check_precision, clipped_float64, in_precision, to_float32
 from .problem import FULL_RESOLUTION_UP_TO, Constraints, MPCConfig, constraints_from_system
-from .qp import AbstractQPBackend, QPStatus, accepted
+from .qp import AbstractQPBackend, ExactPenaltyBackend, QPStatus, accepted
 
 __all__ = ["AbstractController", "MPCProblem", "MPCState", "StepInfo", "IterativeMPC", "build_qp", "objective",
            "apply_increment", "estimate_defect", "shift_estimate", "restart_if_broken", "step_qp", "kbmpc",
@@ -146,7 +148,9 @@ class MPCProblem(eqx.Module):
     `Constraints`, the physical input limits `u_min, u_max: (m,)`; `soft_weight` and
     `soft_quadratic` (`MPCConfig.soft_output_weight`, `soft_output_quadratic`) if the output
     rows are soft, else `None`; `blocks` (static) the move blocks (`MPCConfig.blocks`, `None` at
-    full resolution)."""
+    full resolution); `softened` (static): whether `build_qp` softens soft rows (`soften`), or
+    leaves them hard for a backend that solves the soft problem through hard QPs
+    (`qp.ExactPenaltyBackend`)."""
 
     model: AbstractLiftedModel
     Q: jax.Array
@@ -158,6 +162,7 @@ class MPCProblem(eqx.Module):
     soft_weight: jax.Array | None = None
     soft_quadratic: jax.Array | None = None
     blocks: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    softened: bool = eqx.field(static=True, default=True)
 
 
 class MPCState(NamedTuple):
@@ -201,13 +206,13 @@ class StepInfo(NamedTuple):
 def build_qp(problem: MPCProblem, x: jax.Array, y_ref: jax.Array, z_hat: jax.Array, u_hat: jax.Array,
              z0: jax.Array | None = None) -> tuple[QP, jax.Array, Sensitivities]:
     """The QP of the increment at the estimate: `(QP, J_0, Sensitivities)` (see `condense`;
-    with soft output rows, `soften`'s QP, whose variables are `[du, s_plus, s_minus]`); `z0` is
-    the lifted `x` if already computed."""
+    with soft output rows and `problem.softened`, `soften`'s QP, whose variables are `[du,
+    s_plus, s_minus]`); `z0` is the lifted `x` if already computed."""
     lin = linearize(problem.model, x, z_hat, u_hat, z0)
     sens = state_sensitivities(lin, blocks=problem.blocks)
     qp, J0 = condense(lin, sens, u_hat, y_ref, Weights(problem.Q, problem.R, problem.Q_N), problem.constraints,
                       problem.blocks)
-    if problem.soft_weight is not None:
+    if problem.soft_weight is not None and problem.softened:
         qp = soften(qp, problem.constraints, u_hat.shape[0], problem.soft_weight, problem.soft_quadratic)
     return qp, J0, sens
 
@@ -338,7 +343,10 @@ class IterativeMPC(AbstractController):
       condensing and update in float32 (`kbjax.mpc.precision`); the QP is solved in float64.
     - `qp_backend`: the class (or factory `(n, A_pattern, P_pattern, **settings) ->
       AbstractQPBackend`) of the QP solver; `None` (default): `DAQPBackend`, or `OSQPBackend`
-      when `osqp_settings` is given. The controller's `backend` is its instance.
+      when `osqp_settings` is given. The controller's `backend` is its instance; with soft
+      output rows and a backend whose class sets `exact_penalty` (DAQP), an
+      `qp.ExactPenaltyBackend` of two instances (the hard QP's and the softened
+      QP's, its fallback), so that soft rows cost about what hard ones do. The repr names it.
 
     **Attributes** (besides `AbstractController`'s): `n_moves` (input moves over the horizon),
     `prediction` (how the model predicts: its class name; `kbmpc` says `"lifted"` or
@@ -363,27 +371,39 @@ class IterativeMPC(AbstractController):
         u_min, u_max = (np.asarray(b, np.float64) for b in system.input_bounds)
         soft = config.soft_output_weight is not None
         blocks = config.blocks
+        if qp_backend is None:
+            qp_backend = DAQPBackend if osqp_settings is None else OSQPBackend
+        elif osqp_settings is not None and qp_backend is not OSQPBackend:
+            raise InvalidInputError(f"osqp_settings apply to OSQPBackend, but qp_backend is {qp_backend!r}")
+        n_s = n_slacks(constraints, self.horizon) if soft else 0
+        exact_penalty = n_s > 0 and getattr(qp_backend, "exact_penalty", False)
         self.problem = jax.tree.map(jnp.asarray, MPCProblem(
             model, config.Q, config.R, config.Q_N, constraints, u_min, u_max,
-            *((config.soft_output_weight, config.soft_output_quadratic) if soft else (None, None)), blocks=blocks))
+            *((config.soft_output_weight, config.soft_output_quadratic) if soft else (None, None)), blocks=blocks,
+            softened=not exact_penalty))
         N = jax.eval_shape(model.lift, jnp.zeros(system.n_x)).shape[0]
         moves = config.n_moves
         in_moves = "" if blocks is None else f", {moves} moves"
         check_fits(f"{name}'s condensed QP (horizon {self.horizon}{in_moves}, lifted dimension {N}, {self.m} inputs)",
                    condensed_qp_bytes(self.horizon, N, self.m, constraints.n_input_rows, constraints.n_output_rows,
                                       soft, moves) + step_program_bytes(self.horizon, N, self.m, moves))
-        pattern = constraint_pattern(constraints, self.horizon, soft=soft, blocks=blocks)
-        if qp_backend is None:
-            qp_backend = DAQPBackend if osqp_settings is None else OSQPBackend
-        elif osqp_settings is not None and qp_backend is not OSQPBackend:
-            raise InvalidInputError(f"osqp_settings apply to OSQPBackend, but qp_backend is {qp_backend!r}")
-        self.backend = qp_backend(pattern.shape[1], pattern,
-                                  hessian_pattern(constraints, self.horizon, self.m, soft=soft, blocks=blocks),
-                                  **(osqp_settings or {}))
-        if not isinstance(self.backend, AbstractQPBackend):
-            raise InvalidInputError(f"qp_backend must make an AbstractQPBackend, got {type(self.backend).__name__}")
+
+        def backend(softened):
+            pattern = constraint_pattern(constraints, self.horizon, soft=softened, blocks=blocks)
+            made = qp_backend(pattern.shape[1], pattern,
+                              hessian_pattern(constraints, self.horizon, self.m, soft=softened, blocks=blocks),
+                              **(osqp_settings or {}))
+            if not isinstance(made, AbstractQPBackend):
+                raise InvalidInputError(f"qp_backend must make an AbstractQPBackend, got {type(made).__name__}")
+            return made
+
+        if exact_penalty:
+            self.backend = ExactPenaltyBackend(backend(False), backend(True), n_s, config.soft_output_weight,
+                                               config.soft_output_quadratic)
+        else:
+            self.backend = backend(soft)
         self._leaves, self._treedef = jax.tree.flatten(self.problem)
-        self._n_s = n_slacks(constraints, self.horizon) if soft else 0
+        self._n_s = n_s
         self._dual_order = dual_shift_order(constraints, self.horizon, soft)
         self.domain = training_domain(model) if isinstance(domain, str) and domain == "model" else domain
         if self.domain is not None and (not isinstance(self.domain, LinearConstraints)
@@ -403,7 +423,8 @@ class IterativeMPC(AbstractController):
         blocks = self.config.blocks
         resolution = "full resolution" if blocks is None else f"move blocks {list(blocks)}"
         return (f"{type(self).__name__}(name={self.name!r}, horizon={self.horizon}, moves={self.n_moves} "
-                f"({resolution}), prediction={self.prediction!r}, precision={self.precision!r})")
+                f"({resolution}), prediction={self.prediction!r}, precision={self.precision!r}, "
+                f"qp_backend={self.backend!r})")
 
     def with_timings(self, timings: Callable[[str, float], None]) -> "IterativeMPC":
         """This controller (sharing its OSQP workspace) reporting each stage of a step to

@@ -14,13 +14,18 @@ minimizer, which is cheaper here than DAQP's warm start from the previous duals,
 not used. The duals follow OSQP's sign convention (`Px + q + A'y = 0`, `y > 0` on an upper
 bound), so the controllers' shifted warm starts and the statuses of `kbjax.mpc.qp` are those of
 every backend. DAQP needs `P` positive definite, which `condense` guarantees for a positive
-definite `R` (and `soften` for a positive `soft_output_quadratic`).
+definite `R` (and `soften` for a positive `soft_output_quadratic`). Soft output rows are solved
+through hard QPs of the increment (`qp.ExactPenaltyBackend`; `exact_penalty` below), the
+softened QP with its slacks only as the fallback.
 """
+
+from typing import ClassVar
 
 import daqp
 import numpy as np
 
 from ..errors import InvalidInputError
+from .condense import QP
 from .qp import AbstractQPBackend, QPSolution, QPStatus
 
 __all__ = ["DAQPBackend", "DAQP_SETTINGS"]
@@ -49,6 +54,11 @@ class DAQPBackend(AbstractQPBackend):
     solution's `iterations` are DAQP's active-set iterations; an active-set solve has no
     residuals or step size to report (`primal_residual`, `dual_residual`, `rho` are NaN).
     """
+
+    # A dense active-set solve costs about the cube of the variables, and two slacks per soft row
+    # and stage multiply them (`experiments/bench_soft.py` measures it): soft output rows are
+    # solved through hard QPs instead (`qp.ExactPenaltyBackend`).
+    exact_penalty: ClassVar[bool] = True
 
     def __init__(self, n: int, A_pattern: np.ndarray, P_pattern: np.ndarray | None = None, **settings):
         A_shape = np.shape(A_pattern)
@@ -81,10 +91,7 @@ class DAQPBackend(AbstractQPBackend):
             raise InvalidInputError(f"packed QP data must have shape ({self._size},), got {np.shape(data)}")
         if not data[-1]:
             return QPStatus.NON_FINITE_DATA
-        q_at = n * n + n_c * n
-        data = np.array(data, np.float64)  # DAQP takes writable arrays; a jax result is read-only
-        self._qp = (data[: n * n].reshape(n, n), data[q_at : q_at + n], data[n * n : q_at].reshape(n_c, n),
-                    data[q_at + n + n_c : -1], data[q_at + n : q_at + n + n_c])
+        self._qp = QP.unpacked(np.array(data, np.float64), n, n_c)  # DAQP takes writable arrays
         return QPStatus.UNSOLVED
 
     def solve(self, y_warm: np.ndarray) -> QPSolution:
@@ -92,8 +99,8 @@ class DAQPBackend(AbstractQPBackend):
         `NON_CVX`, as in `OSQPBackend`."""
         if self._qp is None:
             return QPSolution(np.zeros(self.n), y_warm, QPStatus.UNSOLVED, 0, np.nan, np.nan, np.nan)
-        P, q, A, upper, lower = self._qp
-        x, _, flag, info = daqp.solve(P, q, A, upper, lower, **self.settings)
+        qp = self._qp
+        x, _, flag, info = daqp.solve(qp.P, qp.q, qp.A, qp.u, qp.l, **self.settings)
         y = info["lam"]
         status = _STATUS.get(int(flag), QPStatus.NON_CVX)
         if status == QPStatus.SOLVED and not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
