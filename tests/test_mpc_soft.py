@@ -110,18 +110,21 @@ def test_the_warm_start_duals_choose_the_regions():
     np.testing.assert_allclose(again.x, sol.x, atol=1e-9)
 
 
-def test_a_hard_qp_with_no_feasible_point_falls_back_to_the_softened_qp():
+@pytest.mark.parametrize("max_rounds", [1, 8])
+def test_an_infeasible_hard_qp_is_solved_from_the_rows_the_zero_increment_violates(max_rounds):
     """A soft row no input can satisfy (`x_0 >= 2` with `|x_0| <= 1`): the hard QP is
-    infeasible, the softened one solved, with the violation as its slack."""
+    infeasible; the QP with that row in its violated region is solved (or, with one QP allowed,
+    the softened QP), with the violation as its slack."""
     rng = np.random.default_rng(3)
     qp = random_qp(rng, scale=0.5)
     qp = QP(qp.P, qp.q, qp.A.copy(), qp.l.copy(), qp.u.copy())
     qp.A[N_HARD], qp.l[N_HARD], qp.u[N_HARD] = np.eye(N_VARS)[0], 2.0, 3.0
-    backend = exact_penalty(100.0, 1.0)
+    backend = exact_penalty(100.0, 1.0, max_rounds=max_rounds)
     sol = backend.solve_qp(qp, np.zeros(backend.n_c))
-    x, _ = reference(qp, 100.0, 1.0)
-    assert backend.fell_back and sol.status == QPStatus.SOLVED
+    x, y = reference(qp, 100.0, 1.0)
+    assert sol.status == QPStatus.SOLVED and backend.fell_back == (max_rounds == 1)
     np.testing.assert_allclose(sol.x, x, atol=1e-6)
+    np.testing.assert_allclose(sol.y, y, atol=1e-6 * np.abs(y).max())
     assert sol.x[N_VARS] == pytest.approx(1.0, abs=1e-6)  # s_plus of the row: 2 - x_0 with x_0 = 1
 
 
@@ -175,6 +178,24 @@ def test_soft_kbmpc_solves_through_hard_qps_and_steps_as_osqp_on_the_softened_qp
         assert max(slacks) > 1e-2 and max(rounds) > 1
     else:
         assert max(slacks) < 1e-9 and rounds == [1] * 12
+
+
+def test_soft_kbmpc_from_beyond_the_constraints_needs_no_softened_qp():
+    """From `y_0 = 1.5` (the row bounds it at 0.2: no input brings it inside at the next stage,
+    the hard QP is infeasible) the first step takes the hard QP and the QP of the violated rows,
+    not the softened QP, and applies OSQP's input on the softened QP."""
+    model, daqp_ctrl, osqp_ctrl = soft_controllers(50.0)
+    x = np.array([1.5, 0.0, 0.0, 0.0])
+    z_ref = np.full((40, N), 0.5)
+    states = daqp_ctrl.init(x), osqp_ctrl.init(x)
+    for t in range(4):
+        (u, s_daqp, info), (u_osqp, s_osqp, _) = (ctrl.step(state, x, window(z_ref, t)) for ctrl, state
+                                                  in zip((daqp_ctrl, osqp_ctrl), states, strict=True))
+        assert (daqp_ctrl.backend.rounds, daqp_ctrl.backend.fell_back) == ((2 if t == 0 else 1), False)
+        assert info.slack > 1e-2
+        np.testing.assert_allclose(u, u_osqp, atol=1e-6)
+        states = s_daqp, s_osqp
+        x = np.asarray(model.step(jnp.asarray(x), jnp.asarray(u)))
 
 
 def test_the_batched_engine_still_refuses_soft_output_rows():

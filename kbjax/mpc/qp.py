@@ -37,9 +37,12 @@ alike). `ExactPenaltyBackend.solve`:
    Otherwise move each failing row to the region its multiplier points to (inside with
    `lambda_i > rho` -> above, `< -rho` -> below; above with `lambda_i < 0` or below with
    `lambda_i > 0` -> inside) and repeat from 2, at most `max_rounds` QPs;
-4. fallback: a QP of the regions that is not solved (infeasible: an output the inputs cannot
-   bring inside at the first QP, or a region with no feasible point), or no certificate after
-   `max_rounds`, and the softened QP itself is solved (`condense.soften_rows`, by `soft`).
+4. a QP of the regions that is infeasible (an output the inputs cannot bring inside: the plant
+   is outside the constraints) is tried once more with the rows that the zero increment violates
+   in the region of their violation, from 2;
+5. fallback: a QP of the regions that is not solved (infeasible again, or another failure), or
+   no certificate after `max_rounds` QPs, and the softened QP itself is solved
+   (`condense.soften_rows`, by `soft`).
 
 The result is the soft QP's solution to the solvers' tolerances, not an approximation; `rounds`
 and `fell_back` say how the last solve got it.
@@ -245,10 +248,14 @@ class ExactPenaltyBackend(AbstractQPBackend):
         lam_warm = np.asarray(y_warm, np.float64)[first : self.hard.n_c]
         regions = np.where(lam_warm > rho * (1 + self.tol), 1, np.where(lam_warm < -rho * (1 + self.tol), -1, 0))
         iterations, self.rounds, self.fell_back = 0, 0, False
+        retried = False
         while self.rounds < self.max_rounds:
             self.rounds += 1
             sol = self.hard.solve_packed(self._region_qp(regions), np.zeros(self.hard.n_c))
             iterations += sol.iterations
+            if sol.status == QPStatus.PRIMAL_INFEASIBLE and not retried:
+                regions, retried = self._regions_at_zero(regions), True
+                continue
             if not accepted(sol.status):
                 break
             lam, slopes = self._multipliers(regions, sol)
@@ -259,6 +266,12 @@ class ExactPenaltyBackend(AbstractQPBackend):
         self.fell_back = True
         sol = self.soft.solve_qp(soften_rows(qp, self.n_s, self.weight, self.quadratic), y_warm)
         return sol._replace(iterations=iterations + sol.iterations)
+
+    def _regions_at_zero(self, regions):
+        """`regions` with the soft rows that the zero increment violates put in the region of
+        their violation (module docstring, step 4)."""
+        first = self.hard.n_c - self.n_s
+        return np.where(self._qp.u[first:] < 0, 1, np.where(self._qp.l[first:] > 0, -1, regions))
 
     def _region_qp(self, regions):
         """The packed QP of `regions: (n_s,)` in {-1, 0, 1} (module docstring): the loaded one
