@@ -208,6 +208,7 @@ class ExactPenaltyBackend(AbstractQPBackend):
         self.hard, self.soft, self.n_s = hard, soft, n_s
         self.weight, self.quadratic, self.max_rounds, self.tol = float(weight), float(quadratic), max_rounds, tol
         self.n, self.n_c = soft.n, soft.n_c
+        self._first = hard.n_c - n_s  # the first soft row
         self._size = self.packed_size()
         self.rounds, self.fell_back = 0, False
         self._data = self._qp = None
@@ -244,8 +245,8 @@ class ExactPenaltyBackend(AbstractQPBackend):
         (n_c + 2 n_s,)` in `soften`'s layout."""
         if self._qp is None:
             return QPSolution(np.zeros(self.n), y_warm, QPStatus.UNSOLVED, 0, np.nan, np.nan, np.nan)
-        qp, rho, first = self._qp, self.weight, self.hard.n_c - self.n_s
-        lam_warm = np.asarray(y_warm, np.float64)[first : self.hard.n_c]
+        qp, rho = self._qp, self.weight
+        lam_warm = np.asarray(y_warm, np.float64)[self._first : self.hard.n_c]
         regions = np.where(lam_warm > rho * (1 + self.tol), 1, np.where(lam_warm < -rho * (1 + self.tol), -1, 0))
         iterations, self.rounds, self.fell_back = 0, 0, False
         retried = False
@@ -270,7 +271,7 @@ class ExactPenaltyBackend(AbstractQPBackend):
     def _regions_at_zero(self, regions):
         """`regions` with the soft rows that the zero increment violates put in the region of
         their violation (module docstring, step 4)."""
-        first = self.hard.n_c - self.n_s
+        first = self._first
         return np.where(self._qp.u[first:] < 0, 1, np.where(self._qp.l[first:] > 0, -1, regions))
 
     def _region_qp(self, regions):
@@ -278,7 +279,7 @@ class ExactPenaltyBackend(AbstractQPBackend):
         when every row is inside."""
         if not regions.any():
             return self._data
-        qp, first, sigma = self._qp, self.hard.n_c - self.n_s, self.quadratic
+        qp, first, sigma = self._qp, self._first, self.quadratic
         above, below = regions > 0, regions < 0
         # rho d + sigma d^2 with d = v - u (above) or l - v (below) is sigma v^2 + b v + const.
         b = np.where(above, self.weight - 2 * sigma * qp.u[first:], -self.weight - 2 * sigma * qp.l[first:])
@@ -294,7 +295,7 @@ class ExactPenaltyBackend(AbstractQPBackend):
     def _multipliers(self, regions, sol):
         """The soft rows' multipliers `lambda: (n_s,)` in the full problem and the slopes of
         their added penalties (0 inside): `lambda = region QP's dual + slope`."""
-        qp, first, sigma = self._qp, self.hard.n_c - self.n_s, self.quadratic
+        qp, first, sigma = self._qp, self._first, self.quadratic
         v = qp.A[first:] @ sol.x
         slopes = np.where(regions > 0, self.weight + 2 * sigma * np.maximum(v - qp.u[first:], 0.0),
                           np.where(regions < 0, -self.weight - 2 * sigma * np.maximum(qp.l[first:] - v, 0.0), 0.0))
@@ -314,7 +315,7 @@ class ExactPenaltyBackend(AbstractQPBackend):
     def _soft_solution(self, sol, lam, slopes, iterations):
         """The certified solution in `soften`'s layout: `x = [du, s_plus, s_minus]`, the duals
         of the hard rows (the soft rows' `lambda`) and of `s_plus, s_minus >= 0`."""
-        qp, first, sigma, rho = self._qp, self.hard.n_c - self.n_s, self.quadratic, self.weight
+        qp, first, sigma, rho = self._qp, self._first, self.quadratic, self.weight
         v = qp.A[first:] @ sol.x
         s_plus = np.where(slopes < 0, np.maximum(qp.l[first:] - v, 0.0), 0.0)
         s_minus = np.where(slopes > 0, np.maximum(v - qp.u[first:], 0.0), 0.0)
