@@ -12,9 +12,10 @@ generated trajectories of 20 steps (seed 0), the plant is the heavier one of the
 training ranges (`kbjax.studies.openloop.calibrated_params`). Two references
 (`kbjax.studies.systems.reference`): `transfer`, the systems study's (x 0 -> 1 m, z 0 -> 0.5 m
 over 3 s, held 1 s: the box is never reached, and the soft closed loop is the hard one), and
-`fast`, x 0 -> 1.9 m over 1 s, held 1 s (its speed, up to 3.6 m/s, is beyond the box's 2 m/s:
-the soft rows are active and violated, and the hard controller's QPs are infeasible at many
-steps, `qp_failures`, so its closed loop is another one).
+`fast`, x 0 -> 1.9 m over 1.5 s, held 1 s (its speed, up to 2.4 m/s, is beyond the box's 2 m/s:
+the soft rows are active and violated, and some of the hard controller's QPs are infeasible,
+`qp_failures`, so its closed loop is another one). Over 1 s (up to 3.6 m/s) both closed loops
+leave the box by more than 1 m/s and the hard one fails most of its QPs.
 
 Controllers, each K-BMPC's default prediction at this horizon (re-lifted; `--lifted`: the
 lifted KBM): `hard` (the box hard), `soft` (soft, the default backend: DAQP through
@@ -56,7 +57,7 @@ BOX = np.array([2.0, 2.0, np.pi / 3, 2.0, 2.0, 2.0])
 def references(system):
     """`{name: (T, n_y)}`: the two references of the module docstring."""
     study = dataclasses.replace(SETTINGS["planar_quadrotor"], dt=DT)
-    fast = dataclasses.replace(study, goal={"x": 1.9, "z": 0.5}, transfer_s=1.0, hold_s=1.0)
+    fast = dataclasses.replace(study, goal={"x": 1.9, "z": 0.5}, transfer_s=1.5, hold_s=1.0)
     return {"transfer": reference(system, study), "fast": reference(system, fast)}
 
 
