@@ -76,7 +76,7 @@ from ..systems.base import ControlAffineSystem
 from .disturbances import plant_input
 
 __all__ = ["DEFAULT_QP_SETTINGS", "BatchedMPC", "ControllerState", "Plant", "StepRecord", "controller_step",
-           "init_controller", "Episodes", "measurement_noise"]
+           "init_controller", "Episodes", "measurement_noise", "segment"]
 
 # ADMM settings of the batched controller: the OSQP backend's tolerances (1e-5), check
 # interval (5) and Ruiz rounds (2, as `osqp_backend.DEFAULT_OSQP_SETTINGS`); a budget of 500
