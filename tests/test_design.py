@@ -9,11 +9,13 @@ the two sides of a difference). The closed loops run K-BMPC with the shipped mod
 on a planner-like reference.
 """
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import X0, planner_like_reference
+from helpers import X0, assert_one_error_line, planner_like_reference, run_cli
 
 from kbjax import shipped_model_path
 from kbjax.checkpoint import load_model
@@ -22,6 +24,7 @@ from kbjax.design import closed_loop as design_loop
 from kbjax.errors import KbjaxError
 from kbjax.montecarlo import Track, draw_episodes
 from kbjax.mpc import MPCConfig, kbmpc
+from kbjax.planning import save_reference
 
 HORIZON = 5
 # Every step runs `iter_max` QPs (`tol` never met, no defect test): the objective is smooth in
@@ -191,3 +194,46 @@ def test_tune_lowers_the_training_objective(small, tractor, reference):
                                evaluate(design, result.theta, held_out).objective, rtol=1e-12)
     with pytest.raises(KbjaxError, match="another seed"):
         tune(design, train, train, steps=1)
+
+
+@pytest.fixture
+def reference_file(tmp_path, reference):
+    path = tmp_path / "reference.npz"
+    save_reference(path, reference)
+    return path
+
+
+@pytest.mark.parametrize("extra, status, words", [
+    (["--tune", "Q,horizon"], 1, ["'horizon'", "not differentiable"]),
+    (["--tune", "soft_output_weight"], 1, ["hard output constraints"]),
+    (["--held-out-seed", "0"], 2, ["--held-out-seed must differ"]),
+    (["--steps", "500"], 1, ["reference has 100 steps"]),
+    (["--model", "no-such-checkpoint"], 1, ["no-such-checkpoint"]),
+])
+def test_cli_tune_refuses_bad_input_and_writes_nothing(capsys, tmp_path, reference_file, extra, status, words):
+    out = tmp_path / "tuned"
+    argv = ["tune", "--reference", reference_file, "--model", shipped_model_path(), "--out", out, *extra]
+    code, stdout, err = run_cli(capsys, *argv)
+    assert code == status and stdout == ""
+    assert_one_error_line(err, *words)
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_tune_writes_the_tuned_config(capsys, tmp_path, reference_file):
+    out = tmp_path / "tuned"
+    code, stdout, err = run_cli(capsys, "tune", "--reference", reference_file, "--model", shipped_model_path(),
+                                "--out", out, "--horizon", HORIZON, "--steps", 20, "--episodes", 2,
+                                "--held-out", 2, "--iterations", 2, "--tune", "R", "--json")
+    assert code == 0, err
+    written = json.loads((out / "config.json").read_text())
+    assert json.loads(stdout)["out"] == str(out / "config.json")
+    tuned = MPCConfig(horizon=written["horizon"], Q=written["Q"], R=written["R"], Q_N=written["Q_N"],
+                      moves=written["moves"])
+    paper = MPCConfig(horizon=HORIZON)
+    np.testing.assert_array_equal(tuned.Q, paper.Q)  # only R tuned
+    theta = np.asarray(written["tuning"]["theta"])
+    np.testing.assert_allclose(np.diag(tuned.R), np.diag(paper.R) * np.exp(theta), rtol=1e-12)
+    assert written["tuning"]["parameters"] == ["R[0]", "R[1]"] and len(written["tuning"]["trace"]) == 3
+    assert set(written["objective"]["after"]) == {"train", "held_out"}
+    assert written["system"] == "tractor_trailer" and list(tmp_path.glob("tuned/*")) == [out / "config.json"]

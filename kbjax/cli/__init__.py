@@ -34,6 +34,7 @@ from . import (
     robustness,
     track,
     tracking_study,
+    tune,
 )
 from ._interrupts import begin_exit, exit_now, handle_interrupts, message_of, status_of
 from ._names import DEPRECATED_COMMANDS
@@ -42,7 +43,7 @@ from ._types import UsageError, split_comma_ranges
 from ._workers import exit_with_parent
 
 COMMANDS = [generate, identify, predict, openloop_study, plan, tracking_study, fit_params, track, reproduce,
-            montecarlo, adaptation_study, robustness]
+            montecarlo, adaptation_study, robustness, tune]
 
 
 EXIT_STATUSES = """exit status:

@@ -125,7 +125,7 @@ class LogWeights(eqx.Module):
         return MPCConfig(config.horizon, Q, R, Q_N, iter_max=config.iter_max, tol=config.tol,
                          defect_tol=config.defect_tol, soft_output_weight=config.soft_output_weight,
                          soft_output_quadratic=config.soft_output_quadratic, max_step_time=config.max_step_time,
-                         moves="full" if config.blocks is None else config.blocks)
+                         moves=config.moves)
 
 
 def _pair(item):
