@@ -19,10 +19,18 @@ from helpers import X0, assert_one_error_line, planner_like_reference, run_cli
 
 from kbjax import shipped_model_path
 from kbjax.checkpoint import load_model
-from kbjax.design import ClosedLoopDesign, LogWeights, ParkingObjective, evaluate, tune, value_and_gradient
+from kbjax.design import (
+    DESIGN_QP_SETTINGS,
+    ClosedLoopDesign,
+    LogWeights,
+    ParkingObjective,
+    evaluate,
+    tune,
+    value_and_gradient,
+)
 from kbjax.design import closed_loop as design_loop
 from kbjax.errors import KbjaxError
-from kbjax.montecarlo import Track, draw_episodes
+from kbjax.montecarlo import Batched, BatchedMPC, Track, draw_episodes, run_batched
 from kbjax.mpc import MPCConfig, kbmpc
 from kbjax.planning import save_reference
 
@@ -149,6 +157,36 @@ def test_weights_are_traced_leaves():
     leaves = jax.tree.leaves(CONFIG)
     assert any(leaf is CONFIG.Q for leaf in leaves) and any(leaf is CONFIG.R for leaf in leaves)
     assert any(leaf is CONFIG.Q_N for leaf in leaves)
+
+
+def test_design_refuses_what_it_cannot_run(model, reference, pendulum):
+    track = Track.of(reference, steps=20)
+    with pytest.raises(KbjaxError, match="montecarlo.Track"):
+        ClosedLoopDesign.of(kbmpc(model, CONFIG), reference)
+    with pytest.raises(KbjaxError, match="hard output constraints"):
+        ClosedLoopDesign.of(kbmpc(model, MPCConfig(horizon=HORIZON, soft_output_weight=10.0)), track)
+    design = make_design(model, reference, 20)
+    table = draw_episodes(design.system, reference.x0, 2, seed=1)
+    with pytest.raises(KbjaxError, match="4 finite log-scales"):
+        evaluate(design, np.zeros(3), table)
+    with pytest.raises(KbjaxError, match="not of 'tractor_trailer'"):
+        evaluate(design, np.zeros(4), draw_episodes(pendulum, np.zeros(pendulum.n_x), 2))
+
+
+def test_objective_is_that_of_the_monte_carlo_engine(small, model, reference, tractor):
+    """The design's closed loop against the engine's own run (`run_batched`: sharded, in
+    segments) of the same episodes, and its objective against `parking_objective_np`."""
+    design, table = small
+    controller = kbmpc(model, CONFIG)
+    mpc = BatchedMPC.from_controller(controller, DESIGN_QP_SETTINGS)
+    run = run_batched(mpc, tractor, reference.y, reference.dt, table, 20, Batched(chunk=2, segment=10))
+    y = np.stack([np.asarray(jax.vmap(tractor.output)(x)) for x in run.x])
+    objective = design.objective
+    expected, success = parking_objective_np(y[:, 1:], reference.y[1:21], run.u, objective.pose, objective.position_tol,
+                                             objective.heading_tol, objective.rate_weight, objective.miss_weight)
+    got = evaluate(design, np.zeros(design.parameters.size), table)
+    np.testing.assert_allclose(got.objective, expected, rtol=1e-9)
+    assert got.success_rate == np.mean(success) and got.failures == int(run.failures.sum())
 
 
 def assert_gradient_matches_differences(design, table):

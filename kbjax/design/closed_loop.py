@@ -36,11 +36,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..mpc.jax_qp import JaxQPSettings
 from ..montecarlo.batched import BatchedMPC, Episodes, Plant, init_controller, segment
 from ..montecarlo.disturbances import delay_buffer
 from ..montecarlo.engine import Track
 from ..montecarlo.episodes import EpisodeTable
+from ..mpc.controllers import IterativeMPC
+from ..mpc.jax_qp import JaxQPSettings
+from ..mpc.problem import MPCConfig
 from ..systems.base import ControlAffineSystem
 from .objective import AbstractObjective, ParkingObjective
 from .parameters import TUNABLE, LogWeights
@@ -67,10 +69,10 @@ class ClosedLoopDesign(eqx.Module):
     steps: int = eqx.field(static=True)
     parameters: LogWeights
     objective: AbstractObjective
-    config: object
+    config: MPCConfig
 
     @classmethod
-    def of(cls, controller, track: Track, parameters: LogWeights | None = None,
+    def of(cls, controller: IterativeMPC, track: Track, parameters: LogWeights | None = None,
            objective: AbstractObjective | None = None, *,
            qp_settings: JaxQPSettings = DESIGN_QP_SETTINGS) -> "ClosedLoopDesign":
         """The design of `controller` (an `IterativeMPC` with a fixed model and hard output
@@ -79,7 +81,10 @@ class ClosedLoopDesign(eqx.Module):
         `ParkingObjective.for_system` with the track's tolerances."""
         if not isinstance(track, Track):
             raise InvalidInputError(f"track must be a montecarlo.Track, got {type(track).__name__}")
-        if getattr(controller, "adapts_model", False):
+        if not isinstance(controller, IterativeMPC):
+            raise InvalidInputError(f"controller must be an IterativeMPC (kbmpc(model)), "
+                                    f"got {type(controller).__name__}")
+        if controller.adapts_model:
             raise InvalidInputError(f"controller {controller.name!r} adapts its model: a design needs a fixed one")
         config, system = controller.config, controller.system
         parameters = LogWeights.of(config, TUNABLE) if parameters is None else parameters
@@ -100,7 +105,7 @@ class ClosedLoopDesign(eqx.Module):
         y_pad = jnp.asarray(np.concatenate([y, np.repeat(y[-1:], mpc.horizon, 0)]))
         return cls(mpc, system, jnp.float64(track.dt), y_pad, steps, parameters, objective, config)
 
-    def tuned(self, theta: jax.typing.ArrayLike):
+    def tuned(self, theta: jax.typing.ArrayLike) -> MPCConfig:
         """The controller's `MPCConfig` with its weights scaled by `theta: (P,)`."""
         return self.parameters.config(self.config, theta)
 
