@@ -6,7 +6,9 @@ chunks of 2 episodes; the interruption is a progress callback raising `KeyboardI
 Ctrl-C does, in the process.
 """
 
+import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -120,6 +122,63 @@ def test_a_damaged_chunk_is_recomputed(tmp_path, controller, reference, capsys, 
     assert "chunk-000002.npz" in err and "recomputing that chunk" in err
     assert steps_done[0] == CHUNK * STEPS  # chunk 0 kept, chunk 2 run again
     _same_results(whole, resumed)
+
+
+def _interrupted(directory, controller, reference, description, randomization=RANDOM, chunks=1):
+    """Run into `directory` and stop after `chunks` chunks were written."""
+    engine = Sequential(CHUNK)
+    with pytest.raises(KeyboardInterrupt):
+        run(controller, Track.of(reference, STEPS), EPISODES, 0, randomization, engine,
+            Interrupt(chunks * CHUNK * STEPS), PartialRun(directory, description))
+
+
+@pytest.mark.parametrize(("other", "said"), [
+    pytest.param({"randomization": Randomization(mu_range=(0.89, 0.91), noise_std=RANDOM.noise_std)},
+                 "mu of episode 2 is 0.89", id="mu-range"),
+    pytest.param({"randomization": Randomization(kappa_range=(0.90, 0.91), noise_std=RANDOM.noise_std)},
+                 "kappa of episode 2 is 0.90", id="kappa-range"),
+    pytest.param({"randomization": Randomization()}, "noise_std is [0.0, 0.0, 0.0, 0.0, 0.0, 0.0] there",
+                 id="noise"),
+    pytest.param({"randomization": dataclasses.replace(RANDOM, input_delay=1)}, "input_delay is 1 there, 0 in this run",
+                 id="delay"),
+    pytest.param({"description": {"model": "another"}}, "is from another run", id="model"),
+])
+def test_a_chunk_of_another_run_is_refused_naming_what_differs(tmp_path, controller, reference, capsys, other,
+                                                               said):
+    """A chunk copied into `partial/` from a run of other draws (another --mu-range, ...) or of
+    another model, its episodes' `index` and `x0` the same: named on stderr with what differs and
+    recomputed, so the results are this run's, not a mix."""
+    whole = _run(controller, reference, "osqp")
+    mine, theirs = tmp_path / "mine", tmp_path / "theirs"
+    _interrupted(mine, controller, reference, {"model": "this"})
+    _interrupted(theirs, controller, reference, other.get("description", {"model": "this"}),
+                 other.get("randomization", RANDOM), chunks=2)
+    shutil.copy(theirs / "chunk-000002.npz", mine / "chunk-000002.npz")
+    capsys.readouterr()
+    resumed = _run(controller, reference, "osqp", PartialRun(mine, {"model": "this"}, resume=True))
+    err = capsys.readouterr().err
+    assert "chunk-000002.npz" in err and said in err and "recomputing that chunk" in err, err
+    _same_results(whole, resumed)
+    np.testing.assert_array_equal(resumed.table.mu, whole.table.mu)
+
+
+def test_a_symlinked_partial_folder_is_refused_and_nothing_not_ours_is_removed(tmp_path, controller, reference):
+    """`OUT/partial` a symbolic link: refused before anything runs, the link and its target kept;
+    `remove` deletes the run's own files only, and keeps the folder if something else is in it."""
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "keep.txt").write_text("mine")
+    (tmp_path / "partial").symlink_to(target)
+    with pytest.raises(InvalidInputError, match="is a symbolic link"):
+        PartialRun(tmp_path / "partial", {}, resume=True)
+    assert (tmp_path / "partial").is_symlink() and (target / "keep.txt").read_text() == "mine"
+
+    directory = tmp_path / "real"
+    partial = PartialRun(directory, {})
+    _run(controller, reference, "osqp", partial)
+    (directory / "notes.txt").write_text("mine")
+    partial.remove()
+    assert sorted(p.name for p in directory.iterdir()) == ["notes.txt"]
 
 
 @pytest.mark.slow
