@@ -29,7 +29,7 @@ from .errors import InvalidInputError, KbjaxError, OutputError
 __all__ = [
     "check_writable", "check_output_dir", "failed_writes_named", "output_mode", "temporary_prefix",
     "stale_temporaries", "remove_stale_temporaries", "atomic_path", "save_npz", "write_text", "load_npz",
-    "NON_FINITE_KEY", "strict_json", "write_json",
+    "NON_FINITE_KEY", "strict_json", "write_json", "file_digest",
 ]
 
 
@@ -238,3 +238,12 @@ def strict_json(obj: object, indent: int | None = None) -> str:
 def write_json(path: str | os.PathLike, obj: object, indent: int = 1) -> None:
     """Write `strict_json(obj, indent)` and a final newline to `path` atomically."""
     write_text(path, strict_json(obj, indent) + "\n")
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """The sha256 of the file `path` (hex)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -7,6 +7,7 @@ import pytest
 from helpers import assert_one_error_line, run_cli
 
 from kbjax.checkpoint import save_model
+from kbjax.cli._out_folder import MANIFEST_FILE
 from kbjax.dataset import generate_dataset
 from kbjax.evaluation import predict_batch
 from kbjax.identify import identify
@@ -106,7 +107,7 @@ def test_evaluate_writes_table_json_and_figures(capsys, tmp_path, checkpoint):
                                   "--lengths-n", 3, "--out", out)
     assert status == 0, err
     files = {"table.md", "openloop.json", "error_propagation.png", "order_sweep.md", "order_sweep.png"}
-    assert {p.name for p in out.iterdir()} == files  # no temporary files left
+    assert {p.name for p in out.iterdir()} == files | {MANIFEST_FILE}  # no temporary files left
     report = json.loads((out / "openloop.json").read_text())
     assert list(report["mean"]) == [*MODEL_ORDER, FITTED]
     assert len(report["per_step"]["KBM"]["e_x0y0"]) == 4

@@ -16,6 +16,7 @@ from helpers import X0, planner_like_reference
 
 from kbjax import progress
 from kbjax.cli import main
+from kbjax.cli._out_folder import MANIFEST_FILE
 from kbjax.errors import InvalidInputError
 from kbjax.montecarlo import Batched, Randomization, Sequential, Track, run
 from kbjax.montecarlo.partial import PartialRun
@@ -217,7 +218,7 @@ def test_cli_interrupt_then_resume_gives_the_same_summary(tmp_path, tractor, mon
     resumed = json.loads((out / "summary.json").read_text())
     assert resumed["metrics"] == whole["metrics"]
     assert resumed["success_rate"] == whole["success_rate"] and resumed["episodes"] == EPISODES
-    assert sorted(p.name for p in out.iterdir()) == ["episodes.npz", "summary.json", "summary.md"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_FILE, "episodes.npz", "summary.json", "summary.md"]
 
 
 @pytest.mark.slow

@@ -58,7 +58,9 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
     add_relift_option(p)
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help="output directory (created if missing; locked while the run goes: "
+                   "another kbjax command on it is refused, exit status 1; a file there that this command "
+                   "did not write is not replaced, exit status 1)")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
     p.add_argument("--mu-range", type=positive_float, nargs=2, default=(0.97, 0.99), metavar=("LOW", "HIGH"),
                    help="plant's mu ~ U[LOW, HIGH] (default 0.97 0.99)")
@@ -129,24 +131,31 @@ def _check_args(args):
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"--out {args.out!r} exists and is not a directory")
-    # The directory is created at the end; its parent must take it.
     check_writable(out / "summary.json" if out.is_dir() else out)
 
 
 def run(args: argparse.Namespace) -> None:
     _check_args(args)
-    if args.local_processes > 1:
-        from ._workers import local_workers, without_option
-
-        cmd = [sys.executable, "-m", "kbjax"] + without_option(args.argv, "--local-processes")
-        with local_workers(cmd, args.local_processes) as coordinator:
-            args.coordinator, args.num_processes, args.process_id = coordinator, args.local_processes, 0
-            _run(args)
-    else:
+    if args.process_id not in (None, 0):  # a worker: process 0 holds --out and writes it
         _run(args)
+        return
+    from ..studies.montecarlo_study import study_files
+    from ._out_folder import OutputFolder
+
+    with OutputFolder(args.out, "montecarlo", study_files(plot=not args.no_plots)) as folder:
+        if args.local_processes > 1:
+            from ._workers import local_workers, without_option
+
+            cmd = [sys.executable, "-m", "kbjax"] + without_option(args.argv, "--local-processes")
+            with local_workers(cmd, args.local_processes) as coordinator:
+                args.coordinator, args.num_processes, args.process_id = coordinator, args.local_processes, 0
+                _run(args, folder)
+        else:
+            _run(args, folder)
 
 
-def _run(args):
+def _run(args, folder=None):
+    """The run; process 0 (`folder`, the locked `--out`) writes the outputs."""
     if args.coordinator is not None:
         from ..montecarlo import init_distributed
 
@@ -200,7 +209,9 @@ def _run(args):
                    moves=controller.n_moves, prediction=controller.prediction)
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
+    folder.writing()
     s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    folder.written()
     partial.remove()
     if s["qp_failures"] == s["episodes"] * s["steps"]:
         raise RunFailedError(f"every step of the {s['episodes']} episodes ended in a failed QP; wrote {args.out} "
@@ -226,7 +237,7 @@ def _description(args, steps, randomization):
     """What the run is, for `partial/run.json`: every option its episodes' results depend on."""
     import jax
 
-    from ..montecarlo.partial import file_digest
+    from ..io import file_digest
 
     model = None if args.model is None else json.loads((Path(args.model) / "kbjax.json").read_text()).get("sha256")
     return {"command": "montecarlo", "reference": file_digest(args.reference), "model": model,

@@ -54,7 +54,9 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
                    help="training trajectories the fitted nominal model is fitted to (default 1000)")
     p.add_argument("--fitted", help="JSON report of `kbjax fit-params`: take the fitted nominal model's "
                    "parameters from its global fit instead of fitting them")
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", required=True, help="output directory (created if missing; locked while the study "
+                   "runs: another kbjax command on it is refused, exit status 1; a file there that this command "
+                   "did not write is not replaced, exit status 1)")
     add_quiet_option(p)
     p.set_defaults(run=run)
 
@@ -78,10 +80,21 @@ def _fitted_params(args, system, train):
     return values, f"`kbjax fit-params` report {args.fitted}"
 
 
+OUTPUTS = ("table.md", "openloop.json", "error_propagation.png")
+SWEEP_OUTPUTS = ("order_sweep.md", "order_sweep.png")
+
+
 def run(args: argparse.Namespace) -> None:
+    from ._out_folder import OutputFolder
+
+    with OutputFolder(args.out, "openloop-study", OUTPUTS + (SWEEP_OUTPUTS if args.orders is not None else ())) as out:
+        _run(args, out)
+
+
+def _run(args, folder):
+    """The study, its files written into `folder` (the locked `--out`)."""
     from ..checkpoint import load_model
     from ..dataset import generate_dataset
-    from ..io import check_output_dir
     from ..studies.figures import plot_error_propagation, plot_order_sweep
     from ..studies.openloop import (
         LENGTHS,
@@ -97,7 +110,6 @@ def run(args: argparse.Namespace) -> None:
     )
     from ..studies.report import write_json_report, write_markdown
 
-    check_output_dir(args.out)
     start = time.perf_counter()
     kbm, meta = load_model(args.model)
     system, info = kbm.lifting.system, meta.get("info", {})
@@ -107,8 +119,7 @@ def run(args: argparse.Namespace) -> None:
                                 "repeat training trajectories; choose another")
     ranges = info.get("data_param_ranges") or system.training_param_ranges()
     ranges = {k: tuple(v) for k, v in ranges.items()}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = folder.path
 
     def train(n):
         return generate_dataset(system, n, info.get("data_steps", 40), kbm.dt,
@@ -126,17 +137,21 @@ def run(args: argparse.Namespace) -> None:
     by_length = by_length_json(run_by_length(kbm, lengths, args.lengths_n, args.seed, ranges), lengths)
     report = openloop_json(result, config) | {"by_length": by_length}
     table = openloop_table(result, config) + "\n## Errors by prediction length\n\n" + by_length_table(by_length)
-    plot_error_propagation(result.per_step, kbm.dt, out / "error_propagation.png")
-    written = ["table.md", "openloop.json", "error_propagation.png"]
+    folder.writing()
+    table_md, openloop_json_file, error_png = (out / name for name in OUTPUTS)
+    plot_error_propagation(result.per_step, kbm.dt, error_png)
+    written = list(OUTPUTS)
     if args.orders is not None:
         sweep = order_sweep(train(args.train_n), result.data, args.orders, progress=not args.quiet)
         floor = result.per_step["calibrated nominal"]
         report["order_sweep"] = sweep
-        write_markdown(out / "order_sweep.md", sweep_table(sweep, result.mean["calibrated nominal"]))
-        plot_order_sweep(sweep, kbm.dt, out / "order_sweep.png", floor)
-        written += ["order_sweep.md", "order_sweep.png"]
-    write_markdown(out / "table.md", table)
-    write_json_report(out / "openloop.json", report)
+        sweep_md, sweep_png = (out / name for name in SWEEP_OUTPUTS)
+        write_markdown(sweep_md, sweep_table(sweep, result.mean["calibrated nominal"]))
+        plot_order_sweep(sweep, kbm.dt, sweep_png, floor)
+        written += SWEEP_OUTPUTS
+    write_markdown(table_md, table)
+    write_json_report(openloop_json_file, report)
+    folder.written()
     seconds = time.perf_counter() - start
     means = ", ".join(f"{name} {m['e_x0y0']:.2f}" for name, m in result.mean.items())
     longest = lengths[-1]

@@ -64,11 +64,11 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
 
 
 def run(args: argparse.Namespace) -> None:
-    from ..io import check_output_dir
+    from ..io import check_output_dir, file_digest
 
     check_relift(args.relift, args.horizon, "kbmpc" in args.controllers)
     out = check_output_dir(args.out)
-    from ..montecarlo.partial import PartialRun, file_digest
+    from ..montecarlo.partial import PartialRun
     from ..planning import load_reference
     from ..studies.robustness import CONDITIONS, RobustnessConfig, run_robustness, write_robustness
     from ..systems import TractorTrailer

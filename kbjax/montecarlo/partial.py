@@ -37,7 +37,7 @@ from ..io import load_npz, save_npz, strict_json, write_json
 from .distributed import BatchResult
 from .episodes import EpisodeTable
 
-__all__ = ["RUN_FILE", "PartialRun", "file_digest"]
+__all__ = ["RUN_FILE", "PartialRun"]
 
 RUN_FILE = "run.json"
 _CHUNK_NAME = re.compile(r"chunk-\d{6,}\.npz")
@@ -151,15 +151,6 @@ class PartialRun:
                 path.unlink()
         with contextlib.suppress(OSError):  # not empty: something there is not ours
             self.directory.rmdir()
-
-
-def file_digest(path: str | Path) -> str:
-    """The sha256 of the file `path` (hex)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _short(value):

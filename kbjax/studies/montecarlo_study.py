@@ -12,8 +12,11 @@ from kbjax.provenance import versions, versions_markdown
 
 from .figures import plot_histograms, plot_metrics, plot_trajectories, save_figure
 
-__all__ = ["SUMMARY_METRICS", "summarize",
+__all__ = ["FIGURES", "FILES", "SUMMARY_METRICS", "study_files", "summarize",
            "summary_markdown", "write_study"]
+
+FILES = ("summary.json", "summary.md", "episodes.npz")
+FIGURES = ("histograms.png", "trajectories.png", "metrics.png")
 
 SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "e_max", "mean_cost", "mean_stage_cost",
                    "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1", "mean_iterations",
@@ -57,6 +60,11 @@ def summary_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def study_files(plot: bool = True) -> tuple[str, ...]:
+    """The names of the files `write_study` writes: `FILES`, and with `plot` `FIGURES`."""
+    return FILES + (FIGURES if plot else ())
+
+
 def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: bool = True) -> dict:
     """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
     `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
@@ -66,16 +74,17 @@ def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: boo
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
-    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
+    summary_json, summary_md, episodes = (out / name for name in FILES)
+    write_json(summary_json, {**summary, "versions": versions()}, indent=2)
+    write_text(summary_md, summary_markdown(summary) + "\n" + versions_markdown())
     t = mc.table
-    save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
+    save_npz(episodes, index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
              noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
              paths=mc.y[:, :, [0, 1, 6, 7]].astype(np.float32),
              **{f"metric_{k}": v for k, v in mc.metrics.items()})
     if plot:
-
-        save_figure(plot_histograms(mc), out / "histograms.png")
-        save_figure(plot_trajectories(mc, walls), out / "trajectories.png")
-        save_figure(plot_metrics(mc), out / "metrics.png")
+        histograms, trajectories, metrics = (out / name for name in FIGURES)
+        save_figure(plot_histograms(mc), histograms)
+        save_figure(plot_trajectories(mc, walls), trajectories)
+        save_figure(plot_metrics(mc), metrics)
     return summary
