@@ -100,3 +100,28 @@ def test_identify_prints_a_line_or_json(data_file, tmp_path, capsys):
     assert main(args + ["--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["out"] == str(model) and printed["rho"] == 0 and f"N = {printed['N']} " in line
+
+
+@pytest.mark.parametrize("link", ["same", "symlink", "hardlink", "dotdot"])
+def test_two_options_naming_one_file_are_refused_before_any_work(tmp_path, capsys, link):
+    """`kbjax track --out same.png --plot same.png` wrote the figure over the metrics: two options
+    that name one file (the same path, a symbolic link to it, a hard link of it, a path through
+    `..`) are a usage error (exit 2, one line), and nothing is written or read."""
+    first = tmp_path / "result.png"
+    second = {"same": first, "symlink": tmp_path / "link.png", "hardlink": tmp_path / "hard.png",
+              "dotdot": tmp_path / "sub" / ".." / "result.png"}[link]
+    (tmp_path / "sub").mkdir()
+    if link in ("symlink", "hardlink"):
+        first.write_text("an earlier result")
+        second.symlink_to(first) if link == "symlink" else second.hardlink_to(first)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for argv in (["track", "--reference", tmp_path / "missing.npz", "--controller", "lmpc", "--out", first,
+                  "--plot", second],
+                 ["plan", "--scenario", "parking", "--out", first, "--plot", second],
+                 ["fit-params", "--data", tmp_path / "missing.npz", "--out", first, "--out-npz", second]):
+        status, stdout, err = _run(capsys, [str(a) for a in argv])
+        assert status == 2 and stdout == "", argv
+        assert "name the same file" in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    if link in ("symlink", "hardlink"):
+        assert first.read_text() == "an earlier result"

@@ -87,6 +87,22 @@ sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in
                         DT_RANGE[1])
 
 
+def check_distinct_files(paths):
+    """Refuse (`UsageError`) two options of `paths` (`{option: path or None}`) that name one file:
+    the same path once `..` and symbolic links are resolved, or two hard links of one file."""
+    import os
+
+    given = [(option, path) for option, path in paths.items() if path is not None]
+    for i, (option, path) in enumerate(given):
+        for other, other_path in given[i + 1:]:
+            same = os.path.realpath(path) == os.path.realpath(other_path)
+            if not same and os.path.exists(path) and os.path.exists(other_path):
+                same = os.path.samefile(path, other_path)
+            if same:
+                raise UsageError(f"{option} {str(path)!r} and {other} {str(other_path)!r} name the same file: "
+                                 "give each its own")
+
+
 def check_plot_path(path):
     """Check that `path` can take a figure: writable, matplotlib installed, a suffix it can save."""
     from pathlib import Path

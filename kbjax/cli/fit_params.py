@@ -6,7 +6,7 @@ import time
 from ..errors import InvalidInputError
 from ..progress import add_quiet_option
 from ._output import emit
-from ._types import UsageError, positive_int
+from ._types import UsageError, check_distinct_files, positive_int
 
 
 def _mode(text):
@@ -53,6 +53,7 @@ def run(args: argparse.Namespace) -> None:
     from ..provenance import versions
 
     start = time.perf_counter()
+    check_distinct_files({"--data": args.data, "--out": args.out, "--out-npz": args.out_npz})
     check_writable(args.out)
     if args.out_npz is not None:
         check_writable(args.out_npz)

@@ -6,7 +6,7 @@ from pathlib import Path
 from ..errors import KbjaxError
 from ._names import SCENARIO_NAMES
 from ._output import emit
-from ._types import check_plot_path
+from ._types import check_distinct_files, check_plot_path
 
 
 def add_parser(sub: "argparse._SubParsersAction") -> None:
@@ -29,6 +29,7 @@ def run(args: argparse.Namespace) -> None:
     from ..io import atomic_path, check_writable
     from ..planning import plan, save_reference
 
+    check_distinct_files({"--out": args.out, "--plot": args.plot})
     check_writable(args.out)
     if args.plot is not None:
         check_plot_path(args.plot)

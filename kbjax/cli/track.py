@@ -13,6 +13,7 @@ from ._types import (
     MOVES_HELP,
     UsageError,
     add_relift_option,
+    check_distinct_files,
     check_plot_path,
     check_relift,
     horizon,
@@ -68,6 +69,7 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
 def _check_args(args):
     from ..io import check_writable
 
+    check_distinct_files({"--reference": args.reference, "--out": args.out, "--plot": args.plot})
     check_writable(args.out)
     if args.controller in KBM_CONTROLLERS and args.model is None:
         raise UsageError(f"--controller {args.controller} needs --model CKPT_DIR "
