@@ -222,7 +222,10 @@ def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndar
     if not all(hasattr(params, name) for name in system.param_names):
         raise InvalidInputError(f"params must be {system.name}'s parameters (system.make_params), got {params!r}")
     for name in system.param_names:
-        as_real_array(f"parameter {name}", getattr(params, name))
+        value = as_real_array(f"parameter {name}", getattr(params, name))
+        if value.shape != ():
+            raise InvalidInputError(f"parameter {name} must be one number (the plant of one run), got an array of "
+                                    f"shape {value.shape}; for many plants run montecarlo.run")
     system.check_params(params)
     horizon, total = controller.horizon, len(y_ref) - 1
     steps = total if steps is None else check_positive("steps", steps, integer=True)

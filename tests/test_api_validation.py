@@ -188,6 +188,8 @@ def test_run_closed_loop_checks_its_controller_and_params(pendulum):
     for kwargs, match in ((dict(controller="lmpc"), "controller must be a kbjax controller"),
                           (dict(system="pendulum"), "system must be a kbjax system"),
                           (dict(params={"mass": 1.0}), "params must be pendulum's parameters"),
+                          (dict(params=pendulum.make_params(mass=np.array([1.0, 1.1]))),
+                           r"parameter mass must be one number .* got an array of shape \(2,\)"),
                           (dict(x0=x0 + 1j), "x0 must be .*complex"),
                           (dict(y_ref=np.where(np.arange(3)[:, None] == 1, np.nan, y_ref)),
                            "y_ref contains .* sample 1")):

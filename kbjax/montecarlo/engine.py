@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import numpy as np
 
+from ..errors import InvalidInputError
 from .episodes import EpisodeTable
 
 __all__ = ["AbstractEngine", "Track"]
@@ -38,6 +39,9 @@ class Track(NamedTuple):
     def of(cls, reference: Any, steps: int | None = None, position_tol: float = 0.3,
            heading_tol: float = 0.1, output_tol: float = 0.1) -> "Track":
         """The track of `reference` (anything with `y`, `x0` and `dt`: a `planning.Reference`)."""
+        if reference.x0 is None:
+            raise InvalidInputError("the reference has no initial state x0 (the episodes start around it): "
+                                    "add x0 (n_x,) to its file")
         return cls(reference.y, reference.x0, reference.dt, steps, position_tol, heading_tol, output_tol)
 
     @property

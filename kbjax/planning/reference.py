@@ -58,7 +58,8 @@ REPORT_KEYS = ("defect_max", "defect_mean", "node_defect", "violation", "goal_er
 class Reference:
     """A reference sampled every `dt` s: `t (T,)` and outputs `y (T, n_y)`, the rest optional.
 
-    `x0 (n_x,)`: the state the closed loop starts from (`None` if the file does not say);
+    `x0 (n_x,)`: the state the closed loop starts from (`None` if neither the file nor its
+    outputs say: `load_reference`);
     states `x (T, n_x)` and inputs `u (T-1, m)` if known; what `kbjax plan` adds, used only for
     plots and reports: `scenario` (a name, `"reference"` if none), the walls `(n, 4, 2)` (none:
     `(0, 4, 2)`) and vehicle `footprint (5,)`, the plan's nodes `x_plan (N+1, 6)`, `u_plan
@@ -135,12 +136,15 @@ def load_reference(path: str | os.PathLike, dt: float = 0.05,
                    system: "ControlAffineSystem | None" = None) -> Reference:
     """Read and check a reference file; it must be sampled every `dt` s.
 
-    The minimum is `y (T, n_y)` with `t (T,)` (uniform: 0, dt, 2 dt, ...) or the scalar `dt`;
-    optional are `x0 (n_x,)`, `x (T, n_x)`, `u (T-1, m)`, `scenario` and `walls (n, 4, 2)`, and
-    the planner's metadata of `save_reference` (`footprint`, `x_plan`, `u_plan`, `dt_plan` and
-    the scalars of `REPORT_KEYS`, all or none). Widths are checked against `system` (the
-    tractor-trailer by default), and `y` against `system.output(x)` when `x` is given. Raises
-    `DataFileError` naming the array that is wrong.
+    The minimum is `y (T, n_y)` with `t (T,)` (uniform: 0, dt, 2 dt, ...; to the precision of
+    its dtype, so a float32 `t` is read) or the scalar `dt`; optional are `x0 (n_x,)`, `x (T,
+    n_x)`, `u (T-1, m)`, `scenario` and `walls (n, 4, 2)`, and the planner's metadata of
+    `save_reference` (`footprint`, `x_plan`, `u_plan`, `dt_plan` and the scalars of
+    `REPORT_KEYS`, all or none). Without `x0`, the initial state is `x[0]`; without `x` either,
+    it is read off `y[0]` (each state from the output of its name: every system kbjax ships
+    outputs its states), and a system whose outputs do not name all its states needs `x0` in the
+    file. Widths are checked against `system` (the tractor-trailer by default), and `y` against
+    `system.output(x)` when `x` is given. Raises `DataFileError` naming the array that is wrong.
     """
     dt = check_positive("dt", dt)
     system = TractorTrailer() if system is None else system
@@ -179,12 +183,13 @@ def load_reference(path: str | os.PathLike, dt: float = 0.05,
     if y.shape[1] != system.n_y:
         raise DataFileError(f"{name}: y has {y.shape[1]} columns, system {system.name!r} has {system.n_y} outputs "
                             f"{list(system.output_names)}")
-    if "dt" in scalars and not np.isclose(scalars["dt"], dt, rtol=1e-9, atol=0.0):
+    if "dt" in scalars and not np.isclose(scalars["dt"], dt, rtol=_resolution(a["dt"]), atol=0.0):
         raise DataFileError(f"{name} is sampled every {scalars['dt']} s, expected dt = {dt} s")
     t = arrays.get("t", np.arange(big_t) * dt)
     if t.shape != (big_t,):
         raise DataFileError(f"{name}: t has shape {t.shape}, expected ({big_t},) like y")
-    if not np.allclose(t - t[0], np.arange(big_t) * dt, rtol=0.0, atol=1e-9 * max(1.0, abs(t[-1]))):
+    resolution = _resolution(a["t"]) if "t" in a else 1e-9
+    if not np.allclose(t - t[0], np.arange(big_t) * dt, rtol=0.0, atol=resolution * max(1.0, abs(t[-1]))):
         steps = np.diff(t)
         raise DataFileError(f"{name}: t is not uniform with step dt = {dt} s (its steps range over "
                             f"[{steps.min():.6g}, {steps.max():.6g}] s)")
@@ -206,16 +211,35 @@ def load_reference(path: str | os.PathLike, dt: float = 0.05,
         if not np.allclose(y, y_of_x, rtol=1e-9, atol=1e-12):
             k = int(np.argmax(np.max(np.abs(y - y_of_x), axis=1)))
             raise DataFileError(f"{name}: y is not the output h(x) of x (first at sample {k})")
+    if x0 is None:
+        x0 = _state_of_outputs(system, y[0])
     return Reference(t, y, dt, x0=x0, x=x, u=arrays.get("u"), scenario=scenario, walls=walls,
                      footprint=arrays.get("footprint"), x_plan=arrays.get("x_plan"), u_plan=arrays.get("u_plan"),
                      dt_plan=scalars.get("dt_plan"), report={k: scalars[k] for k in REPORT_KEYS if k in scalars})
 
 
+def _resolution(value: np.ndarray) -> float:
+    """The relative tolerance to which a time read from a file of `value`'s dtype is exact:
+    1e-9 for float64 and integers, a few units in the last place of a lower precision."""
+    return max(1e-9, 4.0 * float(np.finfo(value.dtype).eps)) if value.dtype.kind == "f" else 1e-9
+
+
+def _state_of_outputs(system: "ControlAffineSystem", y: np.ndarray) -> np.ndarray | None:
+    """The state `(n_x,)` whose outputs of the states' names are those of `y: (n_y,)`; `None` if
+    `system`'s outputs do not name every state."""
+    names = list(system.output_names)
+    if not set(system.state_names) <= set(names):
+        return None
+    return np.array([y[names.index(s)] for s in system.state_names], np.float64)
+
+
 def initial_state(ref: Reference, x0: "ArrayLike | None" = None) -> np.ndarray:
-    """The closed loop's initial state: `x0` if given, else the reference's; `InvalidInputError`
-    if neither says (a minimal reference without `x0` or `x`)."""
+    """The closed loop's initial state: `x0` if given, else the reference's (`load_reference`
+    reads it off the file, or off `y[0]`); `InvalidInputError` saying what to add to the file if
+    neither says."""
     if x0 is not None:
         return np.asarray(x0, np.float64)
     if ref.x0 is None:
-        raise InvalidInputError("the reference has no initial state (neither x0 nor x): give one")
+        raise InvalidInputError("the reference has no initial state: its file has neither x0 nor x, and the "
+                                "system's outputs do not name all its states; add x0 (n_x,) to the file")
     return ref.x0
