@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -229,20 +230,56 @@ def _run_orbax(work):
 
     absl = logging.getLogger("absl")
     was_disabled, absl.disabled = absl.disabled, True
-    try:
-        threading.Thread(target=target, name="kbjax-orbax", daemon=True).start()
+    with _interrupts_remembered() as interrupts:
         try:
-            done.wait()
-        except BaseException:
-            while not done.is_set():
-                with contextlib.suppress(BaseException):
-                    done.wait()
-            raise
-    finally:
-        absl.disabled = was_disabled
+            threading.Thread(target=target, name="kbjax-orbax", daemon=True).start()
+            try:
+                done.wait()
+            except BaseException:
+                while not done.is_set():
+                    with contextlib.suppress(BaseException):
+                        done.wait()
+                raise
+        finally:
+            absl.disabled = was_disabled
+    if interrupts:  # raised where Python drops exceptions: the save is interrupted all the same
+        raise interrupts[0]
     if "error" in outcome:
         raise outcome.pop("error")
     return outcome["result"]
+
+
+@contextlib.contextmanager
+def _interrupts_remembered():
+    """Within the block, keep the exception each SIGINT or SIGTERM handler raises (yields the list
+    that holds them). Python runs a handler in the main thread wherever that thread next runs
+    Python code; when the signal did not wake the main thread (the save's worker finished first,
+    on a busy machine), that can be a gc callback or a `__del__`, where the exception is
+    dropped: the caller raises the kept one instead. Only the main thread has handlers to wrap,
+    and only Python handlers (not `SIG_DFL`, `SIG_IGN`)."""
+    raised = []
+    if threading.current_thread() is not threading.main_thread():
+        yield raised
+        return
+    previous = {}
+
+    def remember(signum, frame):
+        try:
+            previous[signum](signum, frame)
+        except BaseException as err:
+            raised.append(err)
+            raise
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(signum)
+        if callable(handler):
+            previous[signum] = handler
+            signal.signal(signum, remember)
+    try:
+        yield raised
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _ignore_closed_event_loop_callbacks():

@@ -1,6 +1,7 @@
 """Checkpoints: a bit-identical round trip, atomic replacement, and a clear `CheckpointError`
 for every missing, truncated, edited or incompatible checkpoint."""
 
+import contextlib
 import errno
 import json
 import os
@@ -312,6 +313,39 @@ def test_an_interrupted_save_keeps_the_old_checkpoint_and_leaves_nothing(monkeyp
     assert tree(copy) == tree(saved)
     assert "Traceback" not in capfd.readouterr().err
     assert not [r for r in caplog.records if r.levelname in ("ERROR", "WARNING")]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_dropped_where_its_handler_ran_still_interrupts_the_save(monkeypatch, saved, copy, tractor_kbm,
+                                                                              signum):
+    """On a busy machine the signal may not wake the main thread before the save's worker is
+    done; Python then runs the handler wherever the main thread next runs Python code, and in a
+    gc callback or a `__del__` the KeyboardInterrupt it raises is dropped ("Exception ignored
+    in ..."): the suite's SIGINT test then failed "DID NOT RAISE". Here the handler runs during
+    the save and its exception is dropped, as there: the save still ends with it, the old
+    checkpoint kept."""
+    model, _ = tractor_kbm
+    expected = KeyboardInterrupt if signum == signal.SIGINT else Terminated
+    real_finalize = ocp.StandardCheckpointHandler.finalize
+
+    def finalize(self, directory):
+        with contextlib.suppress(BaseException):  # as CPython drops it in a gc callback
+            signal.getsignal(signum)(signum, None)
+        real_finalize(self, directory)
+
+    def terminate(*_):
+        raise Terminated
+
+    monkeypatch.setattr(ocp.StandardCheckpointHandler, "finalize", finalize)
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        with pytest.raises(expected):
+            save_model(copy, model, {"seed": 9})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are put back
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["kbm"]
+    assert tree(copy) == tree(saved)
 
 
 @pytest.mark.slow
