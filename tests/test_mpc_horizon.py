@@ -41,8 +41,16 @@ from kbjax.mpc.condense import (
     state_sensitivities,
 )
 from kbjax.mpc.controllers import apply_increment, build_qp
-from kbjax.mpc.problem import DEFAULT_MOVES, FULL_RESOLUTION_UP_TO, LONG_TERMINAL_WEIGHT, TERMINAL_WEIGHT, move_blocks
+from kbjax.mpc.problem import (
+    DEFAULT_MOVES,
+    FULL_RESOLUTION_UP_TO,
+    LONG_TERMINAL_WEIGHT,
+    PAPER_Q,
+    TERMINAL_WEIGHT,
+    move_blocks,
+)
 from kbjax.planning import save_reference
+from kbjax.systems import TractorTrailer
 
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}
 BLOCKS = (1, 3, 6)  # over CONTROLLER_HORIZON = 10 steps
@@ -165,10 +173,12 @@ def test_default_parametrization_by_horizon():
 def test_default_terminal_weight_by_horizon():
     """`Q_N = 10 Q` up to `FULL_RESOLUTION_UP_TO` steps (the paper's), `100 Q` beyond; a given
     `Q_N` is kept at any horizon."""
-    Q = np.diag(MPCConfig().Q)
+    Q = np.asarray(PAPER_Q)
     for horizon, weight in ((1, TERMINAL_WEIGHT), (FULL_RESOLUTION_UP_TO, TERMINAL_WEIGHT),
                             (FULL_RESOLUTION_UP_TO + 1, LONG_TERMINAL_WEIGHT), (80, LONG_TERMINAL_WEIGHT)):
-        np.testing.assert_array_equal(MPCConfig(horizon=horizon).Q_N, np.diag(weight * Q))
+        np.testing.assert_array_equal(MPCConfig(horizon=horizon, Q=Q).Q_N, np.diag(weight * Q))
+        np.testing.assert_array_equal(MPCConfig(horizon=horizon).for_system(TractorTrailer()).Q_N,
+                                      np.diag(weight * Q))
     assert (TERMINAL_WEIGHT, LONG_TERMINAL_WEIGHT) == (10.0, 100.0)
     np.testing.assert_array_equal(MPCConfig(horizon=80, Q_N=3 * Q).Q_N, np.diag(3 * Q))
 

@@ -10,6 +10,7 @@ from kbjax.cli import main
 from kbjax.mpc import MPCConfig
 from kbjax.planning import save_reference
 from kbjax.studies.tracking import ROWS, realized_cost, run_tracking_study, target_checks, write_study
+from kbjax.systems import TractorTrailer
 
 
 @pytest.fixture(scope="module")
@@ -25,12 +26,13 @@ def study(tractor):
 def test_rows_and_realized_cost(study):
     ref, results = study
     assert list(results) == list(ROWS)
-    Q, R = np.asarray(MPCConfig().Q), np.asarray(MPCConfig().R)
+    paper = MPCConfig().for_system(TractorTrailer())
+    Q, R = np.asarray(paper.Q), np.asarray(paper.R)
     for name, r in results.items():
         assert r.params == {"mu": 0.98, "kappa": 0.94}, name
         assert np.all(np.isfinite(r.u)) and r.metrics["max_input_violation"] == 0.0
         expected = np.mean([(y - yr) @ Q @ (y - yr) + u @ R @ u for y, yr, u in zip(r.y[1:], ref.y[1:], r.u)])
-        assert realized_cost(r, MPCConfig()) == pytest.approx(expected, rel=1e-12)
+        assert realized_cost(r, paper) == pytest.approx(expected, rel=1e-12)
     # The oracle knows the plant: it cannot track worse than the nominal NMPC by much.
     assert results["oracle NMPC"].metrics["e_x0y0"] <= 1.5 * results["NMPC"].metrics["e_x0y0"] + 1e-3
     checks = target_checks(results)

@@ -326,7 +326,8 @@ class IterativeMPC(AbstractController):
     **Arguments:**
     - `model`: the prediction model (`KBM`, `NM`, ...) working on one sample.
     - `system`: the plant's `ControlAffineSystem` (sizes, input limits, default constraints).
-    - `config`: `MPCConfig` (the paper's tuning if omitted).
+    - `config`: `MPCConfig` (`MPCConfig()` if omitted: the paper's tuning with the system's own weights,
+      `system.mpc_weights()`, for each weight it leaves out; the controller's `config` has them filled in).
     - `constraints`: `Constraints` (from `system` if omitted).
     - `osqp_settings`: `OSQPSettings` overriding `osqp_backend.DEFAULT_OSQP_SETTINGS`; given,
       the QPs are solved with OSQP (`qp_backend` `None` or `OSQPBackend`).
@@ -356,6 +357,7 @@ class IterativeMPC(AbstractController):
         if not isinstance(constraints, Constraints):
             raise InvalidInputError(f"constraints must be a Constraints, got {type(constraints).__name__}")
         config.check_sizes(system.n_y, system.n_u)
+        config = config.for_system(system)
         constraints.check_sizes(system.n_y, system.n_u)
         self.system, self.config, self.name = system, config, name
         self.precision = check_precision(precision, model, name)
@@ -538,8 +540,9 @@ def kbmpc(model: AbstractLiftedModel, config: MPCConfig | None = None, constrain
           precision: str = "float64", relift: bool | None = None,
           qp_backend: Callable[..., AbstractQPBackend] | None = None) -> IterativeMPC:
     """K-BMPC (Algorithm 1) with the identified `KBM` `model` (or a `ReliftedKBM` of one); the
-    paper's tuning by default; `domain` (the model's training domain), `precision` and
-    `qp_backend` (DAQP by default, OSQP with `osqp_settings`) as in `IterativeMPC`.
+    paper's tuning by default, with the system's weights (`MPCConfig`); `domain` (the model's
+    training domain), `precision` and `qp_backend` (DAQP by default, OSQP with `osqp_settings`)
+    as in `IterativeMPC`.
 
     `relift`: predict with `kbjax.relifted.ReliftedKBM(model)`, the KBM whose predicted state is
     lifted again at every step (a model of the `n_x` states, linearized like LMPC's); `False`
@@ -595,7 +598,7 @@ NMPC_ITERATIONS = {"iter_max": 50, "tol": 1e-6, "defect_tol": None}
 
 
 def nmpc_config(config: MPCConfig | None = None) -> MPCConfig:
-    """`config`'s horizon, weights and safety settings (the paper's if omitted) with
+    """`config`'s horizon, weights and safety settings (`MPCConfig()`'s if omitted) with
     `NMPC_ITERATIONS`."""
     config = MPCConfig() if config is None else config
     return MPCConfig(config.horizon, config.Q, config.R, config.Q_N, **NMPC_ITERATIONS,
@@ -608,7 +611,7 @@ def nmpc(system: ControlAffineSystem, dt: float = 0.05, config: MPCConfig | None
          constraints: Constraints | None = None, params: Any = None,
          osqp_settings: OSQPSettings | None = None) -> IterativeMPC:
     """NMPC: the nominal model (or `params`, e.g. the plant's true ones for an oracle) solved to
-    convergence by SQP; `config` defaults to `nmpc_config()` (the paper's weights, iterated to
+    convergence by SQP; `config` defaults to `nmpc_config()` (the system's weights, iterated to
     convergence); a given `config` is used as it is. Its QPs are solved by OSQP to
     `NMPC_OSQP_SETTINGS` (the solver its agreement with CasADi + IPOPT was measured with)."""
     config = nmpc_config() if config is None else config

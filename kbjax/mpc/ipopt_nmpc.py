@@ -91,8 +91,9 @@ class IpoptNMPC(AbstractController):
             raise KbjaxError(f"casadi {ca.__version__} has no {solver} plugin (fatrop: casadi >= 3.6.7)")
         self.system, self.dt = system, dt
         self.name = f"{solver}-nmpc" if name is None else name
-        self.config = MPCConfig() if config is None else config
-        self.config.check_sizes(system.n_y, system.n_u)
+        config = MPCConfig() if config is None else config
+        config.check_sizes(system.n_y, system.n_u)
+        self.config = config.for_system(system)
         params = system.nominal_params() if params is None else params
         system.check_params(params)
         N, n_x, m, n_y = self.config.horizon, system.n_x, system.n_u, system.n_y

@@ -58,6 +58,7 @@ from jax.typing import ArrayLike
 
 from ..errors import InvalidInputError
 from ..resources import check_horizon
+from ..systems.tractor_trailer import PAPER_Q, PAPER_R
 from ..validation import check_positive
 
 if TYPE_CHECKING:
@@ -67,10 +68,6 @@ __all__ = ["PAPER_Q", "PAPER_R", "FULL_RESOLUTION_UP_TO", "DEFAULT_MOVES", "TERM
            "MPCConfig", "Constraints",
            "constraints_from_system", "move_blocks"]
 
-# The paper's tuning (section V-B) for the tractor-trailer's output
-# [x0, y0, theta0, theta1, tan_phi, v, x1, y1] and input [omega, a].
-PAPER_Q = (10.0, 10.0, 1.0, 1.0, 0.0, 0.0, 10.0, 10.0)
-PAPER_R = (0.01, 1.0)
 
 
 # The default input parametrization (`move_blocks`): full resolution up to this horizon, and
@@ -140,13 +137,18 @@ def _weight(name, value, *, definite):
 
 
 class MPCConfig(eqx.Module):
-    """Tuning of the iterative MPC; the defaults are the paper's (section V-B).
+    """Tuning of the iterative MPC; the defaults are the paper's (section V-B) but for the
+    weights, which default to the system's own.
 
     **Fields:** `horizon` N_p (steps, >= 1; past the reference's end the window repeats its last
     sample, module docstring); `Q: (n_y, n_y)`, `R: (m, m)`, `Q_N: (n_y, n_y)` (the terminal
     weight on the last predicted output; each given as a matrix or its diagonal, `Q` and `Q_N`
     positive semidefinite, `R` definite; if `Q_N` is omitted, `10 Q` up to 20 steps and `100 Q`
-    beyond, module docstring); `moves` the input
+    beyond, module docstring). A weight left out (`None`) is the controlled system's
+    `mpc_weights()` (the tractor-trailer's: the paper's `PAPER_Q`, `PAPER_R`; the planar
+    quadrotor's, cart-pole's and ball and beam's: their studies'; any other system's: Bryson's
+    rule on its output and input ranges, `ControlAffineSystem.mpc_weights`), filled in by
+    `for_system` when a controller is built; `moves` the input
     parametrization (`move_blocks`: `"auto"` default, `"full"`, a number of moves or block
     lengths), resolved into `blocks` (the block lengths, `None` at full resolution) and
     `n_moves` (`n_b`, the QP's variables per input); `iter_max` the cap on QP iterations per
@@ -177,9 +179,9 @@ class MPCConfig(eqx.Module):
 
     horizon: int = eqx.field(static=True)
     blocks: tuple[int, ...] | None = eqx.field(static=True)
-    Q: np.ndarray
-    R: np.ndarray
-    Q_N: np.ndarray
+    Q: np.ndarray | None
+    R: np.ndarray | None
+    Q_N: np.ndarray | None
     iter_max: int = eqx.field(static=True)
     tol: float = eqx.field(static=True)
     defect_tol: float | None = eqx.field(static=True)
@@ -187,20 +189,23 @@ class MPCConfig(eqx.Module):
     soft_output_quadratic: float | None = eqx.field(static=True)
     max_step_time: float | None = eqx.field(static=True)
 
-    def __init__(self, horizon: int = 20, Q: ArrayLike = PAPER_Q, R: ArrayLike = PAPER_R, Q_N: ArrayLike | None = None,
+    def __init__(self, horizon: int = 20, Q: ArrayLike | None = None, R: ArrayLike | None = None,
+                 Q_N: ArrayLike | None = None,
                  iter_max: int = 3, tol: float = 1e-4, defect_tol: float | None = 1e-3,
                  soft_output_weight: float | None = None, soft_output_quadratic: float | None = None,
                  max_step_time: float | None = None, moves: str | int | Sequence[int] | None = "auto") -> None:
         self.horizon = check_horizon(check_positive("horizon", horizon, integer=True))
         self.blocks = move_blocks(self.horizon, moves)
-        self.Q = _weight("Q", Q, definite=False)
-        self.R = _weight("R", R, definite=True)
-        if Q_N is None:
+        self.Q = None if Q is None else _weight("Q", Q, definite=False)
+        self.R = None if R is None else _weight("R", R, definite=True)
+        if Q_N is not None:
+            self.Q_N = _weight("Q_N", Q_N, definite=False)
+        elif self.Q is not None:
             long = self.horizon > FULL_RESOLUTION_UP_TO
             self.Q_N = (LONG_TERMINAL_WEIGHT if long else TERMINAL_WEIGHT) * self.Q
         else:
-            self.Q_N = _weight("Q_N", Q_N, definite=False)
-        if self.Q_N.shape != self.Q.shape:
+            self.Q_N = None
+        if self.Q is not None and self.Q_N is not None and self.Q_N.shape != self.Q.shape:
             raise InvalidInputError(f"Q_N must have the shape of Q {self.Q.shape}, got {self.Q_N.shape}")
         self.iter_max = check_positive("iter_max", iter_max, integer=True)
         self.tol = check_positive("tol", tol)
@@ -223,12 +228,27 @@ class MPCConfig(eqx.Module):
         """The `moves` argument that gives this parametrization: `"full"` or the block lengths."""
         return "full" if self.blocks is None else self.blocks
 
+    def for_system(self, system: "ControlAffineSystem") -> "MPCConfig":
+        """This config with each weight left out (`Q`, `R`, `Q_N`) taken from `system`'s
+        `mpc_weights()` (`Q_N` from the `Q` then in force, as `__init__` says); `self` if
+        none is left out."""
+        if self.Q is not None and self.R is not None and self.Q_N is not None:
+            return self
+        Q, R = system.mpc_weights()
+        return MPCConfig(self.horizon, Q if self.Q is None else self.Q, R if self.R is None else self.R, self.Q_N,
+                         self.iter_max, self.tol, self.defect_tol, self.soft_output_weight,
+                         self.soft_output_quadratic, self.max_step_time, self.moves)
+
     def check_sizes(self, n_y: int, m: int) -> None:
-        """Raise `InvalidInputError` unless the weights fit `n_y` outputs and `m` inputs."""
-        if self.Q.shape != (n_y, n_y):
-            raise InvalidInputError(f"Q must be ({n_y}, {n_y}) for this system, got {self.Q.shape}")
-        if self.R.shape != (m, m):
-            raise InvalidInputError(f"R must be ({m}, {m}) for this system, got {self.R.shape}")
+        """Raise `InvalidInputError` unless the weights given fit `n_y` outputs and `m` inputs;
+        the message names the fix."""
+        fix = ("give weights that fit the system (MPCConfig(Q=..., R=...), each a diagonal or a matrix; on the "
+               "command line --config FILE.json), or leave them out for the system's own (system.mpc_weights())")
+        for name, weight, size in (("Q", self.Q, n_y), ("Q_N", self.Q_N, n_y), ("R", self.R, m)):
+            if weight is not None and weight.shape != (size, size):
+                what = "inputs" if name == "R" else "outputs"
+                raise InvalidInputError(f"{name} must be ({size}, {size}) for this system ({size} {what}), "
+                                        f"got {weight.shape}: {fix}")
 
 
 class Constraints(eqx.Module):

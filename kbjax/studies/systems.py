@@ -162,13 +162,18 @@ class StudySettings:
     moves: str | int = 10
 
 
+def _weights(name: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The diagonals `(Q, R)` of system `name`'s `mpc_weights`, where each system keeps its study's."""
+    return tuple(tuple(float(w) for w in diagonal) for diagonal in get_system(name).mpc_weights())
+
+
 SETTINGS = {
     "planar_quadrotor": StudySettings(("x", "z"), 0.02, {"x": 1.0, "z": 0.5}, 3.0, 1.0, 25,
-                                      (10.0, 10.0, 1.0, 1.0, 1.0, 0.1), (1e-4, 1e-4), relift=True),
+                                      *_weights("planar_quadrotor"), relift=True),
     "cart_pole": StudySettings(("p",), 0.02, {"p": 0.5}, 3.0, 1.0, 25,
-                               (10.0, 10.0, 1.0, 1.0), (1e-2,), rho=4, train_steps=25, relift=False),
+                               *_weights("cart_pole"), rho=4, train_steps=25, relift=False),
     "ball_beam": StudySettings(("r",), 0.02, {"r": 0.3}, 3.0, 1.0, 25,
-                               (10.0, 1.0, 1.0, 0.1), (1e-3,), relift=True),
+                               *_weights("ball_beam"), relift=True),
 }
 OPENLOOP_MODELS = ("KBM", "KBM (re-lifted)", "LKBM", "NM", "LLNM")
 CONTROLLERS = ("kbmpc", "nmpc", "lmpc")

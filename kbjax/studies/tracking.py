@@ -63,7 +63,7 @@ def run_tracking_study(reference: "Reference", kbm: "KBM", system: "ControlAffin
     beyond, so the run ends as it would inside the whole manoeuvre.
     Returns `{row: ClosedLoopResult}` with `realized_cost` added to each
     result's metrics."""
-    config = MPCConfig() if config is None else config
+    config = (MPCConfig() if config is None else config).for_system(system)
     true = system.make_params(mu=mu, kappa=kappa)
     controllers = {
         "K-BMPC": kbmpc(kbm, config=config),

@@ -96,6 +96,11 @@ class BallBeam(ControlAffineSystem):
     def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"ball_mass": (0.0525, 0.0575), "beam_inertia": (0.021, 0.023)}
 
+    def mpc_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The weights of its study (`kbjax.studies.systems`, whose module docstring says why),
+        `(Q: (4,), R: (1,))`."""
+        return np.array((10.0, 1.0, 1.0, 0.1)), np.array((1e-3,))
+
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([-self.torque_max]), np.array([self.torque_max])

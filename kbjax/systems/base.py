@@ -30,6 +30,18 @@ from ..errors import InvalidInputError
 __all__ = ["check_system", "ControlAffineSystem", "LinearConstraints"]
 
 
+# `mpc_weights` finds the outputs' ranges on the corners of the state box (for systems of up to
+# this many states) and on this many states drawn inside it.
+_MAX_CORNER_STATES = 10
+_RANGE_SAMPLES = 64
+
+
+def _inverse_squares(half_ranges: np.ndarray) -> np.ndarray:
+    """`1 / s^2` of each half-range `s`, with 1 for a range that is zero or not finite."""
+    usable = np.isfinite(half_ranges) & (half_ranges > 0)
+    return np.where(usable, 1.0 / np.where(usable, half_ranges, 1.0) ** 2, 1.0)
+
+
 class LinearConstraints(eqx.Module):
     """Two-sided linear constraints `lower <= G @ y <= upper` on a system's output.
 
@@ -133,6 +145,25 @@ class ControlAffineSystem(eqx.Module):
     @abc.abstractmethod
     def state_box(self) -> tuple[np.ndarray, np.ndarray]:
         """`(low, high)`, each `(n_x,)`: the box initial states of data sets are drawn from."""
+
+    def mpc_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(Q: (n_y,), R: (m,))`: the diagonals of the MPC stage cost `e' Q e + u' R u` that
+        `kbjax.mpc.MPCConfig` takes when it is given no weights (`MPCConfig.for_system`).
+
+        By default Bryson's rule on the system's ranges: `Q_i = 1 / s_i^2` with `s_i` half the
+        range of output `i` over the corners of `state_box()` (up to `_MAX_CORNER_STATES`
+        states) and `_RANGE_SAMPLES` states spread inside it (seeded, so always the same), and
+        `R_j = 1 / r_j^2` with `r_j` half the width of `input_bounds`; a range that is zero or
+        not finite counts as 1. Systems with a tuning of their own override it (the
+        tractor-trailer: the paper's weights)."""
+        low, high = (np.asarray(b, np.float64) for b in self.state_box())
+        n_corners = 2**self.n_x if self.n_x <= _MAX_CORNER_STATES else 0
+        corners = (np.arange(n_corners)[None, :] >> np.arange(self.n_x)[:, None]) & 1
+        r = np.concatenate([corners, np.random.default_rng(0).uniform(size=(self.n_x, _RANGE_SAMPLES))], axis=1)
+        states = low[:, None] + (high - low)[:, None] * r
+        y = np.asarray(self.output(jnp.asarray(states)), np.float64)
+        u_min, u_max = (np.asarray(b, np.float64) for b in self.input_bounds)
+        return _inverse_squares((y.max(axis=1) - y.min(axis=1)) / 2), _inverse_squares((u_max - u_min) / 2)
 
     def state_from_unit(self, r: ArrayLike) -> jax.Array:
         """Map `r: (n_x,)` uniform in [0, 1) to an initial state; uniform in `state_box`

@@ -81,6 +81,11 @@ class CartPole(ControlAffineSystem):
     def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"pole_mass": (0.21, 0.23), "pole_length": (0.42, 0.46)}
 
+    def mpc_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The weights of its study (`kbjax.studies.systems`, whose module docstring says why),
+        `(Q: (4,), R: (1,))`."""
+        return np.array((10.0, 10.0, 1.0, 1.0)), np.array((1e-2,))
+
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([-self.force_max]), np.array([self.force_max])

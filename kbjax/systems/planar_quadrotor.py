@@ -78,6 +78,11 @@ class PlanarQuadrotor(ControlAffineSystem):
     def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"mass": (2.1, 2.3), "inertia": (1.05, 1.15)}
 
+    def mpc_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The weights of its study (`kbjax.studies.systems`, whose module docstring says why),
+        `(Q: (6,), R: (2,))`."""
+        return np.array((10.0, 10.0, 1.0, 1.0, 1.0, 0.1)), np.array((1e-4, 1e-4))
+
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(2), np.full(2, self.thrust_max)

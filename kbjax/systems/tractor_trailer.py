@@ -18,7 +18,12 @@ from jax.typing import ArrayLike
 from .. import fastmath
 from .base import ControlAffineSystem, LinearConstraints
 
-__all__ = ["TractorTrailer", "TractorTrailerParams"]
+__all__ = ["PAPER_Q", "PAPER_R", "TractorTrailer", "TractorTrailerParams"]
+
+# The paper's tuning (section V-B) for the output [x0, y0, theta0, theta1, tan_phi, v, x1, y1]
+# and the input [omega, a]: the tractor-trailer's `mpc_weights`.
+PAPER_Q = (10.0, 10.0, 1.0, 1.0, 0.0, 0.0, 10.0, 10.0)
+PAPER_R = (0.01, 1.0)
 
 
 class TractorTrailerParams(eqx.Module):
@@ -94,6 +99,10 @@ class TractorTrailer(ControlAffineSystem):
 
     def training_param_ranges(self) -> dict[str, tuple[float, float]]:
         return {"mu": (0.97, 0.99), "kappa": (0.94, 0.94)}
+
+    def mpc_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The paper's weights, `(PAPER_Q: (8,), PAPER_R: (2,))`."""
+        return np.array(PAPER_Q), np.array(PAPER_R)
 
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
