@@ -13,7 +13,7 @@ from ._types import UsageError
 if TYPE_CHECKING:
     from ..systems.base import ControlAffineSystem
 
-__all__ = ["SYSTEM_HELP", "resolve_system", "system_spec"]
+__all__ = ["SYSTEM_HELP", "import_from_cwd", "resolve_system", "system_spec"]
 
 _CLASS_PATH = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 SYSTEM_HELP = f"one of {', '.join(SYSTEM_NAMES)}, or a class of your own as package.module:Class"
@@ -28,6 +28,12 @@ def system_spec(text: str) -> str:
     raise argparse.ArgumentTypeError(f"expected {SYSTEM_HELP}, got {text!r}")
 
 
+def import_from_cwd() -> None:
+    """Let a user's module be imported from the current directory (as `python -m kbjax` does)."""
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+
+
 def resolve_system(spec: str) -> "ControlAffineSystem":
     """The system `spec` names, default-constructed; `UsageError` (exit 2) naming the class if
     it cannot be imported, is not a kbjax system, or cannot be built without arguments."""
@@ -36,8 +42,7 @@ def resolve_system(spec: str) -> "ControlAffineSystem":
 
     if spec in SYSTEM_NAMES:
         return get_system(spec)
-    if os.getcwd() not in sys.path and "" not in sys.path:
-        sys.path.insert(0, os.getcwd())
+    import_from_cwd()
     try:
         obj = load_class_path(spec)
     except Exception as err:  # a user's module may fail to import in any way

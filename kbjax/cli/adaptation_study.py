@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 from ..progress import add_quiet_option
-from ._models import load_tractor_kbm
+from ._models import load_run
 from ._output import emit
 from ._types import UsageError, nonnegative_int, positive_float, positive_int
 
@@ -40,7 +40,6 @@ def run(args: argparse.Namespace) -> None:
     from ..errors import InvalidInputError
     from ..mpc import MPCConfig
     from ..parametric import build_family
-    from ..planning import load_reference
     from ..studies.adaptation import AdaptationConfig, run_adaptation_study, write_adaptation_study
 
     start = time.perf_counter()
@@ -50,8 +49,7 @@ def run(args: argparse.Namespace) -> None:
         low, high = getattr(args, name)
         if low > high:
             raise UsageError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
-    ref = load_reference(args.reference)
-    kbm = load_tractor_kbm(args.model, ref.dt)
+    _, kbm, ref = load_run("tractor_trailer", args.model, args.reference)  # the study's plants are slips
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {args.steps}")
     family, report = build_family(kbm.lifting, kbm.dt, n=args.family_n, progress=not args.quiet)

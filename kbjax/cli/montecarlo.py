@@ -9,8 +9,10 @@ from ..errors import InvalidInputError, RunFailedError
 from ..progress import Progress, add_quiet_option
 from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
-from ._models import KBM_CONTROLLERS, load_tractor_kbm
+from ._config import CONFIG_HELP, command_horizon, command_mpc_config, read_config
+from ._models import KBM_CONTROLLERS, load_run
 from ._output import emit
+from ._systems import SYSTEM_HELP, system_spec
 from ._types import (
     MOVES_HELP,
     UsageError,
@@ -18,7 +20,6 @@ from ._types import (
     check_relift,
     horizon,
     moves,
-    mpc_config,
     nonnegative_float,
     nonnegative_int,
     positive_float,
@@ -30,17 +31,23 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
     p = sub.add_parser(
         "montecarlo",
         help="run many randomized closed-loop episodes of K-BMPC, adaptive K-BMPC or LMPC and summarize them",
-        description="Track a reference written by `kbjax plan` in many episodes, each with its own plant "
-        "slip (mu, kappa), initial pose offset and measurement noise (seeded per episode), and write "
-        "summary.json, summary.md (mean, p5, p50, p95 of each error, success rate, QP failures), "
-        "episodes.npz (per-episode results), histograms.png, trajectories.png, metrics.png into --out. The jax "
+        description="Track a reference (written by `kbjax plan`, or any file of the system's outputs) in many "
+        "episodes, each with its own plant parameters (the tractor-trailer's slip mu, kappa; any other system's "
+        "from its training_param_ranges()), initial pose offset (the tractor-trailer) and measurement noise "
+        "(seeded per episode), and write summary.json, summary.md (mean, p5, p50, p95 of each error, success rate, "
+        "QP failures), episodes.npz (per-episode results) and, for the tractor-trailer, histograms.png, "
+        "trajectories.png, metrics.png into --out. The jax "
         "backend runs the episodes batched in one compiled scan over every local device (and every "
         "process of a jax.distributed run); the osqp backend runs them one after another with the "
         "controller of `kbjax track`, its QPs solved by OSQP (the only backend for kbmpc-adaptive, whose "
         "model changes at every step). A study in which every step's QP failed writes its files and then "
         "exits with an error.",
     )
-    p.add_argument("--reference", required=True, help="reference .npz written by `kbjax plan`")
+    p.add_argument("--reference", required=True, help="reference .npz: written by `kbjax plan`, or any with y (T, n_y) "
+                   "of the system's outputs and t or dt, optionally x0 (see kbjax.planning.load_reference)")
+    p.add_argument("--system", type=system_spec, metavar="NAME|module:Class",
+                   help=f"the plant and nominal model: {SYSTEM_HELP} (default: the system --model's checkpoint "
+                   "records, else tractor_trailer)")
     p.add_argument("--controller", required=True, choices=("kbmpc", "kbmpc-adaptive", "lmpc"),
                    help="kbmpc: the identified KBM (needs --model); kbmpc-adaptive: K-BMPC with a parametric "
                    "KBM family over the model's lifting at an online estimate of mu, kappa, as in `kbjax track` "
@@ -52,28 +59,33 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
                    help="number of episodes (default 1000; a study whose results would not fit in the available "
                    "memory is refused)")
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax", help="QP backend (default jax)")
-    p.add_argument("--horizon", type=horizon, default=20,
-                   help=f"prediction horizon N_p of the controller in steps (default 20, the paper's; at most "
-                   f"{MAX_HORIZON}; past the reference's end its windows repeat its last sample)")
-    p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
+    p.add_argument("--horizon", type=horizon,
+                   help=f"prediction horizon N_p of the controller in steps (default: --config's, else 20, the "
+                   f"paper's; at most {MAX_HORIZON}; past the reference's end its windows repeat its last sample)")
+    p.add_argument("--moves", type=moves, help=MOVES_HELP)
+    p.add_argument("--config", metavar="FILE.json", help=CONFIG_HELP)
     add_relift_option(p)
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the randomization (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
-    p.add_argument("--mu-range", type=positive_float, nargs=2, default=(0.97, 0.99), metavar=("LOW", "HIGH"),
-                   help="plant's mu ~ U[LOW, HIGH] (default 0.97 0.99)")
-    p.add_argument("--kappa-range", type=positive_float, nargs=2, default=(0.92, 0.96), metavar=("LOW", "HIGH"),
-                   help="plant's kappa ~ U[LOW, HIGH] (default 0.92 0.96)")
+    p.add_argument("--mu-range", type=positive_float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="tractor-trailer: plant's mu ~ U[LOW, HIGH] (default 0.97 0.99)")
+    p.add_argument("--kappa-range", type=positive_float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="tractor-trailer: plant's kappa ~ U[LOW, HIGH] (default 0.92 0.96)")
     p.add_argument("--position-offset", type=nonnegative_float, default=0.1,
-                   help="initial x0, y0 offsets ~ U[-a, a] m (default 0.1)")
+                   help="tractor-trailer: initial x0, y0 offsets ~ U[-a, a] m (default 0.1)")
     p.add_argument("--heading-offset", type=nonnegative_float, default=0.02,
-                   help="initial theta0, theta1 offsets ~ U[-a, a] rad (default 0.02)")
-    p.add_argument("--noise-std", type=nonnegative_float, nargs=6, metavar="STD",
-                   help="measurement noise std of x0 y0 theta0 theta1 tan_phi v (default: none)")
+                   help="tractor-trailer: initial theta0, theta1 offsets ~ U[-a, a] rad (default 0.02)")
+    p.add_argument("--noise-std", type=nonnegative_float, nargs="+", metavar="STD",
+                   help="measurement noise std of each state (the tractor-trailer's x0 y0 theta0 theta1 tan_phi v; "
+                   "default: none)")
     p.add_argument("--position-tol", type=positive_float, default=0.3,
-                   help="success: final tractor and trailer positions within this (m, default 0.3)")
+                   help="tractor-trailer: success: final tractor and trailer positions within this (m, default 0.3)")
     p.add_argument("--heading-tol", type=positive_float, default=0.1,
-                   help="success: final headings within this (rad, default 0.1)")
+                   help="tractor-trailer: success: final headings within this (rad, default 0.1)")
+    p.add_argument("--output-tol", type=positive_float, default=0.1,
+                   help="any other system: success: the final output error's norm (over all outputs, in their own "
+                   "units) within this (default 0.1)")
     p.add_argument("--precision", choices=("float64", "float32"), default="float64",
                    help="jax, kbmpc: the batched controller's arithmetic (the plant and the lifting stay "
                    "float64); float32 is about twice as fast on CPU, its agreement with float64 and OSQP is "
@@ -117,14 +129,15 @@ def _check_args(args):
     if args.precision == "float32" and (args.backend != "jax" or args.controller != "kbmpc"):
         raise UsageError("--precision float32 applies to --controller kbmpc with --backend jax "
                          "(the OSQP controllers and LMPC run in float64)")
-    check_relift(args.relift, args.horizon, args.controller == "kbmpc", args.precision)
+    args.tuning = {} if args.config is None else read_config(args.config)
+    check_relift(args.relift, command_horizon(args), args.controller == "kbmpc", args.precision)
     if args.local_processes > 1 and (args.backend != "jax" or args.coordinator is not None):
         raise UsageError("--local-processes needs --backend jax and no --coordinator")
     if args.process_id is not None and args.process_id >= args.num_processes:
         raise UsageError(f"--process-id must be below --num-processes {args.num_processes}")
     for name in ("mu_range", "kappa_range"):
-        low, high = getattr(args, name)
-        if low > high:
+        low, high = getattr(args, name) or (None, None)
+        if low is not None and low > high:
             raise UsageError(f"--{name.replace('_', '-')}: LOW must not exceed HIGH, got {low} {high}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -153,17 +166,14 @@ def _run(args):
         init_distributed(args.coordinator, args.num_processes, args.process_id)
     import jax
 
-    from ..montecarlo import Randomization, Track, run
+    from ..montecarlo import Track, run
     from ..montecarlo.partial import PartialRun
     from ..mpc import OSQPBackend, kbmpc, lmpc
-    from ..planning import load_reference
     from ..studies.montecarlo_study import write_study
-    from ..systems import TractorTrailer
 
-    ref = load_reference(args.reference)
-    if args.controller in KBM_CONTROLLERS:
-        model = load_tractor_kbm(args.model, ref.dt)
-    config = mpc_config(args.horizon, args.moves)
+    system, model, ref = load_run(args.system, args.model, args.reference)
+    randomization = _randomization(args, system)
+    config = command_mpc_config(args, system)
     qp = OSQPBackend if args.backend == "osqp" else None  # the batched engine has its own solver
     if args.controller == "kbmpc":
         controller = kbmpc(model, config, relift=args.relift, qp_backend=qp)
@@ -174,9 +184,7 @@ def _run(args):
         family, _ = build_family(model.lifting, ref.dt, n=args.family_n, progress=not args.quiet)
         controller = kbmpc_adaptive(family, config, qp_backend=qp)
     else:
-        controller = lmpc(TractorTrailer(), ref.dt, config, qp_backend=qp)
-    randomization = Randomization(tuple(args.mu_range), tuple(args.kappa_range), args.position_offset,
-                                  args.heading_offset, None if args.noise_std is None else tuple(args.noise_std))
+        controller = lmpc(system, ref.dt, config, qp_backend=qp)
     steps = len(ref.y) - 1 if args.steps is None else args.steps
     if steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps must be at most {len(ref.y) - 1} for this reference, got {steps}")
@@ -185,7 +193,8 @@ def _run(args):
                          writer=main)
     bar = Progress(args.episodes * steps, f"{args.controller} ({args.backend})", "step", main and not args.quiet)
     try:
-        mc = run(controller, Track.of(ref, steps, args.position_tol, args.heading_tol), args.episodes, args.seed,
+        mc = run(controller, Track.of(ref, steps, args.position_tol, args.heading_tol, args.output_tol), args.episodes,
+                 args.seed,
                  randomization, _engine(args), bar.update, partial)
     except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()
@@ -206,11 +215,33 @@ def _run(args):
         raise RunFailedError(f"every step of the {s['episodes']} episodes ended in a failed QP; wrote {args.out} "
                              "with the failures recorded")
     m = s["metrics"]
+    errors = (f"e_x0y0 {m['e_x0y0']['mean']:.4f} m (p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m"
+              if "e_x0y0" in m else f"mean_e_output {m['mean_e_output']['mean']:.4f} (p95 "
+              f"{m['mean_e_output']['p95']:.4f}), final_e_output {m['final_e_output']['mean']:.4f}")
     emit(args, f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
-         f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
-         f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
+         f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, {errors}, {s['qp_failures']} QP failures, "
          f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
          f"episode-steps/s", {"out": args.out, **s})
+
+
+def _randomization(args, system):
+    """The episodes' `Randomization` of the options, checked against `system`: `--mu-range` and
+    `--kappa-range` need its parameters of those names, `--noise-std` one value per state."""
+    from ..montecarlo import Randomization
+
+    ranges = {}
+    for name in ("mu", "kappa"):
+        given = getattr(args, f"{name}_range")
+        if given is not None and name not in system.param_names:
+            raise UsageError(f"--{name}-range: system {system.name!r} has no parameter {name} "
+                             f"(its parameters: {', '.join(system.param_names)})")
+        if given is not None:
+            ranges[f"{name}_range"] = tuple(given)
+    if args.noise_std is not None and len(args.noise_std) != system.n_x:
+        raise UsageError(f"--noise-std takes one value per state of {system.name!r} ({system.n_x}: "
+                         f"{' '.join(system.state_names)}), got {len(args.noise_std)}")
+    return Randomization(**ranges, position_offset=args.position_offset, heading_offset=args.heading_offset,
+                         noise_std=None if args.noise_std is None else tuple(args.noise_std))
 
 
 def _engine(args):
@@ -233,5 +264,8 @@ def _description(args, steps, randomization):
             "controller": args.controller, "backend": args.backend, "seed": args.seed,
             "randomization": randomization.as_dict(), "episodes": args.episodes, "steps": steps,
             "chunk": _engine(args).chunk, "segment": args.segment, "precision": args.precision,
-            "horizon": args.horizon, "moves": args.moves, "relift": args.relift,
-            "devices": jax.device_count(), "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None}
+            "horizon": command_horizon(args), "moves": "auto" if args.moves is None else args.moves,
+            "relift": args.relift, "devices": jax.device_count(),
+            "family_n": args.family_n if args.controller == "kbmpc-adaptive" else None,
+            **({} if args.system is None else {"system": args.system}),
+            **({} if args.config is None else {"config": args.tuning})}

@@ -6,7 +6,12 @@ from pathlib import Path
 from ..errors import KbjaxError
 from ._names import SCENARIO_NAMES
 from ._output import emit
-from ._types import check_plot_path
+from ._systems import SYSTEM_HELP, system_spec
+from ._types import UsageError, check_plot_path
+
+# What a reference needs when no planner exists for the system (`kbjax.planning.load_reference`).
+MINIMAL_REFERENCE = ("an .npz with y (T, n_y), the system's outputs every 0.05 s, and t (T,) or the scalar dt = 0.05, "
+                     "optionally x0 (n_x,), the initial state (kbjax.planning.load_reference)")
 
 
 def add_parser(sub: "argparse._SubParsersAction") -> None:
@@ -20,6 +25,9 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
     )
     p.add_argument("--scenario", choices=SCENARIO_NAMES, default="parking",
                    help="scenario (default parking)")
+    p.add_argument("--system", type=system_spec, default="tractor_trailer", metavar="NAME|module:Class",
+                   help=f"the system to plan for: {SYSTEM_HELP}; the scenarios' planner exists for tractor_trailer "
+                   f"(the default) only; for any other system write the reference yourself: {MINIMAL_REFERENCE}")
     p.add_argument("--out", required=True, help="output .npz file")
     p.add_argument("--plot", help="also draw the reference to this image file (needs matplotlib)")
     p.set_defaults(run=run)
@@ -28,11 +36,17 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
 def run(args: argparse.Namespace) -> None:
     from ..io import atomic_path, check_writable
     from ..planning import plan, save_reference
+    from ..systems import TractorTrailer
+    from ._systems import resolve_system
 
+    system = resolve_system(args.system)
+    if not isinstance(system, TractorTrailer):  # `plan` plans with the tractor-trailer's model and footprint
+        raise UsageError(f"no planner for system {system.name!r} (the scenarios are the tractor-trailer's); "
+                         f"write its reference yourself: {MINIMAL_REFERENCE}")
     check_writable(args.out)
     if args.plot is not None:
         check_plot_path(args.plot)
-    ref = plan(args.scenario)
+    ref = plan(args.scenario, system)
     r = ref.report
     if not r["converged"]:
         raise KbjaxError(f"planning {args.scenario} did not converge: constraint violation "

@@ -8,6 +8,7 @@ from ..errors import InvalidInputError
 from ..progress import Progress, add_quiet_option
 from ..resources import MAX_HORIZON
 from ..shipped import shipped_model_path
+from ._config import CONFIG_HELP, command_horizon, command_mpc_config, read_config
 from ._names import CONDITION_NAMES, ROBUSTNESS_CONTROLLERS
 from ._output import emit
 from ._types import (
@@ -16,7 +17,6 @@ from ._types import (
     check_relift,
     horizon,
     moves,
-    mpc_config,
     nonnegative_int,
     positive_int,
 )
@@ -52,9 +52,10 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
     p.add_argument("--backend", choices=("jax", "osqp"), default="jax",
                    help="K-BMPC's and LMPC's backend: jax (batched, default) or osqp (sequential)")
     p.add_argument("--steps", type=positive_int, help="run only the first STEPS steps of the reference")
-    p.add_argument("--horizon", type=horizon, default=20,
-                   help=f"prediction horizon N_p (default 20, the paper's; at most {MAX_HORIZON})")
-    p.add_argument("--moves", type=moves, default="auto", help=MOVES_HELP)
+    p.add_argument("--horizon", type=horizon,
+                   help=f"prediction horizon N_p (default: --config's, else 20, the paper's; at most {MAX_HORIZON})")
+    p.add_argument("--moves", type=moves, help=MOVES_HELP)
+    p.add_argument("--config", metavar="FILE.json", help=CONFIG_HELP + " (the tractor-trailer's 8 outputs, 2 inputs)")
     add_relift_option(p)
     p.add_argument("--resume", action="store_true",
                    help="continue the interrupted study in --out (its finished chunks, OUT/partial): the same "
@@ -66,7 +67,8 @@ def add_parser(sub: "argparse._SubParsersAction") -> None:
 def run(args: argparse.Namespace) -> None:
     from ..io import check_output_dir
 
-    check_relift(args.relift, args.horizon, "kbmpc" in args.controllers)
+    args.tuning = {} if args.config is None else read_config(args.config)
+    check_relift(args.relift, command_horizon(args), "kbmpc" in args.controllers)
     out = check_output_dir(args.out)
     from ..montecarlo.partial import PartialRun, file_digest
     from ..planning import load_reference
@@ -83,6 +85,7 @@ def run(args: argparse.Namespace) -> None:
 
         model, meta = load_model(args.model, TractorTrailer())
         model_digest = meta.get("sha256")
+    config = command_mpc_config(args, TractorTrailer() if model is None else model.lifting.system)
     controllers = list(dict.fromkeys(args.controllers))
     conditions = list(CONDITIONS) if args.conditions is None else list(dict.fromkeys(args.conditions))
     per_condition = sum(args.nmpc_episodes if c == "nmpc" else args.episodes for c in controllers)
@@ -91,14 +94,15 @@ def run(args: argparse.Namespace) -> None:
     description = {"command": "robustness", "reference": file_digest(args.reference), "model": model_digest,
                    "conditions": conditions, "controllers": controllers, "episodes": args.episodes,
                    "nmpc_episodes": args.nmpc_episodes, "seed": args.seed, "backend": args.backend, "steps": steps,
-                   "horizon": args.horizon, "moves": args.moves, "relift": args.relift,
-                   "devices": jax.device_count()}
+                   "horizon": command_horizon(args), "moves": "auto" if args.moves is None else args.moves,
+                   "relift": args.relift, "devices": jax.device_count(),
+                   **({} if args.config is None else {"config": args.tuning})}
     partial = PartialRun(Path(out) / "partial", description, args.resume)
     bar = Progress(len(conditions) * per_condition * steps, "robustness", "step", not args.quiet)
     try:
         settings = RobustnessConfig(tuple(conditions), tuple(controllers), args.episodes, args.nmpc_episodes,
                                     args.seed, args.backend, steps, relift=args.relift)
-        study = run_robustness(ref, model, settings, mpc_config(args.horizon, args.moves), progress=bar.update,
+        study = run_robustness(ref, model, settings, config, progress=bar.update,
                                on_run=lambda cond, name: bar.set_description(f"{cond}: {name}"), partial=partial)
     except KeyboardInterrupt as err:  # reported by `kbjax.cli.main`, with this note
         bar.close()

@@ -15,8 +15,10 @@ from .figures import plot_histograms, plot_metrics, plot_trajectories, save_figu
 __all__ = ["SUMMARY_METRICS", "summarize",
            "summary_markdown", "write_study"]
 
-SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "e_max", "mean_cost", "mean_stage_cost",
-                   "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1", "mean_iterations",
+# The metrics summarized, those of them a run has: the tractor-trailer's pose errors, any other
+# system's output error norms (`montecarlo.runner`), then those of every system.
+SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "mean_e_output", "e_max", "mean_cost", "mean_stage_cost",
+                   "final_e_x0y0", "final_e_x1y1", "final_e_th0", "final_e_th1", "final_e_output", "mean_iterations",
                    "qp_failures", "max_constraint_violation", "max_input_violation")
 
 
@@ -24,11 +26,12 @@ def summarize(mc: MonteCarloResult) -> dict:
     """The summary of a `MonteCarloResult` as a JSON-ready dict: `episodes`, `success_rate`,
     `qp_failures` (failed QPs, all episodes), `episodes_with_qp_failures`, `wall_s`,
     `compile_s`, `episode_steps_per_second` (steps of all episodes over the wall time less
-    the compilation), `metrics` (`{name: {mean, p5, p50, p95}}`), and `info`."""
+    the compilation), `metrics` (`{name: {mean, p5, p50, p95}}` of the `SUMMARY_METRICS` the
+    run has), and `info`."""
     r, K = mc.result, len(mc.success)
     steps = r.u.shape[1]
     stats = {}
-    for key in SUMMARY_METRICS:
+    for key in (k for k in SUMMARY_METRICS if k in mc.metrics):
         v = mc.metrics[key]
         stats[key] = {"mean": float(np.mean(v)), "p5": float(np.percentile(v, 5)),
                       "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
@@ -45,10 +48,11 @@ def summarize(mc: MonteCarloResult) -> dict:
 def summary_markdown(summary: dict) -> str:
     """The summary as a Markdown table (one row per metric: mean, p5, p50, p95)."""
     s = summary
+    within = (f"final output error within {s['output_tol']}" if "output_tol" in s
+              else f"final pose within {s.get('position_tol')} m and {s.get('heading_tol')} rad")
     lines = [f"# Monte Carlo: {s.get('controller', '')} ({s.get('backend', '')} backend), {s['episodes']} episodes",
              "",
-             f"success rate {100 * s['success_rate']:.1f} % (final pose within {s.get('position_tol')} m and "
-             f"{s.get('heading_tol')} rad), QP failures {s['qp_failures']} "
+             f"success rate {100 * s['success_rate']:.1f} % ({within}), QP failures {s['qp_failures']} "
              f"(in {s['episodes_with_qp_failures']} episodes), wall {s['wall_s']:.1f} s "
              f"(compile {s['compile_s']:.1f} s), {s['episode_steps_per_second']:.0f} episode-steps/s",
              "", "| metric | mean | p5 | p50 | p95 |", "|---|---|---|---|---|"]
@@ -58,22 +62,25 @@ def summary_markdown(summary: dict) -> str:
 
 
 def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: bool = True) -> dict:
-    """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
-    `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
-    `dead_zone`; the tractor and trailer paths
-    `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png`, `trajectories.png` and
-    `metrics.png` into `out_dir`. Returns the summary dict."""
+    """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, each plant
+    parameter under its name (the tractor-trailer's `mu`, `kappa`), `x0`, `offset`, `success` and
+    every metric; the common `noise_std`, `input_delay`, `dead_zone`; the tractor-trailer's
+    tractor and trailer paths `paths: (K, T+1, 4)`, any other system's outputs `y: (K, T+1, n_y)`,
+    as float32) and, with `plot`, for the tractor-trailer, `histograms.png`, `trajectories.png`
+    and `metrics.png` into `out_dir`. Returns the summary dict."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
     write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
     write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
     t = mc.table
-    save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
+    tractor = "final_e_x0y0" in mc.metrics  # the runner's pose errors: a tractor-trailer's outputs
+    outputs = {"paths": mc.y[:, :, [0, 1, 6, 7]]} if tractor else {"y": mc.y}
+    save_npz(out / "episodes.npz", index=t.index, **t.params, x0=t.x0, offset=t.offset,
              noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
-             paths=mc.y[:, :, [0, 1, 6, 7]].astype(np.float32),
+             **{k: v.astype(np.float32) for k, v in outputs.items()},
              **{f"metric_{k}": v for k, v in mc.metrics.items()})
-    if plot:
+    if plot and tractor:
 
         save_figure(plot_histograms(mc), out / "histograms.png")
         save_figure(plot_trajectories(mc, walls), out / "trajectories.png")
