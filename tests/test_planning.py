@@ -260,7 +260,9 @@ def cli_plan(parking, monkeypatch):
     import kbjax.planning
 
     calls = []
-    monkeypatch.setattr(kbjax.planning, "plan", lambda scenario: calls.append(scenario) or parking)
+    # `kbjax plan` passes the `--system` it plans for (the tractor-trailer by default).
+    monkeypatch.setattr(kbjax.planning, "plan",
+                        lambda scenario, system: calls.append(scenario) or (system == TractorTrailer() and parking))
     return calls
 
 
@@ -284,7 +286,7 @@ def test_cli_errors_are_one_line(cli_plan, parking, tmp_path, capsys, monkeypatc
     import kbjax.planning
 
     failed = dataclasses.replace(parking, report={**parking.report, "converged": 0.0})
-    monkeypatch.setattr(kbjax.planning, "plan", lambda scenario: failed)
+    monkeypatch.setattr(kbjax.planning, "plan", lambda scenario, system: failed)
     assert main(["plan", "--out", str(tmp_path / "ref.npz")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("kbjax: error: ") for line in err)
