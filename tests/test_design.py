@@ -33,11 +33,12 @@ from kbjax.errors import KbjaxError
 from kbjax.montecarlo import Batched, BatchedMPC, Track, draw_episodes, run_batched
 from kbjax.mpc import MPCConfig, kbmpc
 from kbjax.planning import save_reference
+from kbjax.systems import TractorTrailer
 
 HORIZON = 5
 # Every step runs `iter_max` QPs (`tol` never met, no defect test): the objective is smooth in
 # the weights, so that finite differences mean something.
-CONFIG = MPCConfig(horizon=HORIZON, tol=1e-12, defect_tol=None, iter_max=2)
+CONFIG = MPCConfig(horizon=HORIZON, tol=1e-12, defect_tol=None, iter_max=2).for_system(TractorTrailer())
 TUNED = [("Q", (0, 1, 6, 7)), "R", ("Q_N", (0, 1, 6, 7))]
 FD_STEP, FD_RTOL = 1e-4, 1e-3
 
@@ -104,7 +105,7 @@ def test_bad_theta_and_non_diagonal_weights_are_refused():
     full = np.diag(np.ones(2))
     full[0, 1] = full[1, 0] = 0.1
     with pytest.raises(KbjaxError, match="R is not diagonal"):
-        LogWeights.of(MPCConfig(horizon=HORIZON, R=full), ["R"])
+        LogWeights.of(MPCConfig(horizon=HORIZON, R=full).for_system(TractorTrailer()), ["R"])
 
 
 def parking_objective_np(y, y_ref, u, pose, tol_p, tol_h, rate_weight, miss_weight):
@@ -268,7 +269,7 @@ def test_cli_tune_writes_the_tuned_config(capsys, tmp_path, reference_file):
     assert json.loads(stdout)["out"] == str(out / "config.json")
     tuned = MPCConfig(horizon=written["horizon"], Q=written["Q"], R=written["R"], Q_N=written["Q_N"],
                       moves=written["moves"])
-    paper = MPCConfig(horizon=HORIZON)
+    paper = MPCConfig(horizon=HORIZON).for_system(TractorTrailer())
     np.testing.assert_array_equal(tuned.Q, paper.Q)  # only R tuned
     theta = np.asarray(written["tuning"]["theta"])
     np.testing.assert_allclose(np.diag(tuned.R), np.diag(paper.R) * np.exp(theta), rtol=1e-12)

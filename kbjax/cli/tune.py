@@ -2,7 +2,7 @@
 
 import argparse
 
-from ._models import load_tractor_kbm
+from ._models import load_run
 from ._output import emit
 from ._types import MOVES_HELP, UsageError, horizon, moves, mpc_config, nonnegative_int, positive_float, positive_int
 
@@ -48,19 +48,16 @@ def run(args: argparse.Namespace) -> None:
     from ..io import check_output_dir, write_json
     from ..montecarlo import Track, draw_episodes
     from ..mpc import kbmpc
-    from ..planning import load_reference
 
     out = check_output_dir(args.out)
     if args.seed == args.held_out_seed:
         raise UsageError(f"--held-out-seed must differ from --seed ({args.seed}): held-out episodes are "
                                 "never used in tuning")
-    config = mpc_config(args.horizon, args.moves)
+    system, model, ref = load_run(None, args.model, args.reference)
+    config = mpc_config(args.horizon, args.moves).for_system(system)
     parameters = LogWeights.of(config, [name.strip() for name in args.tune.split(",") if name.strip()])
-    ref = load_reference(args.reference)
     if args.steps is not None and args.steps > len(ref.y) - 1:
         raise InvalidInputError(f"--steps {args.steps}: the reference has {len(ref.y) - 1} steps")
-    model = load_tractor_kbm(args.model, ref.dt)
-    system = model.system
     design = ClosedLoopDesign.of(kbmpc(model, config), Track.of(ref, steps=args.steps), parameters)
     train = draw_episodes(system, ref.x0, args.episodes, args.seed)
     held_out = draw_episodes(system, ref.x0, args.held_out, args.held_out_seed)

@@ -137,6 +137,9 @@ def _pair(item):
 
 
 def _diagonal(config: MPCConfig, name: str) -> np.ndarray:
+    if getattr(config, name) is None:
+        raise InvalidInputError(f"{name} is left to the system's defaults in this config: tune the config a "
+                                "controller uses (controller.config, or config.for_system(system))")
     W = np.asarray(getattr(config, name))
     if np.any(W != np.diag(np.diag(W))):
         raise InvalidInputError(f"{name} is not diagonal: only diagonal weights are tuned by their log-diagonal")
