@@ -34,7 +34,12 @@ unless `KBJAX_ASYNC_DISPATCH=1` is in the environment. A controller step waits f
 small jitted calls, and handing each to a worker thread costs more than the call itself: about
 30 us a call on one pinned core, 6 % of a K-BMPC step (`experiments/bench_control.py`). JAX reads
 the flag when it creates its CPU client (its first computation), so it applies only if that is
-later; import `kbjax.mpc` before computing to have it (`kbjax.cpu_dispatch`).
+later; import `kbjax.mpc` before computing to have it (`kbjax.runtime`).
+
+Compiled programs are kept across processes: importing kbjax turns on JAX's persistent
+compilation cache in `~/.cache/kbjax/xla` (`KBJAX_CACHE_DIR`; empty: off; a cache you configured
+for JAX yourself is left alone), so a new Jupyter kernel or the next command loads what an
+earlier one compiled (`kbjax.runtime`).
 
 The shipped model, `shipped_model_path()`, is package data: found the same way from any
 working directory, in an editable install and in an installed wheel.
@@ -45,7 +50,7 @@ import sys
 import types
 from importlib import import_module
 
-from . import cpu_dispatch as _cpu_dispatch
+from . import runtime as _runtime
 
 __version__ = "0.1.0"
 
@@ -59,7 +64,7 @@ def _enable_x64() -> None:
 
 
 _enable_x64()
-_cpu_dispatch.run_cpu_programs_inline()
+_runtime.configure()
 
 # name -> the module that defines it (or that it is: `_MODULES`); each loads on first access.
 _LAZY = {

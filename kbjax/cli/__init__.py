@@ -14,12 +14,11 @@ half-written file. A deprecated command name (`_names.DEPRECATED_COMMANDS`) prin
 
 import argparse
 import contextlib
-import os
 import sys
 import threading
 import traceback
 
-from .. import __version__
+from .. import __version__, runtime
 from ..errors import KbjaxError
 from . import (
     adaptation_study,
@@ -92,18 +91,6 @@ def _replace_deprecated_command(argv):
     return argv
 
 
-def _enable_compilation_cache():
-    """Keep XLA's compiled programs across runs (`$KBJAX_CACHE_DIR`, default
-    `~/.cache/kbjax/xla`; set it empty to disable): a second `kbjax identify` or `kbjax track`
-    then skips most of its compile time."""
-    import jax
-
-    path = os.environ.get("KBJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "kbjax", "xla"))
-    if path:
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main(argv=None):
     """Run `kbjax ARGV...`; returns the exit status (`EXIT_STATUSES`).
 
@@ -124,7 +111,7 @@ def main(argv=None):
         if program:
             exit_with_parent()
         try:
-            _enable_compilation_cache()
+            runtime.configure()
             args.run(args)
             return 0
         except KeyboardInterrupt as err:

@@ -9,7 +9,7 @@ flow: `problem` (weights, constraints) -> `linearize` (eq. 15-17) -> `condense` 
 precision of a controller's jitted arithmetic (float64, or float32 for K-BMPC).
 """
 
-from ..cpu_dispatch import run_cpu_programs_inline
+from .. import runtime as _runtime
 from .condense import QP as QP
 from .condense import Sensitivities as Sensitivities
 from .condense import condense as condense
@@ -42,7 +42,7 @@ from .qp import AbstractQPBackend as AbstractQPBackend
 from .qp import QPSolution as QPSolution
 from .qp import QPStatus as QPStatus
 
-run_cpu_programs_inline()
+_runtime.configure()
 
 __all__ = ["QP", "Sensitivities", "condense", "constraint_pattern", "dual_shift_order", "soften",
            "state_sensitivities", "linear_rollout", "CONTROLLERS", "AbstractController", "IterativeMPC", "MPCState",
