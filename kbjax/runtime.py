@@ -1,4 +1,5 @@
-"""How jax runs kbjax's programs on the CPU: inline dispatch and the compilation cache.
+"""How jax runs kbjax's programs on the CPU: inline dispatch, the compilation cache, and one
+core for the batched engine.
 
 `configure()` runs once when kbjax is imported, and again when `kbjax.mpc` is imported (in case
 jax was imported in between). It imports nothing itself, so `import kbjax` stays free of jax:
@@ -19,12 +20,24 @@ one inherit). Each setting below is the user's to override.
   jax already (`JAX_COMPILATION_CACHE_DIR` or `jax.config`) is left as it is. A folder that
   cannot be created leaves the cache off. The results do not depend on it: a program loaded
   from the cache is the one the compiler made.
+- **One core for a batched run** (`on_one_core`). XLA's CPU runtime hands the small operations
+  of the batched closed loop between its threads (the caller and its intra-op pool, one thread
+  per core). When a core is taken by another process, every hand-off to the thread on that core
+  waits for the scheduler to give it a time slice, and the run stalls: on 2 cores with busy
+  processes on the other core, 40 times slower than the same run on one core. The batched
+  engine (`kbjax.montecarlo.Batched`, `one_core=True`) therefore runs its compiled programs with
+  every thread of the process confined to one core, the idlest when each chunk starts, and
+  gives the threads their cores back after; the hand-offs then cost a context switch. The
+  compilation runs before, on every core. `experiments/bench_contention.py` measures it.
 """
 
+import contextlib
 import os
 import sys
+import time
+from collections.abc import Iterator
 
-__all__ = ["ASYNC_DISPATCH", "CACHE_DIR", "cache_dir", "configure"]
+__all__ = ["ASYNC_DISPATCH", "CACHE_DIR", "cache_dir", "configure", "idlest_core", "on_one_core"]
 
 # "1" in the environment keeps jax's asynchronous CPU dispatch.
 ASYNC_DISPATCH = "KBJAX_ASYNC_DISPATCH"
@@ -76,3 +89,53 @@ def configure() -> None:
     _set(jax, "jax_compilation_cache_dir", path)
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         _set(jax, "jax_persistent_cache_min_compile_time_secs", _MIN_COMPILE_SECONDS)
+
+
+def _idle_ticks() -> dict[int, int]:
+    """`{core: idle + iowait ticks}` since boot, from `/proc/stat`."""
+    ticks = {}
+    with open("/proc/stat") as f:
+        for line in f:
+            name, *fields = line.split()
+            if name.startswith("cpu") and name[3:].isdigit():
+                ticks[int(name[3:])] = int(fields[3]) + int(fields[4])
+    return ticks
+
+
+def idlest_core(cores: set[int], sample_s: float = 0.03) -> int:
+    """The core of `cores` that was idle longest over the next `sample_s` seconds (the lowest
+    numbered among equals)."""
+    before = _idle_ticks()
+    time.sleep(sample_s)
+    after = _idle_ticks()
+    return max(sorted(cores), key=lambda c: after.get(c, 0) - before.get(c, 0))
+
+
+def _threads() -> list[int]:
+    return [int(tid) for tid in os.listdir("/proc/self/task")]
+
+
+@contextlib.contextmanager
+def on_one_core() -> Iterator[int | None]:
+    """Run the block with every thread of this process on one CPU core, the idlest of those the
+    process may use (module docstring); yields the core, or `None` where there is nothing to do
+    (one core allowed, or no Linux affinity). Each thread gets its cores back at the end, and a
+    thread started inside the block those of the process."""
+    if not (hasattr(os, "sched_setaffinity") and os.path.isdir("/proc/self/task")):
+        yield None
+        return
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) == 1:
+        yield None
+        return
+    core, saved = idlest_core(allowed), {}
+    for tid in _threads():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {core})
+    try:
+        yield core
+    finally:
+        for tid in _threads():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, saved.get(tid, allowed))

@@ -79,6 +79,16 @@ def batch_run(controller, tractor, reference, table):
     return run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS, Batched(chunk=4, segment=SEGMENT))
 
 
+def test_one_core_gives_the_same_closed_loops(controller, tractor, reference, table, batch_run):
+    """The batched run confined to one core (`Batched.one_core`, the default) and left on every
+    core are the same run, bit for bit."""
+    mpc = BatchedMPC.from_controller(controller)
+    free = run_batched(mpc, tractor, reference.y, reference.dt, table, STEPS,
+                       Batched(chunk=4, segment=SEGMENT, one_core=False))
+    for name in ("x", "u", "iterations", "qp_iterations"):
+        np.testing.assert_array_equal(getattr(free, name), getattr(batch_run, name), err_msg=name)
+
+
 def test_episodes_are_drawn_per_episode(tractor):
     ten = draw_episodes(tractor, X0, 10, seed=5, randomization=RANDOM)
     five = draw_episodes(tractor, X0, 5, seed=5, randomization=RANDOM, first=5)
@@ -386,3 +396,31 @@ def test_cli_montecarlo(tmp_path, tractor, capsys):
     assert exit_.value.code == 2 and "--horizon" in capsys.readouterr().err
     assert main([*args, "--controller", "lmpc", "--precision", "float32"]) == 2
     assert "--precision float32 applies to --controller kbmpc" in capsys.readouterr().err
+
+
+def test_cli_montecarlo_accounts_for_its_wall_time(tmp_path, tractor, capsys):
+    """`summary.json`'s `timings` split the command's wall time into start-up, compiling,
+    stepping, preparing and writing: the parts add up to it, it is the wall time measured around
+    the command (what runs after the summary is written is negligible), and the episode-steps/s
+    figure is stepping only."""
+    import time
+
+    ref = planner_like_reference(tractor, X0, 2)
+    save_reference(tmp_path / "ref.npz", ref)
+    tic = time.perf_counter()
+    assert main(["montecarlo", "--reference", str(tmp_path / "ref.npz"), "--out", str(tmp_path / "mc"),
+                 "--controller", "lmpc", "--backend", "osqp", "--episodes", "2", "--steps", "3", "--horizon", "4",
+                 "--no-plots"]) == 0
+    outside = time.perf_counter() - tic
+    s = json.loads((tmp_path / "mc" / "summary.json").read_text())
+    t = s["timings"]
+    assert set(t) == {"wall_s", "startup_s", "compiling_s", "stepping_s", "preparing_s", "writing_s"}
+    assert all(v >= 0 for v in t.values())
+    assert sum(v for k, v in t.items() if k != "wall_s") == pytest.approx(t["wall_s"], rel=1e-9)
+    assert t["wall_s"] <= outside and t["wall_s"] >= 0.98 * outside - 0.05
+    assert t["compiling_s"] == pytest.approx(s["compile_s"])
+    assert t["stepping_s"] == pytest.approx(s["wall_s"] - s["compile_s"])
+    assert s["episode_steps_per_second"] == pytest.approx(2 * 3 / t["stepping_s"])
+    line = capsys.readouterr().out
+    assert "episode-steps/s stepping" in line and f"wall {t['wall_s']:.1f} s: startup" in line
+    assert "| writing |" in (tmp_path / "mc" / "summary.md").read_text()

@@ -104,3 +104,37 @@ def test_closed_loops_are_bit_identical_with_and_without_the_cache(tmp_path):
     for name in ("warm", "off"):
         np.testing.assert_array_equal(runs[name]["x"], runs["cold"]["x"])
         np.testing.assert_array_equal(runs[name]["u"], runs["cold"]["u"])
+
+
+def _masks() -> dict[int, set[int]]:
+    return {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")}
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two cores")
+def test_on_one_core_confines_every_thread_and_gives_the_cores_back():
+    import threading
+
+    from kbjax.runtime import idlest_core, on_one_core
+
+    cores = os.sched_getaffinity(0)
+    assert idlest_core(cores, sample_s=0.01) in cores
+    stop = threading.Event()
+    before_thread = threading.Thread(target=stop.wait)
+    before_thread.start()
+    before = _masks()
+    inside = []
+    try:
+        with on_one_core() as core:
+            assert core in cores
+            assert set(map(frozenset, _masks().values())) == {frozenset({core})}
+            inside_thread = threading.Thread(target=stop.wait)  # started confined: it inherits the core
+            inside_thread.start()
+            inside.append(inside_thread.native_id)
+        after = _masks()
+    finally:
+        stop.set()
+    for tid, mask in before.items():
+        if tid in after:
+            assert after[tid] == mask
+    assert after[inside[0]] == cores

@@ -37,6 +37,7 @@ from . import (
 from ._interrupts import begin_exit, exit_now, handle_interrupts, message_of, status_of
 from ._names import DEPRECATED_COMMANDS
 from ._output import add_json_option
+from ._timing import Timings
 from ._types import UsageError, split_comma_ranges
 from ._workers import exit_with_parent
 
@@ -102,11 +103,13 @@ def main(argv=None):
     unexpected exception prints its traceback first. With
     `argv` (a call from Python) the process's signal handlers are left alone and a
     `KeyboardInterrupt` returns 130."""
+    timings = Timings()
     program = argv is None and threading.current_thread() is threading.main_thread()
     parser = build_parser()
     argv = _replace_deprecated_command(split_comma_ranges(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     args.argv = list(argv)  # for commands that start workers
+    args.timings = timings
     with handle_interrupts() if program else contextlib.nullcontext():
         if program:
             exit_with_parent()

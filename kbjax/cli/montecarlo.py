@@ -184,6 +184,8 @@ def _run(args):
     partial = PartialRun(Path(args.out) / "partial", _description(args, steps, randomization), args.resume,
                          writer=main)
     bar = Progress(args.episodes * steps, f"{args.controller} ({args.backend})", "step", main and not args.quiet)
+    timings = args.timings
+    timings.mark("startup")
     try:
         mc = run(controller, Track.of(ref, steps, args.position_tol, args.heading_tol), args.episodes, args.seed,
                  randomization, _engine(args), bar.update, partial)
@@ -194,13 +196,15 @@ def _run(args):
                          "continue with --resume")
         raise
     bar.close()
+    timings.mark("preparing")
+    timings.carve("preparing", compiling=mc.result.compile_s, stepping=mc.result.wall_s - mc.result.compile_s)
     if not main:
         return
     mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon,
                    moves=controller.n_moves, prediction=controller.prediction)
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
-    s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots, timings=timings)
     partial.remove()
     if s["qp_failures"] == s["episodes"] * s["steps"]:
         raise RunFailedError(f"every step of the {s['episodes']} episodes ended in a failed QP; wrote {args.out} "
@@ -209,8 +213,7 @@ def _run(args):
     emit(args, f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
          f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, e_x0y0 {m['e_x0y0']['mean']:.4f} m "
          f"(p95 {m['e_x0y0']['p95']:.4f}), e_x1y1 {m['e_x1y1']['mean']:.4f} m, {s['qp_failures']} QP failures, "
-         f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
-         f"episode-steps/s", {"out": args.out, **s})
+         f"{s['episode_steps_per_second']:.0f} episode-steps/s stepping; {timings.line()}", {"out": args.out, **s})
 
 
 def _engine(args):

@@ -30,6 +30,7 @@ both devices' launcher threads wait on work queued behind them), so `run_batched
 run one process per core on localhost instead (`kbjax montecarlo --local-processes 2`).
 """
 
+import contextlib
 import functools
 import time
 from collections.abc import Callable, Collection, Iterator
@@ -42,6 +43,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from .. import runtime
 from ..errors import InvalidInputError
 from ..mpc.jax_qp import JaxQPSettings
 from ..resources import condensed_qp_bytes, step_program_bytes
@@ -146,13 +148,17 @@ class Batched(AbstractEngine):
     `segment` samples per compiled scan, over `mesh` (`episode_mesh()` if `None`), the QPs
     solved by `mpc.jax_qp` with `qp_settings`, the controller's arithmetic in `precision`
     (`batched.BatchedMPC.precision`: `"float64"`, or `"float32"` for a KBM). For a controller
-    with a fixed model (`kbmpc`, `lmpc`)."""
+    with a fixed model (`kbmpc`, `lmpc`). On the CPU, `one_core` runs the compiled programs with
+    the process's threads on one core, the idlest when each chunk starts (`runtime.on_one_core`:
+    XLA's threads stall each other when another process takes a core); `False` leaves them on
+    every core the process may use."""
 
     chunk: int = eqx.field(static=True, default=64)
     segment: int = eqx.field(static=True, default=100)
     mesh: Mesh | None = eqx.field(static=True, default=None)
     qp_settings: JaxQPSettings = eqx.field(static=True, default=DEFAULT_QP_SETTINGS)
     precision: str = eqx.field(static=True, default="float64")
+    one_core: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         check_positive("chunk", self.chunk, integer=True)
@@ -187,7 +193,7 @@ class Batched(AbstractEngine):
 
     def info(self) -> dict:
         return {"backend": "jax", "devices": [str(d) for d in self._mesh().devices.flat], "chunk": self.chunk,
-                "segment": self.segment, "precision": self.precision,
+                "segment": self.segment, "precision": self.precision, "one_core": self.one_core,
                 "qp_settings": {k: getattr(self.qp_settings, k)
                                 for k in ("eps_abs", "eps_rel", "max_iter", "check_every", "scaling")}}
 
@@ -197,7 +203,16 @@ class Batched(AbstractEngine):
         """`chunks` with the batched controller `mpc` (`BatchedMPC`) against `system`'s RK4
         plant (`track.x0` unused: the table holds the initial states). A chunk's `wall_s` and
         `compile_s` are its own (the compilation is in the first chunk run). Every process
-        must pass the same `skip`: a chunk is one collective call."""
+        must pass the same `skip`: a chunk is one collective call. With `one_core` on the CPU the
+        whole run, its compilation included, is on one core (`runtime.on_one_core`: confined only
+        after the first execution, XLA's threads spun against each other on it)."""
+        own = [d for d in self._mesh().devices.flat if d.process_index == jax.process_index()]
+        one_core = self.one_core and own[0].platform == "cpu"
+        with runtime.on_one_core() if one_core else contextlib.nullcontext():
+            yield from self._chunks(mpc, system, track, table, progress, skip)
+
+    def _chunks(self, mpc: BatchedMPC, system: ControlAffineSystem, track: Track, table: EpisodeTable,
+                progress: Callable[[int], None] | None, skip: Collection[int]) -> Iterator[tuple[int, BatchResult]]:
         start = time.perf_counter()
         mesh, chunk = self._mesh(), self.chunk
         own = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]

@@ -22,9 +22,10 @@ SUMMARY_METRICS = ("e_x0y0", "e_x1y1", "e_th0", "e_th1", "e_max", "mean_cost", "
 
 def summarize(mc: MonteCarloResult) -> dict:
     """The summary of a `MonteCarloResult` as a JSON-ready dict: `episodes`, `success_rate`,
-    `qp_failures` (failed QPs, all episodes), `episodes_with_qp_failures`, `wall_s`,
-    `compile_s`, `episode_steps_per_second` (steps of all episodes over the wall time less
-    the compilation), `metrics` (`{name: {mean, p5, p50, p95}}`), and `info`."""
+    `qp_failures` (failed QPs, all episodes), `episodes_with_qp_failures`, `wall_s` and
+    `compile_s` (the engine's: running the episodes, and the compilation in it),
+    `episode_steps_per_second` (stepping only: steps of all episodes over `wall_s` less
+    `compile_s`), `metrics` (`{name: {mean, p5, p50, p95}}`), and `info`."""
     r, K = mc.result, len(mc.success)
     steps = r.u.shape[1]
     stats = {}
@@ -49,25 +50,28 @@ def summary_markdown(summary: dict) -> str:
              "",
              f"success rate {100 * s['success_rate']:.1f} % (final pose within {s.get('position_tol')} m and "
              f"{s.get('heading_tol')} rad), QP failures {s['qp_failures']} "
-             f"(in {s['episodes_with_qp_failures']} episodes), wall {s['wall_s']:.1f} s "
-             f"(compile {s['compile_s']:.1f} s), {s['episode_steps_per_second']:.0f} episode-steps/s",
+             f"(in {s['episodes_with_qp_failures']} episodes), {s['episode_steps_per_second']:.0f} episode-steps/s "
+             f"stepping (engine wall {s['wall_s']:.1f} s, compile {s['compile_s']:.1f} s)",
              "", "| metric | mean | p5 | p50 | p95 |", "|---|---|---|---|---|"]
     for key, v in s["metrics"].items():
         lines.append(f"| {key} | {v['mean']:.4g} | {v['p5']:.4g} | {v['p50']:.4g} | {v['p95']:.4g} |")
+    if "timings" in s:
+        lines += ["", "| the command's wall time | s |", "|---|---|"]
+        lines += [f"| {key.removesuffix('_s')} | {value:.2f} |" for key, value in s["timings"].items()]
     return "\n".join(lines) + "\n"
 
 
-def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: bool = True) -> dict:
-    """Write `summary.json`, `summary.md`, `episodes.npz` (per episode: its index, `mu`,
-    `kappa`, `x0`, `offset`, `success` and every metric; the common `noise_std`, `input_delay`,
-    `dead_zone`; the tractor and trailer paths
-    `paths: (K, T+1, 4)` as float32) and, with `plot`, `histograms.png`, `trajectories.png` and
-    `metrics.png` into `out_dir`. Returns the summary dict."""
+def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: bool = True,
+                timings: Any = None) -> dict:
+    """Write `episodes.npz` (per episode: its index, `mu`, `kappa`, `x0`, `offset`, `success`
+    and every metric; the common `noise_std`, `input_delay`, `dead_zone`; the tractor and
+    trailer paths `paths: (K, T+1, 4)` as float32), with `plot` `histograms.png`,
+    `trajectories.png` and `metrics.png`, then `summary.md` and `summary.json` into `out_dir`.
+    `timings` (the command's `Timings`, if given) is marked `writing` before the summary, whose
+    `timings` it then gives (the wall time's parts, `wall_s` included). Returns the summary dict."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(mc)
-    write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
-    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
     t = mc.table
     save_npz(out / "episodes.npz", index=t.index, mu=t.mu, kappa=t.kappa, x0=t.x0, offset=t.offset,
              noise_std=t.noise_std, input_delay=t.input_delay, dead_zone=t.dead_zone, success=mc.success,
@@ -78,4 +82,9 @@ def write_study(mc: MonteCarloResult, out_dir: Any, walls: Any = None, plot: boo
         save_figure(plot_histograms(mc), out / "histograms.png")
         save_figure(plot_trajectories(mc, walls), out / "trajectories.png")
         save_figure(plot_metrics(mc), out / "metrics.png")
+    if timings is not None:
+        timings.mark("writing")
+        summary["timings"] = timings.as_dict()
+    write_text(out / "summary.md", summary_markdown(summary) + "\n" + versions_markdown())
+    write_json(out / "summary.json", {**summary, "versions": versions()}, indent=2)
     return summary
