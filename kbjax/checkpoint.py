@@ -8,9 +8,15 @@ A checkpoint is a directory:
   path, constructor fields and a fingerprint of its dynamics (`kbjax.systems.identity`: a
   checkpoint of a user's own system rebuilds that system, and one whose class is missing or whose
   `f`/`g` changed is refused), nominal parameters, `rho`, the kept
-  observables `[[base, [word...]], ...]`, `dt`, the data set's seed and size, the fit report,
+  observables `[[base, [word...]], ...]`, `dt`, what the data spanned (`KBM.data_domain`, when
+  known), the data set's seed and size, the fit report,
   and a SHA-256 of the arrays and of the fields that define the model, so that a damaged or
   edited checkpoint is detected.
+
+A checkpoint runs no code when it is loaded: `load_model` checks its files (format, shapes,
+checksum) before it builds anything, and imports no module that `kbjax.json` names unless the
+module is imported already or the caller allows it (`allow_import`; `--allow-import` on the
+command line): the checksum shows damage, not who wrote the file.
 
 The directory is assembled beside its destination (`.NAME.PID-HOST.XXXXXXXX.tmp`, see
 `kbjax.io`), given the mode `os.mkdir` would give it (umask respected), and renamed into place;
@@ -30,6 +36,7 @@ import shutil
 import sys
 import tempfile
 import threading
+from collections.abc import Collection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,7 +48,7 @@ from . import __version__
 from .errors import CheckpointError, InvalidInputError, OutputError
 from .io import failed_writes_named, output_mode, remove_stale_temporaries, stale_temporaries, temporary_prefix
 from .lifting import Lifting, Observable, raw_observables
-from .models import KBM
+from .models import KBM, DataDomain
 from .systems import get_system
 from .systems.identity import SystemIdentityError, check_fingerprint, describe, rebuild
 
@@ -53,13 +60,14 @@ __all__ = ["FORMAT_VERSION", "check_checkpoint_path", "load_model", "save_model"
 FORMAT_VERSION = 1
 
 
-_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system")
+_DIGESTED_FIELDS = ("system", "system_constants", "rho", "n_raw", "N", "observables", "dt", "nominal_system",
+                    "data_domain")
 
 
 def _digest(arrays, meta):
     """SHA-256 of the matrices and of the fields that define the model (an edited `dt` or a
     swapped observable must not load silently); a field an older checkpoint lacks
-    (`nominal_system`) is left out, so its digest is what it was."""
+    (`nominal_system`, `data_domain`) is left out, so its digest is what it was."""
     h = hashlib.sha256(json.dumps({k: meta[k] for k in _DIGESTED_FIELDS if k in meta}, sort_keys=True).encode())
     for name in ("A", "B", "H"):
         a = np.ascontiguousarray(np.asarray(arrays[name], np.float64))
@@ -154,6 +162,8 @@ def save_model(path: str | os.PathLike, model: KBM, info: dict[str, Any] | None 
         "dt": model.dt,
         "info": info or {},
     }
+    if model.data_domain is not None:
+        meta["data_domain"] = model.data_domain.to_json()
     meta["sha256"] = _digest(arrays, meta)
     _write_checkpoint(path, arrays, meta)
     return path
@@ -278,9 +288,10 @@ def _restore_interrupted_swap(path):
             os.replace(max(asides, key=lambda p: p.stat().st_ctime), path)
 
 
-def _nominal_system(path, meta, system):
-    """The checkpoint's nominal system: `system` if given, else rebuilt from its record (or, in an
-    older checkpoint without one, the registered system of its name); its constants and then its
+def _nominal_system(path, meta, system, allow_import):
+    """The checkpoint's nominal system: `system` if given, else rebuilt from its record (its
+    module imported only as `kbjax.systems.identity.may_import` permits) or, in an older
+    checkpoint without one, the registered system of its name; its constants and then its
     dynamics (against the recorded fingerprint, when there is one) checked."""
     description = meta.get("nominal_system")
     try:
@@ -289,7 +300,7 @@ def _nominal_system(path, meta, system):
         elif not isinstance(description, dict) or not {"class", "fields", "fingerprint"} <= set(description):
             raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json (nominal_system)")
         elif system is None:
-            system = rebuild(description)
+            system = rebuild(description, allow_import)
             if system.name != meta["system"]:
                 raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json: system {meta['system']!r} "
                                       f"but its class {description['class']} is {system.name!r}")
@@ -301,22 +312,9 @@ def _nominal_system(path, meta, system):
         raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
 
 
-def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = None) -> tuple[KBM, dict[str, Any]]:
-    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
-    while the previous checkpoint was moved aside, that checkpoint is moved back first.
-
-    The lifting's system is rebuilt from the recorded class and fields (a user's own class must
-    be importable under the recorded path, or be passed as `system`) and its dynamics checked
-    against the recorded fingerprint; checkpoints written before kbjax recorded these look the
-    system up by name (`kbjax.systems.get_system`).
-
-    Raises `CheckpointError` if the directory is missing or damaged, was written by an
-    incompatible format or for another system (`system`, if given), its system class cannot be
-    imported or has other dynamics than recorded, or its arrays do not match their recorded
-    shapes and checksum.
-    """
-    path = Path(path).absolute()
-    _restore_interrupted_swap(path)
+def _read_meta(path):
+    """`(meta, (rho, n_raw, N, dt, observables))` of the checkpoint `path`'s `kbjax.json`, its
+    fields' types and its format checked."""
     meta_file = path / "kbjax.json"
     if not meta_file.is_file():
         raise CheckpointError(f"{str(path)!r} is not a kbjax checkpoint (no kbjax.json)")
@@ -332,15 +330,12 @@ def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = N
     if type(fmt) is not int or fmt != FORMAT_VERSION:  # not `==`: the string "1" or 1.0 is no format
         kind = "" if type(fmt) is int else f" ({type(fmt).__name__}, not int)"
         raise CheckpointError(f"checkpoint {str(path)!r} has format {fmt!r}{kind}; this kbjax reads {FORMAT_VERSION}")
-    if system is not None and system.name != name:
-        raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
-    system = _nominal_system(path, meta, system)
-    raw = set(raw_observables(system, rho)) if rho >= 0 else set()
-    outputs = tuple(Observable(i, ()) for i in range(system.n_y))
-    if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs
-            and set(observables) <= raw):
-        raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables are "
-                              f"inconsistent for system {name!r} (damaged or edited)")
+    return meta, (rho, n_raw, n_kept, dt, observables)
+
+
+def _read_arrays(path, meta, N):
+    """The checkpoint `path`'s matrices `A (N, N)`, `B (N, m)`, `H (m, N, N)`, their shapes and
+    their checksum (with `meta`'s model fields) checked; `m` is `B`'s."""
     try:
         with ocp.StandardCheckpointer() as ckpt:
             arrays = ckpt.restore(path / "arrays")
@@ -348,14 +343,62 @@ def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = N
         reason = f"{type(err).__name__}: {err}"
         raise CheckpointError(f"checkpoint {str(path)!r}: cannot read its arrays ({reason})") from None
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    N, m = len(observables), system.n_u
-    shapes = {"A": (N, N), "B": (N, m), "H": (m, N, N)}
-    for k, shape in shapes.items():
-        if k not in arrays or arrays[k].shape != shape:
-            raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape {shape}")
+    m = arrays["B"].shape[-1] if "B" in arrays and arrays["B"].ndim == 2 else None
+    for k, shape in {"A": (N, N), "B": (N, m), "H": (m, N, N)}.items():
+        if m is None or k not in arrays or arrays[k].shape != shape:
+            raise CheckpointError(f"checkpoint {str(path)!r}: array {k} missing or not of shape "
+                                  f"{shape if m is not None else '(N, m)'}")
     if _digest(arrays, meta) != meta.get("sha256"):
         raise CheckpointError(f"checkpoint {str(path)!r}: arrays or model fields do not match their checksum "
                               "(damaged or edited)")
+    return arrays
+
+
+def load_model(path: str | os.PathLike, system: "ControlAffineSystem | None" = None, *,
+               allow_import: Collection[str] = ()) -> tuple[KBM, dict[str, Any]]:
+    """Restore a `KBM` from `path`; returns `(model, meta)`. If a save of `path` was killed
+    while the previous checkpoint was moved aside, that checkpoint is moved back first.
+
+    **Arguments:**
+
+    - `path`: the checkpoint directory.
+    - `system`: the nominal system to rebuild the lifting on, checked against the record;
+      `None` rebuilds the recorded one.
+    - `allow_import`: module names (a package allows its submodules) whose import the checkpoint
+      may cause.
+
+    A checkpoint runs no code on load: its files are checked (format, shapes, checksum) before
+    anything else, and the recorded system class (`"module:Class"`) is rebuilt only from a
+    module that is imported already (kbjax's registered systems are) or named in
+    `allow_import`; a checkpoint of a user's own system loads after `import module`, with
+    `allow_import=["module"]`, or with `system=` its system. The rebuilt system's dynamics are
+    checked against the recorded fingerprint; checkpoints written before kbjax recorded these
+    look the system up by name (`kbjax.systems.get_system`).
+
+    Raises `CheckpointError` if the directory is missing or damaged, was written by an
+    incompatible format or for another system (`system`, if given), its system class is in a
+    module neither imported nor allowed, cannot be imported or has other dynamics than
+    recorded, or its arrays do not match their recorded shapes and checksum.
+    """
+    path = Path(path).absolute()
+    _restore_interrupted_swap(path)
+    meta, (rho, n_raw, n_kept, dt, observables) = _read_meta(path)
+    arrays = _read_arrays(path, meta, len(observables))
+    name = meta["system"]
+    if system is not None and system.name != name:
+        raise CheckpointError(f"checkpoint {str(path)!r} is for system {name!r}, not {system.name!r}")
+    system = _nominal_system(path, meta, system, allow_import)
+    raw = set(raw_observables(system, rho)) if rho >= 0 else set()
+    outputs = tuple(Observable(i, ()) for i in range(system.n_y))
+    if not (len(raw) == n_raw and len(observables) == n_kept and observables[: system.n_y] == outputs
+            and set(observables) <= raw and arrays["B"].shape[1] == system.n_u):
+        raise CheckpointError(f"checkpoint {str(path)!r}: kbjax.json's rho, n_raw, N and observables or its "
+                              f"arrays' shapes are inconsistent for system {name!r} (damaged or edited)")
+    try:
+        recorded = meta.get("data_domain")
+        data_domain = None if recorded is None else DataDomain.from_json(recorded, system.n_x, system.n_u)
+    except InvalidInputError as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} has a damaged kbjax.json: {err}") from None
     lifting = Lifting(system, rho, observables, n_raw)
-    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt)
+    model = KBM(jnp.asarray(arrays["A"]), jnp.asarray(arrays["B"]), jnp.asarray(arrays["H"]), lifting, dt, data_domain)
     return model, meta

@@ -195,6 +195,8 @@ def test_tractor_report(tractor_kbm, small_dataset):
     assert report["N"] == N and report["n_raw"] == 554 and report["rho"] == 2
     assert report["n_samples"] == small_dataset.n_trajectories * small_dataset.steps
     assert np.isfinite(report["condition_number"]) and report["condition_number"] > 1
+    D = N + 2 * N + 2  # the rank tolerance of kbjax.edmd.scaled_ridge_solve: D eps of the largest eigenvalue
+    assert report["condition_number"] * D * np.finfo(np.float64).eps < 1e-6, report["condition_number"]
     assert len(report["residual_rms_outputs"]) == 8 and 0 <= report["relative_residual_max"] < 1
     assert model.A.shape == (N, N) and model.B.shape == (N, 2) and model.H.shape == (2, N, N)
     assert model.dt == small_dataset.dt
@@ -240,3 +242,95 @@ def test_cli_identifies_any_npz_of_x_u_dt_given_its_system(pendulum_data, pendul
     printed = json.loads(capsys.readouterr().out)
     _, want = pendulum_identified
     assert (printed["N"], printed["n_samples"]) == (want["N"], want["n_samples"])
+
+
+def test_the_shipped_fit_is_far_from_the_rank_tolerance():
+    """The study's identification (the shipped checkpoint's recorded report) is determined with
+    a margin of more than 1e6 in condition number."""
+    from pathlib import Path
+
+    meta = json.loads((Path(__file__).parents[1] / "checkpoints" / "tractor_trailer_rho2" / "kbjax.json").read_text())
+    report, D = meta["info"]["report"], 3 * meta["N"] + 2
+    assert report["condition_number"] * D * np.finfo(np.float64).eps < 1e-6, report["condition_number"]
+
+
+@pytest.mark.parametrize("case", ["5 samples", "one trajectory repeated 40 times"])
+def test_cli_refuses_data_that_do_not_determine_the_model_naming_ridge(pendulum_data, tmp_path, capsys, case):
+    """Pendulum at rho = 2: N = 6, 13 regressors, of rank 5. Before, both were fitted (exit 0,
+    condition number inf)."""
+    from helpers import assert_one_error_line
+
+    from kbjax.cli import main
+
+    x, u = (pendulum_data.x[:5, :2], pendulum_data.u[:5, :1]) if case == "5 samples" else (
+        np.repeat(pendulum_data.x[:1, :6], 40, 0), np.repeat(pendulum_data.u[:1, :5], 40, 0))
+    path, out = tmp_path / "d.npz", tmp_path / "m"
+    np.savez(path, x=x, u=u, dt=DT)
+    args = ["identify", "--data", str(path), "--system", "pendulum", "--out", str(out), "--quiet"]
+    assert main(args) == 1
+    assert_one_error_line(capsys.readouterr().err, "does not determine the model", "the 13 regressors",
+                          "numerical rank 5", "--ridge", "ridge=")
+    assert not out.exists()
+    assert main([*args, "--ridge", "1e-8"]) == 0 and out.is_dir()
+
+
+@pytest.fixture(scope="module")
+def strong_inputs_identified(pendulum):
+    """A pendulum identified from measured trajectories driven by twice its declared torque
+    limit (as a real actuator's data may be): inputs up to 2 tau_max, states beyond its box."""
+    rng = np.random.default_rng(5)
+    tau = pendulum.tau_max
+    x0 = rng.uniform(-1, 1, (60, 2))
+    u = rng.uniform(-2 * tau, 2 * tau, (60, 8, 1))
+    x = np.asarray(simulate(pendulum, x0, u, None, DT))
+    data = Dataset.from_arrays(x, u, DT, system=pendulum)
+    return data, identify(data, rho=1)[0]
+
+
+def test_identify_records_what_its_data_spanned(strong_inputs_identified, pendulum):
+    """The recorded ranges are numpy's min and max over the data, on the declared domain's rows."""
+    from kbjax.mpc import training_domain
+    from kbjax.mpc.domain import declared_domain
+
+    data, model = strong_inputs_identified
+    rows = np.asarray(declared_domain(pendulum).G)
+    g = data.x.reshape(-1, 2) @ rows.T
+    recorded = model.data_domain
+    np.testing.assert_array_equal(recorded.G, rows)
+    np.testing.assert_allclose(recorded.lower, g.min(0), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(recorded.upper, g.max(0), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(recorded.u_lower, data.u.reshape(-1, 1).min(0), rtol=0, atol=0)
+    np.testing.assert_allclose(recorded.u_upper, data.u.reshape(-1, 1).max(0), rtol=0, atol=0)
+    np.testing.assert_array_equal(training_domain(model).upper, recorded.upper)
+
+
+def test_predictions_warn_outside_the_datas_range_not_the_declared_box(strong_inputs_identified, pendulum):
+    """Before, inputs the data held (1.5 tau_max) were flagged as outside "the model's training
+    domain", the declared box [-tau_max, tau_max]."""
+    import warnings
+
+    from kbjax.mpc import OutOfDomainWarning
+
+    _, model = strong_inputs_identified
+    tau, x0 = pendulum.tau_max, np.zeros(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OutOfDomainWarning)
+        model.predict(x0, np.full((3, 1), 1.5 * tau))
+    with pytest.warns(OutOfDomainWarning, match=r"the input of trajectory 0, step 0 is outside the model's "
+                                                r"training domain, its identification data's \(tau = "):
+        model.predict(x0, np.full((3, 1), 3 * tau))
+
+
+@pytest.mark.slow
+def test_two_processes_record_what_the_whole_data_set_spanned(strong_inputs_identified, tmp_path):
+    from kbjax.checkpoint import load_model
+    from kbjax.cli import main
+    from kbjax.dataset import save_dataset
+
+    data, model = strong_inputs_identified
+    save_dataset(tmp_path / "d.npz", data)
+    assert main(["identify", "--data", str(tmp_path / "d.npz"), "--order", "1", "--chunk", "20", "--local-processes",
+                 "2", "--out", str(tmp_path / "two"), "--quiet"]) == 0
+    two = load_model(tmp_path / "two")[0].data_domain
+    for name in ("lower", "upper", "u_lower", "u_upper"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(model.data_domain, name), err_msg=name)
