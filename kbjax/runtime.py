@@ -44,7 +44,7 @@ ASYNC_DISPATCH = "KBJAX_ASYNC_DISPATCH"
 # The compilation cache's folder; empty: no cache.
 CACHE_DIR = "KBJAX_CACHE_DIR"
 # Programs that took less than this to compile are not written to the cache (seconds).
-_MIN_COMPILE_SECONDS = 0.1
+_MIN_COMPILE_SECONDS = 0.0
 
 
 def cache_dir() -> str | None:
