@@ -220,8 +220,10 @@ def _engine(args):
     """The engine of `--backend` with the options that apply to it."""
     from ..montecarlo import Batched, Sequential
 
-    if args.backend == "jax":
-        return Batched(args.chunk or Batched.chunk, args.segment, precision=args.precision)
+    if args.backend == "jax":  # by default the episodes are shared out over the processes
+        processes = args.num_processes or args.local_processes
+        chunk = args.chunk or min(Batched.chunk, -(-args.episodes // processes))
+        return Batched(chunk, args.segment, precision=args.precision)
     return Sequential(args.chunk or Sequential.chunk)
 
 

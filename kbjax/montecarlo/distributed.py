@@ -64,7 +64,11 @@ def init_distributed(coordinator_address: str, num_processes: int, process_id: i
     """Join a multi-process run (`jax.distributed.initialize`), with gloo collectives for the
     CPU devices' final gather (the setting only concerns the CPU backend) and without jax's
     preemption service, whose own SIGTERM handler would replace the program's and ignore the
-    signal. Call it before any other JAX call of the process: the backends are set up from it."""
+    signal. Call it before any other JAX call of the process: the backends are set up from it.
+    The persistent compilation cache is off for the process: a multi-process program loaded
+    from it stepped 7 times slower than the one compiled (`kbjax montecarlo --local-processes
+    2`, 64 episodes x 200 steps: 410-434 against 3013 episode-steps/s)."""
+    jax.config.update("jax_enable_compilation_cache", False)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.config.update("jax_enable_preemption_service", False)
     jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
