@@ -14,12 +14,11 @@ half-written file. A deprecated command name (`_names.DEPRECATED_COMMANDS`) prin
 
 import argparse
 import contextlib
-import os
 import sys
 import threading
 import traceback
 
-from .. import __version__
+from .. import __version__, runtime
 from ..errors import KbjaxError
 from . import (
     adaptation_study,
@@ -39,6 +38,7 @@ from . import (
 from ._interrupts import begin_exit, exit_now, handle_interrupts, message_of, status_of
 from ._names import DEPRECATED_COMMANDS
 from ._output import add_json_option
+from ._timing import Timings
 from ._types import UsageError, split_comma_ranges
 from ._workers import exit_with_parent
 
@@ -93,18 +93,6 @@ def _replace_deprecated_command(argv):
     return argv
 
 
-def _enable_compilation_cache():
-    """Keep XLA's compiled programs across runs (`$KBJAX_CACHE_DIR`, default
-    `~/.cache/kbjax/xla`; set it empty to disable): a second `kbjax identify` or `kbjax track`
-    then skips most of its compile time."""
-    import jax
-
-    path = os.environ.get("KBJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "kbjax", "xla"))
-    if path:
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main(argv=None):
     """Run `kbjax ARGV...`; returns the exit status (`EXIT_STATUSES`).
 
@@ -116,16 +104,18 @@ def main(argv=None):
     unexpected exception prints its traceback first. With
     `argv` (a call from Python) the process's signal handlers are left alone and a
     `KeyboardInterrupt` returns 130."""
+    timings = Timings()
     program = argv is None and threading.current_thread() is threading.main_thread()
     parser = build_parser()
     argv = _replace_deprecated_command(split_comma_ranges(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     args.argv = list(argv)  # for commands that start workers
+    args.timings = timings
     with handle_interrupts() if program else contextlib.nullcontext():
         if program:
             exit_with_parent()
         try:
-            _enable_compilation_cache()
+            runtime.configure()
             args.run(args)
             return 0
         except KeyboardInterrupt as err:

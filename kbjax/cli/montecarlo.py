@@ -201,6 +201,8 @@ def _run(args, folder=None):
     partial = PartialRun(Path(args.out) / "partial", _description(args, steps, randomization), args.resume,
                          writer=main)
     bar = Progress(args.episodes * steps, f"{args.controller} ({args.backend})", "step", main and not args.quiet)
+    timings = args.timings
+    timings.mark("startup")
     try:
         mc = run(controller, Track.of(ref, steps, args.position_tol, args.heading_tol, args.output_tol), args.episodes,
                  args.seed,
@@ -212,6 +214,8 @@ def _run(args, folder=None):
                          "continue with --resume")
         raise
     bar.close()
+    timings.mark("preparing")
+    timings.carve("preparing", compiling=mc.result.compile_s, stepping=mc.result.wall_s - mc.result.compile_s)
     if not main:
         return
     mc.info.update(reference=str(args.reference), scenario=ref.scenario, model=args.model, horizon=controller.horizon,
@@ -219,7 +223,7 @@ def _run(args, folder=None):
     if args.controller == "kbmpc-adaptive":
         mc.info["family_n"] = args.family_n
     folder.writing()
-    s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots)
+    s = write_study(mc, args.out, walls=ref.walls, plot=not args.no_plots, timings=timings)
     folder.written()
     partial.remove()
     if s["qp_failures"] == s["episodes"] * s["steps"]:
@@ -231,8 +235,7 @@ def _run(args, folder=None):
               f"{m['mean_e_output']['p95']:.4f}), final_e_output {m['final_e_output']['mean']:.4f}")
     emit(args, f"wrote {args.out}: {args.controller} ({args.backend}) on {ref.scenario}, {s['episodes']} episodes x "
          f"{s['steps']} steps: success {100 * s['success_rate']:.1f} %, {errors}, {s['qp_failures']} QP failures, "
-         f"{s['wall_s']:.1f} s ({s['compile_s']:.1f} s compiling), {s['episode_steps_per_second']:.0f} "
-         f"episode-steps/s", {"out": args.out, **s})
+         f"{s['episode_steps_per_second']:.0f} episode-steps/s stepping; {timings.line()}", {"out": args.out, **s})
 
 
 def _randomization(args, system):
@@ -259,8 +262,10 @@ def _engine(args):
     """The engine of `--backend` with the options that apply to it."""
     from ..montecarlo import Batched, Sequential
 
-    if args.backend == "jax":
-        return Batched(args.chunk or Batched.chunk, args.segment, precision=args.precision)
+    if args.backend == "jax":  # by default the episodes are shared out over the processes
+        processes = args.num_processes or args.local_processes
+        chunk = args.chunk or min(Batched.chunk, -(-args.episodes // processes))
+        return Batched(chunk, args.segment, precision=args.precision)
     return Sequential(args.chunk or Sequential.chunk)
 
 

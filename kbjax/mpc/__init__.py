@@ -10,7 +10,7 @@ controller checks its states against; `precision` the float precision of a contr
 arithmetic (float64, or float32 for K-BMPC).
 """
 
-from ..cpu_dispatch import run_cpu_programs_inline
+from .. import runtime as _runtime
 from .condense import QP as QP
 from .condense import Sensitivities as Sensitivities
 from .condense import condense as condense
@@ -44,7 +44,7 @@ from .qp import ExactPenaltyBackend as ExactPenaltyBackend
 from .qp import QPSolution as QPSolution
 from .qp import QPStatus as QPStatus
 
-run_cpu_programs_inline()
+_runtime.configure()
 
 __all__ = ["QP", "Sensitivities", "condense", "constraint_pattern", "dual_shift_order", "soften",
            "state_sensitivities", "linear_rollout", "CONTROLLERS", "AbstractController", "IterativeMPC", "MPCState",
