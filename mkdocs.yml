@@ -35,6 +35,7 @@ nav:
       - Identification: api/identification.md
       - MPC: api/mpc.md
       - Monte Carlo: api/montecarlo.md
+      - Design by the closed loop: api/design.md
       - Planning: api/planning.md
       - Studies and figures: api/studies.md
       - Utilities: api/utilities.md

@@ -267,7 +267,8 @@ def run_closed_loop(controller: Any, system: ControlAffineSystem, y_ref: np.ndar
     cost, solve_ms, iterations, failures, inaccurate, out_of_domain, qp_iterations = per_step
     y_ref = y_ref[: steps + 1]
     stats = StepStats(cost, solve_ms, iterations, failures, inaccurate, out_of_domain)
-    metrics = tracking_metrics(system, y, y_ref, u, stats, controller.config.Q, controller.config.R)
+    config = controller.config.for_system(system)  # a controller may leave its weights to the system
+    metrics = tracking_metrics(system, y, y_ref, u, stats, config.Q, config.R)
     values = {name: float(np.asarray(getattr(params, name))) for name in system.param_names}
     return ClosedLoopResult(np.arange(steps + 1) * dt, x, y, u, y_ref, cost, solve_ms,
                             iterations.astype(int), failures.astype(int), values, controller.name,

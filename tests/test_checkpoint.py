@@ -600,8 +600,8 @@ def test_cli_openloop_study_imports_no_module_it_is_not_allowed(foreign, capsys,
 
 @pytest.mark.parametrize("command", ["track", "montecarlo"])
 def test_closed_loop_commands_import_no_module_a_checkpoint_names(foreign, capsys, tmp_path, command):
-    """They load the tractor-trailer KBM given the system: the recorded class is compared, never
-    imported (the checkpoint's dt, 0.1 s, then differs from the reference's)."""
+    """They load the checkpoint's own system (none given), whose module is neither imported nor
+    allowed: refused in one line, the module never imported."""
     from helpers import X0, assert_one_error_line, planner_like_reference, run_cli
 
     from kbjax.planning.reference import save_reference
@@ -612,7 +612,7 @@ def test_closed_loop_commands_import_no_module_a_checkpoint_names(foreign, capsy
     status, _, err = run_cli(capsys, command, "--reference", tmp_path / "ref.npz", "--controller", "kbmpc",
                              "--model", ckpt, "--out", out)
     assert status == 1 and not marker.exists()
-    assert_one_error_line(err, "dt 0.1 s differs")
+    assert_one_error_line(err, "which is not imported")
 
 
 def test_what_the_data_spanned_survives_a_round_trip_and_is_checked(saved, tractor_kbm, copy):

@@ -172,8 +172,8 @@ def test_samples_that_do_not_determine_the_model_are_refused_unless_regularized(
     z, u, z_next = _undetermined(noisy_data, case)
     rank = np.linalg.matrix_rank(paper_design(z, u))
     assert rank < D
-    with pytest.raises(InvalidInputError, match=rf"does not determine the model: the {D} regressors .* of its "
-                                                rf"{len(z)} samples.* have numerical rank {rank};.*ridge=1e-8.*--ridge"):
+    with pytest.raises(InvalidInputError, match=rf"does not determine the model: the {D} regressors .* of "
+                                                rf"its {len(z)} samples.* have numerical rank {rank};.*--ridge"):
         fit_bilinear(z, u, z_next)
     with pytest.raises(InvalidInputError, match=f"numerical rank {rank}"):
         fit_bilinear(z, u, z_next, ridge=1e-30)

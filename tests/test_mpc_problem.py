@@ -113,7 +113,9 @@ def test_kbmpc_with_default_settings_runs_a_closed_loop(system):
     off the centre of its bounds."""
     system = Scaled() if system == "scaled" else get_system(system)
     dt = 0.05
-    kbm, _ = identify(generate_dataset(system, 60, 8, dt, seed=0), 1)
+    # The user's outputs are linear in its two states: a lifting of them is rank-deficient, so the
+    # fit needs a ridge (an unregularized one is refused).
+    kbm, _ = identify(generate_dataset(system, 60, 8, dt, seed=0), 1, ridge=1e-8 if system.name == Scaled.name else 0.0)
     controller = kbmpc(kbm)
     np.testing.assert_array_equal(np.diag(controller.config.Q), system.mpc_weights()[0])
     low, high = (np.asarray(b, np.float64) for b in system.state_box())

@@ -174,8 +174,8 @@ def test_written_json_records_the_versions(tmp_path, capsys, pendulum):
     from kbjax.dataset import generate_dataset, save_dataset
 
     save_dataset(tmp_path / "d.npz", generate_dataset(pendulum, 2, 2, 0.05))
-    assert main(["identify", "--data", str(tmp_path / "d.npz"), "--order", "0", "--out", str(tmp_path / "m"),
-                 "--json"]) == 0
+    assert main(["identify", "--data", str(tmp_path / "d.npz"), "--order", "0", "--ridge", "1e-8",
+                 "--out", str(tmp_path / "m"), "--json"]) == 0
     versions = json.loads(capsys.readouterr().out)["versions"]
     assert json.loads((tmp_path / "m" / "kbjax.json").read_text())["info"]["versions"] == versions
     assert set(versions) == {"kbjax", "jax", "jaxlib", "numpy", "osqp", "python", "platform", "device"}

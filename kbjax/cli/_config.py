@@ -79,7 +79,7 @@ def read_config(path: str) -> dict[str, Any]:
     for key, value in tuning.items():
         kind, fits = _KINDS[key]
         if not fits(value):
-            raise DataFileError(f"--config {path}: {key} must be {kind}, got {json.dumps(value)}")
+            raise DataFileError(f"--config {path}: {key} must be {kind}, got {value!r}")
     return tuning
 
 
