@@ -283,7 +283,7 @@ def test_montecarlo_any_system_from_the_shell_prints_the_apis_summary(shell_runs
      "--config tuning.json for system 'cart_pole': Q must be (4, 4) for this system (4 outputs), got (8, 8)"),
     ({"R": [[1.0, 0.0], [0.0, 1.0]]}, 1, "R must be (1, 1) for this system (1 inputs), got (2, 2)"),
     ({"Q": [1, 1, 1, 1], "weights": 3}, 1, "--config tuning.json: unknown key 'weights'; the keys are horizon, moves"),
-    ({"horizon": "long"}, 1, "--config tuning.json: horizon must be an integer, got \"long\""),
+    ({"horizon": "long"}, 1, "--config tuning.json: horizon must be an integer, got 'long'"),
     ({"Q": [1, 1, 1, "x"]}, 1, "Q must be a list of numbers (the diagonal) or a list of lists"),
     ({"soft_output_weight": -1.0}, 1, "soft_output_weight"),
     ([1, 2], 1, "expected a JSON object"),
