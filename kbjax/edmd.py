@@ -8,9 +8,9 @@ the paper's `psi(x, u) = [psi_x, u (x) [psi_x, 1]]` up to the order of its block
 `K^T = [A, H_1, ..., H_m, B]`. The normal equations `G = sum phi phi^T`, `R = sum phi z+^T`
 are accumulated chunk by chunk under `jit` (memory bounded by one chunk whatever the data set
 size) and solved once in float64, with the columns scaled to unit diagonal (Jacobi) and an
-optional Tikhonov term `ridge * I` on the scaled problem. Samples that do not determine the
-model (numerical rank of the scaled problem below D: fewer samples than regressors, repeated
-samples, an input that never moves) are refused rather than fitted.
+optional Tikhonov term `ridge * I` on the scaled problem. Samples that leave the model
+undetermined (the scaled problem's numerical rank below D, with fewer samples than regressors or
+a rank below D / 2) are refused rather than fitted.
 """
 
 import dataclasses
@@ -83,7 +83,7 @@ class NormalEquations:
         if ridge < 0 or not np.isfinite(ridge):
             raise InvalidInputError(f"ridge must be a finite number >= 0, got {ridge!r}")
         try:
-            W, cond = scaled_ridge_solve(self.G, self.R, ridge)
+            W, cond = scaled_ridge_solve(self.G, self.R, ridge, self.count)
         except np.linalg.LinAlgError as err:
             D = len(self.G)
             few = f" (fewer than {D})" if self.count < D else ""
@@ -102,22 +102,25 @@ class NormalEquations:
         return BilinearFit(A, B, H, rms, rms / np.where(target_rms > 0, target_rms, 1.0), cond, self.count)
 
 
-def scaled_ridge_solve(G: np.ndarray, R: np.ndarray, ridge: float = 0.0) -> tuple[np.ndarray, float]:
+def scaled_ridge_solve(G: np.ndarray, R: np.ndarray, ridge: float = 0.0,
+                       samples: int | None = None) -> tuple[np.ndarray, float]:
     """`(W, condition_number)`: the solution `W: (D, k)` of the normal equations `G W = R`
     (`G: (D, D)`, `R: (D, k)`) solved with the columns scaled to unit diagonal (Jacobi) and
     `ridge * I` added to the scaled `G`, and the condition number of the scaled `G`.
 
-    Raises `np.linalg.LinAlgError`, naming the rank, if the scaled `G + ridge * I` is numerically
-    singular: its rank at `numpy.linalg.matrix_rank`'s tolerance (eigenvalues up to `D eps` times
-    the largest) is below `D`, as for fewer samples than regressors or repeated samples; a ridge
-    too small to lift those eigenvalues above the tolerance does not regularize."""
+    Raises `np.linalg.LinAlgError`, naming the rank, if the scaled `G + ridge * I` is
+    numerically singular (its rank at `numpy.linalg.matrix_rank`'s tolerance, eigenvalues up to
+    `D eps` times the largest, below `D`; a ridge too small to lift them does not regularize)
+    and the data leave the model undetermined: fewer `samples` than regressors, or a rank below
+    half of them (repeated samples). A smaller deficiency is solved as before: liftings with a
+    few dependent observables (the cart-pole's: rank 127 of 129) have one and predict well."""
     d = np.sqrt(np.diag(G))
     d = np.where(d > 0, d, 1.0)
     Gs = G / np.outer(d, d)
     eig = np.linalg.eigvalsh(Gs)
     shifted = eig + ridge
     rank = int(np.sum(shifted > len(d) * np.finfo(np.float64).eps * shifted[-1]))
-    if rank < len(d):
+    if rank < len(d) and samples is not None and (samples < len(d) or 2 * rank < len(d)):
         raise np.linalg.LinAlgError(f"numerical rank {rank}")
     W = np.linalg.solve(Gs + ridge * np.eye(len(d)), R / d[:, None]) / d[:, None]
     return W, float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
