@@ -365,7 +365,7 @@ def test_cli_identify_interrupted_while_saving_prints_one_line(monkeypatch, capf
     data = tmp_path / "d.npz"
     save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
     interrupt_orbax_save(monkeypatch, signal.SIGINT)
-    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    status = main(["identify", "--data", str(data), "--order", "1", "--ridge", "1e-8", "--out", str(tmp_path / "kbm")])
     assert (status, capfd.readouterr().err) == (130, "kbjax: interrupted\n")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
 
@@ -471,7 +471,7 @@ def test_cli_identify_on_a_full_disk_prints_one_line(monkeypatch, capfd, tmp_pat
     data = tmp_path / "d.npz"
     save_dataset(data, generate_dataset(pendulum, 2, 2, 0.05))
     fill_the_disk(monkeypatch, "arrays")
-    status = main(["identify", "--data", str(data), "--order", "1", "--out", str(tmp_path / "kbm")])
+    status = main(["identify", "--data", str(data), "--order", "1", "--ridge", "1e-8", "--out", str(tmp_path / "kbm")])
     assert status != 0
     assert capfd.readouterr().err == f"kbjax: error: no space left on device writing {str(tmp_path / 'kbm')!r}\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]

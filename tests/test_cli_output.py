@@ -93,7 +93,7 @@ def test_identify_prints_a_line_or_json(data_file, tmp_path, capsys):
     if not data.exists():
         assert main(["generate", "--n", "6", "--steps", "4", "--seed", "2", "--out", str(data)]) == 0
         capsys.readouterr()  # generate's own line (when this test runs without the one that made the file)
-    args = ["identify", "--data", str(data), "--order", "0", "--out", str(model)]
+    args = ["identify", "--data", str(data), "--order", "0", "--ridge", "1e-8", "--out", str(model)]
     assert main(args) == 0
     line = capsys.readouterr().out
     assert line.startswith(f"wrote {model}: KBM of order rho = 0, N = ") and line.count("\n") == 1
