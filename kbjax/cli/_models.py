@@ -48,7 +48,7 @@ def add_allow_import_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-import", action="append", default=[], metavar="MODULE", help=ALLOW_IMPORT_HELP)
 
 
-def load_checkpoint(args: argparse.Namespace):
+def load_checkpoint(args: argparse.Namespace) -> tuple["KBM", dict]:
     """`(model, meta)` of the checkpoint `args.model`, its system's module imported only if
     `args.allow_import` names it (`kbjax.checkpoint.load_model`)."""
     from ..checkpoint import load_model

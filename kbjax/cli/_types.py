@@ -4,7 +4,7 @@ import argparse
 import math
 import re
 import sys
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ..errors import InvalidInputError
 from ..resources import DT_RANGE, MAX_HORIZON, MAX_ORDER
@@ -87,7 +87,7 @@ sampling_time = _number(float, DT_RANGE[0], False, f"a positive sampling time in
                         DT_RANGE[1])
 
 
-def check_distinct_files(paths):
+def check_distinct_files(paths: dict[str, Any]) -> None:
     """Refuse (`UsageError`) two options of `paths` (`{option: path or None}`) that name one file:
     the same path once `..` and symbolic links are resolved, or two hard links of one file."""
     import os

@@ -1,10 +1,14 @@
 """`kbjax tune`: tune K-BMPC's weights on a batch of Monte Carlo closed loops (`kbjax.design`)."""
 
 import argparse
+from typing import TYPE_CHECKING
 
 from ._models import load_run
 from ._output import emit
 from ._types import MOVES_HELP, UsageError, horizon, moves, mpc_config, nonnegative_int, positive_float, positive_int
+
+if TYPE_CHECKING:
+    from ..design import TuneResult
 
 TUNE_DEFAULT = "Q,R,Q_N"
 
@@ -75,7 +79,7 @@ def run(args: argparse.Namespace) -> None:
          f"{len(result.trace) - 1} steps", {"out": str(path), **document})
 
 
-def config_document(result, system: str, steps: int, seeds: dict, learning_rate: float) -> dict:
+def config_document(result: "TuneResult", system: str, steps: int, seeds: dict, learning_rate: float) -> dict:
     """The JSON of a tuning: `Q`, `R`, `Q_N` (diagonals), `horizon`, `moves` (`"full"` or the
     block lengths) of the tuned `MPCConfig`, and the sections `system`, `controller` (the other
     settings), `objective` (before/after on train/held_out) and `tuning` (the parameters, the
